@@ -1,0 +1,1 @@
+"""The Lark grammar of the .kpr language, shipped as package data (`kpr.lark`)."""

@@ -1,0 +1,504 @@
+"""Semantic analysis: one pass over a parsed file that collects every diagnostic and, when there is no
+error, builds the `kprlang.ir.Program`.
+
+What is checked (codes in `kprlang.diagnostics.RULES`): declarations present and unique; environment,
+its settings and the events rewards use, against `kprlang.vocab` (no environment is imported); policy
+sources (a `rule(...)` is never imported, a checkpoint never loaded: only its path is looked at);
+formulas: names resolve, and the logic lints, on truth tables (`kprlang.logic`).
+"""
+
+from __future__ import annotations
+
+import difflib
+import re
+from pathlib import Path
+from typing import Iterable
+
+from kprlang import ast, ir, logic, vocab
+from kprlang.ast import Span
+from kprlang.diagnostics import Diagnostic
+from kprlang.lower import task_names, to_graph, to_text
+
+SUBSUMPTION_BUDGET = 1 << 30
+"""W204 compares every pair of a rule set's formulas over all the tasks it mentions: n^2 * 2^k bit
+operations. Rule sets above this budget are not checked for subsumption (duplicates still are)."""
+
+_RULE_REF = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*:[A-Za-z_][A-Za-z0-9_]*$")
+
+
+def _did_you_mean(word: str, choices: Iterable[str], what: str) -> str:
+    choices = list(choices)
+    close = difflib.get_close_matches(word, choices, n=1, cutoff=0.6)
+    if close:
+        return f"did you mean '{close[0]}'?"
+    shown = ", ".join(choices[:12]) + (", ..." if len(choices) > 12 else "")
+    return f"{what}: {shown}" if choices else f"no {what} are declared"
+
+
+class _Checker:
+    def __init__(self, file: ast.File):
+        self.file = file
+        self.path = Path(file.path)
+        self.diags: list[Diagnostic] = []
+        self.vocab: vocab.EnvVocab | None = None
+
+    # ---- reporting ---------------------------------------------------------------------------
+
+    def report(self, code: str, message: str, span: Span, hint: str | None = None) -> None:
+        self.diags.append(Diagnostic(code=code, message=message, span=span, hint=hint))
+
+    @property
+    def has_errors(self) -> bool:
+        return any(d.severity == "error" for d in self.diags)
+
+    def _file_span(self) -> Span:
+        return Span(file=self.file.path, line=1, col=1, end_line=1, end_col=1)
+
+    # ---- the pass ----------------------------------------------------------------------------
+
+    def run(self) -> ir.Program | None:
+        decls = self.file.decls
+        envs = [d for d in decls if isinstance(d, ast.EnvDecl)]
+        mains = [d for d in decls if isinstance(d, ast.TaskDecl) and d.is_main]
+        experiments = [d for d in decls if isinstance(d, ast.ExperimentDecl)]
+        for kind, found in (("env", envs), ("main", mains), ("experiment", experiments)):
+            for extra in found[1:]:
+                self.report("E112", f"a second `{kind}` declaration", extra.span,
+                            f"the first is on line {found[0].span.line}; a file describes one {kind}")
+        if not envs:
+            self.report("E003", "no `env` declaration", self._file_span(),
+                        'start the file with e.g. `env goalgrid "kpr/GoalGrid-v0"`; known environments: '
+                        + ", ".join(vocab.ENVIRONMENTS))
+        if not mains:
+            self.report("E004", "no `main` task", self._file_span(),
+                        'declare it with `main TM "description" { reward = ... }`')
+
+        env = self._env(envs[0]) if envs else None
+        tasks = self._tasks([d for d in decls if isinstance(d, ast.TaskDecl)], mains[0] if mains else None)
+        main_name = mains[0].name.value if mains else None
+        rule_sets = self._rule_sets(decls, tasks, main_name)
+        self._unused_tasks(tasks, rule_sets, main_name)
+        experiment = self._experiment(experiments[0] if experiments else None, rule_sets, tasks.get(main_name))
+
+        if self.has_errors or env is None or main_name is None or experiment is None:
+            return None
+        return ir.Program(
+            path=self.path,
+            env=env,
+            main=tasks[main_name],
+            tasks={n: t for n, t in tasks.items() if n != main_name},
+            rule_sets=rule_sets,
+            experiment=experiment,
+        )
+
+    # ---- env ---------------------------------------------------------------------------------
+
+    def _env(self, decl: ast.EnvDecl) -> ir.EnvSpec | None:
+        v = vocab.ENVIRONMENTS.get(decl.name.value)
+        if v is None:
+            self.report("E104", f"unknown environment '{decl.name.value}'", decl.name.span,
+                        _did_you_mean(decl.name.value, vocab.ENVIRONMENTS, "known environments"))
+            return None
+        self.vocab = v
+        gym_id = v.gym_id
+        if decl.gym_id is not None:
+            gym_id = str(decl.gym_id.value)
+            if not gym_id.strip():
+                self.report("E107", "the environment id is empty", decl.gym_id.span, f'the default is "{v.gym_id}"')
+        params = self._settings(decl.settings, v.params, f"a setting of env {v.name}")
+        return ir.EnvSpec(
+            name=v.name, gym_id=gym_id, params=params, n_actions=v.n_actions,
+            action_meanings=v.action_meanings, default_learner=v.default_learner, span=decl.span,
+        )
+
+    # ---- typed settings (env params, experiment settings, learner options) --------------------
+
+    def _settings(self, settings: Iterable[ast.Setting], params: tuple[vocab.Param, ...], what: str) -> dict:
+        out = {p.name: p.default for p in params if p.default is not None}
+        seen: dict[str, ast.Setting] = {}
+        by_name = {p.name: p for p in params}
+        for s in settings:
+            key = s.key.value
+            if key in seen:
+                self.report("E101", f"'{key}' is set twice", s.key.span, f"first set on line {seen[key].span.line}")
+                continue
+            seen[key] = s
+            param = by_name.get(key)
+            if param is None:
+                self.report("E107", f"'{key}' is not {what}", s.key.span, _did_you_mean(key, by_name, "settings"))
+                continue
+            value = self._typed(s.value, param, s.key.value)
+            if value is not None:
+                out[key] = value
+        return out
+
+    def _typed(self, node: ast.Value | ast.ListValue, p: vocab.Param, key: str):
+        """The checked Python value of ``node`` for ``p``, or None after reporting E107."""
+        if p.is_list:
+            items = node.items if isinstance(node, ast.ListValue) else (node,)
+            values = [self._scalar(i, p, key) for i in items]
+            return None if any(v is None for v in values) else tuple(values)
+        if isinstance(node, ast.ListValue):
+            self.report("E107", f"'{key}' takes one value, not a list", node.span)
+            return None
+        return self._scalar(node, p, key)
+
+    def _scalar(self, v: ast.Value, p: vocab.Param, key: str):
+        def bad(msg: str, hint: str | None = None) -> None:
+            self.report("E107", msg, v.span, hint)
+
+        if p.type in ("int", "float"):
+            if v.kind != "number":
+                return bad(f"'{key}' takes a number, not '{v.value}'")
+            if p.type == "int" and not float(v.value).is_integer():
+                return bad(f"'{key}' takes a whole number, not {v.value}")
+            x = int(v.value) if p.type == "int" else float(v.value)
+            if (p.min is not None and x < p.min) or (p.max is not None and x > p.max):
+                lo = "-inf" if p.min is None else f"{p.min:g}"
+                hi = "inf" if p.max is None else f"{p.max:g}"
+                return bad(f"'{key}' = {v.value} is outside [{lo}, {hi}]")
+            return x
+        if p.type == "bool":
+            if v.kind == "name" and v.value in ("true", "false"):
+                return v.value == "true"
+            return bad(f"'{key}' takes true or false, not '{v.value}'")
+        if v.kind == "number":
+            return bad(f"'{key}' takes a name, not the number {v.value}")
+        if p.type == "choice" and v.value not in p.values:
+            return bad(f"'{v.value}' is not a valid {key} value", _did_you_mean(str(v.value), map(str, p.values), "valid values"))
+        return str(v.value)
+
+    # ---- tasks -------------------------------------------------------------------------------
+
+    def _tasks(self, decls: list[ast.TaskDecl], main: ast.TaskDecl | None) -> dict[str, ir.Task]:
+        out: dict[str, ir.Task] = {}
+        first: dict[str, ast.TaskDecl] = {}
+        for d in decls:
+            name = d.name.value
+            if d.is_main and d is not main:
+                continue  # E112 already
+            if name in first:
+                self.report("E101", f"task '{name}' is declared twice", d.name.span,
+                            f"first declared on line {first[name].span.line}")
+                continue
+            first[name] = d
+            task = self._task(d)
+            if task is not None:
+                out[name] = task
+        return out
+
+    def _task(self, d: ast.TaskDecl) -> ir.Task | None:
+        reward_ast: ast.Reward | None = None
+        policy_ast: ast.Call | None = None
+        for f in d.fields:
+            key = f.key.value
+            if (key == "reward" and reward_ast is not None) or (key == "policy" and policy_ast is not None):
+                self.report("E101", f"'{key}' is given twice in task '{d.name.value}'", f.key.span)
+                continue
+            if key == "reward":
+                reward_ast = f.value
+            else:
+                policy_ast = f.value
+        reward = self._reward(reward_ast) if reward_ast is not None else None
+        ok = reward_ast is None or reward is not None
+        if policy_ast is None:
+            if reward_ast is None:
+                self.report("E110", f"task '{d.name.value}' has neither a reward nor a policy", d.name.span,
+                            "give it `reward = ...` to train it, or `policy = checkpoint(\"...\")` / `rule(\"m:f\")`")
+                return None
+            learner = self.vocab.default_learner if self.vocab else "dqn"
+            policy: ir.PolicySource | None = ir.TrainSource(learner=learner)
+        else:
+            policy = self._policy(policy_ast, d, reward_ast is not None)
+        if d.is_main and reward_ast is None:
+            self.report("E110", f"the main task '{d.name.value}' declares no reward", d.name.span,
+                        "every method is evaluated by the main task's return")
+            ok = False
+        if policy is None or not ok:
+            return None
+        return ir.Task(name=d.name.value, description=d.description, reward=reward, policy=policy,
+                       is_main=d.is_main, span=d.span)
+
+    def _reward(self, r: ast.Reward) -> ir.Reward | None:
+        terms: list[ir.RewardTerm] = []
+        ok = True
+        for t in r.terms:
+            if t.event is None:
+                terms.append(ir.RewardTerm(coef=t.coef))
+                continue
+            event = self._event(t.event)
+            if event is None:
+                ok = False
+            else:
+                terms.append(ir.RewardTerm(coef=t.coef, event=event))
+        if ok and not any(t.event for t in terms):
+            self.report("W207", "this reward has no event: every policy earns the same", r.span,
+                        "add an event term such as " + (f"`10 * {self.vocab.events[0].name}(...)`" if self.vocab else "one"))
+        return ir.Reward(terms=tuple(terms)) if ok else None
+
+    def _event(self, call: ast.Call) -> ir.Event | None:
+        if self.vocab is None:
+            return None  # E003/E104 already reported; events cannot be checked
+        name = call.func.value
+        sig = self.vocab.event(name)
+        if sig is None:
+            self.report("E105", f"environment {self.vocab.name} has no event '{name}'", call.func.span,
+                        _did_you_mean(name, [e.name for e in self.vocab.events], "its events"))
+            return None
+        args: dict[str, ir.Scalar] = {}
+        ok = True
+        for i, a in enumerate(call.args):
+            if a.name is None:
+                if not (sig.positional and i == 0):
+                    names = ", ".join(f"{x.name}=" for x in sig.args) or "no arguments"
+                    self.report("E106", f"'{name}' takes named arguments", a.span, f"{name} takes {names}")
+                    ok = False
+                    continue
+                spec, key, key_span = sig.args[0], sig.args[0].name, a.span
+            else:
+                key, key_span = a.name.value, a.name.span
+                spec = sig.arg(key)
+                if spec is None:
+                    self.report("E106", f"'{name}' has no argument '{key}'", key_span,
+                                _did_you_mean(key, [x.name for x in sig.args], f"arguments of {name}"))
+                    ok = False
+                    continue
+            if key in args:
+                self.report("E106", f"argument '{key}' of '{name}' is given twice", key_span)
+                ok = False
+                continue
+            v = a.value
+            if spec.type == "int":
+                if v.kind != "number" or not float(v.value).is_integer():
+                    self.report("E106", f"'{key}' of '{name}' takes a whole number, not '{v.value}'", v.span)
+                    ok = False
+                    continue
+                value: ir.Scalar = int(v.value)
+            else:
+                if v.kind == "number":
+                    self.report("E106", f"'{key}' of '{name}' takes a name, not the number {v.value}", v.span)
+                    ok = False
+                    continue
+                value = str(v.value)
+            if value not in spec.values:
+                self.report("W206", f"{name}({key}={value}) can never fire in {self.vocab.name}", v.span,
+                            f"{key} is one of " + ", ".join(map(str, spec.values)))
+            args[key] = value
+        return ir.Event(name=name, args=args) if ok else None
+
+    def _policy(self, call: ast.Call, task: ast.TaskDecl, has_reward: bool) -> ir.PolicySource | None:
+        func = call.func.value
+        positional = [a for a in call.args if a.name is None]
+        named = [a for a in call.args if a.name is not None]
+        if func == "train":
+            if len(positional) > 1:
+                self.report("E108", "train takes one learner name", positional[1].span, "as in train(dqn, steps=50000)")
+                return None
+            learner = self.vocab.default_learner if self.vocab else "dqn"
+            if positional:
+                v = positional[0].value
+                learner = str(v.value)
+                if v.kind != "name" or learner not in vocab.LEARNERS:
+                    self.report("E108", f"unknown learner '{learner}'", v.span,
+                                _did_you_mean(learner, vocab.LEARNERS, "learners"))
+                    return None
+            params = vocab.LEARNERS[learner]
+            options = self._settings(
+                (ast.Setting.model_construct(span=a.span, key=a.name, value=a.value) for a in named),
+                params, f"an option of {learner}",
+            )
+            if not has_reward:
+                self.report("E110", f"task '{task.name.value}' is trained but declares no reward", call.span,
+                            "add `reward = ...` or give a checkpoint or rule policy")
+                return None
+            return ir.TrainSource(learner=learner, options=options)
+        if func in ("checkpoint", "rule"):
+            if len(call.args) != 1 or named or positional[0].value.kind != "string":
+                example = 'checkpoint("policies/t1.pt")' if func == "checkpoint" else 'rule("mypkg.rules:policy")'
+                self.report("E108", f"{func} takes one quoted string", call.span, f"as in {example}")
+                return None
+            arg = positional[0].value
+            text = str(arg.value)
+            if func == "checkpoint":
+                path = (self.path.parent / text) if not Path(text).is_absolute() else Path(text)
+                if not path.is_file():
+                    self.report("E109", f"checkpoint '{text}' does not exist", arg.span,
+                                f"looked for {path}; paths are relative to the .kpr file")
+                    return None
+                return ir.CheckpointSource(path=path)
+            if not _RULE_REF.match(text):
+                self.report("E108", f"'{text}' is not a rule reference", arg.span,
+                            'write "package.module:function"')
+                return None
+            module, function = text.split(":")
+            return ir.RuleSource(module=module, function=function)
+        self.report("E108", f"unknown policy source '{func}'", call.func.span,
+                    'a policy is train(learner, ...), checkpoint("path") or rule("module:function")')
+        return None
+
+    # ---- rule sets and formulas --------------------------------------------------------------
+
+    def _rule_sets(self, decls, tasks: dict[str, ir.Task], main: str | None) -> dict[str, ir.RuleSet]:
+        declared = set(tasks) | ({main} if main else set())
+        # Names of every task declaration, even the ones with errors, so they do not also count as undefined.
+        declared |= {d.name.value for d in decls if isinstance(d, ast.TaskDecl)}
+        order = [t for t in tasks if t != main]
+        out: dict[str, ir.RuleSet] = {}
+        first: dict[str, Span] = {}
+        for d in decls:
+            if not isinstance(d, (ast.RulesDecl, ast.SubsetDecl)):
+                continue
+            name = d.name.value
+            if name in first:
+                self.report("E101", f"rule set '{name}' is declared twice", d.name.span,
+                            f"first declared on line {first[name].line}")
+                continue
+            first[name] = d.span
+            formulas = self._formulas(d, declared, main) if isinstance(d, ast.RulesDecl) else self._subset(d, out)
+            if formulas is None:
+                continue
+            if not formulas:
+                self.report("W208", f"rule set '{name}' holds no formula", d.name.span)
+            used = {t for f in formulas for t in f.tasks}
+            out[name] = ir.RuleSet(name=name, formulas=tuple(formulas), tasks=tuple(t for t in order if t in used),
+                                   span=d.span)
+        return out
+
+    def _subset(self, d: ast.SubsetDecl, known: dict[str, ir.RuleSet]) -> list[ir.Formula] | None:
+        base = known.get(d.base.value)
+        if base is None:
+            self.report("E103", f"no rule set '{d.base.value}' is declared before this line", d.base.span,
+                        _did_you_mean(d.base.value, known, "rule sets declared so far"))
+            return None
+        by_name = {f.name: f for f in base.formulas}
+        out: list[ir.Formula] = []
+        seen: set[str] = set()
+        for m in d.members:
+            if m.value in seen:
+                self.report("E101", f"formula '{m.value}' is listed twice", m.span)
+            elif m.value not in by_name:
+                self.report("E103", f"rule set '{base.name}' has no formula '{m.value}'", m.span,
+                            _did_you_mean(m.value, by_name, f"formulas of {base.name}"))
+            else:
+                seen.add(m.value)
+                out.append(by_name[m.value])
+        return out
+
+    def _formulas(self, d: ast.RulesDecl, declared: set[str], main: str | None) -> list[ir.Formula]:
+        out: list[ir.Formula] = []
+        first: dict[str, Span] = {}
+        linted: list[tuple[ast.FormulaDecl, tuple[str, ...]]] = []
+        for f in d.formulas:
+            name = f.name.value
+            if name in first:
+                self.report("E101", f"formula '{name}' is declared twice in rule set '{d.name.value}'",
+                            f.name.span, f"first declared on line {first[name].line}")
+                continue
+            first[name] = f.span
+            names = task_names(f.expr)
+            undefined = [v for v in _vars(f.expr) if v.name not in declared]
+            for v in undefined:
+                self.report("E102", f"undefined task '{v.name}'", v.span,
+                            _did_you_mean(v.name, sorted(declared), "declared tasks"))
+            if undefined:
+                continue
+            if main is not None and main not in names:
+                self.report("W201", f"formula '{name}' does not mention the main task {main}", f.expr.span,
+                            f"KPR formulas relate the auxiliary tasks to {main}, as in `{main} -> ...`")
+            out.append(ir.Formula(name=name, text=to_text(f.expr), tasks=names, graph=to_graph(f.expr), span=f.span))
+            linted.append((f, names))
+        self._logic(linted, main)
+        return out
+
+    def _logic(self, formulas: list[tuple[ast.FormulaDecl, tuple[str, ...]]], main: str | None) -> None:
+        """E111, W202 and W203 per formula (linear); W204 over pairs when the budget allows."""
+        canonical: dict[tuple[tuple[str, ...], int], ast.FormulaDecl] = {}
+        contingent: list[ast.FormulaDecl] = []
+        for f, names in formulas:
+            if len(names) > logic.MAX_VARS:
+                continue
+            variables = tuple(sorted(names))
+            t = logic.table(f.expr, variables)
+            k = len(variables)
+            if t == logic.full(k):
+                self.report("W202", f"formula '{f.name.value}' is a tautology: it holds whatever the tasks do",
+                            f.expr.span, "it carries no knowledge about the main task")
+                continue
+            if main in variables and logic.restrict(t, variables, main, True) == 0:
+                self.report("E111", f"formula '{f.name.value}' cannot hold while {main} holds", f.expr.span,
+                            f"under {main} = true it is a contradiction; check the negations")
+                continue
+            if t == 0:
+                self.report("E111", f"formula '{f.name.value}' can never hold", f.expr.span)
+                continue
+            key = (variables, t)
+            if key in canonical:
+                other = canonical[key]
+                self.report("W203", f"formula '{f.name.value}' is equivalent to '{other.name.value}'", f.expr.span,
+                            f"'{other.name.value}' is on line {other.span.line}")
+                continue
+            canonical[key] = f
+            contingent.append(f)
+        variables = tuple(sorted({v for f in contingent for v in task_names(f.expr)}))
+        n, k = len(contingent), len(variables)
+        if n < 2 or k > logic.MAX_VARS or n * n * (1 << k) > SUBSUMPTION_BUDGET:
+            return
+        tables = [logic.table(f.expr, variables) for f in contingent]
+        for j, fb in enumerate(contingent):
+            for i, fa in enumerate(contingent):
+                if i != j and logic.implies(tables[i], tables[j], k):
+                    self.report("W204", f"formula '{fb.name.value}' is implied by '{fa.name.value}'", fb.expr.span,
+                                f"'{fa.name.value}' (line {fa.span.line}) already says all of it")
+                    break
+
+    def _unused_tasks(self, tasks: dict[str, ir.Task], rule_sets: dict[str, ir.RuleSet], main: str | None) -> None:
+        used = {t for rs in rule_sets.values() for t in rs.tasks}
+        for name, task in tasks.items():
+            if name != main and name not in used:
+                self.report("W205", f"task '{name}' is used by no formula", task.span,
+                            "KPR only reads auxiliary policies through formulas")
+
+    # ---- experiment --------------------------------------------------------------------------
+
+    def _experiment(self, d: ast.ExperimentDecl | None, rule_sets: dict[str, ir.RuleSet],
+                    main: ir.Task | None) -> ir.Experiment | None:
+        if self.vocab is None:
+            return None
+        params = vocab.experiment_params(self.vocab)
+        values = self._settings(d.settings if d else (), params, "an experiment setting")
+        if d is not None:
+            for s in d.settings:
+                if s.key.value != "levels":
+                    continue
+                items = s.value.items if isinstance(s.value, ast.ListValue) else (s.value,)
+                for item in items:
+                    if str(item.value) not in rule_sets:
+                        self.report("E103", f"no rule set '{item.value}'", item.span,
+                                    _did_you_mean(str(item.value), rule_sets, "rule sets"))
+        levels = tuple(values.get("levels") or rule_sets)
+        if main is not None and isinstance(main.policy, ir.RuleSource) and "main" in values["targets"]:
+            needing = [a for a in values["attacks"] if a in vocab.DIFFERENTIABLE_ATTACKS]
+            if needing:
+                self.report("E113", f"{', '.join(needing)} need gradients of the main policy, which is a rule",
+                            main.span, "use attacks = [square] or give the main task a trained policy")
+        if self.has_errors:
+            return None
+        return ir.Experiment(
+            eps=values["eps"], eps_sweep=tuple(values["eps_sweep"]), attacks=tuple(values["attacks"]),
+            methods=tuple(values["methods"]), targets=tuple(values["targets"]), episodes=values.get("episodes"),
+            budget=values["budget"], seed=values["seed"], levels=levels,
+        )
+
+
+def _vars(e: ast.Formula) -> list[ast.Var]:
+    if isinstance(e, ast.Var):
+        return [e]
+    return [v for a in e.args for v in _vars(a)]
+
+
+def check(file: ast.File) -> tuple[ir.Program | None, list[Diagnostic]]:
+    """All diagnostics of ``file`` (in source order) and its Program when there is no error."""
+    c = _Checker(file)
+    program = c.run()
+    diags = sorted(c.diags, key=lambda d: (d.span.line, d.span.col, d.code))
+    return program, diags

@@ -1,0 +1,174 @@
+"""`kprc`: check .kpr files, export their formula graphs, run the KPR study.
+
+Exit codes: 0 no error; 1 errors (or warnings with ``--strict``) or a failed run; 2 usage errors and
+unreadable files. `check` and `graph` import no torch; `run` imports the runtime only when called.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from kprlang.compiler import Compiled, compile_file
+from kprlang.diagnostics import RULES, render_json, render_text
+
+
+def _print_diagnostics(results: Sequence[Compiled], fmt: str) -> None:
+    if fmt == "json":
+        print(render_json(d for r in results for d in r.diagnostics))
+        return
+    for r in results:
+        for d in r.diagnostics:
+            print(render_text(d, r.source))
+            print()
+    errors = sum(len(r.errors) for r in results)
+    warnings = sum(len(r.warnings) for r in results)
+    files = len(results)
+    print(f"{files} file{'s' * (files != 1)} checked: {errors} error{'s' * (errors != 1)}, "
+          f"{warnings} warning{'s' * (warnings != 1)}", file=sys.stderr)
+
+
+def _exit_code(results: Sequence[Compiled], strict: bool) -> int:
+    if any(d.code == "E002" for r in results for d in r.diagnostics):
+        return 2
+    if any(r.errors for r in results) or (strict and any(r.warnings for r in results)):
+        return 1
+    return 0
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    ignore = [c.strip().upper() for c in args.ignore.split(",") if c.strip()] if args.ignore else []
+    unknown = [c for c in ignore if c not in RULES]
+    if unknown:
+        print(f"kprc check: unknown rule code {', '.join(unknown)} in --ignore (see `kprc rules`)", file=sys.stderr)
+        return 2
+    results = [compile_file(f, ignore) for f in args.files]
+    _print_diagnostics(results, args.format)
+    return _exit_code(results, args.strict)
+
+
+def cmd_rules(args: argparse.Namespace) -> int:
+    if args.format == "json":
+        print(json.dumps([{"code": r.code, "name": r.name, "severity": r.severity, "summary": r.summary}
+                          for r in RULES.values()], indent=2))
+    else:
+        for r in RULES.values():
+            print(f"{r.code}  {r.severity:<7}  {r.name:<22}  {r.summary}")
+    return 0
+
+
+def cmd_graph(args: argparse.Namespace) -> int:
+    from kprlang import export  # networkx/matplotlib only; kept out of `check`'s import path
+
+    result = compile_file(args.file)
+    if result.program is None:
+        _print_diagnostics([result], "text")
+        return _exit_code([result], False) or 1
+    program = result.program
+    if args.rules is None:
+        if not program.rule_sets:
+            print(f"kprc graph: {args.file} declares no rule set", file=sys.stderr)
+            return 1
+        rule_set = max(program.rule_sets.values(), key=lambda rs: len(rs.formulas))
+    elif args.rules in program.rule_sets:
+        rule_set = program.rule_sets[args.rules]
+    else:
+        print(f"kprc graph: no rule set '{args.rules}' in {args.file}; it has "
+              + ", ".join(program.rule_sets), file=sys.stderr)
+        return 2
+    if args.format == "png":
+        out = Path(args.output or f"{Path(args.file).stem}.{rule_set.name}.png")
+        export.write_png(rule_set, out)
+        print(out)
+        return 0
+    text = export.to_dot(rule_set) if args.format == "dot" else json.dumps(export.to_json(rule_set), indent=2)
+    if args.output:
+        export.write_text_atomic(Path(args.output), text + "\n")
+    else:
+        print(text)
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    result = compile_file(args.file)
+    if result.program is None:
+        _print_diagnostics([result], "text")
+        return _exit_code([result], False) or 1
+    for d in result.warnings:
+        print(render_text(d, result.source), file=sys.stderr)
+    from runtime.experiment import RunError, run_study  # the torch import happens here
+
+    try:
+        run_study(result.program, out=args.out, budget=args.budget, seed=args.seed, device=args.device,
+                  episodes=args.episodes, progress=not args.no_progress)
+    except RunError as e:
+        print(f"kprc run: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("kprc run: interrupted; rerun the same command to resume from the cached artifacts", file=sys.stderr)
+        return 130
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="kprc",
+        description="Knowledge-based Policy Recycling: check .kpr knowledge files, export their formula "
+        "graphs, and run the robustness study they describe.",
+    )
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    c = sub.add_parser("check", help="lint .kpr files (fast; imports no torch)",
+                       description="Parse and check .kpr files. Diagnostics are printed as "
+                       "`path:line:col: CODE message` with the source line, or as JSON. Exit 0 without errors, "
+                       "1 with errors (or warnings under --strict), 2 when a file cannot be read.")
+    c.add_argument("files", nargs="+", metavar="FILE", help=".kpr files to check")
+    c.add_argument("--format", choices=("text", "json"), default="text", help="output format (default: text)")
+    c.add_argument("--strict", action="store_true", help="exit 1 on warnings too")
+    c.add_argument("--ignore", metavar="CODES", help="comma-separated warning codes to silence, e.g. W204,W205")
+    c.set_defaults(func=cmd_check)
+
+    r = sub.add_parser("rules", help="list every diagnostic code", description="List every diagnostic code "
+                       "with its name and meaning. Warnings can be silenced with `# noqa: CODE` at the end of "
+                       "a line, `# kprc: allow CODE` on a line of its own, or `kprc check --ignore CODE`.")
+    r.add_argument("--format", choices=("text", "json"), default="text")
+    r.set_defaults(func=cmd_rules)
+
+    g = sub.add_parser("graph", help="export the formula graphs of a rule set",
+                       description="Export the logical graphs (paper section 3.1) of one rule set: DOT, "
+                       "networkx node-link JSON keyed by formula name, or a PNG drawing.")
+    g.add_argument("file", metavar="FILE")
+    g.add_argument("--rules", metavar="NAME", help="rule set to export (default: the one with most formulas)")
+    g.add_argument("--format", choices=("dot", "json", "png"), default="dot", help="default: dot")
+    g.add_argument("-o", "--output", metavar="PATH",
+                   help="write here (default: stdout; for png FILE-STEM.RULES.png in the current directory)")
+    g.set_defaults(func=cmd_graph)
+
+    u = sub.add_parser("run", help="train what is missing, fit KPR, evaluate it under attack",
+                       description="Train the policies the file asks for (cached under the run directory and "
+                       "reused on rerun), fit the fusion models, evaluate every method under every attack, and "
+                       "write results.json, results.csv, report.md and figures/*.png. Interrupt it at any point "
+                       "and rerun the same command to resume.")
+    u.add_argument("file", metavar="FILE")
+    u.add_argument("--budget", choices=("smoke", "cpu", "paper"), default=None,
+                   help="training and evaluation scale (default: the file's experiment budget, else cpu)")
+    u.add_argument("--out", metavar="DIR", default=None, help="run directory (default: runs/<file stem>-<budget>)")
+    u.add_argument("--seed", type=int, default=None, help="master seed (default: the file's, else 0)")
+    u.add_argument("--device", default="auto", help="torch device: auto (cuda when present), cpu, cuda, cuda:1 ...")
+    u.add_argument("--episodes", type=int, default=None, help="evaluation episodes per condition (override)")
+    u.add_argument("--no-progress", action="store_true", help="no progress bars")
+    u.set_defaults(func=cmd_run)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

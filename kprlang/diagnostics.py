@@ -1,0 +1,161 @@
+"""Diagnostics: one stable code per rule, positioned, rendered like ruff/rustc or as JSON.
+
+Text form::
+
+    knowledge/goalgrid.kpr:12:9: E102 undefined task 'T99'
+       |
+    12 |     r1: TM -> T99 & T5
+       |               ^^^
+       = hint: declared tasks are TM, T1, T2, ...
+
+JSON form: a list of objects with ``file, line, column, end_line, end_column, code, severity, message``
+(1-based, ``end_column`` exclusive), plus ``hint`` and ``name``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from typing import Iterable, Literal
+
+from pydantic import BaseModel, ConfigDict
+
+from kprlang.ast import Span
+
+Severity = Literal["error", "warning"]
+
+
+class Rule(BaseModel):
+    model_config = ConfigDict(frozen=True)
+
+    code: str
+    name: str
+    summary: str
+
+    @property
+    def severity(self) -> Severity:
+        return "error" if self.code.startswith("E") else "warning"
+
+
+RULES: dict[str, Rule] = {
+    r.code: r
+    for r in (
+        Rule(code="E001", name="syntax-error", summary="the text does not follow the grammar"),
+        Rule(code="E002", name="unreadable-file", summary="the file cannot be read: missing, not UTF-8, or too large"),
+        Rule(code="E003", name="missing-env", summary="no `env` declaration"),
+        Rule(code="E004", name="missing-main", summary="no `main` task"),
+        Rule(code="E101", name="duplicate-name", summary="a name is declared twice in the same scope"),
+        Rule(code="E102", name="undefined-task", summary="a formula names a task that is not declared"),
+        Rule(code="E103", name="undefined-rule", summary="a rule set or formula reference names nothing"),
+        Rule(code="E104", name="unknown-env", summary="the environment has no vocabulary"),
+        Rule(code="E105", name="unknown-event", summary="a reward uses an event the environment does not emit"),
+        Rule(code="E106", name="bad-event-argument", summary="an event argument is unknown, repeated or ill-typed"),
+        Rule(code="E107", name="bad-setting", summary="a setting is unknown or its value has the wrong type or range"),
+        Rule(code="E108", name="bad-policy-source", summary="a policy source is unknown or malformed"),
+        Rule(code="E109", name="missing-checkpoint", summary="a checkpoint file does not exist"),
+        Rule(code="E110", name="untrainable-task", summary="a task must be trained but declares no reward"),
+        Rule(code="E111", name="contradicts-main", summary="a formula cannot hold while the main task holds"),
+        Rule(code="E112", name="repeated-declaration", summary="a second `env`, `main` or `experiment` declaration"),
+        Rule(code="E113", name="attack-needs-gradients", summary="a gradient attack targets a rule-based main policy"),
+        Rule(code="W201", name="formula-without-main", summary="a formula does not mention the main task"),
+        Rule(code="W202", name="tautology", summary="a formula holds whatever the tasks do"),
+        Rule(code="W203", name="duplicate-formula", summary="a formula is equivalent to another in its rule set"),
+        Rule(code="W204", name="subsumed-formula", summary="a formula is implied by another in its rule set"),
+        Rule(code="W205", name="unused-task", summary="an auxiliary task is used by no formula"),
+        Rule(code="W206", name="event-never-fires", summary="an event argument names a value the environment never produces"),
+        Rule(code="W207", name="constant-reward", summary="a reward has no event: every policy is equally good"),
+        Rule(code="W208", name="empty-rule-set", summary="a rule set holds no formula"),
+    )
+}
+
+
+class Diagnostic(BaseModel):
+    model_config = ConfigDict(frozen=True)
+
+    code: str
+    message: str
+    span: Span
+    hint: str | None = None
+
+    @property
+    def rule(self) -> Rule:
+        return RULES[self.code]
+
+    @property
+    def severity(self) -> Severity:
+        return self.rule.severity
+
+    def to_json(self) -> dict:
+        s = self.span
+        return {
+            "file": s.file,
+            "line": s.line,
+            "column": s.col,
+            "end_line": s.end_line,
+            "end_column": s.end_col,
+            "code": self.code,
+            "name": self.rule.name,
+            "severity": self.severity,
+            "message": self.message,
+            "hint": self.hint,
+        }
+
+
+def render_text(diag: Diagnostic, source: str | None) -> str:
+    """``path:line:col: CODE message``, then the source line with carets under the span and the hint."""
+    s = diag.span
+    head = f"{s.file}:{s.line}:{s.col}: {diag.code} {diag.message}"
+    lines = [head]
+    src_lines = source.splitlines() if source else []
+    if 1 <= s.line <= len(src_lines):
+        text = src_lines[s.line - 1].expandtabs(1)
+        gutter = " " * len(str(s.line))
+        end = s.end_col if s.end_line == s.line else len(text) + 1
+        width = max(1, min(end, len(text) + 1) - s.col)
+        lines += [
+            f"{gutter} |",
+            f"{s.line} | {text}",
+            f"{gutter} | {' ' * (s.col - 1)}{'^' * width}",
+        ]
+        if diag.hint:
+            lines.append(f"{gutter} = hint: {diag.hint}")
+    elif diag.hint:
+        lines.append(f"  = hint: {diag.hint}")
+    return "\n".join(lines)
+
+
+def render_json(diags: Iterable[Diagnostic]) -> str:
+    return json.dumps([d.to_json() for d in diags], indent=2)
+
+
+_NOQA = re.compile(r"#\s*noqa(?::\s*(?P<codes>[A-Z]\d{3}(?:\s*,\s*[A-Z]\d{3})*))?", re.IGNORECASE)
+_ALLOW = re.compile(r"^\s*#\s*kprc:\s*allow\s+(?P<codes>[A-Z]\d{3}(?:\s*,\s*[A-Z]\d{3})*)", re.IGNORECASE)
+
+
+def suppressed(diags: list[Diagnostic], source: str, ignore: Iterable[str] = ()) -> list[Diagnostic]:
+    """Drop the warnings the user silenced; errors are never suppressed.
+
+    * ``# noqa: W204`` at the end of a line silences those codes for diagnostics starting on it
+      (a bare ``# noqa`` silences every warning there);
+    * a comment line ``# kprc: allow W204, W205`` silences the codes in the whole file;
+    * ``ignore`` (``kprc check --ignore W204``) silences them everywhere.
+    """
+    file_wide = {c.upper() for c in ignore}
+    per_line: dict[int, set[str] | None] = {}
+    for i, line in enumerate(source.splitlines(), start=1):
+        if m := _ALLOW.match(line):
+            file_wide |= {c.strip().upper() for c in m["codes"].split(",")}
+        elif m := _NOQA.search(line):
+            per_line[i] = {c.strip().upper() for c in m["codes"].split(",")} if m["codes"] else None
+
+    def silenced(d: Diagnostic) -> bool:
+        if d.severity == "error":
+            return False
+        if d.code in file_wide:
+            return True
+        if d.span.line in per_line:
+            codes = per_line[d.span.line]
+            return codes is None or d.code in codes
+        return False
+
+    return [d for d in diags if not silenced(d)]

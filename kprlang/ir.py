@@ -1,0 +1,167 @@
+"""The compiler's output: a checked, lowered program that the runtime consumes.
+
+Everything here is plain data (pydantic models, networkx graphs). Nothing here imports torch, and the
+runtime only ever reads these objects; it never looks at the syntax tree.
+
+Formula graphs (paper section 3.1) are undirected `networkx.Graph`s whose nodes are consecutive ints
+``0..n-1`` with two attributes:
+
+* ``kind``: ``"task"`` (a leaf: the main task or an auxiliary task), ``"op"`` (a logical operator) or
+  ``"state"`` (the state-feature node, linked to every other node; always the last node);
+* ``name``: the task name for task nodes, the operator (``not``, ``and``, ``or``, ``implies``, ``iff``)
+  for operator nodes, ``"state"`` for the state node.
+
+Each operator node is linked to its operands; n-ary ``and``/``or`` chains are flattened into one node.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal, Union
+
+import networkx as nx
+from pydantic import BaseModel, ConfigDict, Field
+
+from kprlang.ast import Span
+
+Scalar = Union[bool, int, float, str]
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, arbitrary_types_allowed=True)
+
+
+class Event(_Frozen):
+    """An environment event with its (checked) arguments, e.g. ``reach(color=orange)``."""
+
+    name: str
+    args: dict[str, Scalar] = Field(default_factory=dict)
+
+    def __str__(self) -> str:
+        inner = ", ".join(f"{k}={v}" for k, v in self.args.items())
+        return f"{self.name}({inner})"
+
+
+class RewardTerm(_Frozen):
+    """``coef * event`` (the event's value: 1 when a flag event fires, its magnitude for a value
+    event) or, with ``event`` None, a constant ``coef`` paid every step."""
+
+    coef: float
+    event: Event | None = None
+
+
+class Reward(_Frozen):
+    """A per-step reward ``r_t = sum_i coef_i * event_i(t)`` (constants included as event-less terms)."""
+
+    terms: tuple[RewardTerm, ...]
+
+    @property
+    def constant(self) -> float:
+        return sum(t.coef for t in self.terms if t.event is None)
+
+    @property
+    def event_terms(self) -> tuple[RewardTerm, ...]:
+        return tuple(t for t in self.terms if t.event is not None)
+
+    def __str__(self) -> str:
+        parts = [f"{t.coef:+g}*{t.event}" if t.event else f"{t.coef:+g}" for t in self.terms]
+        return " ".join(parts)
+
+
+class TrainSource(_Frozen):
+    """``train(learner, key=value, ...)``: learn the policy from the task's reward."""
+
+    kind: Literal["train"] = "train"
+    learner: str
+    options: dict[str, Scalar] = Field(default_factory=dict)
+
+
+class CheckpointSource(_Frozen):
+    """``checkpoint("path")``: a state dict plus network spec; ``path`` is resolved against the .kpr file."""
+
+    kind: Literal["checkpoint"] = "checkpoint"
+    path: Path
+
+
+class RuleSource(_Frozen):
+    """``rule("module:function")``: a hand-written (possibly non-differentiable) callable."""
+
+    kind: Literal["rule"] = "rule"
+    module: str
+    function: str
+
+
+PolicySource = Annotated[Union[TrainSource, CheckpointSource, RuleSource], Field(discriminator="kind")]
+
+
+class Task(_Frozen):
+    name: str
+    description: str
+    reward: Reward | None
+    policy: PolicySource
+    is_main: bool = False
+    span: Span
+
+
+class Formula(_Frozen):
+    """A named formula of a rule set, with its lowered graph (see the module docstring)."""
+
+    name: str
+    text: str
+    tasks: tuple[str, ...]
+    """The distinct task names the formula mentions, in order of first appearance."""
+    graph: nx.Graph
+    span: Span
+
+
+class RuleSet(_Frozen):
+    name: str
+    formulas: tuple[Formula, ...]
+    tasks: tuple[str, ...]
+    """The auxiliary tasks (main task excluded) its formulas mention, in declaration order."""
+    span: Span
+
+
+class EnvSpec(_Frozen):
+    name: str
+    gym_id: str
+    params: dict[str, Scalar]
+    n_actions: int
+    action_meanings: tuple[str, ...]
+    default_learner: str
+    span: Span
+
+
+Budget = Literal["smoke", "cpu", "paper"]
+Attack = Literal["fgsm", "pgd", "jitter", "square"]
+Method = Literal["main", "ensemble", "distillation", "adversarial", "mlp_fusion", "kpr"]
+Target = Literal["main", "self"]
+
+
+class Experiment(_Frozen):
+    """What ``kprc run`` evaluates. Defaults come from the environment's vocabulary entry."""
+
+    eps: float
+    eps_sweep: tuple[float, ...]
+    attacks: tuple[Attack, ...]
+    methods: tuple[Method, ...]
+    targets: tuple[Target, ...]
+    episodes: int | None
+    """None: the budget's default (``paper`` uses the paper's episode count)."""
+    budget: Budget
+    seed: int
+    levels: tuple[str, ...]
+    """The rule sets evaluated as knowledge levels, loosest first."""
+
+
+class Program(_Frozen):
+    path: Path
+    env: EnvSpec
+    main: Task
+    tasks: dict[str, Task]
+    """Auxiliary tasks by name, in declaration order."""
+    rule_sets: dict[str, RuleSet]
+    experiment: Experiment
+
+    def task(self, name: str) -> Task:
+        return self.main if name == self.main.name else self.tasks[name]

@@ -1,0 +1,73 @@
+"""Formulas -> logical graphs (paper section 3.1).
+
+A formula becomes an undirected graph: every occurrence of a task is a leaf node (``kind="task"``),
+every operator a node (``kind="op"``, n-ary ``and``/``or`` already flattened by the parser) linked to
+its operands, and one state node (``kind="state"``, last) linked to every other node. Nodes are numbered
+in pre-order, so the numbering is a pure function of the formula.
+"""
+
+from __future__ import annotations
+
+import networkx as nx
+
+from kprlang.ast import Formula, Op, Var
+
+PRECEDENCE = {"iff": 0, "implies": 1, "or": 2, "and": 3, "not": 4}
+SYMBOL = {"iff": "<->", "implies": "->", "or": "|", "and": "&", "not": "!"}
+
+
+def to_graph(expr: Formula, state_node: bool = True) -> nx.Graph:
+    g = nx.Graph()
+
+    def visit(e: Formula) -> int:
+        node = g.number_of_nodes()
+        if isinstance(e, Var):
+            g.add_node(node, kind="task", name=e.name)
+            return node
+        g.add_node(node, kind="op", name=e.op)
+        for arg in e.args:
+            g.add_edge(node, visit(arg))
+        return node
+
+    visit(expr)
+    if state_node:
+        s = g.number_of_nodes()
+        g.add_node(s, kind="state", name="state")
+        g.add_edges_from((s, v) for v in range(s))
+    return g
+
+
+def task_names(expr: Formula) -> tuple[str, ...]:
+    """Distinct task names in order of first appearance."""
+    seen: dict[str, None] = {}
+
+    def visit(e: Formula) -> None:
+        if isinstance(e, Var):
+            seen.setdefault(e.name)
+        else:
+            for a in e.args:
+                visit(a)
+
+    visit(expr)
+    return tuple(seen)
+
+
+def to_text(expr: Formula) -> str:
+    """The formula in .kpr syntax with the fewest parentheses that keep its structure."""
+
+    def show(e: Formula, parent: int, right_of_arrow: bool = False) -> str:
+        if isinstance(e, Var):
+            return e.name
+        prec = PRECEDENCE[e.op]
+        if e.op == "not":
+            text = "!" + show(e.args[0], prec)
+        elif e.op == "implies":
+            text = f"{show(e.args[0], prec + 1)} -> {show(e.args[1], prec, True)}"
+        elif e.op == "iff":
+            text = f"{show(e.args[0], prec)} <-> {show(e.args[1], prec + 1)}"
+        else:
+            text = f" {SYMBOL[e.op]} ".join(show(a, prec + 1) for a in e.args)
+        needs = prec < parent or (prec == parent and e.op in ("implies", "iff") and not right_of_arrow)
+        return f"({text})" if needs else text
+
+    return show(expr, -1)

@@ -1,0 +1,255 @@
+"""Environment vocabularies: what a .kpr file may say about each environment, as plain data.
+
+The checker validates `env` declarations, reward events and experiment settings against these tables
+without importing any environment; the runtime's adapters are tested against the same tables (the
+gymnasium id, the action count and meanings, the events they emit).
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Union
+
+from pydantic import BaseModel, ConfigDict
+
+Scalar = Union[bool, int, float, str]
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True)
+
+
+class Param(_Frozen):
+    """A typed setting: ``type`` is a scalar type, or ``choice`` with ``values``; ``list`` settings hold
+    ``item`` values."""
+
+    name: str
+    type: Literal["int", "float", "str", "bool", "choice"]
+    default: Scalar | tuple[Scalar, ...] | None = None
+    values: tuple[Scalar, ...] = ()
+    min: float | None = None
+    max: float | None = None
+    is_list: bool = False
+    doc: str = ""
+
+
+class EventArg(_Frozen):
+    name: str
+    values: tuple[Scalar, ...]
+    """The values this environment can produce. A value outside them is legal (the adapter may grow)
+    but the event can then never fire, which the checker reports."""
+    type: Literal["str", "int"] = "str"
+
+
+class EventSig(_Frozen):
+    name: str
+    args: tuple[EventArg, ...] = ()
+    kind: Literal["flag", "value"] = "flag"
+    """``flag``: 1 on the step the event happens, else 0. ``value``: a magnitude (e.g. the score change)."""
+    positional: bool = False
+    """Whether the (single) argument may be given without its name, as in ``points(30)``."""
+    doc: str = ""
+
+    def arg(self, name: str) -> EventArg | None:
+        return next((a for a in self.args if a.name == name), None)
+
+
+class EnvVocab(_Frozen):
+    name: str
+    gym_id: str
+    action_meanings: tuple[str, ...]
+    events: tuple[EventSig, ...]
+    params: tuple[Param, ...]
+    default_learner: str
+    eps: float
+    eps_sweep: tuple[float, ...]
+    attacks: tuple[str, ...]
+    paper_episodes: int
+    doc: str = ""
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.action_meanings)
+
+    def event(self, name: str) -> EventSig | None:
+        return next((e for e in self.events if e.name == name), None)
+
+    def param(self, name: str) -> Param | None:
+        return next((p for p in self.params if p.name == name), None)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Goal-finding gridworld (appendix A)
+
+GOALGRID_COLORS = ("orange", "blue", "green", "purple")
+GOALGRID_SHAPES = ("star", "diamond", "circle", "square")
+GOALGRID_LETTERS = ("T", "O", "A", "X")
+
+GOALGRID = EnvVocab(
+    name="goalgrid",
+    gym_id="kpr/GoalGrid-v0",
+    action_meanings=("UP", "DOWN", "LEFT", "RIGHT"),
+    events=(
+        EventSig(
+            name="reach",
+            args=(
+                EventArg(name="color", values=GOALGRID_COLORS),
+                EventArg(name="shape", values=GOALGRID_SHAPES),
+                EventArg(name="letter", values=GOALGRID_LETTERS),
+            ),
+            doc="the agent steps onto an object with these attributes (unnamed ones: any); the episode ends",
+        ),
+    ),
+    params=(
+        Param(name="size", type="int", default=7, min=4, max=32, doc="side of the square grid"),
+        Param(name="max_steps", type="int", default=30, min=1, max=10_000, doc="episode length limit"),
+    ),
+    default_learner="dqn",
+    eps=0.01,
+    eps_sweep=(0.005, 0.01, 0.02, 0.05),
+    attacks=("fgsm", "pgd", "jitter", "square"),
+    paper_episodes=1000,
+    doc="7x7 grid, one target and one obstacle, each object a color, a shape and a letter",
+)
+
+# ---------------------------------------------------------------------------------------------------
+# Atari (appendix B) through ale-py. Scores from the games' manuals, as listed in DESIGN.md.
+
+_ATARI_FULL_ACTIONS = (
+    "NOOP", "FIRE", "UP", "RIGHT", "LEFT", "DOWN", "UPRIGHT", "UPLEFT", "DOWNRIGHT", "DOWNLEFT",
+    "UPFIRE", "RIGHTFIRE", "LEFTFIRE", "DOWNFIRE", "UPRIGHTFIRE", "UPLEFTFIRE", "DOWNRIGHTFIRE",
+    "DOWNLEFTFIRE",
+)  # fmt: skip
+
+_ATARI_PARAMS = (
+    Param(name="frame_skip", type="int", default=4, min=1, max=16),
+    Param(name="frame_stack", type="int", default=4, min=1, max=16),
+    Param(name="screen_size", type="int", default=84, min=32, max=210),
+    Param(name="repeat_action_probability", type="float", default=0.25, min=0.0, max=1.0),
+    Param(name="max_episode_frames", type="int", default=108_000, min=1),
+)
+
+
+def _atari(name: str, game: str, actions: tuple[str, ...], points: tuple[int, ...], eps: float) -> EnvVocab:
+    return EnvVocab(
+        name=name,
+        gym_id=f"ALE/{game}-v5",
+        action_meanings=actions,
+        events=(
+            EventSig(name="score", kind="value", doc="the game's score change on this step"),
+            EventSig(
+                name="points",
+                args=(EventArg(name="n", values=points, type="int"),),
+                positional=True,
+                doc="the score rose by exactly n on this step (n identifies what was hit)",
+            ),
+            EventSig(name="life_lost", doc="the player lost a life on this step"),
+        ),
+        params=_ATARI_PARAMS,
+        default_learner="ppo",
+        eps=eps,
+        eps_sweep=tuple(sorted({eps / 2, eps, 2 * eps, 5 * eps})),
+        attacks=("fgsm", "pgd", "jitter", "square"),
+        paper_episodes=70,
+        doc=f"Atari {game} through ale-py, 4 stacked 84x84 grey frames",
+    )
+
+
+ROADRUNNER = _atari("roadrunner", "RoadRunner", _ATARI_FULL_ACTIONS, (100,), 0.002)
+RIVERRAID = _atari("riverraid", "Riverraid", _ATARI_FULL_ACTIONS, (30, 60, 80, 100, 500), 0.01)
+SPACEINVADERS = _atari(
+    "spaceinvaders",
+    "SpaceInvaders",
+    ("NOOP", "FIRE", "RIGHT", "LEFT", "RIGHTFIRE", "LEFTFIRE"),
+    (5, 10, 15, 20, 25, 30, 200),
+    0.002,
+)
+
+# ---------------------------------------------------------------------------------------------------
+# Robot Food Court (appendix C), re-created in Python.
+
+FOODCOURT_PLACES = ("stall", "table", "tray_return")
+FOODCOURT_ITEMS = ("food", "tray")
+
+FOODCOURT = EnvVocab(
+    name="foodcourt",
+    gym_id="kpr/FoodCourt-v0",
+    action_meanings=("FORWARD", "BACKWARD", "TURN_LEFT", "TURN_RIGHT", "PICK_UP", "PUT_DOWN", "NOOP"),
+    events=(
+        EventSig(
+            name="arrive",
+            args=(EventArg(name="place", values=FOODCOURT_PLACES),),
+            positional=True,
+            doc="the robot arrives at the instructed place (stall x, table x) or the tray return",
+        ),
+        EventSig(
+            name="pickup",
+            args=(EventArg(name="item", values=FOODCOURT_ITEMS), EventArg(name="place", values=FOODCOURT_PLACES)),
+            doc="the robot picks up an item at a place",
+        ),
+        EventSig(
+            name="putdown",
+            args=(EventArg(name="item", values=FOODCOURT_ITEMS), EventArg(name="place", values=FOODCOURT_PLACES)),
+            doc="the robot puts down an item at a place",
+        ),
+        EventSig(name="invalid", doc="a pick-up or put-down on something that does not afford it"),
+        EventSig(name="complete", doc="the whole delivery and tray return is done; the episode ends"),
+    ),
+    params=(
+        Param(name="max_steps", type="int", default=1000, min=1, max=100_000),
+        Param(name="image_size", type="int", default=64, min=16, max=256, doc="side of the RGB observation"),
+        Param(name="stalls", type="int", default=3, min=1, max=9),
+        Param(name="tables", type="int", default=4, min=1, max=16),
+    ),
+    default_learner="dqn",
+    eps=0.002,
+    eps_sweep=(0.001, 0.002, 0.004, 0.01),
+    attacks=("fgsm", "pgd", "square"),
+    paper_episodes=50,
+    doc="a serving robot: food from stall x to table x, then the used tray to the tray return",
+)
+
+ENVIRONMENTS: dict[str, EnvVocab] = {
+    v.name: v for v in (GOALGRID, ROADRUNNER, RIVERRAID, SPACEINVADERS, FOODCOURT)
+}
+
+# ---------------------------------------------------------------------------------------------------
+# Learners a `train(...)` policy source may name, with their options.
+
+LEARNERS: dict[str, tuple[Param, ...]] = {
+    "dqn": (
+        Param(name="steps", type="int", min=1, doc="environment steps (all parallel envs together)"),
+        Param(name="lr", type="float", min=0.0, max=1.0),
+        Param(name="gamma", type="float", min=0.0, max=1.0),
+        Param(name="seed", type="int", min=0),
+    ),
+    "ppo": (
+        Param(name="frames", type="int", min=1, doc="emulator frames (the paper: 10M)"),
+        Param(name="lr", type="float", min=0.0, max=1.0),
+        Param(name="gamma", type="float", min=0.0, max=1.0),
+        Param(name="seed", type="int", min=0),
+    ),
+}
+
+# ---------------------------------------------------------------------------------------------------
+# The `experiment { ... }` block.
+
+ATTACKS = ("fgsm", "pgd", "jitter", "square")
+METHODS = ("main", "ensemble", "distillation", "adversarial", "mlp_fusion", "kpr")
+TARGETS = ("main", "self")
+BUDGETS = ("smoke", "cpu", "paper")
+DIFFERENTIABLE_ATTACKS = ("fgsm", "pgd", "jitter")
+
+
+def experiment_params(env: EnvVocab) -> tuple[Param, ...]:
+    """The settings of an `experiment` block, with this environment's defaults."""
+    return (
+        Param(name="eps", type="float", default=env.eps, min=0.0, max=1.0, doc="L-inf radius of the attacks"),
+        Param(name="eps_sweep", type="float", default=env.eps_sweep, min=0.0, max=1.0, is_list=True),
+        Param(name="attacks", type="choice", values=ATTACKS, default=env.attacks, is_list=True),
+        Param(name="methods", type="choice", values=METHODS, default=METHODS, is_list=True),
+        Param(name="targets", type="choice", values=TARGETS, default=("main",), is_list=True),
+        Param(name="episodes", type="int", default=None, min=1, doc="evaluation episodes per condition"),
+        Param(name="budget", type="choice", values=BUDGETS, default="cpu"),
+        Param(name="seed", type="int", default=0, min=0),
+        Param(name="levels", type="str", default=(), is_list=True, doc="rule sets, loosest knowledge first"),
+    )
