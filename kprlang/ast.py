@@ -1,20 +1,22 @@
-"""The syntax tree of a .kpr file: frozen pydantic models, every node with its source span.
+"""The syntax tree of a .kpr file, every node with its source span.
 
-`kprlang.parser` builds these from the Lark parse tree in one place (`parser._ToAst`); the checker
-reads them; nothing else does.
+`kprlang.parser` builds these in one place (`parser._ToAst`); the checker reads them; nothing else
+does. They are frozen slotted dataclasses rather than pydantic models (DESIGN.md said pydantic): a
+20k-formula file makes ~250k nodes, and pydantic's `model_construct` alone cost more than the parse
+(1.8 s of 7.7 s profiled at 10k formulas). The compiler's output, `kprlang.ir`, is pydantic.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Union
 
-from pydantic import BaseModel, ConfigDict
+_node = dataclass(frozen=True, slots=True)
 
 
-class Span(BaseModel):
+@_node
+class Span:
     """A source range, 1-based, ``end_col`` exclusive."""
-
-    model_config = ConfigDict(frozen=True)
 
     file: str
     line: int
@@ -23,16 +25,17 @@ class Span(BaseModel):
     end_col: int
 
 
-class Node(BaseModel):
-    model_config = ConfigDict(frozen=True)
-
+@_node
+class Node:
     span: Span
 
 
+@_node
 class Name(Node):
     value: str
 
 
+@_node
 class Value(Node):
     """A literal: a bare name (``orange``, ``dqn``), a number or a quoted string (unquoted here)."""
 
@@ -40,15 +43,18 @@ class Value(Node):
     value: Union[str, int, float]
 
 
+@_node
 class ListValue(Node):
     items: tuple[Value, ...]
 
 
+@_node
 class Setting(Node):
     key: Name
     value: Union[Value, ListValue]
 
 
+@_node
 class Arg(Node):
     """A call argument, ``name=value`` or positional (``name`` None)."""
 
@@ -56,6 +62,7 @@ class Arg(Node):
     value: Value
 
 
+@_node
 class Call(Node):
     """``func(arg, key=value, ...)``: an event in a reward or a policy source."""
 
@@ -63,6 +70,7 @@ class Call(Node):
     args: tuple[Arg, ...]
 
 
+@_node
 class RewardTerm(Node):
     """``coef * event`` or a constant (``event`` None); ``coef`` carries the sign of the term."""
 
@@ -70,10 +78,12 @@ class RewardTerm(Node):
     event: Union[Call, None]
 
 
+@_node
 class Reward(Node):
     terms: tuple[RewardTerm, ...]
 
 
+@_node
 class Field(Node):
     """A task field, ``reward = ...`` or ``policy = ...`` (kept as a list so duplicates can be reported)."""
 
@@ -81,6 +91,7 @@ class Field(Node):
     value: Union[Reward, Call]
 
 
+@_node
 class TaskDecl(Node):
     is_main: bool
     name: Name
@@ -88,16 +99,19 @@ class TaskDecl(Node):
     fields: tuple[Field, ...]
 
 
+@_node
 class EnvDecl(Node):
     name: Name
     gym_id: Union[Value, None]
     settings: tuple[Setting, ...]
 
 
+@_node
 class Var(Node):
     name: str
 
 
+@_node
 class Op(Node):
     """A logical operator: ``not`` (1 operand), ``and``/``or`` (n-ary, flattened), ``implies``/``iff`` (2)."""
 
@@ -108,16 +122,19 @@ class Op(Node):
 Formula = Union[Var, Op]
 
 
+@_node
 class FormulaDecl(Node):
     name: Name
     expr: Formula
 
 
+@_node
 class RulesDecl(Node):
     name: Name
     formulas: tuple[FormulaDecl, ...]
 
 
+@_node
 class SubsetDecl(Node):
     """``rules low = high[r1, r9]``."""
 
@@ -126,6 +143,7 @@ class SubsetDecl(Node):
     members: tuple[Name, ...]
 
 
+@_node
 class ExperimentDecl(Node):
     settings: tuple[Setting, ...]
 
@@ -133,11 +151,8 @@ class ExperimentDecl(Node):
 Decl = Union[EnvDecl, TaskDecl, RulesDecl, SubsetDecl, ExperimentDecl]
 
 
-class File(BaseModel):
-    model_config = ConfigDict(frozen=True)
-
+@_node
+class File:
     path: str
     decls: tuple[Decl, ...]
 
-
-Op.model_rebuild()

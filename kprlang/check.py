@@ -41,6 +41,11 @@ class _Checker:
         self.path = Path(file.path)
         self.diags: list[Diagnostic] = []
         self.vocab: vocab.EnvVocab | None = None
+        self.task_name_spans: dict[str, Span] = {}
+        self.mentioned: set[str] = set()
+        """Every task name any formula mentions (W205), including formulas with errors."""
+        self.formula_names: dict[str, Iterable[str]] = {}
+        """Every formula name a rule set declares, including those with errors (for subsets)."""
 
     # ---- reporting ---------------------------------------------------------------------------
 
@@ -77,7 +82,7 @@ class _Checker:
         tasks = self._tasks([d for d in decls if isinstance(d, ast.TaskDecl)], mains[0] if mains else None)
         main_name = mains[0].name.value if mains else None
         rule_sets = self._rule_sets(decls, tasks, main_name)
-        self._unused_tasks(tasks, rule_sets, main_name)
+        self._unused_tasks(tasks, main_name)
         experiment = self._experiment(experiments[0] if experiments else None, rule_sets, tasks.get(main_name))
 
         if self.has_errors or env is None or main_name is None or experiment is None:
@@ -182,6 +187,7 @@ class _Checker:
                             f"first declared on line {first[name].span.line}")
                 continue
             first[name] = d
+            self.task_name_spans[name] = d.name.span
             task = self._task(d)
             if task is not None:
                 out[name] = task
@@ -304,7 +310,7 @@ class _Checker:
                     return None
             params = vocab.LEARNERS[learner]
             options = self._settings(
-                (ast.Setting.model_construct(span=a.span, key=a.name, value=a.value) for a in named),
+                (ast.Setting(span=a.span, key=a.name, value=a.value) for a in named),
                 params, f"an option of {learner}",
             )
             if not has_reward:
@@ -321,6 +327,7 @@ class _Checker:
             text = str(arg.value)
             if func == "checkpoint":
                 path = (self.path.parent / text) if not Path(text).is_absolute() else Path(text)
+                path = path.resolve()
                 if not path.is_file():
                     self.report("E109", f"checkpoint '{text}' does not exist", arg.span,
                                 f"looked for {path}; paths are relative to the .kpr file")
@@ -357,7 +364,7 @@ class _Checker:
             formulas = self._formulas(d, declared, main) if isinstance(d, ast.RulesDecl) else self._subset(d, out)
             if formulas is None:
                 continue
-            if not formulas:
+            if not (d.formulas if isinstance(d, ast.RulesDecl) else d.members):
                 self.report("W208", f"rule set '{name}' holds no formula", d.name.span)
             used = {t for f in formulas for t in f.tasks}
             out[name] = ir.RuleSet(name=name, formulas=tuple(formulas), tasks=tuple(t for t in order if t in used),
@@ -371,14 +378,17 @@ class _Checker:
                         _did_you_mean(d.base.value, known, "rule sets declared so far"))
             return None
         by_name = {f.name: f for f in base.formulas}
+        declared = self.formula_names.get(base.name, by_name.keys())
         out: list[ir.Formula] = []
         seen: set[str] = set()
         for m in d.members:
             if m.value in seen:
                 self.report("E101", f"formula '{m.value}' is listed twice", m.span)
+            elif m.value in declared and m.value not in by_name:
+                seen.add(m.value)  # declared with an error, reported there
             elif m.value not in by_name:
                 self.report("E103", f"rule set '{base.name}' has no formula '{m.value}'", m.span,
-                            _did_you_mean(m.value, by_name, f"formulas of {base.name}"))
+                            _did_you_mean(m.value, declared, f"formulas of {base.name}"))
             else:
                 seen.add(m.value)
                 out.append(by_name[m.value])
@@ -387,6 +397,7 @@ class _Checker:
     def _formulas(self, d: ast.RulesDecl, declared: set[str], main: str | None) -> list[ir.Formula]:
         out: list[ir.Formula] = []
         first: dict[str, Span] = {}
+        self.formula_names[d.name.value] = first.keys()
         linted: list[tuple[ast.FormulaDecl, tuple[str, ...]]] = []
         for f in d.formulas:
             name = f.name.value
@@ -396,6 +407,7 @@ class _Checker:
                 continue
             first[name] = f.span
             names = task_names(f.expr)
+            self.mentioned.update(names)
             undefined = [v for v in _vars(f.expr) if v.name not in declared]
             for v in undefined:
                 self.report("E102", f"undefined task '{v.name}'", v.span,
@@ -405,7 +417,9 @@ class _Checker:
             if main is not None and main not in names:
                 self.report("W201", f"formula '{name}' does not mention the main task {main}", f.expr.span,
                             f"KPR formulas relate the auxiliary tasks to {main}, as in `{main} -> ...`")
-            out.append(ir.Formula(name=name, text=to_text(f.expr), tasks=names, graph=to_graph(f.expr), span=f.span))
+            # Built by the compiler from checked parts: skip re-validation, it is the hot path of big files.
+            out.append(ir.Formula.model_construct(name=name, text=to_text(f.expr), tasks=names,
+                                                  graph=to_graph(f.expr), span=f.span))
             linted.append((f, names))
         self._logic(linted, main)
         return out
@@ -451,11 +465,10 @@ class _Checker:
                                 f"'{fa.name.value}' (line {fa.span.line}) already says all of it")
                     break
 
-    def _unused_tasks(self, tasks: dict[str, ir.Task], rule_sets: dict[str, ir.RuleSet], main: str | None) -> None:
-        used = {t for rs in rule_sets.values() for t in rs.tasks}
-        for name, task in tasks.items():
-            if name != main and name not in used:
-                self.report("W205", f"task '{name}' is used by no formula", task.span,
+    def _unused_tasks(self, tasks: dict[str, ir.Task], main: str | None) -> None:
+        for name in tasks:
+            if name != main and name not in self.mentioned:
+                self.report("W205", f"task '{name}' is used by no formula", self.task_name_spans[name],
                             "KPR only reads auxiliary policies through formulas")
 
     # ---- experiment --------------------------------------------------------------------------
@@ -479,7 +492,8 @@ class _Checker:
         if main is not None and isinstance(main.policy, ir.RuleSource) and "main" in values["targets"]:
             needing = [a for a in values["attacks"] if a in vocab.DIFFERENTIABLE_ATTACKS]
             if needing:
-                self.report("E113", f"{', '.join(needing)} need gradients of the main policy, which is a rule",
+                verb = "needs" if len(needing) == 1 else "need"
+                self.report("E113", f"{' and '.join(needing)} {verb} gradients of the main policy, which is a rule",
                             main.span, "use attacks = [square] or give the main task a trained policy")
         if self.has_errors:
             return None

@@ -106,7 +106,7 @@ def render_text(diag: Diagnostic, source: str | None) -> str:
     s = diag.span
     head = f"{s.file}:{s.line}:{s.col}: {diag.code} {diag.message}"
     lines = [head]
-    src_lines = source.splitlines() if source else []
+    src_lines = source.split("\n") if source else []
     if 1 <= s.line <= len(src_lines):
         text = src_lines[s.line - 1].expandtabs(1)
         gutter = " " * len(str(s.line))
@@ -142,7 +142,7 @@ def suppressed(diags: list[Diagnostic], source: str, ignore: Iterable[str] = ())
     """
     file_wide = {c.upper() for c in ignore}
     per_line: dict[int, set[str] | None] = {}
-    for i, line in enumerate(source.splitlines(), start=1):
+    for i, line in enumerate(source.split("\n"), start=1):
         if m := _ALLOW.match(line):
             file_wide |= {c.strip().upper() for c in m["codes"].split(",")}
         elif m := _NOQA.search(line):

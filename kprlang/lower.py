@@ -17,23 +17,27 @@ SYMBOL = {"iff": "<->", "implies": "->", "or": "|", "and": "&", "not": "!"}
 
 
 def to_graph(expr: Formula, state_node: bool = True) -> nx.Graph:
-    g = nx.Graph()
+    nodes: list[tuple[int, dict]] = []
+    edges: list[tuple[int, int]] = []
 
     def visit(e: Formula) -> int:
-        node = g.number_of_nodes()
+        node = len(nodes)
         if isinstance(e, Var):
-            g.add_node(node, kind="task", name=e.name)
+            nodes.append((node, {"kind": "task", "name": e.name}))
             return node
-        g.add_node(node, kind="op", name=e.op)
+        nodes.append((node, {"kind": "op", "name": e.op}))
         for arg in e.args:
-            g.add_edge(node, visit(arg))
+            edges.append((node, visit(arg)))
         return node
 
     visit(expr)
     if state_node:
-        s = g.number_of_nodes()
-        g.add_node(s, kind="state", name="state")
-        g.add_edges_from((s, v) for v in range(s))
+        s = len(nodes)
+        nodes.append((s, {"kind": "state", "name": "state"}))
+        edges.extend((v, s) for v in range(s))
+    g = nx.Graph()
+    g.add_nodes_from(nodes)
+    g.add_edges_from(edges)
     return g
 
 

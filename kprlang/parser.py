@@ -6,12 +6,14 @@ one place where the parse tree becomes typed AST nodes.
 
 from __future__ import annotations
 
+import re
+from dataclasses import replace
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 
-from lark import Lark, Token, Transformer, Tree, v_args
-from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, UnexpectedToken, VisitError
+from lark import Lark, Token, Transformer
+from lark.exceptions import UnexpectedCharacters, UnexpectedInput, UnexpectedToken
 from lark.lexer import PatternStr
 
 from kprlang import ast
@@ -29,7 +31,8 @@ def grammar_text() -> str:
 
 @lru_cache(maxsize=1)
 def _lark() -> Lark:
-    return Lark(grammar_text(), parser="lalr", lexer="contextual", propagate_positions=True, cache=False)
+    """The parser, with `_ToAst` applied during parsing (LALR builds no intermediate tree)."""
+    return Lark(grammar_text(), parser="lalr", lexer="contextual", cache=False, transformer=_TRANSFORMER)
 
 
 class SourceError(Exception):
@@ -109,7 +112,7 @@ def _expected_words(expected: set[str]) -> str:
 def _hint_for(found: str, expected: set[str]) -> str | None:
     if found in ("=>", "=", "==") and {"ARROW", "IFF"} & expected:
         return "implication is written `->`, equivalence `<->`"
-    if found.lower() in ("and", "or", "not", "implies"):
+    if found.lower() in _OPERATOR_WORDS:
         return "the operators are `!` (not), `&` (and), `|` (or), `->` (implies), `<->` (iff)"
     if found in ("~", "¬"):
         return "negation is written `!`"
@@ -135,10 +138,12 @@ def _syntax_diagnostic(err: UnexpectedInput, path: str, text: str) -> Diagnostic
     elif isinstance(err, UnexpectedToken) and err.token.type != "$END":
         tok = err.token
         line, col, found = tok.line, tok.column, str(tok)
-        message = f"unexpected '{found}'" if tok.type not in ("NAME", "NUMBER", "STRING") else \
-            f"unexpected {_describe(tok.type).split(' (')[0]} '{found}'"
+        kind = {"NAME": "name ", "NUMBER": "number ", "STRING": "string "}.get(tok.type, "")
+        message = f"unexpected {kind}'{found}'"
         expected = set(err.expected)
         width = max(1, len(found))
+        if found in ("&", "|") and text[tok.start_pos - 1: tok.start_pos] == found:
+            found *= 2
     else:
         lines = text.splitlines() or [""]
         line, col, found = len(lines), len(lines[-1]) + 1, ""
@@ -149,15 +154,27 @@ def _syntax_diagnostic(err: UnexpectedInput, path: str, text: str) -> Diagnostic
     if words:
         message += f"; expected {words}"
     span = Span(file=path, line=line, col=col, end_line=line, end_col=col + width)
-    return Diagnostic(code="E001", message=message, span=span, hint=_hint_for(found, expected))
+    hint = _hint_for(found, expected)
+    before = _WORD_BEFORE.search(text, 0, _offset(text, line, col))
+    if before and before["word"].lower() in _OPERATOR_WORDS:
+        # `TM -> T1 and T2` parses `and` as the next formula's name and fails one token later.
+        hint = _hint_for(before["word"], expected)
+    return Diagnostic(code="E001", message=message, span=span, hint=hint)
+
+
+_OPERATOR_WORDS = ("and", "or", "not", "implies", "iff")
+_WORD_BEFORE = re.compile(r"(?P<word>[A-Za-z_]+)\s*$")
+
+
+def _offset(text: str, line: int, col: int) -> int:
+    """0-based offset of a 1-based (line, col)."""
+    start = 0
+    for _ in range(line - 1):
+        start = text.index("\n", start) + 1
+    return start + col - 1
 
 
 # ---- tree -> AST --------------------------------------------------------------------------------
-
-
-def _span(path: str, meta_or_tok) -> Span:
-    m = meta_or_tok
-    return Span(file=path, line=m.line, col=m.column, end_line=m.end_line, end_col=m.end_column)
 
 
 def _unquote(s: str) -> str:
@@ -168,164 +185,195 @@ def _number(s: str) -> int | float:
     return int(s) if s.isdigit() else float(s)
 
 
-def _no_tokens(children) -> list:
+def _nodes(children) -> list:
+    """The children that are AST nodes (tokens dropped)."""
     return [c for c in children if not isinstance(c, Token)]
 
 
-_C = ast.Op.model_construct  # the parser builds trusted nodes; validation would only cost time
+def _tokens(children) -> list[Token]:
+    return [c for c in children if isinstance(c, Token)]
 
 
-@v_args(meta=True)
+def _first_last(x, last: bool):
+    """The first (or last) positioned thing inside a child: a token, a node, or a tuple of them."""
+    if isinstance(x, tuple):
+        for item in reversed(x) if last else x:
+            found = _first_last(item, last)
+            if found is not None:
+                return found
+        return None
+    return x
+
+
+_C = ast.Op
+_S = Span
+
+
 class _ToAst(Transformer):
-    """The single place where Lark's tree becomes `kprlang.ast` nodes."""
+    """The single place where parse results become `kprlang.ast` nodes.
 
-    def __init__(self, path: str):
-        super().__init__()
-        self.path = path
+    It runs inside the LALR parser (no intermediate tree), so a rule's span is computed from its
+    children: from the start of the first to the end of the last (brackets are named tokens so that
+    they count).
+    """
 
-    def _s(self, x) -> Span:
-        return _span(self.path, x)
+    path = "<input>"
+    """The file being parsed; set by `parse_text` before each parse."""
+
+    def _tok(self, tok: Token) -> Span:
+        return _S(file=self.path, line=tok.line, col=tok.column, end_line=tok.end_line, end_col=tok.end_column)
+
+    def _s(self, children) -> Span:
+        a, b = _first_last(tuple(children), False), _first_last(tuple(children), True)
+        a = a if isinstance(a, Token) else a.span
+        b = b if isinstance(b, Token) else b.span
+        if isinstance(a, Token):
+            a = self._tok(a)
+        if isinstance(b, Token):
+            b = self._tok(b)
+        return _S(file=self.path, line=a.line, col=a.col, end_line=b.end_line, end_col=b.end_col)
 
     def _name(self, tok: Token) -> ast.Name:
-        return ast.Name.model_construct(span=self._s(tok), value=str(tok))
+        return ast.Name(span=self._tok(tok), value=str(tok))
 
     # -- values and calls
-    def value(self, meta, ch):
+    def value(self, ch):
         if len(ch) == 2:  # MINUS NUMBER
-            return ast.Value.model_construct(span=self._s(meta), kind="number", value=-_number(ch[1]))
+            return ast.Value(span=self._s(ch), kind="number", value=-_number(ch[1]))
         tok = ch[0]
-        if tok.type == "STRING":
-            return ast.Value.model_construct(span=self._s(tok), kind="string", value=_unquote(tok))
-        if tok.type == "NUMBER":
-            return ast.Value.model_construct(span=self._s(tok), kind="number", value=_number(tok))
-        return ast.Value.model_construct(span=self._s(tok), kind="name", value=str(tok))
+        kind = {"STRING": "string", "NUMBER": "number"}.get(tok.type, "name")
+        value = _unquote(tok) if kind == "string" else _number(tok) if kind == "number" else str(tok)
+        return ast.Value(span=self._tok(tok), kind=kind, value=value)
 
-    def list(self, meta, ch):
-        return ast.ListValue.model_construct(span=self._s(meta), items=tuple(ch))
+    def list(self, ch):
+        return ast.ListValue(span=self._s(ch), items=tuple(_nodes(ch)))
 
-    def named_arg(self, meta, ch):
-        return ast.Arg.model_construct(span=self._s(meta), name=self._name(ch[0]), value=ch[1])
+    def named_arg(self, ch):
+        return ast.Arg(span=self._s(ch), name=self._name(ch[0]), value=ch[1])
 
-    def positional_arg(self, meta, ch):
-        return ast.Arg.model_construct(span=self._s(meta), name=None, value=ch[0])
+    def positional_arg(self, ch):
+        return ast.Arg(span=self._s(ch), name=None, value=ch[0])
 
-    def call(self, meta, ch):
-        return ast.Call.model_construct(span=self._s(meta), func=self._name(ch[0]), args=tuple(ch[1:]))
+    def call(self, ch):
+        return ast.Call(span=self._s(ch), func=self._name(ch[0]), args=tuple(_nodes(ch[1:])))
 
     event = call
 
-    def setting(self, meta, ch):
-        return ast.Setting.model_construct(span=self._s(meta), key=self._name(ch[0]), value=ch[1])
+    def setting(self, ch):
+        return ast.Setting(span=self._s(ch), key=self._name(ch[0]), value=ch[1])
 
-    def settings(self, meta, ch):
-        return tuple(ch)
+    def settings(self, ch):
+        return tuple(_nodes(ch))
 
     # -- rewards
-    def scaled_event(self, meta, ch):
-        return ast.RewardTerm.model_construct(span=self._s(meta), coef=float(ch[0]), event=ch[1])
+    def scaled_event(self, ch):
+        return ast.RewardTerm(span=self._s(ch), coef=float(ch[0]), event=ch[1])
 
-    def unit_event(self, meta, ch):
-        return ast.RewardTerm.model_construct(span=self._s(meta), coef=1.0, event=ch[0])
+    def unit_event(self, ch):
+        return ast.RewardTerm(span=self._s(ch), coef=1.0, event=ch[0])
 
-    def constant(self, meta, ch):
-        return ast.RewardTerm.model_construct(span=self._s(meta), coef=float(ch[0]), event=None)
+    def constant(self, ch):
+        return ast.RewardTerm(span=self._s(ch), coef=float(ch[0]), event=None)
 
-    def reward(self, meta, ch):
+    def reward(self, ch):
         terms, sign = [], 1.0
         for c in ch:
             if isinstance(c, Token):
                 sign = -1.0 if c.type == "MINUS" else 1.0
             else:
-                terms.append(c.model_copy(update={"coef": sign * c.coef}))
+                terms.append(replace(c, coef=sign * c.coef))
                 sign = 1.0
-        return ast.Reward.model_construct(span=self._s(meta), terms=tuple(terms))
+        return ast.Reward(span=self._s(ch), terms=tuple(terms))
 
     # -- tasks
-    def reward_field(self, meta, ch):
-        return ast.Field.model_construct(span=self._s(meta), key=self._name(ch[0]), value=ch[1])
+    def reward_field(self, ch):
+        return ast.Field(span=self._s(ch), key=self._name(ch[0]), value=ch[1])
 
     policy_field = reward_field
 
-    def task_body(self, meta, ch):
-        return tuple(ch)
+    def task_body(self, ch):
+        return tuple(ch)  # braces kept: the declaration's span ends at its '}'
 
-    def _task(self, meta, ch, is_main: bool):
-        fields = ch[3] if len(ch) > 3 else ()
-        return ast.TaskDecl.model_construct(
-            span=self._s(meta), is_main=is_main, name=self._name(ch[1]), description=_unquote(ch[2]), fields=fields
+    def _task(self, ch, is_main: bool):
+        fields = tuple(_nodes(ch[3])) if len(ch) > 3 else ()
+        return ast.TaskDecl(
+            span=self._s(ch), is_main=is_main, name=self._name(ch[1]), description=_unquote(ch[2]), fields=fields
         )
 
-    def main_decl(self, meta, ch):
-        return self._task(meta, ch, True)
+    def main_decl(self, ch):
+        return self._task(ch, True)
 
-    def task_decl(self, meta, ch):
-        return self._task(meta, ch, False)
+    def task_decl(self, ch):
+        return self._task(ch, False)
 
-    def env_decl(self, meta, ch):
+    def env_decl(self, ch):
         gym_id, settings = None, ()
         for c in ch[2:]:
             if isinstance(c, Token):
-                gym_id = ast.Value.model_construct(span=self._s(c), kind="string", value=_unquote(c))
+                gym_id = ast.Value(span=self._tok(c), kind="string", value=_unquote(c))
             else:
                 settings = c
-        return ast.EnvDecl.model_construct(span=self._s(meta), name=self._name(ch[1]), gym_id=gym_id, settings=settings)
+        return ast.EnvDecl(span=self._s(ch), name=self._name(ch[1]), gym_id=gym_id, settings=settings)
 
-    def experiment_decl(self, meta, ch):
-        return ast.ExperimentDecl.model_construct(span=self._s(meta), settings=ch[1])
+    def experiment_decl(self, ch):
+        return ast.ExperimentDecl(span=self._s(ch), settings=ch[1])
 
     # -- formulas
-    def var(self, meta, ch):
-        return ast.Var.model_construct(span=self._s(meta), name=str(ch[0]))
+    def var(self, ch):
+        return ast.Var(span=self._tok(ch[0]), name=str(ch[0]))
 
-    def not_(self, meta, ch):
-        return _C(span=self._s(meta), op="not", args=(ch[1],))
+    def group(self, ch):
+        return ch[1]  # the parenthesised formula; the parentheses only group
 
-    def _nary(self, meta, ch, op: str):
+    def not_(self, ch):
+        return _C(span=self._s(ch), op="not", args=(ch[1],))
+
+    def _nary(self, ch, op: str):
         args: list = []
-        for c in _no_tokens(ch):  # flatten a & (b & c) into one n-ary node
+        for c in _nodes(ch):  # flatten a & (b & c) into one n-ary node
             args.extend(c.args if isinstance(c, ast.Op) and c.op == op else (c,))
-        return _C(span=self._s(meta), op=op, args=tuple(args))
+        return _C(span=self._s(ch), op=op, args=tuple(args))
 
-    def and_(self, meta, ch):
-        return self._nary(meta, ch, "and")
+    def and_(self, ch):
+        return self._nary(ch, "and")
 
-    def or_(self, meta, ch):
-        return self._nary(meta, ch, "or")
+    def or_(self, ch):
+        return self._nary(ch, "or")
 
-    def implies(self, meta, ch):
-        return _C(span=self._s(meta), op="implies", args=tuple(_no_tokens(ch)))
+    def implies(self, ch):
+        return _C(span=self._s(ch), op="implies", args=tuple(_nodes(ch)))
 
-    def iff(self, meta, ch):
-        return _C(span=self._s(meta), op="iff", args=tuple(_no_tokens(ch)))
+    def iff(self, ch):
+        return _C(span=self._s(ch), op="iff", args=tuple(_nodes(ch)))
 
-    def formula_decl(self, meta, ch):
-        return ast.FormulaDecl.model_construct(span=self._s(meta), name=self._name(ch[0]), expr=ch[1])
+    def formula_decl(self, ch):
+        return ast.FormulaDecl(span=self._s(ch), name=self._name(ch[0]), expr=ch[1])
 
-    def rules_decl(self, meta, ch):
-        return ast.RulesDecl.model_construct(span=self._s(meta), name=self._name(ch[1]), formulas=tuple(ch[2:]))
+    def rules_decl(self, ch):
+        return ast.RulesDecl(span=self._s(ch), name=self._name(ch[1]), formulas=tuple(_nodes(ch[2:])))
 
-    def subset_decl(self, meta, ch):
-        return ast.SubsetDecl.model_construct(
-            span=self._s(meta), name=self._name(ch[1]), base=self._name(ch[2]),
-            members=tuple(self._name(t) for t in ch[3:]),
+    def subset_decl(self, ch):
+        names = [t for t in _tokens(ch) if t.type == "NAME"]
+        return ast.SubsetDecl(
+            span=self._s(ch), name=self._name(names[0]), base=self._name(names[1]),
+            members=tuple(self._name(t) for t in names[2:]),
         )
 
-    def start(self, meta, ch):
-        return ast.File.model_construct(path=self.path, decls=tuple(ch))
+    def start(self, ch):
+        return ast.File(path=self.path, decls=tuple(ch))
+
+
+_TRANSFORMER = _ToAst()
 
 
 def parse_text(text: str, path: str = "<input>") -> ast.File:
     """Parse ``text``; raises SourceError(E001) on the first syntax error."""
+    parser = _lark()
+    _TRANSFORMER.path = path
     try:
-        tree: Tree = _lark().parse(text)
+        return parser.parse(text)
     except UnexpectedInput as err:
         raise SourceError(_syntax_diagnostic(err, path, text)) from None
-    if not tree.children:
-        return ast.File.model_construct(path=path, decls=())
-    try:
-        return _ToAst(path).transform(tree)
-    except VisitError as err:  # a bug in _ToAst, not in the user's file
-        raise err.orig_exc from None
 
 
 def parse_file(path: str | Path) -> tuple[str, ast.File]:

@@ -1,0 +1,127 @@
+"""Parsing, precedence, lowering and the truth-table logic, on hand-checked examples."""
+
+import itertools
+
+import networkx as nx
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from kprlang import ast, compile_text, logic
+from kprlang.lower import task_names, to_graph, to_text
+from kprlang.parser import SourceError, parse_text
+
+HEAD = 'env goalgrid\nmain TM "m" { reward = 10 * reach(color=orange) - 1 }\n'
+
+
+def _expr(text: str) -> ast.Formula:
+    return parse_text(f"rules h {{ f: {text} }}").decls[0].formulas[0].expr
+
+
+def _shape(e) -> object:
+    return e.name if isinstance(e, ast.Var) else (e.op, *map(_shape, e.args))
+
+
+@pytest.mark.parametrize(
+    "text, shape",
+    [
+        ("a -> b -> c", ("implies", "a", ("implies", "b", "c"))),  # right-associative
+        ("a <-> b <-> c", ("iff", ("iff", "a", "b"), "c")),
+        ("a | b & c", ("or", "a", ("and", "b", "c"))),  # & binds tighter than |
+        ("!a & b", ("and", ("not", "a"), "b")),
+        ("a & (b & c) & d", ("and", "a", "b", "c", "d")),  # n-ary flattening
+        ("(a | b) | (c | d)", ("or", "a", "b", "c", "d")),
+        ("a -> b <-> c", ("iff", ("implies", "a", "b"), "c")),  # <-> is loosest
+        ("!!a", ("not", ("not", "a"))),
+    ],
+)
+def test_precedence_and_associativity(text, shape):
+    assert _shape(_expr(text)) == shape
+
+
+@pytest.mark.parametrize("text", ["a -> b -> c", "(a -> b) -> c", "a <-> (b <-> c)", "!(a & b) | c",
+                                  "TM -> (T2 | T3 | T4) & (T6 | T7 | T8)", "a & !(b -> c)"])
+def test_to_text_round_trips(text):
+    e = _expr(text)
+    assert _shape(_expr(to_text(e))) == _shape(e)
+
+
+def test_graph_of_tm_implies_t1_and_not_t2():
+    g = to_graph(_expr("TM -> T1 & !T2"))
+    nodes = [(d["kind"], d["name"]) for _, d in sorted(g.nodes(data=True))]
+    assert nodes == [("op", "implies"), ("task", "TM"), ("op", "and"), ("task", "T1"), ("op", "not"),
+                     ("task", "T2"), ("state", "state")]
+    tree = {(0, 1), (0, 2), (2, 3), (2, 4), (4, 5)}
+    assert set(g.edges()) == tree | {(v, 6) for v in range(6)}
+    assert nx.number_of_nodes(to_graph(_expr("TM -> T1"), state_node=False)) == 3
+
+
+def test_repeated_task_gets_one_leaf_per_occurrence():
+    e = _expr("TM -> T1 | (T1 & T2)")
+    assert task_names(e) == ("TM", "T1", "T2")
+    assert [d["name"] for _, d in to_graph(e).nodes(data=True)].count("T1") == 2
+
+
+def test_reward_terms_and_signs():
+    p = compile_text(HEAD + 'task T1 "x" { reward = -2.5 * reach(color=blue) + reach(shape=star) - 1 }\n'
+                     'rules h { r: TM -> T1 }').program
+    terms = [(t.coef, t.event and t.event.args) for t in p.tasks["T1"].reward.terms]
+    assert terms == [(-2.5, {"color": "blue"}), (1.0, {"shape": "star"}), (-1.0, None)]
+
+
+def test_settings_defaults_and_overrides():
+    p = compile_text(HEAD + 'rules h { r: TM }\nexperiment { eps = 0.02, attacks = [pgd], episodes = 7 }').program
+    assert p.experiment.eps == 0.02 and p.experiment.attacks == ("pgd",) and p.experiment.episodes == 7
+    assert p.experiment.eps_sweep == (0.005, 0.01, 0.02, 0.05) and p.experiment.levels == ("h",)
+    assert p.main.policy.learner == "dqn"  # the env's default learner
+
+
+def test_policy_sources(tmp_path):
+    (tmp_path / "t1.pt").write_bytes(b"")
+    text = HEAD + ('task T1 "x" { policy = checkpoint("t1.pt") }\n'
+                   'task T2 "y" { policy = rule("pkg.mod:fn") }\n'
+                   'task T3 "z" { reward = reach(letter=T) policy = train(dqn, steps=500, lr=0.001) }\n'
+                   'rules h { r: TM -> T1 & T2 & T3 }')
+    p = compile_text(text, str(tmp_path / "f.kpr")).program
+    assert p.tasks["T1"].policy.path == (tmp_path / "t1.pt").resolve()
+    assert (p.tasks["T2"].policy.module, p.tasks["T2"].policy.function) == ("pkg.mod", "fn")
+    assert p.tasks["T3"].policy.options == {"steps": 500, "lr": 0.001}
+
+
+def test_syntax_error_is_positioned():
+    with pytest.raises(SourceError) as e:
+        parse_text("env goalgrid\nmain TM { }", "f.kpr")
+    d = e.value.diagnostic
+    assert (d.code, d.span.line, d.span.col) == ("E001", 2, 9)
+    assert "quoted string" in d.message
+
+
+# ---- truth tables against brute force -------------------------------------------------------------
+
+VARS = ("a", "b", "c", "d")
+formulas = st.recursive(
+    st.sampled_from(VARS),
+    lambda sub: st.one_of(
+        sub.map(lambda x: f"!{x}"),
+        st.tuples(sub, st.sampled_from(["&", "|", "->", "<->"]), sub).map(lambda t: f"({t[0]} {t[1]} {t[2]})"),
+    ),
+    max_leaves=8,
+)
+
+
+def _brute(e, env) -> bool:
+    if isinstance(e, ast.Var):
+        return env[e.name]
+    v = [_brute(a, env) for a in e.args]
+    return {"not": lambda: not v[0], "and": lambda: all(v), "or": lambda: any(v),
+            "implies": lambda: (not v[0]) or v[1], "iff": lambda: v[0] == v[1]}[e.op]()
+
+
+@settings(max_examples=200, deadline=None)
+@given(formulas)
+def test_truth_table_matches_brute_force(text):
+    e = _expr(text)
+    t = logic.table(e, VARS)
+    for row, values in enumerate(itertools.product([False, True], repeat=len(VARS))):
+        env = dict(zip(VARS, reversed(values)))  # bit i of the row is variable i
+        assert bool(t >> row & 1) == _brute(e, env)
