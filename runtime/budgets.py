@@ -1,0 +1,58 @@
+"""Named budgets (DESIGN.md section 4): how much training and evaluation one `kprc run` does.
+
+``smoke`` takes seconds and is what tests and CI run; ``cpu`` is the default study on a 2-core machine
+(minutes); ``paper`` uses the paper's evaluation episode counts. Every number lives here, once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from runtime.fusion.train import FusionConfig
+from runtime.fusion.vae import VAEConfig
+from runtime.learn.dqn import DQNConfig
+
+
+@dataclass(frozen=True)
+class Budget:
+    name: str
+    dqn: DQNConfig
+    """Preset for every DQN policy; a task's `train(dqn, steps=...)` options override it."""
+    eval_episodes: int | None
+    """Evaluation episodes per (method, condition); None: the .kpr file's `episodes`, else the paper's."""
+    fusion_episodes: int
+    """Main-policy episodes whose states train the VAE and the fusion models (eq. 7)."""
+    vae: VAEConfig
+    fusion: FusionConfig
+    latent_dim: int = 16
+    ensemble_size: int = 5
+    train_workers: int = 2
+    """Policies trained in parallel processes (one torch thread each)."""
+
+
+BUDGETS: dict[str, Budget] = {
+    "smoke": Budget(
+        name="smoke",
+        dqn=DQNConfig.smoke(),
+        eval_episodes=64,
+        fusion_episodes=200,
+        vae=VAEConfig(epochs=3, batch_size=256),
+        fusion=FusionConfig(epochs=4, batch_size=256),
+    ),
+    "cpu": Budget(
+        name="cpu",
+        dqn=DQNConfig.cpu(),
+        eval_episodes=None,
+        fusion_episodes=3000,
+        vae=VAEConfig(epochs=15, batch_size=256),
+        fusion=FusionConfig(epochs=30, batch_size=256),
+    ),
+    "paper": Budget(
+        name="paper",
+        dqn=DQNConfig.cpu(total_steps=2 * DQNConfig.cpu().total_steps),
+        eval_episodes=None,
+        fusion_episodes=5000,
+        vae=VAEConfig(epochs=20, batch_size=256),
+        fusion=FusionConfig(epochs=40, batch_size=256),
+    ),
+}

@@ -1,0 +1,87 @@
+"""Episodes of a method in the benign or the attacked environment.
+
+The attacker perturbs every observation before the agent sees it (paper section 2): the method acts on
+``attack(obs)``, the environment moves on the true state. Under ``target = main`` (the paper) the
+perturbation is computed on the main policy and fed to every method.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from runtime.envs.goalgrid import GoalGridBatch
+
+
+class Decider(Protocol):
+    def act(self, obs: Tensor) -> Tensor: ...
+
+
+@dataclass(frozen=True)
+class EpisodeStats:
+    returns: np.ndarray
+    """(episodes,) float: the main task's return of each episode."""
+    success: np.ndarray
+    """(episodes,) bool: the episode ended on the target."""
+    flips: int
+    """Decisions the attack changed (the attacked action differs from the clean one)."""
+    decisions: int
+
+    @property
+    def mean(self) -> float:
+        return float(self.returns.mean())
+
+    @property
+    def stderr(self) -> float:
+        n = len(self.returns)
+        return float(self.returns.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0
+
+    @property
+    def flip_rate(self) -> float:
+        return self.flips / self.decisions if self.decisions else 0.0
+
+
+def run_episodes(
+    decider: Decider,
+    env: GoalGridBatch,
+    attack: Callable[[Tensor], Tensor] | None = None,
+    device: str = "cpu",
+) -> EpisodeStats:
+    """Run every episode of a non-autoreset ``env`` batch to its end with ``decider``.
+
+    With an ``attack``, the decider sees ``attack(obs)``; the decisions it would have taken on the clean
+    observations are computed too, to count the flips.
+    """
+    obs = env.reset()
+    returns = np.zeros(env.n, np.float64)
+    success = np.zeros(env.n, bool)
+    flips = decisions = 0
+    while not env.done.all():
+        live = torch.from_numpy(~env.done).to(device)
+        x = torch.from_numpy(obs).to(device)
+        if attack is None:
+            actions = decider.act(x)
+        else:
+            actions = decider.act(attack(x))
+            clean = decider.act(x)
+            flips += int(((actions != clean) & live).sum())
+        decisions += int(live.sum())
+        obs, rewards, terminated, _, info = env.step(actions.cpu().numpy())
+        returns += rewards
+        success |= terminated & (info["event_reward"] > 0)
+    return EpisodeStats(returns=returns, success=success, flips=flips, decisions=decisions)
+
+
+class RandomDecider:
+    """Uniformly random actions from its own generator: the floor of the normalised return."""
+
+    def __init__(self, n_actions: int, seed: int):
+        self.n_actions = n_actions
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def act(self, obs: Tensor) -> Tensor:
+        return torch.randint(self.n_actions, (obs.shape[0],), generator=self.generator).to(obs.device)

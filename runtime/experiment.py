@@ -1,0 +1,329 @@
+"""`kprc run`: from a checked program to trained policies, fitted fusion models and measured robustness.
+
+Stages, each cached under the run directory by a hash of its inputs (so a rerun or a resumed run
+recomputes only what changed or was not finished):
+
+1. policies (`runtime.bind`): the main task, 4 more seeds of it for the ensemble, every auxiliary task
+   the knowledge levels use; trained in parallel processes;
+2. fusion data: states of main-policy episodes in the benign environment, labelled with the main
+   policy's argmax (eq. 7);
+3. the state VAE, trained on reconstruction only and then frozen (DESIGN.md section 3);
+4. one KPR fusion network per knowledge level (eq. 7), the no-state-node ablation on the last level,
+   and the MLP fusion baseline on the last level's auxiliary tasks;
+5. evaluation: every method benign and under every attack and eps, on the same seeded episodes;
+6. results.json, results.csv, report.md, figures/*.png (`runtime.report`).
+
+Run directory layout::
+
+    RUN/policies/<task>[-seed<k>]-<hash>.pt   checkpoints (state dict + network spec)
+    RUN/fusion/<model>-<hash>.pt              VAE, KPR and MLP fusion state dicts
+    RUN/eval/<hash>.json                      one evaluated (method, condition) row
+    RUN/results.json, results.csv, report.md, figures/
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Callable, Iterator
+
+import gymnasium
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+from tqdm import tqdm
+
+from kprlang import ir, vocab
+from kprlang.files import write_bytes_atomic, write_text_atomic
+from runtime import envs
+from runtime.attacks.fgsm import FGSM
+from runtime.bind import BindError, BoundPolicy, TrainJob, bind, derive_seed, stable_hash, train_job, train_missing
+from runtime.budgets import BUDGETS, Budget
+from runtime.evaluate import RandomDecider, run_episodes
+from runtime.fusion.kpr import KPRNet, fusion_loss
+from runtime.fusion.mlp import MLPFusion
+from runtime.fusion.train import fit_fusion
+from runtime.fusion.vae import MLPVAE, fit_vae
+from runtime.methods import EnsembleMethod, KPRMethod, MLPFusionMethod, PolicyMethod, aux_distributions
+from runtime.report import write_report
+from runtime.results import Results, Row
+
+ATTACKS: dict[str, Callable[[float], Callable]] = {"fgsm": FGSM}
+"""The attacks this runtime implements, by the name the .kpr file uses."""
+
+
+class RunError(Exception):
+    """A study that cannot run as asked; the message says why (and where in the .kpr file)."""
+
+
+def resolve_device(name: str) -> str:
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        device = torch.device(name)
+    except RuntimeError as e:
+        raise RunError(f"--device {name!r}: {e}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise RunError(f"--device {name!r}: no CUDA device is available here")
+    return name
+
+
+class _Stages:
+    """Wall time per stage and progress bars that can be switched off."""
+
+    def __init__(self, progress: bool):
+        self.progress = progress
+        self.timings: dict[str, float] = {}
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        yield
+        self.timings[name] = round(time.perf_counter() - t0, 2)
+
+    def bar(self, total: int, desc: str) -> tqdm:
+        return tqdm(total=total, desc=desc, disable=not self.progress, leave=False, dynamic_ncols=True)
+
+
+def _check_env(program: ir.Program) -> None:
+    at = f"{program.path}:{program.env.span.line}:{program.env.span.col}"
+    if program.env.name != "goalgrid":
+        raise RunError(f"{at}: env {program.env.name}: this runtime trains and evaluates the goalgrid "
+                       "environment; its Atari and food-court adapters are not built yet")
+    try:
+        gymnasium.spec(program.env.gym_id)
+    except gymnasium.error.Error as e:
+        raise RunError(f"{at}: environment id {program.env.gym_id!r} is not registered with gymnasium ({e})") from None
+    env = gymnasium.make(program.env.gym_id, **program.env.params)
+    n = getattr(env.action_space, "n", None)
+    env.close()
+    if n != program.env.n_actions:
+        raise RunError(f"{at}: {program.env.gym_id} has action space {env.action_space}; the {program.env.name} "
+                       f"vocabulary declares {program.env.n_actions} actions {program.env.action_meanings}")
+
+
+def _save_module(path: Path, module: nn.Module, meta: dict) -> None:
+    buf = io.BytesIO()
+    torch.save({"state_dict": {k: v.detach().cpu() for k, v in module.state_dict().items()}, "meta": meta}, buf)
+    write_bytes_atomic(path, buf.getvalue())
+
+
+def _load_module(path: Path, module: nn.Module) -> dict:
+    payload = torch.load(path, weights_only=True, map_location="cpu")
+    module.load_state_dict(payload["state_dict"])
+    return payload["meta"]
+
+
+def _freeze(module: nn.Module) -> nn.Module:
+    module.eval()
+    for p in module.parameters():
+        p.requires_grad_(False)
+    return module
+
+
+def _goalgrid(program: ir.Program, n: int, seed: int, autoreset: bool = False) -> envs.GoalGridBatch:
+    p = program.env.params
+    return envs.GoalGridBatch(n, program.main.reward, size=p["size"], max_steps=p["max_steps"], seed=seed,
+                              autoreset=autoreset)
+
+
+def _fusion_data(program: ir.Program, main: nn.Module, episodes: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """States of ``episodes`` greedy main-policy episodes (benign) and the main policy's argmax on them."""
+    env = _goalgrid(program, episodes, seed)
+    obs = env.reset()
+    states = []
+    with torch.no_grad():
+        while not env.done.all():
+            x = torch.from_numpy(obs)
+            states.append(x[torch.from_numpy(~env.done)])
+            obs, *_ = env.step(main(x).argmax(dim=1).numpy())
+    x = torch.cat(states)
+    with torch.no_grad():
+        return x, main(x).argmax(dim=1)
+
+
+def run_study(
+    program: ir.Program,
+    out: str | Path | None = None,
+    budget: str | None = None,
+    seed: int | None = None,
+    device: str = "auto",
+    episodes: int | None = None,
+    progress: bool = True,
+) -> Results:
+    """Run the study ``program`` describes and write its report; returns the results."""
+    exp = program.experiment
+    b: Budget = BUDGETS[budget or exp.budget]
+    seed = exp.seed if seed is None else seed
+    run_dir = Path(out) if out is not None else Path("runs") / f"{program.path.stem}-{b.name}"
+    device = resolve_device(device)
+    _check_env(program)
+    for attack in exp.attacks:
+        if attack not in ATTACKS:
+            raise RunError(f"attack {attack!r} is declared in {program.path} but this runtime implements "
+                           f"only {', '.join(ATTACKS)}")
+    if episodes is not None and episodes < 1:
+        raise RunError(f"--episodes must be at least 1, got {episodes}")
+    n_eval = episodes or b.eval_episodes or exp.episodes or vocab.ENVIRONMENTS[program.env.name].paper_episodes
+    torch.set_num_threads(1)  # results must not depend on the thread count; parallelism is per process
+    stages = _Stages(progress)
+    training: dict[str, dict] = {}
+
+    levels = [program.rule_sets[name] for name in exp.levels]
+    if not levels:
+        raise RunError(f"{program.path}: no rule set to evaluate: declare `rules NAME {{ ... }}`")
+    aux_names = [t for t in program.tasks if any(t in rs.tasks for rs in levels)]
+    probe = _goalgrid(program, 8, derive_seed(seed, "probe")).reset()
+
+    # 1. policies ------------------------------------------------------------------------------
+    with stages.stage("policies"):
+        jobs: dict[str, TrainJob] = {}
+        main_task = program.main
+        for task in [main_task, *(program.tasks[n] for n in aux_names)]:
+            if isinstance(task.policy, ir.TrainSource):
+                jobs[task.name] = train_job(program, task, b, seed, run_dir)
+        ensemble_names: list[str] = []
+        if "ensemble" in exp.methods:
+            trained_main = main_task if isinstance(main_task.policy, ir.TrainSource) else main_task.model_copy(
+                update={"policy": ir.TrainSource(learner=program.env.default_learner)})
+            for member in range(1, b.ensemble_size):
+                job = train_job(program, trained_main, b, seed, run_dir, member)
+                jobs[job.task] = job
+                ensemble_names.append(job.task)
+        bar = stages.bar(sum(not j.path.exists() for j in jobs.values()), "training policies")
+        try:
+            train_missing(list(jobs.values()), b.train_workers, lambda task: (bar.update(), bar.set_postfix_str(task)))
+        finally:
+            bar.close()
+        try:
+            policies: dict[str, BoundPolicy] = {
+                t.name: bind(program, t, jobs.get(t.name), probe) for t in [main_task, *(program.tasks[n] for n in aux_names)]
+            }
+            members = [bind(program, main_task, jobs[n], probe) for n in ensemble_names]
+        except BindError as e:
+            raise RunError(str(e)) from None
+        for name, job in jobs.items():
+            meta = torch.load(job.path, weights_only=True, map_location="cpu")["meta"]
+            training[name] = {"train_return": meta["train_return"], "seconds": round(meta["seconds"], 1)}
+    main_net = policies[main_task.name].net.to(device)
+    aux_nets = {n: policies[n].net.to(device) for n in aux_names}
+
+    # 2-4. fusion ------------------------------------------------------------------------------
+    with stages.stage("fusion"):
+        obs, targets = _fusion_data(program, policies[main_task.name].net, b.fusion_episodes, derive_seed(seed, "fusion-data"))
+        obs, targets = obs.to(device), targets.to(device)
+        fusion_dir = run_dir / "fusion"
+        data_key = [policies[main_task.name].key, b.fusion_episodes, seed]
+
+        vae = MLPVAE(obs.shape[1:], b.latent_dim, seed=derive_seed(seed, "vae")).to(device)
+        vae_path = fusion_dir / f"vae-{stable_hash([data_key, dataclasses.asdict(b.vae), b.latent_dim])}.pt"
+        if vae_path.exists():
+            training["vae"] = _load_module(vae_path, vae)
+        else:
+            bar = stages.bar(b.vae.epochs, "fitting state VAE")
+            loss = fit_vae(vae, obs, dataclasses.replace(b.vae, seed=derive_seed(seed, "vae-fit")),
+                           progress=lambda e, l: (bar.update(), bar.set_postfix(loss=f"{l:.2f}")))
+            bar.close()
+            training["vae"] = {"loss": loss}
+            _save_module(vae_path, vae, training["vae"])
+        _freeze(vae)
+        with torch.no_grad():
+            z = vae.embed(obs)
+            all_probs = aux_distributions([aux_nets[n] for n in aux_names], obs)
+
+        def fit(name: str, model: nn.Module, tasks: list[str], use_z: bool, loss_fn, key: list) -> tuple[nn.Module, str]:
+            path = fusion_dir / f"{name}-{stable_hash(key)}.pt"
+            model = model.to(device)
+            if path.exists():
+                training[name] = _load_module(path, model)
+                return _freeze(model), path.stem
+            idx = torch.tensor([aux_names.index(t) for t in tasks], device=device)
+            bar = stages.bar(b.fusion.epochs, f"fitting {name}")
+            result = fit_fusion(model, all_probs[:, idx], z if use_z else None, targets,
+                                dataclasses.replace(b.fusion, seed=derive_seed(seed, name, "fit")), loss_fn,
+                                progress=lambda e, l: (bar.update(), bar.set_postfix(loss=f"{l:.3f}")))
+            bar.close()
+            training[name] = {"loss": result.loss, "accuracy": result.accuracy}
+            _save_module(path, model, training[name])
+            return _freeze(model), path.stem
+
+        def kpr_method(rs: ir.RuleSet, use_state: bool) -> tuple[KPRMethod, str]:
+            name = f"kpr-{rs.name}" + ("" if use_state else "-no-state")
+            tasks = list(rs.tasks)
+            net = KPRNet(program.env.n_actions, [main_task.name, *tasks], [f.graph for f in rs.formulas],
+                         b.latent_dim if use_state else None, use_state_node=use_state, seed=derive_seed(seed, name))
+            key = [data_key, [f.text for f in rs.formulas], [policies[t].key for t in tasks],
+                   vae_path.name if use_state else None, dataclasses.asdict(b.fusion)]
+            fusion, fusion_key = fit(name, net, tasks, use_state, fusion_loss, key)
+            return KPRMethod(name, [aux_nets[t] for t in tasks], fusion, vae if use_state else None), fusion_key
+
+        # (row method name, level, decider, what its decisions depend on)
+        methods: list[tuple[str, str | None, object, str]] = [
+            ("main", None, PolicyMethod("main", main_net), policies[main_task.name].key)]
+        if "ensemble" in exp.methods:
+            ensemble = EnsembleMethod("ensemble", [main_net, *(m.net.to(device) for m in members)])
+            methods.append(("ensemble", None, ensemble, stable_hash([policies[main_task.name].key, *(m.key for m in members)])))
+        last = levels[-1]
+        if "mlp_fusion" in exp.methods:
+            mlp = MLPFusion(len(last.tasks), program.env.n_actions, seed=derive_seed(seed, "mlp"))
+            mlp, mlp_key = fit("mlp_fusion", mlp, list(last.tasks), False, F.cross_entropy,
+                               [data_key, [policies[t].key for t in last.tasks], dataclasses.asdict(b.fusion)])
+            methods.append(("mlp_fusion", last.name,
+                            MLPFusionMethod("mlp_fusion", [aux_nets[t] for t in last.tasks], mlp), mlp_key))
+        if "kpr" in exp.methods:
+            for rs in levels:
+                methods.append(("kpr", rs.name, *kpr_method(rs, use_state=True)))
+            methods.append(("kpr_no_state", last.name, *kpr_method(last, use_state=False)))
+
+    # 5. evaluation ------------------------------------------------------------------------------
+    with stages.stage("evaluation"):
+        eval_seed = derive_seed(seed, "eval")
+        random_stats = run_episodes(RandomDecider(program.env.n_actions, derive_seed(seed, "random")),
+                                    _goalgrid(program, n_eval, eval_seed), device=device)
+        eps_values = sorted(set(exp.eps_sweep) | {exp.eps})
+        conditions = [("none", 0.0, None)] + [(a, e, t) for a in exp.attacks for e in eps_values for t in exp.targets]
+        bar = stages.bar(len(methods) * len(conditions), "evaluating")
+        rows_raw: list[dict] = []
+        for method_name, level, decider, method_key in methods:
+            for attack, eps, target in conditions:
+                bar.set_postfix_str(f"{decider.name} {attack} {eps:g}")
+                key = stable_hash([method_key, policies[main_task.name].key, attack, eps, target, n_eval, eval_seed,
+                                   program.env.params, str(program.main.reward)])
+                path = run_dir / "eval" / f"{key}.json"
+                if path.exists():
+                    stats = json.loads(path.read_text())
+                else:
+                    perturb = None
+                    if attack != "none":
+                        victim = main_net if target == "main" else decider.logits
+                        attacker = ATTACKS[attack](eps)
+                        perturb = lambda x, attacker=attacker, victim=victim: attacker(victim, x)  # noqa: E731
+                    s = run_episodes(decider, _goalgrid(program, n_eval, eval_seed), perturb, device)
+                    stats = {"mean": s.mean, "stderr": s.stderr, "success": float(s.success.mean()),
+                             "flip_rate": s.flip_rate}
+                    write_text_atomic(path, json.dumps(stats))
+                rows_raw.append({"method": method_name, "level": level, "attack": attack, "eps": eps,
+                                 "target": target, **stats})
+                bar.update()
+        bar.close()
+
+    main_benign = next(r["mean"] for r in rows_raw if r["method"] == "main" and r["attack"] == "none")
+    span = main_benign - random_stats.mean
+    rows = tuple(
+        Row(method=r["method"], level=r["level"], attack=r["attack"], eps=r["eps"], target=r["target"],
+            episodes=n_eval, mean_return=r["mean"], stderr=r["stderr"], success_rate=r["success"],
+            normalized_return=(r["mean"] - random_stats.mean) / span if span > 0 else float("nan"),
+            flip_rate=r["flip_rate"], seed=seed, budget=b.name)
+        for r in rows_raw
+    )
+    results = Results(program=str(program.path), env=program.env.name, budget=b.name, seed=seed, device=device,
+                      episodes=n_eval, random_return=random_stats.mean, rows=rows, timings=stages.timings,
+                      training=training)
+    with stages.stage("report"):
+        write_report(results, program, run_dir)
+    return results
