@@ -1,0 +1,181 @@
+"""State VAEs (Kingma & Welling, 2014) whose posterior mean is the state feature ``z_s`` of the fusion
+(paper section 3.1, appendix E). Trained on reconstruction alone and frozen while the fusion trains
+(DESIGN.md section 3)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+
+class VAE(nn.Module):
+    """A Gaussian-latent VAE with a Bernoulli decoder, for observations in ``[0, 1]``.
+
+    Subclasses build ``encoder`` (observations ``(B, *in_shape)`` -> ``(B, 2 * latent_dim)``, the
+    posterior mean and log-variance side by side) and ``decoder`` (``(B, latent_dim)`` -> Bernoulli
+    logits ``(B, *in_shape)``).
+    """
+
+    encoder: nn.Module
+    decoder: nn.Module
+
+    def __init__(self, in_shape: Sequence[int], latent_dim: int) -> None:
+        super().__init__()
+        self.in_shape = tuple(int(d) for d in in_shape)
+        self.latent_dim = latent_dim
+
+    def reset_parameters(self) -> None:
+        for module in self.modules():
+            if module is not self and hasattr(module, "reset_parameters"):
+                module.reset_parameters()
+
+    def encode(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``(B, *in_shape)`` -> posterior ``(mu, logvar)``, each ``(B, latent_dim)``."""
+        mu, logvar = self.encoder(x).chunk(2, dim=-1)
+        return mu, logvar
+
+    def embed(self, x: Tensor) -> Tensor:
+        """The state feature ``z_s``: the posterior mean ``(B, latent_dim)``; deterministic and
+        differentiable in ``x``."""
+        return self.encode(x)[0]
+
+    def forward(self, x: Tensor, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """``(recon_logits (B, *in_shape), mu, logvar)``. In training mode the decoder reads a
+        reparameterised sample ``mu + exp(logvar / 2) * eps``, ``eps ~ N(0, I)`` drawn from
+        ``generator`` (the global RNG when None); in eval mode it reads ``mu``. ``sigmoid(recon_logits)``
+        is the reconstruction in ``[0, 1]``."""
+        mu, logvar = self.encode(x)
+        z = mu
+        if self.training:
+            device = generator.device if generator is not None else mu.device
+            eps = torch.randn(mu.shape, generator=generator, device=device, dtype=mu.dtype).to(mu.device)
+            z = mu + torch.exp(0.5 * logvar) * eps
+        return self.decoder(z), mu, logvar
+
+    def loss(self, x: Tensor, beta: float = 1.0, generator: torch.Generator | None = None) -> Tensor:
+        """The negative ELBO per state, averaged over the batch: the Bernoulli reconstruction
+        cross-entropy summed over the observation's entries, plus ``beta`` times
+        :math:`KL(\\mathcal{N}(\\mu, \\sigma^2) \\Vert \\mathcal{N}(0, I))` summed over the latent."""
+        recon_logits, mu, logvar = self(x, generator)
+        recon = F.binary_cross_entropy_with_logits(recon_logits, x, reduction="none").flatten(1).sum(dim=1)
+        kl = 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).sum(dim=1)
+        return (recon + beta * kl).mean()
+
+
+class MLPVAE(VAE):
+    """A VAE with one hidden layer each way, for small observations (the gridworld's one-hot planes):
+    ``flatten -> Linear(D, hidden) -> ReLU -> Linear(hidden, 2 latent)`` and
+    ``Linear(latent, hidden) -> ReLU -> Linear(hidden, D) -> unflatten``, ``D = prod(in_shape)``.
+
+    Shapes: x ``(B, *in_shape)`` in ``[0, 1]``; latents ``(B, latent_dim)``.
+    """
+
+    def __init__(self, in_shape: Sequence[int], latent_dim: int = 16, hidden: int = 256, seed: int = 0) -> None:
+        super().__init__(in_shape, latent_dim)
+        width = math.prod(self.in_shape)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.encoder = nn.Sequential(nn.Flatten(), nn.Linear(width, hidden), nn.ReLU(), nn.Linear(hidden, 2 * latent_dim))
+            self.decoder = nn.Sequential(
+                nn.Linear(latent_dim, hidden), nn.ReLU(), nn.Linear(hidden, width), nn.Unflatten(1, self.in_shape)
+            )
+
+
+class ConvVAE(VAE):
+    """The image VAE of appendix E.
+
+    Encoder: five ``Conv2d(kernel 3, stride 2, padding 1) -> LeakyReLU`` with widths
+    ``{32, 64, 128, 256, 512}``, then one linear layer to ``2 * latent_dim``. Decoder: a linear layer
+    back to the last feature map, the four transposed convolutions that mirror the encoder's widths
+    (512 -> 256 -> 128 -> 64 -> 32), the additional transposed convolution (32 -> 32) that restores the
+    input resolution, and a 3x3 convolution to the input channels (Bernoulli logits); the layout of the
+    PyTorch-VAE reference the paper's description matches. Each transposed convolution's output
+    padding is chosen so the decoder retraces the encoder's feature-map sizes exactly (84 -> 42 -> 21
+    -> 11 -> 6 -> 3 and back for Atari frames). No batch norm, so ``embed`` does not depend on the batch.
+
+    Shapes: x ``(B, C, H, W)`` in ``[0, 1]``, ``in_shape = (C, H, W)``; latents ``(B, latent_dim)``.
+    """
+
+    widths: tuple[int, ...] = (32, 64, 128, 256, 512)
+
+    def __init__(self, in_shape: Sequence[int] = (4, 84, 84), latent_dim: int = 32, seed: int = 0) -> None:
+        super().__init__(in_shape, latent_dim)
+        if len(self.in_shape) != 3:
+            raise ValueError(f"ConvVAE needs in_shape (channels, height, width), got {self.in_shape}")
+        channels, height, width = self.in_shape
+        sizes = [(height, width)]
+        for _ in self.widths:
+            h, w = sizes[-1]
+            sizes.append(((h + 1) // 2, (w + 1) // 2))
+        last = (self.widths[-1], *sizes[-1])
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            encoder: list[nn.Module] = []
+            for c_in, c_out in zip((channels, *self.widths[:-1]), self.widths):
+                encoder += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), nn.LeakyReLU()]
+            encoder += [nn.Flatten(), nn.Linear(math.prod(last), 2 * latent_dim)]
+            self.encoder = nn.Sequential(*encoder)
+            decoder: list[nn.Module] = [nn.Linear(latent_dim, math.prod(last)), nn.Unflatten(1, last)]
+            up_widths = (*self.widths[::-1], self.widths[0])  # 512, 256, 128, 64, 32, 32
+            for i, (c_in, c_out) in enumerate(zip(up_widths[:-1], up_widths[1:])):
+                (h_in, w_in), (h_out, w_out) = sizes[-1 - i], sizes[-2 - i]
+                padding = (h_out - (2 * h_in - 1), w_out - (2 * w_in - 1))
+                decoder += [nn.ConvTranspose2d(c_in, c_out, 3, stride=2, padding=1, output_padding=padding), nn.LeakyReLU()]
+            decoder.append(nn.Conv2d(self.widths[0], channels, 3, padding=1))
+            self.decoder = nn.Sequential(*decoder)
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    epochs: int = 10
+    batch_size: int = 128
+    lr: float = 1e-3
+    beta: float = 1.0
+    seed: int = 0
+    """Seeds the shuffling and the reparameterisation noise when `fit_vae` gets no generator."""
+
+
+def fit_vae(
+    vae: VAE,
+    observations: Tensor,
+    config: VAEConfig,
+    generator: torch.Generator | None = None,
+    progress: Callable[[int, float], None] | None = None,
+) -> float:
+    """Train ``vae`` on ``observations`` ``(n, *in_shape)`` (float in ``[0, 1]``) with Adam on `VAE.loss`.
+
+    ``generator`` (a CPU generator; built from ``config.seed`` when None) drives the shuffling and the
+    reparameterisation noise, so the global RNG is not used. ``progress`` is called after every epoch
+    with ``(epoch, mean loss of that epoch)``. The VAE's previous train/eval mode is restored. Returns
+    the last epoch's mean loss.
+    """
+    n = observations.shape[0]
+    if n == 0:
+        raise ValueError("fit_vae needs at least one observation")
+    if not observations.is_floating_point():
+        raise ValueError(f"fit_vae needs float observations in [0, 1], got dtype {observations.dtype}")
+    if generator is None:
+        generator = torch.Generator().manual_seed(config.seed)
+    optimizer = torch.optim.Adam(vae.parameters(), lr=config.lr)
+    was_training = vae.training
+    vae.train()
+    mean_loss = float("nan")
+    for epoch in range(config.epochs):
+        total = 0.0
+        for idx in torch.randperm(n, generator=generator, device=generator.device).split(config.batch_size):
+            batch = observations[idx.to(observations.device)]
+            loss = vae.loss(batch, config.beta, generator)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            total += loss.item() * batch.shape[0]
+        mean_loss = total / n
+        if progress is not None:
+            progress(epoch, mean_loss)
+    vae.train(was_training)
+    return mean_loss
