@@ -33,11 +33,11 @@ class Budget:
 BUDGETS: dict[str, Budget] = {
     "smoke": Budget(
         name="smoke",
-        dqn=DQNConfig.smoke(),
-        eval_episodes=64,
-        fusion_episodes=200,
-        vae=VAEConfig(epochs=3, batch_size=256),
-        fusion=FusionConfig(epochs=4, batch_size=256),
+        dqn=DQNConfig.smoke(total_steps=3_000, learning_starts=500, gradient_steps=1),
+        eval_episodes=32,
+        fusion_episodes=64,
+        vae=VAEConfig(epochs=2, batch_size=256),
+        fusion=FusionConfig(epochs=3, batch_size=256),
     ),
     "cpu": Budget(
         name="cpu",

@@ -156,7 +156,21 @@ def run_study(
     episodes: int | None = None,
     progress: bool = True,
 ) -> Results:
-    """Run the study ``program`` describes and write its report; returns the results."""
+    """Run the study ``program`` describes and write its report; returns the results.
+
+    Results do not depend on the thread count: torch runs on one thread here (restored afterwards) and
+    policies train in parallel processes.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _run_study(program, out, budget, seed, device, episodes, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, seed: int | None, device: str,
+               episodes: int | None, progress: bool) -> Results:
     exp = program.experiment
     b: Budget = BUDGETS[budget or exp.budget]
     seed = exp.seed if seed is None else seed
@@ -170,7 +184,6 @@ def run_study(
     if episodes is not None and episodes < 1:
         raise RunError(f"--episodes must be at least 1, got {episodes}")
     n_eval = episodes or b.eval_episodes or exp.episodes or vocab.ENVIRONMENTS[program.env.name].paper_episodes
-    torch.set_num_threads(1)  # results must not depend on the thread count; parallelism is per process
     stages = _Stages(progress)
     training: dict[str, dict] = {}
 

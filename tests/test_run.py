@@ -1,0 +1,156 @@
+"""`kprc run` end to end: the smoke study, resuming a killed run, and clear errors for bad policies."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+
+from kprlang import compile_file, compile_text
+from kprlang.cli import main as kprc
+from runtime.experiment import RunError, run_study
+from runtime.policies import build_network, save_checkpoint
+
+ROOT = Path(__file__).parent.parent
+TINY = ROOT / "tests" / "data" / "tiny.kpr"
+
+
+def _rows(run_dir: Path) -> list[dict]:
+    return json.loads((run_dir / "results.json").read_text())["rows"]
+
+
+def test_goalgrid_smoke_study_writes_every_artifact(tmp_path):
+    out = tmp_path / "run"
+    assert kprc(["run", str(ROOT / "knowledge" / "goalgrid.kpr"), "--budget", "smoke", "--out", str(out),
+                 "--no-progress"]) == 0
+    rows = _rows(out)
+    methods = {(r["method"], r["level"]) for r in rows}
+    assert methods == {("main", None), ("ensemble", None), ("mlp_fusion", "high"), ("kpr", "low"),
+                       ("kpr", "moderate"), ("kpr", "high"), ("kpr_no_state", "high")}
+    conditions = {(r["attack"], r["eps"]) for r in rows}
+    assert conditions == {("none", 0.0)} | {("fgsm", e) for e in (0.005, 0.01, 0.02, 0.05)}
+    random_return = json.loads((out / "results.json").read_text())["random_return"]
+    main_benign = next(r for r in rows if r["method"] == "main" and r["attack"] == "none")["mean_return"]
+    for r in rows:  # (R - R_random) / (R_main_benign - R_random), undefined when main is no better than random
+        expected = (r["mean_return"] - random_return) / (main_benign - random_return) if main_benign > random_return else None
+        assert r["normalized_return"] == (pytest.approx(expected) if expected is not None else None)
+    assert all(r["episodes"] == 32 and r["budget"] == "smoke" for r in rows)
+    report = (out / "report.md").read_text()
+    assert "| KPR (high) |" in report and "FGSM eps=0.01" in report
+    for fig in ("fig4_bc", "fig4_de", "return_vs_eps_fgsm_main", "flip_rate_main"):
+        assert (out / "figures" / f"{fig}.png").read_bytes()[:4] == b"\x89PNG"
+    header = (out / "results.csv").read_text().splitlines()[0]
+    assert header.startswith("method,level,attack,eps,target,episodes,mean_return,stderr")
+
+
+def test_rerun_reuses_artifacts_and_a_killed_run_resumes_to_the_same_results(tmp_path):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "kprlang.cli", "run", str(TINY), "--budget", "smoke", "--no-progress", "--out"]
+    fresh = tmp_path / "fresh"
+    subprocess.run(cmd + [str(fresh)], check=True, env=env, capture_output=True)
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(cmd + [str(killed)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not list((killed / "policies").glob("*.pt")):
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)  # the run and its training workers, mid-way
+    proc.wait()
+    assert not (killed / "results.json").exists()
+    done_before = {p.name for p in (killed / "policies").glob("*.pt")}
+    assert done_before
+    subprocess.run(cmd + [str(killed)], check=True, env=env, capture_output=True)
+    assert _rows(killed) == _rows(fresh)
+    assert done_before <= {p.name for p in (killed / "policies").glob("*.pt")}
+
+    mtimes = {p: p.stat().st_mtime for p in (fresh / "policies").glob("*.pt")}
+    results = run_study(compile_file(TINY).program, out=fresh, budget="smoke", progress=False)
+    assert [r.model_dump() for r in results.rows] == _rows(fresh)
+    assert {p: p.stat().st_mtime for p in mtimes} == mtimes  # nothing retrained
+    assert results.timings["policies"] < 5
+
+
+def _program(tmp_path: Path, extra: str, env_line: str = 'env goalgrid "kpr/GoalGrid-v0" { size = 5, max_steps = 12 }'):
+    text = TINY.read_text().replace('env goalgrid "kpr/GoalGrid-v0" { size = 5, max_steps = 12 }', env_line)
+    text = text.replace('task T3 "find the star object"   { reward = 10 * reach(shape=star) - 1 }', extra)
+    path = tmp_path / "bad.kpr"
+    path.write_text(text)
+    result = compile_file(path)
+    assert result.program is not None, [d.message for d in result.diagnostics]
+    return result.program
+
+
+def _run_error(tmp_path: Path, program) -> str:
+    with pytest.raises(RunError) as e:
+        run_study(program, out=tmp_path / "run", budget="smoke", progress=False)
+    return str(e.value)
+
+
+def test_checkpoint_that_does_not_fit_names_task_and_position(tmp_path):
+    spec = {"arch": "mlp", "in_shape": [13, 7, 7], "hidden": [8], "n_actions": 4}
+    save_checkpoint(tmp_path / "t3.pt", build_network(spec), spec)
+    msg = _run_error(tmp_path, _program(tmp_path, 'task T3 "star" { policy = checkpoint("t3.pt") }'))
+    assert "bad.kpr:9:1: task T3" in msg and "[13, 7, 7]" in msg and "[13, 5, 5]" in msg
+
+
+def test_checkpoint_that_is_not_a_checkpoint(tmp_path):
+    (tmp_path / "t3.pt").write_bytes(b"garbage")
+    msg = _run_error(tmp_path, _program(tmp_path, 'task T3 "star" { policy = checkpoint("t3.pt") }'))
+    assert "task T3" in msg and "cannot be read" in msg
+
+
+def test_rule_that_cannot_be_imported_or_has_the_wrong_shape(tmp_path):
+    (tmp_path / "myrules.py").write_text("import numpy as np\ndef wrong(obs):\n    return np.ones((len(obs), 3)) / 3\n"
+                                         "def right(obs):\n    return np.full((len(obs), 4), 0.25)\n")
+    msg = _run_error(tmp_path, _program(tmp_path, 'task T3 "star" { policy = rule("nomodule:f") }'))
+    assert "task T3" in msg and "cannot import rule module 'nomodule'" in msg
+    msg = _run_error(tmp_path, _program(tmp_path, 'task T3 "star" { policy = rule("myrules:missing") }'))
+    assert "has no function 'missing'" in msg
+    msg = _run_error(tmp_path, _program(tmp_path, 'task T3 "star" { policy = rule("myrules:wrong") }'))
+    assert "returned shape (8, 3)" in msg and "expected (8, 4)" in msg
+
+
+def test_unregistered_env_id_and_mismatched_action_space(tmp_path):
+    star = 'task T3 "star" { reward = 10 * reach(shape=star) - 1 }'
+    msg = _run_error(tmp_path, _program(tmp_path, star, 'env goalgrid "kpr/NoSuchGrid-v0" { size = 5, max_steps = 12 }'))
+    assert "bad.kpr:2:1" in msg and "not registered" in msg
+
+    class FiveActions(gymnasium.Env):
+        observation_space = gymnasium.spaces.Box(0, 1, (1,))
+        action_space = gymnasium.spaces.Discrete(5)
+
+        def __init__(self, **kwargs):
+            pass
+
+    gymnasium.register(id="kpr/TestFiveActions-v0", entry_point=FiveActions)
+    try:
+        msg = _run_error(tmp_path, _program(tmp_path, star, 'env goalgrid "kpr/TestFiveActions-v0" { size = 5, max_steps = 12 }'))
+    finally:
+        del gymnasium.registry["kpr/TestFiveActions-v0"]
+    assert "Discrete(5)" in msg and "declares 4 actions" in msg
+
+
+def test_rule_policies_are_used_as_constants(tmp_path):
+    """A hand-written aux policy goes through binding, fusion and evaluation (and gets no gradient)."""
+    (tmp_path / "construles.py").write_text("import numpy as np\ndef up(obs):\n    p = np.full((len(obs), 4), 0.1)\n"
+                                         "    p[:, 0] = 0.7\n    return p\n")
+    program = _program(tmp_path, 'task T3 "star" { policy = rule("construles:up") }')
+    results = run_study(program, out=tmp_path / "run", budget="smoke", progress=False)
+    assert {r.method for r in results.rows} >= {"kpr", "mlp_fusion"}
+    assert all(np.isfinite(r.mean_return) for r in results.rows)
+
+
+def test_unimplemented_attack_is_refused_before_training(tmp_path):
+    text = TINY.read_text().replace("attacks = [fgsm]", "attacks = [fgsm, square]")
+    program = compile_text(text, str(tmp_path / "sq.kpr")).program
+    t0 = time.perf_counter()
+    with pytest.raises(RunError, match="square"):
+        run_study(program, out=tmp_path / "run", budget="smoke", progress=False)
+    assert not (tmp_path / "run" / "policies").exists() and time.perf_counter() - t0 < 5
