@@ -1,0 +1,1 @@
+"""The kprlang runtime: environments, policies, learners, fusion and attacks."""

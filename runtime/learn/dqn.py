@@ -1,0 +1,243 @@
+"""DQN (Mnih et al., 2015) on the batched goal gridworld, in the style of CleanRL's ``dqn.py``.
+
+One file, top to bottom: the config, the replay buffer, the training loop, the greedy evaluation.
+
+Per step, each of ``num_envs`` parallel episodes acts epsilon-greedily on ``Q(s, .)`` with epsilon
+decaying linearly from ``start_e`` to ``end_e`` over the first ``exploration_fraction`` of training.
+Transitions ``(s, a, r, s', terminated)`` go into a ring buffer. Every ``train_frequency`` vector
+steps (after ``learning_starts`` env steps) we take ``gradient_steps`` Adam steps on the TD loss over
+uniform minibatches::
+
+    y      = r + gamma * (1 - terminated) * max_a' Q_target(s', a')
+    loss   = mean( huber(Q(s, a) - y) )          (or the squared error, loss="mse")
+
+and copy ``Q`` into ``Q_target`` every ``target_update_interval`` gradient steps. A truncated episode
+(the step limit) is not terminal: its target bootstraps from the last observation of that episode.
+
+The Q-network is `runtime.policies.build_network` of an ``"mlp"`` spec; its Q-values are the policy's
+logits, i.e. the action distribution used downstream (fusion, attacks) is ``softmax(Q(s, .))``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from typing import Any, Callable, Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from kprlang.ir import Reward
+from runtime.envs.goalgrid import GoalGridBatch
+from runtime.policies import build_network
+
+
+@dataclass(frozen=True)
+class DQNConfig:
+    """Every DQN hyper-parameter. The defaults are the ``cpu`` preset."""
+
+    total_steps: int = 40_000
+    """environment steps, all parallel envs together"""
+    num_envs: int = 16
+    lr: float = 1e-3
+    gamma: float = 0.9
+    buffer_size: int = 50_000
+    batch_size: int = 64
+    learning_starts: int = 2_000
+    """environment steps of pure exploration before the first gradient step"""
+    train_frequency: int = 1
+    """vector steps (each ``num_envs`` env steps) between training rounds"""
+    gradient_steps: int = 2
+    """gradient steps per training round"""
+    target_update_interval: int = 250
+    """gradient steps between copies of the online network into the target network"""
+    start_e: float = 1.0
+    end_e: float = 0.05
+    exploration_fraction: float = 0.3
+    """fraction of ``total_steps`` over which epsilon decays from ``start_e`` to ``end_e``"""
+    arch: Literal["mlp", "grid_cnn"] = "grid_cnn"
+    """the Q-network (`runtime.policies.build_network`): an MLP on the flattened planes, or 3x3
+    convolutions (``channels``) over them followed by the ``hidden`` layers"""
+    channels: tuple[int, ...] = (16, 16)
+    hidden: tuple[int, ...] = (64,)
+    loss: Literal["huber", "mse"] = "huber"
+    max_grad_norm: float = 10.0
+    seed: int = 0
+
+    @classmethod
+    def cpu(cls, **overrides: Any) -> DQNConfig:
+        """Near-optimal on the gridworld main task: measured greedy return 4.29, success 94% over 1000
+        episodes (random policy: -22.15), 44 s on one CPU thread with a second run beside it."""
+        return cls(**overrides)
+
+    @classmethod
+    def smoke(cls, **overrides: Any) -> DQNConfig:
+        """About 12 s: greedy return -13.6 (success 45%) against the random policy's -22.2 (1000 episodes)."""
+        return replace(cls(total_steps=24_000, learning_starts=1_000, target_update_interval=100), **overrides)
+
+
+@dataclass
+class ReplayBuffer:
+    """Preallocated ring buffer of transitions. Observations are stored as uint8, which is exact for
+    the gridworld's {0, 1} planes: obs, next_obs (N, C, H, W); actions (N,); rewards, terminated (N,)."""
+
+    obs: np.ndarray
+    next_obs: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    terminated: np.ndarray
+    pos: int = 0
+    full: bool = False
+
+    @classmethod
+    def allocate(cls, size: int, obs_shape: tuple[int, ...]) -> ReplayBuffer:
+        return cls(
+            obs=np.zeros((size, *obs_shape), np.uint8),
+            next_obs=np.zeros((size, *obs_shape), np.uint8),
+            actions=np.zeros(size, np.int64),
+            rewards=np.zeros(size, np.float32),
+            terminated=np.zeros(size, np.float32),
+        )
+
+    def add(self, obs: np.ndarray, next_obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, terminated: np.ndarray) -> None:
+        """Append a batch of n transitions (obs (n, C, H, W), ...), overwriting the oldest."""
+        idx = (self.pos + np.arange(len(actions))) % len(self.actions)
+        self.obs[idx], self.next_obs[idx] = obs, next_obs
+        self.actions[idx], self.rewards[idx], self.terminated[idx] = actions, rewards, terminated
+        self.full |= self.pos + len(actions) >= len(self.actions)
+        self.pos = int(idx[-1] + 1) % len(self.actions)
+
+    def sample(self, batch_size: int, rng: np.random.Generator, device: str) -> tuple[torch.Tensor, ...]:
+        """A uniform minibatch: obs, next_obs (B, C, H, W) float32; actions (B,) int64; rewards,
+        terminated (B,) float32."""
+        idx = rng.integers(len(self.actions) if self.full else self.pos, size=batch_size)
+        return (
+            torch.from_numpy(self.obs[idx]).to(device, torch.float32),
+            torch.from_numpy(self.next_obs[idx]).to(device, torch.float32),
+            torch.from_numpy(self.actions[idx]).to(device),
+            torch.from_numpy(self.rewards[idx]).to(device),
+            torch.from_numpy(self.terminated[idx]).to(device),
+        )
+
+
+def linear_schedule(start_e: float, end_e: float, duration: float, t: int) -> float:
+    slope = (end_e - start_e) / duration
+    return max(slope * t + start_e, end_e)
+
+
+def train_dqn(
+    reward: Reward,
+    config: DQNConfig = DQNConfig(),
+    size: int = 7,
+    max_steps: int = 30,
+    device: str = "cpu",
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[nn.Module, dict[str, Any]]:
+    """Train a Q-network on `GoalGridBatch` episodes of ``reward``.
+
+    Deterministic for a given ``config.seed`` (and torch thread count): the environment, exploration
+    and replay sampling draw from their own numpy generators spawned from the seed, and the network is
+    initialised under a forked, locally seeded torch RNG. ``progress(env_steps_done, total_steps)`` is
+    called after every vector step.
+
+    Returns the online network (eval mode, on ``device``) and an info dict: ``spec`` (the network spec
+    for `runtime.policies.save_checkpoint`), ``episodes`` (training episodes finished),
+    ``train_return`` (mean return of the last 100 of them), ``updates`` (gradient steps), ``loss``
+    (last TD loss) and ``seconds`` (wall time).
+    """
+    start_time = time.perf_counter()
+    env_seed, explore_seed, replay_seed = np.random.SeedSequence(config.seed).spawn(3)
+    env = GoalGridBatch(config.num_envs, reward, size=size, max_steps=max_steps, seed=np.random.default_rng(env_seed))
+    explore_rng, replay_rng = np.random.default_rng(explore_seed), np.random.default_rng(replay_seed)
+    spec = {"arch": config.arch, "in_shape": list(env.observation_shape), "hidden": list(config.hidden),
+            "n_actions": env.n_actions}
+    if config.arch == "grid_cnn":
+        spec["channels"] = list(config.channels)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(config.seed)
+        q_network = build_network(spec).to(device)
+    target_network = build_network(spec).to(device)
+    target_network.load_state_dict(q_network.state_dict())
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=config.lr, fused=True)
+    td_loss = F.smooth_l1_loss if config.loss == "huber" else F.mse_loss
+    rb = ReplayBuffer.allocate(config.buffer_size, env.observation_shape)
+
+    obs = env.reset()
+    episode_return = np.zeros(config.num_envs, np.float32)
+    finished_returns: list[float] = []
+    updates, loss = 0, torch.tensor(float("nan"))
+    for iteration in range(config.total_steps // config.num_envs):
+        step = iteration * config.num_envs
+        epsilon = linear_schedule(config.start_e, config.end_e, config.exploration_fraction * config.total_steps, step)
+        explore = explore_rng.random(config.num_envs) < epsilon
+        actions = explore_rng.integers(env.n_actions, size=config.num_envs)
+        if not explore.all():
+            with torch.no_grad():
+                greedy = q_network(torch.from_numpy(obs).to(device)).argmax(dim=1).cpu().numpy()
+            actions = np.where(explore, actions, greedy)
+
+        next_obs, rewards, terminated, truncated, info = env.step(actions)
+        episode_return += rewards
+        ended = terminated | truncated
+        finished_returns.extend(episode_return[ended].tolist())
+        episode_return[ended] = 0.0
+        # info["final_obs"] is the true s' of an episode that just ended (next_obs is the next one's s0).
+        rb.add(obs, info["final_obs"], actions, rewards, terminated)
+        obs = next_obs
+
+        if step >= config.learning_starts and iteration % config.train_frequency == 0:
+            for _ in range(config.gradient_steps):
+                b_obs, b_next_obs, b_actions, b_rewards, b_terminated = rb.sample(config.batch_size, replay_rng, device)
+                with torch.no_grad():
+                    target_max = target_network(b_next_obs).max(dim=1).values
+                    td_target = b_rewards + config.gamma * target_max * (1.0 - b_terminated)
+                q_sa = q_network(b_obs).gather(1, b_actions[:, None]).squeeze(1)
+                loss = td_loss(q_sa, td_target)
+                optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(q_network.parameters(), config.max_grad_norm)
+                optimizer.step()
+                updates += 1
+                if updates % config.target_update_interval == 0:
+                    target_network.load_state_dict(q_network.state_dict())
+        if progress is not None:
+            progress(step + config.num_envs, config.total_steps)
+
+    q_network.eval()
+    info = {
+        "spec": spec,
+        "episodes": len(finished_returns),
+        "train_return": float(np.mean(finished_returns[-100:])) if finished_returns else float("nan"),
+        "updates": updates,
+        "loss": float(loss.detach()),
+        "seconds": time.perf_counter() - start_time,
+    }
+    return q_network, info
+
+
+def greedy_returns(
+    net: nn.Module,
+    reward: Reward,
+    episodes: int,
+    seed: int,
+    size: int = 7,
+    max_steps: int = 30,
+    device: str = "cpu",
+) -> tuple[np.ndarray, np.ndarray]:
+    """Run exactly ``episodes`` episodes of ``reward`` in one non-autoreset batch, acting on
+    ``argmax net(obs)``. Returns per-episode returns (episodes,) float32 and success flags (episodes,)
+    bool: the episode ended on an object whose event reward is positive (main task: the orange star T).
+    """
+    env = GoalGridBatch(episodes, reward, size=size, max_steps=max_steps, seed=seed, autoreset=False)
+    obs = env.reset()
+    returns = np.zeros(episodes, np.float32)
+    success = np.zeros(episodes, bool)
+    with torch.no_grad():
+        while not env.done.all():
+            actions = net(torch.from_numpy(obs).to(device)).argmax(dim=1).cpu().numpy()
+            obs, rewards, terminated, _, info = env.step(actions)
+            returns += rewards
+            success |= terminated & (info["event_reward"] > 0)
+    return returns, success

@@ -1,0 +1,116 @@
+"""Policy networks from plain-data specs, and checkpoints that hold the spec beside the weights.
+
+A network spec is JSON-able data naming an architecture; `build_network` turns it into a module that
+maps an observation batch ``(B, *in_shape)`` (float32, values in [0, 1]) to action logits
+``(B, n_actions)``:
+
+* ``{"arch": "mlp", "in_shape": [13, 7, 7], "hidden": [128, 128], "n_actions": 4}``: flatten, then
+  Linear + ReLU per hidden width, then Linear to the logits;
+* ``{"arch": "nature_cnn", "in_shape": [4, 84, 84], "n_actions": 18}``: the Nature DQN network (Mnih et
+  al., 2015): conv 32 8x8 stride 4, conv 64 4x4 stride 2, conv 64 3x3 stride 1, Linear 512, each with a
+  ReLU, then Linear to the logits.
+
+A checkpoint is ``{"spec": spec, "state_dict": ..., "meta": meta}`` written with `torch.save` and read
+back with ``torch.load(weights_only=True)``, so loading never runs pickled code.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from kprlang.files import write_bytes_atomic
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is missing, unreadable, or does not fit the network spec it carries."""
+
+
+def build_network(spec: dict[str, Any]) -> nn.Module:
+    """The network a spec describes (see the module docstring); raises ValueError on a bad spec."""
+    arch = spec.get("arch")
+    try:
+        in_shape = tuple(int(d) for d in spec["in_shape"])
+        n_actions = int(spec["n_actions"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"network spec needs in_shape (list of ints) and n_actions (int): {spec!r}") from e
+    if arch == "mlp":
+        layers: list[nn.Module] = [nn.Flatten()]
+        width = 1
+        for d in in_shape:
+            width *= d
+        for hidden in spec.get("hidden", []):
+            layers += [nn.Linear(width, int(hidden)), nn.ReLU()]
+            width = int(hidden)
+        layers.append(nn.Linear(width, n_actions))
+        return nn.Sequential(*layers)
+    if arch == "grid_cnn":
+        if len(in_shape) != 3:
+            raise ValueError(f"grid_cnn needs in_shape [planes, height, width], got {list(in_shape)}")
+        channels = [int(c) for c in spec.get("channels", [32, 32])]
+        layers = []
+        width = in_shape[0]
+        for c in channels:
+            layers += [nn.Conv2d(width, c, kernel_size=3, padding=1), nn.ReLU()]
+            width = c
+        layers.append(nn.Flatten())
+        width *= in_shape[1] * in_shape[2]
+        for hidden in spec.get("hidden", [128]):
+            layers += [nn.Linear(width, int(hidden)), nn.ReLU()]
+            width = int(hidden)
+        layers.append(nn.Linear(width, n_actions))
+        return nn.Sequential(*layers)
+    if arch == "nature_cnn":
+        if len(in_shape) != 3:
+            raise ValueError(f"nature_cnn needs in_shape [channels, height, width], got {list(in_shape)}")
+        features = nn.Sequential(
+            nn.Conv2d(in_shape[0], 32, kernel_size=8, stride=4),
+            nn.ReLU(),
+            nn.Conv2d(32, 64, kernel_size=4, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(64, 64, kernel_size=3, stride=1),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        with torch.no_grad():
+            n_features = features(torch.zeros(1, *in_shape)).shape[1]
+        return nn.Sequential(features, nn.Linear(n_features, 512), nn.ReLU(), nn.Linear(512, n_actions))
+    raise ValueError(f"unknown network arch {arch!r}; known: 'mlp', 'nature_cnn'")
+
+
+def save_checkpoint(path: str | os.PathLike[str], net: nn.Module, spec: dict[str, Any], meta: dict[str, Any] | None = None) -> None:
+    """Write ``{"spec", "state_dict", "meta"}`` to ``path`` atomically (temp file in the same folder,
+    then `os.replace`). ``meta`` must hold only plain data (str, numbers, lists, dicts, tensors)."""
+    payload = {"spec": spec, "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()}, "meta": meta}
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    write_bytes_atomic(Path(path), buf.getvalue())
+
+
+def load_checkpoint(path: str | os.PathLike[str]) -> tuple[nn.Module, dict[str, Any], dict[str, Any] | None]:
+    """Read a checkpoint written by `save_checkpoint`: returns (network on the CPU, spec, meta).
+
+    Raises `CheckpointError` naming the file when it is missing, cannot be read with
+    ``weights_only=True``, lacks the spec or state dict, or its weights do not fit its spec.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        payload = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as e:
+        raise CheckpointError(f"checkpoint {path} cannot be read: {e}") from e
+    if not isinstance(payload, dict) or not {"spec", "state_dict"} <= payload.keys():
+        raise CheckpointError(f"checkpoint {path} is not a {{'spec', 'state_dict', 'meta'}} dict")
+    spec = payload["spec"]
+    try:
+        net = build_network(spec)
+        net.load_state_dict(payload["state_dict"])
+    except (ValueError, RuntimeError, AttributeError, TypeError) as e:
+        raise CheckpointError(f"checkpoint {path} does not fit its network spec {spec!r}: {e}") from e
+    return net, spec, payload.get("meta")
