@@ -1,11 +1,12 @@
 """Per-decision cost of a KPR decision against the auxiliary policies' forward passes alone.
 
-Gridworld setting (paper appendix A, "high" knowledge level): 17 auxiliary MLP policies (13x7x7
-observations flattened, hidden 128-128, 4 actions), 12 formulas of 4-9 nodes (state node included),
-a 16-d state latent from an `MLPVAE`. A KPR decision is: the 17 aux forwards, their softmax, the VAE
-embedding, `KPRNet` and the eq. 8 vote. Both paths run in the same process, one thread, inference
-mode, interleaved; each figure is the median over repeats of the mean time of a few calls, divided by
-the batch size. Target: KPR / aux <= 1.25 (fusion adds at most 25%).
+The gridworld study's own setting: the "high" knowledge level of `knowledge/goalgrid.kpr` (17 auxiliary
+policies, 12 formulas), each policy the network `train_dqn` builds at the cpu budget, a 16-d state
+latent from an `MLPVAE`. A KPR decision is: the 17 aux forwards, their softmax, the VAE embedding,
+`KPRNet` and the eq. 8 vote. Both paths run in the same process, one thread, inference mode,
+interleaved; each figure is the median over repeats of the mean time of a few calls, divided by the
+batch size. Target: KPR / aux <= 1.25 (fusion adds at most 25%). Weights are untrained: the cost
+does not depend on them.
 
 Run from the repository root: ``python -m benchmarks.bench_fusion [--repeats N]``.
 """
@@ -16,64 +17,21 @@ import argparse
 import statistics
 import time
 from collections.abc import Callable
+from pathlib import Path
 
-import networkx as nx
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
+from kprlang import compile_file
 from runtime.fusion.kpr import KPRNet
 from runtime.fusion.vae import MLPVAE
 from runtime.fusion.vote import vote
+from runtime.learn.dqn import DQNConfig
+from runtime.policies import build_network
 
-OBS_SHAPE = (13, 7, 7)
-N_ACTIONS = 4
-N_AUX = 17
+KPR_FILE = Path(__file__).parent.parent / "knowledge" / "goalgrid.kpr"
 LATENT = 16
 TARGET_RATIO = 1.25
-
-Tree = str | tuple["str", ...]
-
-# Twelve formulas over T1..T17 (appendix A.1's, resized to span 4..9 nodes with the state node).
-FORMULAS: tuple[Tree, ...] = (
-    ("implies", "TM", "T1"),
-    ("implies", "TM", ("not", "T17")),
-    ("implies", "TM", ("and", "T1", "T5")),
-    ("implies", "TM", ("and", "T1", "T6")),
-    ("implies", "TM", ("and", "T1", "T7")),
-    ("implies", "TM", ("and", "T2", "T5")),
-    ("implies", "TM", ("and", "T3", "T5")),
-    ("implies", "TM", ("or", "T11", "T12", "T13")),
-    ("implies", "TM", ("or", "T14", "T15", "T16")),
-    ("implies", "TM", ("and", ("not", "T9"), ("not", "T10"))),
-    ("implies", "TM", ("and", ("or", "T2", "T3"), ("not", "T10"))),
-    ("implies", "TM", ("and", "T4", "T8", ("not", "T9"))),
-)
-
-
-def formula_graph(tree: Tree) -> nx.Graph:
-    """A formula tree as a `kprlang.ir` graph: operators linked to operands, then the state node."""
-    graph = nx.Graph()
-
-    def add(node: Tree) -> int:
-        v = graph.number_of_nodes()
-        if isinstance(node, str):
-            graph.add_node(v, kind="task", name=node)
-            return v
-        graph.add_node(v, kind="op", name=node[0])
-        for child in node[1:]:
-            graph.add_edge(v, add(child))
-        return v
-
-    add(tree)
-    state = graph.number_of_nodes()
-    graph.add_node(state, kind="state", name="state")
-    graph.add_edges_from((state, v) for v in range(state))
-    return graph
-
-
-def aux_policy() -> nn.Module:
-    width = OBS_SHAPE[0] * OBS_SHAPE[1] * OBS_SHAPE[2]
-    return nn.Sequential(nn.Flatten(), nn.Linear(width, 128), nn.ReLU(), nn.Linear(128, 128), nn.ReLU(), nn.Linear(128, N_ACTIONS))
 
 
 def time_ms(fn: Callable[[], object], inner: int) -> float:
@@ -90,13 +48,19 @@ def main() -> None:
     torch.set_num_threads(1)
     torch.manual_seed(0)
 
-    policies = [aux_policy().eval() for _ in range(N_AUX)]
-    vae = MLPVAE(OBS_SHAPE, latent_dim=LATENT).eval()
-    graphs = [formula_graph(tree) for tree in FORMULAS]
-    task_names = ["TM", *(f"T{i}" for i in range(1, N_AUX + 1))]
-    net = KPRNet(N_ACTIONS, task_names, graphs, latent_dim=LATENT).eval()
+    program = compile_file(KPR_FILE).program
+    high = program.rule_sets["high"]
+    size = program.env.params["size"]
+    obs_shape = (13, size, size)
+    config = DQNConfig.cpu()
+    spec = {"arch": config.arch, "in_shape": list(obs_shape), "channels": list(config.channels),
+            "hidden": list(config.hidden), "n_actions": program.env.n_actions}
+    policies = [build_network(spec).eval() for _ in high.tasks]
+    vae = MLPVAE(obs_shape, latent_dim=LATENT).eval()
+    graphs = [f.graph for f in high.formulas]
+    net = KPRNet(program.env.n_actions, [program.main.name, *high.tasks], graphs, latent_dim=LATENT).eval()
     sizes = sorted(g.number_of_nodes() for g in graphs)
-    print(f"{N_AUX} aux MLPs {OBS_SHAPE} -> 128 -> 128 -> {N_ACTIONS}; {len(graphs)} formulas of {sizes[0]}-{sizes[-1]} nodes; latent {LATENT}")
+    print(f"{len(policies)} aux policies {spec}; {len(graphs)} formulas of {sizes[0]}-{sizes[-1]} nodes; latent {LATENT}")
 
     def aux_forward(obs: Tensor) -> list[Tensor]:
         return [policy(obs) for policy in policies]
@@ -107,7 +71,7 @@ def main() -> None:
 
     with torch.inference_mode():
         for batch in (1, 1024):
-            obs = (torch.rand(batch, *OBS_SHAPE) < 0.1).float()
+            obs = (torch.rand(batch, *obs_shape) < 0.1).float()
             probs = torch.stack(aux_forward(obs), dim=1).softmax(dim=-1)
             z = vae.embed(obs)
             logits = net(probs, z)

@@ -18,9 +18,7 @@ import dataclasses
 import hashlib
 import importlib
 import json
-import multiprocessing
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -32,6 +30,7 @@ from torch import nn
 from kprlang import ir
 from runtime.budgets import Budget
 from runtime.learn.dqn import DQNConfig, train_dqn
+from runtime.parallel import run_parallel
 from runtime.policies import CheckpointError, load_checkpoint, save_checkpoint
 
 
@@ -103,31 +102,18 @@ def dqn_config(budget: Budget, options: dict, seed: int) -> DQNConfig:
     return dataclasses.replace(budget.dqn, **overrides)
 
 
-def _train(job: TrainJob) -> str:
-    """Worker: train one DQN policy and write its checkpoint atomically. One torch thread per worker."""
-    torch.set_num_threads(1)
+def _train(job: TrainJob) -> None:
+    """Worker: train one DQN policy and write its checkpoint atomically."""
     net, info = train_dqn(job.reward, job.config, size=job.env_params["size"], max_steps=job.env_params["max_steps"])
     meta = {"task": job.task, "reward": str(job.reward), "config": dataclasses.asdict(job.config),
             "train_return": info["train_return"], "seconds": info["seconds"]}
     save_checkpoint(job.path, net, info["spec"], meta)
-    return job.task
 
 
 def train_missing(jobs: list[TrainJob], workers: int, progress: Callable[[str], None] | None = None) -> None:
     """Train the jobs whose checkpoint is not there yet, ``workers`` at a time in fresh processes."""
     todo = [j for j in jobs if not j.path.exists()]
-    if not todo:
-        return
-    if workers <= 1 or len(todo) == 1:
-        for job in todo:
-            _train(job)
-            if progress:
-                progress(job.task)
-        return
-    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        for task in pool.map(_train, todo):
-            if progress:
-                progress(task)
+    run_parallel(_train, todo, workers, lambda job, _: progress(job.task) if progress else None)
 
 
 # ---- binding --------------------------------------------------------------------------------------

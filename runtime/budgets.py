@@ -43,7 +43,7 @@ BUDGETS: dict[str, Budget] = {
         name="cpu",
         dqn=DQNConfig.cpu(),
         eval_episodes=None,
-        fusion_episodes=3000,
+        fusion_episodes=1000,
         vae=VAEConfig(epochs=15, batch_size=256),
         fusion=FusionConfig(epochs=30, batch_size=256),
     ),

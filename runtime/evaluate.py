@@ -60,17 +60,18 @@ def run_episodes(
     returns = np.zeros(env.n, np.float64)
     success = np.zeros(env.n, bool)
     flips = decisions = 0
+    actions = np.zeros(env.n, np.int64)
     while not env.done.all():
-        live = torch.from_numpy(~env.done).to(device)
-        x = torch.from_numpy(obs).to(device)
+        live = np.flatnonzero(~env.done)  # finished episodes ignore their action: decide for the rest only
+        x = torch.from_numpy(obs[live]).to(device)
         if attack is None:
-            actions = decider.act(x)
+            chosen = decider.act(x)
         else:
-            actions = decider.act(attack(x))
-            clean = decider.act(x)
-            flips += int(((actions != clean) & live).sum())
-        decisions += int(live.sum())
-        obs, rewards, terminated, _, info = env.step(actions.cpu().numpy())
+            chosen = decider.act(attack(x))
+            flips += int((chosen != decider.act(x)).sum())
+        decisions += len(live)
+        actions[live] = chosen.cpu().numpy()
+        obs, rewards, terminated, _, info = env.step(actions)
         returns += rewards
         success |= terminated & (info["event_reward"] > 0)
     return EpisodeStats(returns=returns, success=success, flips=flips, decisions=decisions)

@@ -28,6 +28,7 @@ import io
 import json
 import time
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -47,8 +48,9 @@ from runtime.budgets import BUDGETS, Budget
 from runtime.evaluate import RandomDecider, run_episodes
 from runtime.fusion.kpr import KPRNet, fusion_loss
 from runtime.fusion.mlp import MLPFusion
-from runtime.fusion.train import fit_fusion
+from runtime.fusion.train import FusionConfig, fit_fusion
 from runtime.fusion.vae import MLPVAE, fit_vae
+from runtime.parallel import run_parallel
 from runtime.methods import EnsembleMethod, KPRMethod, MLPFusionMethod, PolicyMethod, aux_distributions
 from runtime.report import write_report
 from runtime.results import Results, Row
@@ -145,6 +147,38 @@ def _fusion_data(program: ir.Program, main: nn.Module, episodes: int, seed: int)
     x = torch.cat(states)
     with torch.no_grad():
         return x, main(x).argmax(dim=1)
+
+
+@dataclass
+class FitJob:
+    """One fusion model to fit on the shared fusion data (eq. 7 for KPR, cross-entropy for MLP fusion)."""
+
+    name: str
+    model: nn.Module
+    aux_index: list[int]
+    """Columns of the fusion data's aux distributions this model reads, in its own task order."""
+    use_z: bool
+    loss: str
+    config: FusionConfig
+    path: Path
+
+
+LOSSES = {"eq7": fusion_loss, "ce": F.cross_entropy}
+_FIT_DATA: dict[str, torch.Tensor] = {}
+
+
+def _set_fit_data(aux_probs: torch.Tensor, z: torch.Tensor, targets: torch.Tensor) -> None:
+    _FIT_DATA.update(aux_probs=aux_probs, z=z, targets=targets)
+
+
+def _fit(job: FitJob) -> tuple[dict, dict]:
+    """Worker: fit one fusion model; returns its state dict and training figures."""
+    device = _FIT_DATA["targets"].device
+    model = job.model.to(device)
+    idx = torch.tensor(job.aux_index, device=device)
+    result = fit_fusion(model, _FIT_DATA["aux_probs"][:, idx], _FIT_DATA["z"] if job.use_z else None,
+                        _FIT_DATA["targets"], job.config, LOSSES[job.loss])
+    return {k: v.cpu() for k, v in model.state_dict().items()}, {"loss": result.loss, "accuracy": result.accuracy}
 
 
 def run_study(
@@ -249,31 +283,14 @@ def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, 
             z = vae.embed(obs)
             all_probs = aux_distributions([aux_nets[n] for n in aux_names], obs)
 
-        def fit(name: str, model: nn.Module, tasks: list[str], use_z: bool, loss_fn, key: list) -> tuple[nn.Module, str]:
-            path = fusion_dir / f"{name}-{stable_hash(key)}.pt"
-            model = model.to(device)
-            if path.exists():
-                training[name] = _load_module(path, model)
-                return _freeze(model), path.stem
-            idx = torch.tensor([aux_names.index(t) for t in tasks], device=device)
-            bar = stages.bar(b.fusion.epochs, f"fitting {name}")
-            result = fit_fusion(model, all_probs[:, idx], z if use_z else None, targets,
-                                dataclasses.replace(b.fusion, seed=derive_seed(seed, name, "fit")), loss_fn,
-                                progress=lambda e, l: (bar.update(), bar.set_postfix(loss=f"{l:.3f}")))
-            bar.close()
-            training[name] = {"loss": result.loss, "accuracy": result.accuracy}
-            _save_module(path, model, training[name])
-            return _freeze(model), path.stem
+        jobs_fit: list[FitJob] = []
 
-        def kpr_method(rs: ir.RuleSet, use_state: bool) -> tuple[KPRMethod, str]:
-            name = f"kpr-{rs.name}" + ("" if use_state else "-no-state")
-            tasks = list(rs.tasks)
-            net = KPRNet(program.env.n_actions, [main_task.name, *tasks], [f.graph for f in rs.formulas],
-                         b.latent_dim if use_state else None, use_state_node=use_state, seed=derive_seed(seed, name))
-            key = [data_key, [f.text for f in rs.formulas], [policies[t].key for t in tasks],
-                   vae_path.name if use_state else None, dataclasses.asdict(b.fusion)]
-            fusion, fusion_key = fit(name, net, tasks, use_state, fusion_loss, key)
-            return KPRMethod(name, [aux_nets[t] for t in tasks], fusion, vae if use_state else None), fusion_key
+        def fit_job(name: str, model: nn.Module, tasks: list[str], use_z: bool, loss: str, key: list) -> FitJob:
+            job = FitJob(name=name, model=model, aux_index=[aux_names.index(t) for t in tasks], use_z=use_z,
+                         loss=loss, config=dataclasses.replace(b.fusion, seed=derive_seed(seed, name, "fit")),
+                         path=fusion_dir / f"{name}-{stable_hash(key)}.pt")
+            jobs_fit.append(job)
+            return job
 
         # (row method name, level, decider, what its decisions depend on)
         methods: list[tuple[str, str | None, object, str]] = [
@@ -283,15 +300,41 @@ def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, 
             methods.append(("ensemble", None, ensemble, stable_hash([policies[main_task.name].key, *(m.key for m in members)])))
         last = levels[-1]
         if "mlp_fusion" in exp.methods:
-            mlp = MLPFusion(len(last.tasks), program.env.n_actions, seed=derive_seed(seed, "mlp"))
-            mlp, mlp_key = fit("mlp_fusion", mlp, list(last.tasks), False, F.cross_entropy,
-                               [data_key, [policies[t].key for t in last.tasks], dataclasses.asdict(b.fusion)])
+            job = fit_job("mlp_fusion", MLPFusion(len(last.tasks), program.env.n_actions, seed=derive_seed(seed, "mlp")),
+                          list(last.tasks), False, "ce",
+                          [data_key, [policies[t].key for t in last.tasks], dataclasses.asdict(b.fusion)])
             methods.append(("mlp_fusion", last.name,
-                            MLPFusionMethod("mlp_fusion", [aux_nets[t] for t in last.tasks], mlp), mlp_key))
+                            MLPFusionMethod("mlp_fusion", [aux_nets[t] for t in last.tasks], job.model), job.path.stem))
         if "kpr" in exp.methods:
-            for rs in levels:
-                methods.append(("kpr", rs.name, *kpr_method(rs, use_state=True)))
-            methods.append(("kpr_no_state", last.name, *kpr_method(last, use_state=False)))
+            for rs, use_state in [*((rs, True) for rs in levels), (last, False)]:
+                name = f"kpr-{rs.name}" + ("" if use_state else "-no-state")
+                tasks = list(rs.tasks)
+                net = KPRNet(program.env.n_actions, [main_task.name, *tasks], [f.graph for f in rs.formulas],
+                             b.latent_dim if use_state else None, use_state_node=use_state, seed=derive_seed(seed, name))
+                job = fit_job(name, net, tasks, use_state, "eq7",
+                              [data_key, [f.text for f in rs.formulas], [policies[t].key for t in tasks],
+                               vae_path.name if use_state else None, dataclasses.asdict(b.fusion)])
+                decider = KPRMethod(name, [aux_nets[t] for t in tasks], job.model, vae if use_state else None)
+                methods.append(("kpr" if use_state else "kpr_no_state", rs.name, decider, job.path.stem))
+
+        todo = [j for j in jobs_fit if not j.path.exists()]
+        bar = stages.bar(len(todo), "fitting fusion models")
+
+        def fitted(job: FitJob, result: tuple[dict, dict]) -> None:
+            state_dict, info = result
+            job.model.load_state_dict(state_dict)
+            _save_module(job.path, job.model, info)
+            bar.update()
+            bar.set_postfix_str(job.name)
+
+        try:
+            run_parallel(_fit, todo, b.train_workers if device == "cpu" else 1, fitted,
+                         _set_fit_data, (all_probs.cpu(), z.cpu(), targets.cpu()))
+        finally:
+            bar.close()
+        for job in jobs_fit:
+            training[job.name] = _load_module(job.path, job.model)
+            _freeze(job.model.to(device))
 
     # 5. evaluation ------------------------------------------------------------------------------
     with stages.stage("evaluation"):

@@ -22,7 +22,7 @@ def test_smoke_dqn_beats_a_random_policy():
     learned, success = greedy_returns(net, MAIN_REWARD, episodes=300, seed=11)
     random = _random_returns(300, seed=11)
     assert learned.mean() > random.mean() + 3, (learned.mean(), random.mean())
-    assert success.mean() > 0.25 and info["spec"]["arch"] == "grid_cnn"
+    assert success.mean() > 0.25 and info["spec"]["arch"] == "mlp"
 
 
 def test_same_seed_same_weights():

@@ -10,6 +10,8 @@ import pytest
 import torch
 from torch.nn import functional as F
 
+from kprlang.ast import Op, Span, Var
+from kprlang.lower import to_graph
 from runtime.fusion.gcn import DenseGCNConv
 from runtime.fusion.gmt import GraphMultisetPooling, MultiheadAttentionBlock
 from runtime.fusion.graphs import KIND_OP, KIND_PAD, KIND_STATE, KIND_TASK, drop_state_node, pack_graphs
@@ -30,25 +32,14 @@ def one_thread():
 
 
 def formula_graph(tree, state: bool = True) -> nx.Graph:
-    """A `kprlang.ir` graph from a nested tuple ``(op, child, ...)`` with task names as leaves."""
-    graph = nx.Graph()
+    """The compiler's graph (`kprlang.lower.to_graph`) of a nested tuple ``(op, child, ...)`` with task
+    names as leaves (built as syntax nodes, so that malformed operators can be tested too)."""
+    span = Span(file="<test>", line=1, col=1, end_line=1, end_col=1)
 
-    def add(node) -> int:
-        v = graph.number_of_nodes()
-        if isinstance(node, str):
-            graph.add_node(v, kind="task", name=node)
-            return v
-        graph.add_node(v, kind="op", name=node[0])
-        for child in node[1:]:
-            graph.add_edge(v, add(child))
-        return v
+    def node(t):
+        return Var(span=span, name=t) if isinstance(t, str) else Op(span=span, op=t[0], args=tuple(map(node, t[1:])))
 
-    add(tree)
-    if state:
-        s = graph.number_of_nodes()
-        graph.add_node(s, kind="state", name="state")
-        graph.add_edges_from((s, v) for v in range(s))
-    return graph
+    return to_graph(node(tree), state_node=state)
 
 
 def path_graph() -> nx.Graph:

@@ -9,13 +9,13 @@ steps (after ``learning_starts`` env steps) we take ``gradient_steps`` Adam step
 uniform minibatches::
 
     y      = r + gamma * (1 - terminated) * max_a' Q_target(s', a')
-    loss   = mean( huber(Q(s, a) - y) )          (or the squared error, loss="mse")
+    loss   = mean( (Q(s, a) - y)^2 )          (or the Huber loss, loss="huber")
 
 and copy ``Q`` into ``Q_target`` every ``target_update_interval`` gradient steps. A truncated episode
 (the step limit) is not terminal: its target bootstraps from the last observation of that episode.
 
-The Q-network is `runtime.policies.build_network` of an ``"mlp"`` spec; its Q-values are the policy's
-logits, i.e. the action distribution used downstream (fusion, attacks) is ``softmax(Q(s, .))``.
+The Q-network is `runtime.policies.build_network` of an ``"mlp"`` spec (``arch="grid_cnn"`` is the
+alternative); its Q-values are the policy's logits, i.e. the action distribution used downstream (fusion, attacks) is ``softmax(Q(s, .))``.
 """
 
 from __future__ import annotations
@@ -38,13 +38,13 @@ from runtime.policies import build_network
 class DQNConfig:
     """Every DQN hyper-parameter. The defaults are the ``cpu`` preset."""
 
-    total_steps: int = 40_000
+    total_steps: int = 1_200_000
     """environment steps, all parallel envs together"""
-    num_envs: int = 16
+    num_envs: int = 256
     lr: float = 1e-3
     gamma: float = 0.9
-    buffer_size: int = 50_000
-    batch_size: int = 64
+    buffer_size: int = 100_000
+    batch_size: int = 128
     learning_starts: int = 2_000
     """environment steps of pure exploration before the first gradient step"""
     train_frequency: int = 1
@@ -57,25 +57,32 @@ class DQNConfig:
     end_e: float = 0.05
     exploration_fraction: float = 0.3
     """fraction of ``total_steps`` over which epsilon decays from ``start_e`` to ``end_e``"""
-    arch: Literal["mlp", "grid_cnn"] = "grid_cnn"
+    arch: Literal["mlp", "grid_cnn"] = "mlp"
     """the Q-network (`runtime.policies.build_network`): an MLP on the flattened planes, or 3x3
     convolutions (``channels``) over them followed by the ``hidden`` layers"""
     channels: tuple[int, ...] = (16, 16)
-    hidden: tuple[int, ...] = (64,)
-    loss: Literal["huber", "mse"] = "huber"
+    """grid_cnn only"""
+    hidden: tuple[int, ...] = (128, 128)
+    loss: Literal["huber", "mse"] = "mse"
     max_grad_norm: float = 10.0
     seed: int = 0
 
     @classmethod
     def cpu(cls, **overrides: Any) -> DQNConfig:
-        """Near-optimal on the gridworld main task: measured greedy return 4.29, success 94% over 1000
-        episodes (random policy: -22.15), 44 s on one CPU thread with a second run beside it."""
+        """Near-optimal on the gridworld main task (optimal mean return over the same 1000 layouts:
+        5.24): measured greedy return 4.87, success 98.5% over 1000 episodes (random policy: -22.2),
+        9.4k gradient steps, 25 s on one CPU thread on a lightly shared 2-core machine. Large batches
+        of fresh experience per gradient step matter most for the MLP (tuning notes: 12.5k updates on
+        400k steps gave ~4.5, on 800k-1.2M steps ~4.8-4.9)."""
         return cls(**overrides)
 
     @classmethod
     def smoke(cls, **overrides: Any) -> DQNConfig:
-        """About 12 s: greedy return -13.6 (success 45%) against the random policy's -22.2 (1000 episodes)."""
-        return replace(cls(total_steps=24_000, learning_starts=1_000, target_update_interval=100), **overrides)
+        """About 10 s on one thread (5k gradient steps): greedy return ~+0.9, success ~85% (two seeds,
+        1000 episodes) against the random policy's -22.2. Below ~4k gradient steps the MLP's greedy
+        policy is still no better than random."""
+        base = cls(total_steps=160_000, num_envs=64, buffer_size=50_000, learning_starts=1_000, exploration_fraction=0.2)
+        return replace(base, **overrides)
 
 
 @dataclass
