@@ -52,9 +52,7 @@ def main() -> None:
     high = program.rule_sets["high"]
     size = program.env.params["size"]
     obs_shape = (13, size, size)
-    config = DQNConfig.cpu()
-    spec = {"arch": config.arch, "in_shape": list(obs_shape), "channels": list(config.channels),
-            "hidden": list(config.hidden), "n_actions": program.env.n_actions}
+    spec = DQNConfig.cpu().network_spec(obs_shape, program.env.n_actions)
     policies = [build_network(spec).eval() for _ in high.tasks]
     vae = MLPVAE(obs_shape, latent_dim=LATENT).eval()
     graphs = [f.graph for f in high.formulas]

@@ -67,6 +67,14 @@ class DQNConfig:
     max_grad_norm: float = 10.0
     seed: int = 0
 
+    def network_spec(self, obs_shape: tuple[int, ...], n_actions: int) -> dict[str, Any]:
+        """The Q-network's spec for `runtime.policies.build_network`."""
+        spec: dict[str, Any] = {"arch": self.arch, "in_shape": list(obs_shape), "hidden": list(self.hidden),
+                                "n_actions": n_actions}
+        if self.arch == "grid_cnn":
+            spec["channels"] = list(self.channels)
+        return spec
+
     @classmethod
     def cpu(cls, **overrides: Any) -> DQNConfig:
         """Near-optimal on the gridworld main task (optimal mean return over the same 1000 layouts:
@@ -158,10 +166,7 @@ def train_dqn(
     env_seed, explore_seed, replay_seed = np.random.SeedSequence(config.seed).spawn(3)
     env = GoalGridBatch(config.num_envs, reward, size=size, max_steps=max_steps, seed=np.random.default_rng(env_seed))
     explore_rng, replay_rng = np.random.default_rng(explore_seed), np.random.default_rng(replay_seed)
-    spec = {"arch": config.arch, "in_shape": list(env.observation_shape), "hidden": list(config.hidden),
-            "n_actions": env.n_actions}
-    if config.arch == "grid_cnn":
-        spec["channels"] = list(config.channels)
+    spec = config.network_spec(env.observation_shape, env.n_actions)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
         q_network = build_network(spec).to(device)
