@@ -326,13 +326,12 @@ class _Checker:
             arg = positional[0].value
             text = str(arg.value)
             if func == "checkpoint":
-                path = (self.path.parent / text) if not Path(text).is_absolute() else Path(text)
-                path = path.resolve()
+                path = self.path.parent / text  # an absolute `text` stays as it is
                 if not path.is_file():
                     self.report("E109", f"checkpoint '{text}' does not exist", arg.span,
                                 f"looked for {path}; paths are relative to the .kpr file")
                     return None
-                return ir.CheckpointSource(path=path)
+                return ir.CheckpointSource(path=path.resolve())
             if not _RULE_REF.match(text):
                 self.report("E108", f"'{text}' is not a rule reference", arg.span,
                             'write "package.module:function"')
