@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import networkx as nx
 
-from kprlang.ast import Formula, Op, Var
+from kprlang.ast import Formula, Var
 
 PRECEDENCE = {"iff": 0, "implies": 1, "or": 2, "and": 3, "not": 4}
 SYMBOL = {"iff": "<->", "implies": "->", "or": "|", "and": "&", "not": "!"}

@@ -33,7 +33,6 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 import gymnasium
-import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -50,8 +49,8 @@ from runtime.fusion.kpr import KPRNet, fusion_loss
 from runtime.fusion.mlp import MLPFusion
 from runtime.fusion.train import FusionConfig, fit_fusion
 from runtime.fusion.vae import MLPVAE, fit_vae
-from runtime.parallel import run_parallel
 from runtime.methods import EnsembleMethod, KPRMethod, MLPFusionMethod, PolicyMethod, aux_distributions
+from runtime.parallel import run_parallel
 from runtime.report import write_report
 from runtime.results import Results, Row
 

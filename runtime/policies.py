@@ -17,6 +17,7 @@ back with ``torch.load(weights_only=True)``, so loading never runs pickled code.
 from __future__ import annotations
 
 import io
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -31,6 +32,15 @@ class CheckpointError(ValueError):
     """A checkpoint file is missing, unreadable, or does not fit the network spec it carries."""
 
 
+def _dense(width: int, hidden: list, n_actions: int) -> list[nn.Module]:
+    """Linear + ReLU per hidden width, then Linear to the logits."""
+    layers: list[nn.Module] = []
+    for h in hidden:
+        layers += [nn.Linear(width, int(h)), nn.ReLU()]
+        width = int(h)
+    return [*layers, nn.Linear(width, n_actions)]
+
+
 def build_network(spec: dict[str, Any]) -> nn.Module:
     """The network a spec describes (see the module docstring); raises ValueError on a bad spec."""
     arch = spec.get("arch")
@@ -40,15 +50,7 @@ def build_network(spec: dict[str, Any]) -> nn.Module:
     except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"network spec needs in_shape (list of ints) and n_actions (int): {spec!r}") from e
     if arch == "mlp":
-        layers: list[nn.Module] = [nn.Flatten()]
-        width = 1
-        for d in in_shape:
-            width *= d
-        for hidden in spec.get("hidden", []):
-            layers += [nn.Linear(width, int(hidden)), nn.ReLU()]
-            width = int(hidden)
-        layers.append(nn.Linear(width, n_actions))
-        return nn.Sequential(*layers)
+        return nn.Sequential(nn.Flatten(), *_dense(math.prod(in_shape), spec.get("hidden", []), n_actions))
     if arch == "grid_cnn":
         if len(in_shape) != 3:
             raise ValueError(f"grid_cnn needs in_shape [planes, height, width], got {list(in_shape)}")
@@ -59,12 +61,7 @@ def build_network(spec: dict[str, Any]) -> nn.Module:
             layers += [nn.Conv2d(width, c, kernel_size=3, padding=1), nn.ReLU()]
             width = c
         layers.append(nn.Flatten())
-        width *= in_shape[1] * in_shape[2]
-        for hidden in spec.get("hidden", [128]):
-            layers += [nn.Linear(width, int(hidden)), nn.ReLU()]
-            width = int(hidden)
-        layers.append(nn.Linear(width, n_actions))
-        return nn.Sequential(*layers)
+        return nn.Sequential(*layers, *_dense(width * in_shape[1] * in_shape[2], spec.get("hidden", [128]), n_actions))
     if arch == "nature_cnn":
         if len(in_shape) != 3:
             raise ValueError(f"nature_cnn needs in_shape [channels, height, width], got {list(in_shape)}")

@@ -18,7 +18,7 @@ from runtime.fusion.graphs import KIND_OP, KIND_PAD, KIND_STATE, KIND_TASK, drop
 from runtime.fusion.kpr import KPRNet, fusion_loss
 from runtime.fusion.mlp import MLPFusion
 from runtime.fusion.train import FusionConfig, fit_fusion
-from runtime.fusion.vae import ConvVAE, MLPVAE, VAEConfig, fit_vae
+from runtime.fusion.vae import MLPVAE, ConvVAE, VAEConfig, fit_vae
 from runtime.fusion.vote import entropy, vote
 
 
