@@ -488,7 +488,7 @@ class _Checker:
                         self.report("E103", f"no rule set '{item.value}'", item.span,
                                     _did_you_mean(str(item.value), rule_sets, "rule sets"))
         levels = tuple(values.get("levels") or rule_sets)
-        if main is not None and isinstance(main.policy, ir.RuleSource) and "main" in values["targets"]:
+        if main is not None and isinstance(main.policy, ir.RuleSource):  # target main: the victim; self: a method
             needing = [a for a in values["attacks"] if a in vocab.DIFFERENTIABLE_ATTACKS]
             if needing:
                 verb = "needs" if len(needing) == 1 else "need"
