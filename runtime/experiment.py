@@ -41,7 +41,7 @@ from tqdm import tqdm
 from kprlang import ir, vocab
 from kprlang.files import write_bytes_atomic, write_text_atomic
 from runtime import envs
-from runtime.attacks.fgsm import FGSM
+from runtime.attacks import FGSM, PGD, Jitter, Square
 from runtime.bind import BindError, BoundPolicy, TrainJob, bind, derive_seed, stable_hash, train_job, train_missing
 from runtime.budgets import BUDGETS, Budget
 from runtime.evaluate import RandomDecider, run_episodes
@@ -54,8 +54,14 @@ from runtime.parallel import run_parallel
 from runtime.report import write_report
 from runtime.results import Results, Row
 
-ATTACKS: dict[str, Callable[[float], Callable]] = {"fgsm": FGSM}
-"""The attacks this runtime implements, by the name the .kpr file uses."""
+ATTACKS: dict[str, Callable[[float, torch.Generator], Callable]] = {
+    "fgsm": lambda eps, generator: FGSM(eps),
+    "pgd": lambda eps, generator: PGD(eps, generator=generator),
+    "jitter": lambda eps, generator: Jitter(eps, generator=generator),
+    "square": lambda eps, generator: Square(eps, generator=generator),
+}
+"""The attacks by the name the .kpr file uses, with the paper's defaults (appendix D): PGD and Jitter
+10 steps of eps/4 from a random start, Square 100 queries per decision."""
 
 
 class RunError(Exception):
@@ -210,10 +216,6 @@ def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, 
     run_dir = Path(out) if out is not None else Path("runs") / f"{program.path.stem}-{b.name}"
     device = resolve_device(device)
     _check_env(program)
-    for attack in exp.attacks:
-        if attack not in ATTACKS:
-            raise RunError(f"attack {attack!r} is declared in {program.path} but this runtime implements "
-                           f"only {', '.join(ATTACKS)}")
     if episodes is not None and episodes < 1:
         raise RunError(f"--episodes must be at least 1, got {episodes}")
     n_eval = episodes or b.eval_episodes or exp.episodes or vocab.ENVIRONMENTS[program.env.name].paper_episodes
@@ -356,7 +358,7 @@ def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, 
                     perturb = None
                     if attack != "none":
                         victim = main_net if target == "main" else decider.logits
-                        attacker = ATTACKS[attack](eps)
+                        attacker = ATTACKS[attack](eps, torch.Generator().manual_seed(derive_seed(seed, attack, eps)))
                         perturb = lambda x, attacker=attacker, victim=victim: attacker(victim, x)  # noqa: E731
                     s = run_episodes(decider, _goalgrid(program, n_eval, eval_seed), perturb, device)
                     stats = {"mean": s.mean, "stderr": s.stderr, "success": float(s.success.mean()),

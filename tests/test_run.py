@@ -147,10 +147,18 @@ def test_rule_policies_are_used_as_constants(tmp_path):
     assert all(np.isfinite(r.mean_return) for r in results.rows)
 
 
-def test_unimplemented_attack_is_refused_before_training(tmp_path):
-    text = TINY.read_text().replace("attacks = [fgsm]", "attacks = [fgsm, square]")
-    program = compile_text(text, str(tmp_path / "sq.kpr")).program
-    t0 = time.perf_counter()
-    with pytest.raises(RunError, match="square"):
-        run_study(program, out=tmp_path / "run", budget="smoke", progress=False)
-    assert not (tmp_path / "run" / "policies").exists() and time.perf_counter() - t0 < 5
+def test_every_attack_and_target_runs_end_to_end(tmp_path):
+    text = TINY.read_text().replace("attacks = [fgsm]", "attacks = [fgsm, pgd, jitter, square]\n    targets = [main, self]")
+    program = compile_text(text, str(tmp_path / "all.kpr")).program
+    results = run_study(program, out=tmp_path / "run", budget="smoke", progress=False)
+    cells = {(r.attack, r.target) for r in results.rows}
+    assert cells == {("none", None)} | {(a, t) for a in ("fgsm", "pgd", "jitter", "square") for t in ("main", "self")}
+    assert all(0.0 <= r.flip_rate <= 1.0 for r in results.rows)
+    assert (tmp_path / "run" / "figures" / "return_vs_eps_square_self.png").exists()
+
+
+def test_the_runtime_implements_every_attack_the_language_names():
+    from kprlang.vocab import ATTACKS as DECLARED
+    from runtime.experiment import ATTACKS
+
+    assert set(ATTACKS) == set(DECLARED)

@@ -9,6 +9,13 @@ from torch import Tensor
 from torch.nn import functional as F
 
 
+def check_eps(attack: str, eps: float) -> float:
+    """``eps`` as a float, or a ValueError naming the attack and the value when it is outside [0, 1]."""
+    if not 0.0 <= eps <= 1.0:
+        raise ValueError(f"{attack} eps must be in [0, 1], got {eps!r}")
+    return float(eps)
+
+
 class FGSM:
     """One signed-gradient step of size ``eps`` in the L-inf ball, pixels kept in ``[0, 1]``:
 
@@ -28,9 +35,7 @@ class FGSM:
     """
 
     def __init__(self, eps: float) -> None:
-        if not 0.0 <= eps <= 1.0:
-            raise ValueError(f"FGSM eps must be in [0, 1], got {eps!r}")
-        self.eps = float(eps)
+        self.eps = check_eps("FGSM", eps)
 
     def __call__(self, model: Callable[[Tensor], Tensor], obs: Tensor, labels: Tensor | None = None) -> Tensor:
         """Perturb a batch.

@@ -1,0 +1,63 @@
+"""Projected Gradient Descent (Madry et al., 2018), paper appendix D.2, eq. 10."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+from torch.nn import functional as F
+
+from runtime.attacks.fgsm import check_eps
+
+
+class PGD:
+    """``steps`` signed-gradient steps of size ``alpha`` from a random start in the eps ball:
+
+    .. math::
+        x'_0 = \\mathrm{clip}_{[0,1]}(x + u),\\ u \\sim U[-\\epsilon, \\epsilon]^d; \\quad
+        x'_{t+1} = \\mathrm{Proj}\\big(x'_t + \\alpha \\cdot \\mathrm{sign}(\\nabla_x J(\\theta, x'_t, y))\\big)
+        \\quad \\text{(eq. 10)},
+
+    ``Proj`` clips to the L-inf ball of radius ``eps`` around ``x`` and to ``[0, 1]``; ``J`` is the
+    cross-entropy against ``y``, by default the victim's clean argmax action.
+
+    Args:
+        eps: L-inf radius in ``[0, 1]``.
+        alpha: step size (default ``eps / 4``).
+        steps: iterations (default 10).
+        random_start: start from a uniform point of the ball (Madry et al.) or from ``x``.
+        generator: the random start's own `torch.Generator` (the global RNG is not used).
+    """
+
+    def __init__(self, eps: float, alpha: float | None = None, steps: int = 10, random_start: bool = True,
+                 generator: torch.Generator | None = None) -> None:
+        self.eps = check_eps("PGD", eps)
+        self.alpha = self.eps / 4 if alpha is None else float(alpha)
+        if steps < 1:
+            raise ValueError(f"PGD steps must be >= 1, got {steps}")
+        self.steps = steps
+        self.random_start = random_start
+        self.generator = generator if generator is not None else torch.Generator().manual_seed(0)
+
+    def __call__(self, model: Callable[[Tensor], Tensor], obs: Tensor, labels: Tensor | None = None) -> Tensor:
+        """``obs`` ``(B, ...)`` in [0, 1] -> adversarial ``(B, ...)``, detached, within the ball."""
+        x0 = obs.detach()
+        if labels is None:
+            with torch.no_grad():
+                labels = model(x0).argmax(dim=1)
+        x = x0.clone()
+        if self.random_start:
+            noise = torch.rand(x0.shape, generator=self.generator, dtype=x0.dtype).to(x0.device)
+            x = (x0 + (2 * noise - 1) * self.eps).clamp_(0.0, 1.0)
+        for _ in range(self.steps):
+            x.requires_grad_(True)
+            with torch.enable_grad():
+                loss = F.cross_entropy(model(x), labels, reduction="sum")
+                (grad,) = torch.autograd.grad(loss, x)
+            x = x.detach() + self.alpha * grad.sign()
+            x = torch.min(torch.max(x, x0 - self.eps), x0 + self.eps).clamp_(0.0, 1.0)
+        return x.detach()
+
+    def __repr__(self) -> str:
+        return f"PGD(eps={self.eps}, alpha={self.alpha}, steps={self.steps}, random_start={self.random_start})"
