@@ -61,6 +61,8 @@ class BoundPolicy:
     """``train``, ``checkpoint`` or ``rule``."""
     key: str
     """What the policy's outputs depend on (a cache key for anything computed from them)."""
+    spec: dict | None = None
+    """The network spec (`runtime.policies.build_network`); None for a rule."""
 
     @property
     def differentiable(self) -> bool:
@@ -177,5 +179,5 @@ def bind(program: ir.Program, task: ir.Task, job: TrainJob | None, probe: np.nda
         p.requires_grad_(False)
     if isinstance(src, ir.CheckpointSource):
         key = stable_hash(["checkpoint", hashlib.sha256(path.read_bytes()).hexdigest()])
-        return BoundPolicy(task.name, net, "checkpoint", key)
-    return BoundPolicy(task.name, net, "train", path.stem)
+        return BoundPolicy(task.name, net, "checkpoint", key, spec)
+    return BoundPolicy(task.name, net, "train", path.stem, spec)

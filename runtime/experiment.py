@@ -49,8 +49,10 @@ from runtime.fusion.kpr import KPRNet, fusion_loss
 from runtime.fusion.mlp import MLPFusion
 from runtime.fusion.train import FusionConfig, fit_fusion
 from runtime.fusion.vae import MLPVAE, fit_vae
+from runtime.learn.distill import DistillConfig, distill
 from runtime.methods import EnsembleMethod, KPRMethod, MLPFusionMethod, PolicyMethod, aux_distributions
 from runtime.parallel import run_parallel
+from runtime.policies import build_network
 from runtime.report import write_report
 from runtime.results import Results, Row
 
@@ -299,6 +301,20 @@ def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, 
         if "ensemble" in exp.methods:
             ensemble = EnsembleMethod("ensemble", [main_net, *(m.net.to(device) for m in members)])
             methods.append(("ensemble", None, ensemble, stable_hash([policies[main_task.name].key, *(m.key for m in members)])))
+        if "distillation" in exp.methods:
+            teacher = policies[main_task.name]
+            if teacher.spec is None:
+                raise RunError(f"{program.path}: distillation needs a network main policy, not a rule")
+            config = DistillConfig(epochs=b.fusion.epochs, batch_size=b.fusion.batch_size, lr=b.fusion.lr,
+                                   seed=derive_seed(seed, "distillation"))
+            path = fusion_dir / f"distillation-{stable_hash([data_key, teacher.spec, dataclasses.asdict(config)])}.pt"
+            if path.exists():
+                student = build_network(teacher.spec).to(device)
+                training["distillation"] = _load_module(path, student)
+            else:
+                student, training["distillation"] = distill(teacher.net, teacher.spec, obs, config)
+                _save_module(path, student, training["distillation"])
+            methods.append(("distillation", None, PolicyMethod("distillation", _freeze(student)), path.stem))
         last = levels[-1]
         if "mlp_fusion" in exp.methods:
             job = fit_job("mlp_fusion", MLPFusion(len(last.tasks), program.env.n_actions, seed=derive_seed(seed, "mlp")),

@@ -28,7 +28,8 @@ def label(row: Row) -> str:
         return f"KPR ({row.level})"
     if row.method == "kpr_no_state":
         return f"KPR ({row.level}, no state node)"
-    return {"main": "main policy", "ensemble": "ensemble (5 seeds)", "mlp_fusion": "MLP fusion"}.get(row.method, row.method)
+    return {"main": "main policy", "ensemble": "ensemble (5 seeds)", "distillation": "policy distillation",
+            "mlp_fusion": "MLP fusion"}.get(row.method, row.method)
 
 
 def _csv(results: Results) -> str:

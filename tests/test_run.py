@@ -31,7 +31,7 @@ def test_goalgrid_smoke_study_writes_every_artifact(tmp_path):
                  "--no-progress"]) == 0
     rows = _rows(out)
     methods = {(r["method"], r["level"]) for r in rows}
-    assert methods == {("main", None), ("ensemble", None), ("mlp_fusion", "high"), ("kpr", "low"),
+    assert methods == {("main", None), ("ensemble", None), ("distillation", None), ("mlp_fusion", "high"), ("kpr", "low"),
                        ("kpr", "moderate"), ("kpr", "high"), ("kpr_no_state", "high")}
     conditions = {(r["attack"], r["eps"]) for r in rows}
     assert conditions == {("none", 0.0)} | {("fgsm", e) for e in (0.005, 0.01, 0.02, 0.05)}
