@@ -30,15 +30,21 @@ class PGD:
         generator: the random start's own `torch.Generator` (the global RNG is not used).
     """
 
+    name = "PGD"
+
     def __init__(self, eps: float, alpha: float | None = None, steps: int = 10, random_start: bool = True,
                  generator: torch.Generator | None = None) -> None:
-        self.eps = check_eps("PGD", eps)
+        self.eps = check_eps(self.name, eps)
         self.alpha = self.eps / 4 if alpha is None else float(alpha)
         if steps < 1:
-            raise ValueError(f"PGD steps must be >= 1, got {steps}")
+            raise ValueError(f"{self.name} steps must be >= 1, got {steps}")
         self.steps = steps
         self.random_start = random_start
         self.generator = generator if generator is not None else torch.Generator().manual_seed(0)
+
+    def loss(self, logits: Tensor, labels: Tensor, x: Tensor, x0: Tensor) -> Tensor:
+        """The per-sample objective ascended, ``(B,)``: PGD's is the cross-entropy against ``labels``."""
+        return F.cross_entropy(logits, labels, reduction="none")
 
     def __call__(self, model: Callable[[Tensor], Tensor], obs: Tensor, labels: Tensor | None = None) -> Tensor:
         """``obs`` ``(B, ...)`` in [0, 1] -> adversarial ``(B, ...)``, detached, within the ball."""
@@ -53,8 +59,7 @@ class PGD:
         for _ in range(self.steps):
             x.requires_grad_(True)
             with torch.enable_grad():
-                loss = F.cross_entropy(model(x), labels, reduction="sum")
-                (grad,) = torch.autograd.grad(loss, x)
+                (grad,) = torch.autograd.grad(self.loss(model(x), labels, x, x0).sum(), x)
             x = x.detach() + self.alpha * grad.sign()
             x = torch.min(torch.max(x, x0 - self.eps), x0 + self.eps).clamp_(0.0, 1.0)
         return x.detach()
