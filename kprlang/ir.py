@@ -162,6 +162,3 @@ class Program(_Frozen):
     """Auxiliary tasks by name, in declaration order."""
     rule_sets: dict[str, RuleSet]
     experiment: Experiment
-
-    def task(self, name: str) -> Task:
-        return self.main if name == self.main.name else self.tasks[name]

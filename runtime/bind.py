@@ -31,7 +31,7 @@ from kprlang import ir
 from runtime.budgets import Budget
 from runtime.learn.dqn import DQNConfig, train_dqn
 from runtime.parallel import run_parallel
-from runtime.policies import CheckpointError, load_checkpoint, save_checkpoint
+from runtime.policies import CheckpointError, freeze, load_checkpoint, save_checkpoint
 
 
 class BindError(Exception):
@@ -63,6 +63,8 @@ class BoundPolicy:
     """What the policy's outputs depend on (a cache key for anything computed from them)."""
     spec: dict | None = None
     """The network spec (`runtime.policies.build_network`); None for a rule."""
+    meta: dict | None = None
+    """What the checkpoint says of its training (train return, seconds), if anything."""
 
     @property
     def differentiable(self) -> bool:
@@ -167,17 +169,15 @@ def bind(program: ir.Program, task: ir.Task, job: TrainJob | None, probe: np.nda
         return BoundPolicy(task.name, net, "rule", stable_hash(["rule", src.module, src.function]))
     path = src.path if isinstance(src, ir.CheckpointSource) else job.path
     try:
-        net, spec, _ = load_checkpoint(path)
+        net, spec, meta = load_checkpoint(path)
     except CheckpointError as e:
         raise BindError(f"{at}: {e}") from None
     want = list(probe.shape[1:])
     if list(spec.get("in_shape", [])) != want or int(spec.get("n_actions", -1)) != n_actions:
         raise BindError(f"{at}: checkpoint {path} takes observations {spec.get('in_shape')} and gives "
                         f"{spec.get('n_actions')} actions; env {program.env.name} has {want} and {n_actions}")
-    net.eval()
-    for p in net.parameters():
-        p.requires_grad_(False)
+    freeze(net)
     if isinstance(src, ir.CheckpointSource):
         key = stable_hash(["checkpoint", hashlib.sha256(path.read_bytes()).hexdigest()])
-        return BoundPolicy(task.name, net, "checkpoint", key, spec)
-    return BoundPolicy(task.name, net, "train", path.stem, spec)
+        return BoundPolicy(task.name, net, "checkpoint", key, spec, meta)
+    return BoundPolicy(task.name, net, "train", path.stem, spec, meta)

@@ -52,7 +52,7 @@ from runtime.fusion.vae import MLPVAE, fit_vae
 from runtime.learn.distill import DistillConfig, distill
 from runtime.methods import EnsembleMethod, KPRMethod, MLPFusionMethod, PolicyMethod, aux_distributions
 from runtime.parallel import run_parallel
-from runtime.policies import build_network
+from runtime.policies import build_network, freeze
 from runtime.report import write_report
 from runtime.results import Results, Row
 
@@ -126,13 +126,6 @@ def _load_module(path: Path, module: nn.Module) -> dict:
     payload = torch.load(path, weights_only=True, map_location="cpu")
     module.load_state_dict(payload["state_dict"])
     return payload["meta"]
-
-
-def _freeze(module: nn.Module) -> nn.Module:
-    module.eval()
-    for p in module.parameters():
-        p.requires_grad_(False)
-    return module
 
 
 def _goalgrid(program: ir.Program, n: int, seed: int, autoreset: bool = False) -> envs.GoalGridBatch:
@@ -257,9 +250,9 @@ def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, 
             members = [bind(program, main_task, jobs[n], probe) for n in ensemble_names]
         except BindError as e:
             raise RunError(str(e)) from None
-        for name, job in jobs.items():
-            meta = torch.load(job.path, weights_only=True, map_location="cpu")["meta"]
-            training[name] = {"train_return": meta["train_return"], "seconds": round(meta["seconds"], 1)}
+        for name, bound in [*policies.items(), *zip(ensemble_names, members)]:
+            if bound.source == "train":
+                training[name] = {"train_return": bound.meta["train_return"], "seconds": round(bound.meta["seconds"], 1)}
     main_net = policies[main_task.name].net.to(device)
     aux_nets = {n: policies[n].net.to(device) for n in aux_names}
 
@@ -281,7 +274,7 @@ def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, 
             bar.close()
             training["vae"] = {"loss": loss}
             _save_module(vae_path, vae, training["vae"])
-        _freeze(vae)
+        freeze(vae)
         with torch.no_grad():
             z = vae.embed(obs)
             all_probs = aux_distributions([aux_nets[n] for n in aux_names], obs)
@@ -314,7 +307,7 @@ def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, 
             else:
                 student, training["distillation"] = distill(teacher.net, teacher.spec, obs, config)
                 _save_module(path, student, training["distillation"])
-            methods.append(("distillation", None, PolicyMethod("distillation", _freeze(student)), path.stem))
+            methods.append(("distillation", None, PolicyMethod("distillation", freeze(student)), path.stem))
         last = levels[-1]
         if "mlp_fusion" in exp.methods:
             job = fit_job("mlp_fusion", MLPFusion(len(last.tasks), program.env.n_actions, seed=derive_seed(seed, "mlp")),
@@ -351,7 +344,7 @@ def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, 
             bar.close()
         for job in jobs_fit:
             training[job.name] = _load_module(job.path, job.model)
-            _freeze(job.model.to(device))
+            freeze(job.model.to(device))
 
     # 5. evaluation ------------------------------------------------------------------------------
     with stages.stage("evaluation"):

@@ -89,6 +89,14 @@ def save_checkpoint(path: str | os.PathLike[str], net: nn.Module, spec: dict[str
     write_bytes_atomic(Path(path), buf.getvalue())
 
 
+def freeze(net: nn.Module) -> nn.Module:
+    """Eval mode, no parameter gradients: how every trained network is used once it is fitted."""
+    net.eval()
+    for p in net.parameters():
+        p.requires_grad_(False)
+    return net
+
+
 def load_checkpoint(path: str | os.PathLike[str]) -> tuple[nn.Module, dict[str, Any], dict[str, Any] | None]:
     """Read a checkpoint written by `save_checkpoint`: returns (network on the CPU, spec, meta).
 

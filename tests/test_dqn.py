@@ -1,28 +1,23 @@
 """The DQN learner: better than random at the smoke budget, and deterministic for a seed."""
 
-import numpy as np
 import torch
 
 from runtime.envs.goalgrid import MAIN_REWARD, GoalGridBatch
-from runtime.learn.dqn import DQNConfig, greedy_returns, train_dqn
+from runtime.evaluate import RandomDecider, run_episodes
+from runtime.learn.dqn import DQNConfig, train_dqn
+from runtime.methods import PolicyMethod
 
 
-def _random_returns(episodes: int, seed: int) -> np.ndarray:
-    env = GoalGridBatch(episodes, MAIN_REWARD, seed=seed, autoreset=False)
-    env.reset()
-    rng, total = np.random.default_rng(seed), np.zeros(episodes)
-    while not env.done.all():
-        total += env.step(rng.integers(4, size=episodes))[1]
-    return total
+def _episodes(decider, n: int = 300, seed: int = 11):
+    return run_episodes(decider, GoalGridBatch(n, MAIN_REWARD, seed=seed, autoreset=False))
 
 
 def test_smoke_dqn_beats_a_random_policy():
     torch.set_num_threads(1)
     net, info = train_dqn(MAIN_REWARD, DQNConfig.smoke())
-    learned, success = greedy_returns(net, MAIN_REWARD, episodes=300, seed=11)
-    random = _random_returns(300, seed=11)
-    assert learned.mean() > random.mean() + 3, (learned.mean(), random.mean())
-    assert success.mean() > 0.25 and info["spec"]["arch"] == "mlp"
+    learned, random = _episodes(PolicyMethod("dqn", net)), _episodes(RandomDecider(4, seed=11))
+    assert learned.mean > random.mean + 3, (learned.mean, random.mean)
+    assert learned.success.mean() > 0.25 and info["spec"]["arch"] == "mlp"
 
 
 def test_same_seed_same_weights():

@@ -227,29 +227,3 @@ def train_dqn(
         "seconds": time.perf_counter() - start_time,
     }
     return q_network, info
-
-
-def greedy_returns(
-    net: nn.Module,
-    reward: Reward,
-    episodes: int,
-    seed: int,
-    size: int = 7,
-    max_steps: int = 30,
-    device: str = "cpu",
-) -> tuple[np.ndarray, np.ndarray]:
-    """Run exactly ``episodes`` episodes of ``reward`` in one non-autoreset batch, acting on
-    ``argmax net(obs)``. Returns per-episode returns (episodes,) float32 and success flags (episodes,)
-    bool: the episode ended on an object whose event reward is positive (main task: the orange star T).
-    """
-    env = GoalGridBatch(episodes, reward, size=size, max_steps=max_steps, seed=seed, autoreset=False)
-    obs = env.reset()
-    returns = np.zeros(episodes, np.float32)
-    success = np.zeros(episodes, bool)
-    with torch.no_grad():
-        while not env.done.all():
-            actions = net(torch.from_numpy(obs).to(device)).argmax(dim=1).cpu().numpy()
-            obs, rewards, terminated, _, info = env.step(actions)
-            returns += rewards
-            success |= terminated & (info["event_reward"] > 0)
-    return returns, success
