@@ -3,7 +3,7 @@ against the Nature CNN, and the ratio to a plain forward pass, measured in one r
 
     python -m benchmarks.bench_attacks [--batch 256] [--repeats 3] [--threads N]
 
-Attacks at their `kprc run` defaults (`runtime.experiment.ATTACKS`): FGSM 1 gradient, PGD and Jitter
+Attacks at their `kprc run` defaults (`runtime.attacks.ATTACKS`): FGSM 1 gradient, PGD and Jitter
 10 gradients, Square 100 queries. Each figure is the median of the repeats.
 """
 
@@ -15,7 +15,7 @@ import time
 
 import torch
 
-from runtime.experiment import ATTACKS
+from runtime.attacks import ATTACKS
 from runtime.policies import build_network
 
 

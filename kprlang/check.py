@@ -83,7 +83,7 @@ class _Checker:
         main_name = mains[0].name.value if mains else None
         rule_sets = self._rule_sets(decls, tasks, main_name)
         self._unused_tasks(tasks, main_name)
-        experiment = self._experiment(experiments[0] if experiments else None, rule_sets, tasks.get(main_name))
+        experiment = self._experiment(experiments[0] if experiments else None, rule_sets, tasks, main_name)
 
         if self.has_errors or env is None or main_name is None or experiment is None:
             return None
@@ -473,7 +473,7 @@ class _Checker:
     # ---- experiment --------------------------------------------------------------------------
 
     def _experiment(self, d: ast.ExperimentDecl | None, rule_sets: dict[str, ir.RuleSet],
-                    main: ir.Task | None) -> ir.Experiment | None:
+                    tasks: dict[str, ir.Task], main_name: str | None) -> ir.Experiment | None:
         if self.vocab is None:
             return None
         params = vocab.experiment_params(self.vocab)
@@ -488,12 +488,26 @@ class _Checker:
                         self.report("E103", f"no rule set '{item.value}'", item.span,
                                     _did_you_mean(str(item.value), rule_sets, "rule sets"))
         levels = tuple(values.get("levels") or rule_sets)
-        if main is not None and isinstance(main.policy, ir.RuleSource):  # target main: the victim; self: a method
-            needing = [a for a in values["attacks"] if a in vocab.DIFFERENTIABLE_ATTACKS]
-            if needing:
-                verb = "needs" if len(needing) == 1 else "need"
-                self.report("E113", f"{' and '.join(needing)} {verb} gradients of the main policy, which is a rule",
-                            main.span, "use attacks = [square] or give the main task a trained policy")
+        needing = [a for a in values["attacks"] if a in vocab.DIFFERENTIABLE_ATTACKS]
+        verb = "needs" if len(needing) == 1 else "need"
+        main = tasks.get(main_name) if main_name else None
+        if needing and main is not None and isinstance(main.policy, ir.RuleSource):  # the victim or a method
+            self.report("E113", f"{' and '.join(needing)} {verb} gradients of the main policy, which is a rule",
+                        main.span, "use attacks = [square] or give the main task a trained policy")
+        self_span = next((item.span for s in (d.settings if d else ()) if s.key.value == "targets"
+                          for item in (s.value.items if isinstance(s.value, ast.ListValue) else (s.value,))
+                          if item.value == "self"), None)
+        last = rule_sets.get(levels[-1]) if levels else None
+        if needing and self_span is not None and last is not None and last.tasks \
+                and all(isinstance(tasks[t].policy, ir.RuleSource) for t in last.tasks if t in tasks):
+            # target self differentiates each method's own path; these read rule-based (constant) policies only
+            blind = [what for m, what in (("mlp_fusion", "MLP fusion"), ("kpr", "KPR's no-state ablation"))
+                     if m in values["methods"]]
+            if blind:
+                self.report("E114", f"under target = self, {' and '.join(needing)} {verb} gradients of "
+                            f"{' and '.join(blind)} "
+                            f"on rule set '{last.name}', whose tasks are all rules", self_span,
+                            "train one of its tasks, drop `self` from targets, or use attacks = [square]")
         if self.has_errors:
             return None
         return ir.Experiment(

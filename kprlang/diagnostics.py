@@ -57,6 +57,7 @@ RULES: dict[str, Rule] = {
         Rule(code="E111", name="contradicts-main", summary="a formula cannot hold while the main task holds"),
         Rule(code="E112", name="repeated-declaration", summary="a second `env`, `main` or `experiment` declaration"),
         Rule(code="E113", name="attack-needs-gradients", summary="a gradient attack targets a rule-based main policy"),
+        Rule(code="E114", name="no-gradient-path", summary="under target = self a gradient attack meets a method that reads only rules"),
         Rule(code="W201", name="formula-without-main", summary="a formula does not mention the main task"),
         Rule(code="W202", name="tautology", summary="a formula holds whatever the tasks do"),
         Rule(code="W203", name="duplicate-formula", summary="a formula is equivalent to another in its rule set"),

@@ -29,6 +29,7 @@ from torch import nn
 
 from kprlang import ir
 from runtime.budgets import Budget
+from runtime.learn.adversarial import AdversarialConfig, UnionAdversary
 from runtime.learn.dqn import DQNConfig, train_dqn
 from runtime.parallel import run_parallel
 from runtime.policies import CheckpointError, freeze, load_checkpoint, save_checkpoint
@@ -96,6 +97,8 @@ class TrainJob:
     config: DQNConfig
     env_params: dict
     path: Path
+    adversarial: AdversarialConfig | None = None
+    """Train with attack-agnostic adversarial training (`runtime.learn.adversarial`)."""
 
 
 def dqn_config(budget: Budget, options: dict, seed: int) -> DQNConfig:
@@ -108,9 +111,14 @@ def dqn_config(budget: Budget, options: dict, seed: int) -> DQNConfig:
 
 def _train(job: TrainJob) -> None:
     """Worker: train one DQN policy and write its checkpoint atomically."""
-    net, info = train_dqn(job.reward, job.config, size=job.env_params["size"], max_steps=job.env_params["max_steps"])
+    adversary = UnionAdversary(job.adversarial) if job.adversarial is not None else None
+    net, info = train_dqn(job.reward, job.config, size=job.env_params["size"], max_steps=job.env_params["max_steps"],
+                          adversary=adversary)
     meta = {"task": job.task, "reward": str(job.reward), "config": dataclasses.asdict(job.config),
             "train_return": info["train_return"], "seconds": info["seconds"]}
+    if adversary is not None:
+        meta["adversarial"] = {**dataclasses.asdict(job.adversarial), "attacks": list(job.adversarial.attacks),
+                               "minibatches": adversary.counts}
     save_checkpoint(job.path, net, info["spec"], meta)
 
 
@@ -124,18 +132,24 @@ def train_missing(jobs: list[TrainJob], workers: int, progress: Callable[[str], 
 
 
 def train_job(program: ir.Program, task: ir.Task, budget: Budget, seed: int, run_dir: Path,
-                member: int = 0) -> TrainJob:
-    """The training job for a `train(...)` task (``member`` > 0: another seed of it, for the ensemble)."""
+              member: int = 0, adversarial: float | None = None) -> TrainJob:
+    """The training job for a `train(...)` task (``member`` > 0: another seed of it, for the ensemble;
+    ``adversarial``: an adversarially trained copy at that eps, `runtime.learn.adversarial`)."""
     assert isinstance(task.policy, ir.TrainSource)
     if task.policy.learner != "dqn":
         raise BindError(f"{where(program, task.span)}: task {task.name}: learner '{task.policy.learner}' "
                         f"is not available for env {program.env.name} (it trains with dqn)")
+    name = task.name if member == 0 else f"{task.name}-seed{member}"
+    adv = None
+    if adversarial is not None:
+        name = f"{name}-adversarial"
+        adv = AdversarialConfig(eps=adversarial, seed=derive_seed(seed, "adversary", name))
     config = dqn_config(budget, task.policy.options, derive_seed(seed, "policy", task.name, member))
     key = stable_hash({"env": program.env.name, "params": program.env.params, "reward": str(task.reward),
-                       "learner": "dqn", "config": dataclasses.asdict(config)})
-    name = task.name if member == 0 else f"{task.name}-seed{member}"
+                       "learner": "dqn", "config": dataclasses.asdict(config),
+                       **({"adversarial": dataclasses.asdict(adv)} if adv is not None else {})})
     return TrainJob(task=name, reward=task.reward, config=config, env_params=dict(program.env.params),
-                    path=run_dir / "policies" / f"{name}-{key}.pt")
+                    path=run_dir / "policies" / f"{name}-{key}.pt", adversarial=adv)
 
 
 def bind(program: ir.Program, task: ir.Task, job: TrainJob | None, probe: np.ndarray) -> BoundPolicy:

@@ -3,13 +3,15 @@
 Stages, each cached under the run directory by a hash of its inputs (so a rerun or a resumed run
 recomputes only what changed or was not finished):
 
-1. policies (`runtime.bind`): the main task, 4 more seeds of it for the ensemble, every auxiliary task
-   the knowledge levels use; trained in parallel processes;
+1. policies (`runtime.bind`): the main task, 4 more seeds of it for the ensemble, its adversarially
+   trained copy (`runtime.learn.adversarial`, at the study's eps), every auxiliary task the knowledge
+   levels use; trained in parallel processes;
 2. fusion data: states of main-policy episodes in the benign environment, labelled with the main
    policy's argmax (eq. 7);
 3. the state VAE, trained on reconstruction only and then frozen (DESIGN.md section 3);
 4. one KPR fusion network per knowledge level (eq. 7), the no-state-node ablation on the last level,
-   and the MLP fusion baseline on the last level's auxiliary tasks;
+   the MLP fusion baseline on the last level's auxiliary tasks, and the distilled student (Rusu et al.)
+   of the main policy;
 5. evaluation: every method benign and under every attack and eps, on the same seeded episodes;
 6. results.json, results.csv, report.md, figures/*.png (`runtime.report`).
 
@@ -26,11 +28,13 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import pickle
+import sys
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Iterator
 
 import gymnasium
 import torch
@@ -41,7 +45,7 @@ from tqdm import tqdm
 from kprlang import ir, vocab
 from kprlang.files import write_bytes_atomic, write_text_atomic
 from runtime import envs
-from runtime.attacks import FGSM, PGD, Jitter, Square
+from runtime.attacks import make_attack
 from runtime.bind import BindError, BoundPolicy, TrainJob, bind, derive_seed, stable_hash, train_job, train_missing
 from runtime.budgets import BUDGETS, Budget
 from runtime.evaluate import RandomDecider, run_episodes
@@ -55,16 +59,6 @@ from runtime.parallel import run_parallel
 from runtime.policies import build_network, freeze
 from runtime.report import write_report
 from runtime.results import Results, Row
-
-ATTACKS: dict[str, Callable[[float, torch.Generator], Callable]] = {
-    "fgsm": lambda eps, generator: FGSM(eps),
-    "pgd": lambda eps, generator: PGD(eps, generator=generator),
-    "jitter": lambda eps, generator: Jitter(eps, generator=generator),
-    "square": lambda eps, generator: Square(eps, generator=generator),
-}
-"""The attacks by the name the .kpr file uses, with the paper's defaults (appendix D): PGD and Jitter
-10 steps of eps/4 from a random start, Square 100 queries per decision."""
-
 
 class RunError(Exception):
     """A study that cannot run as asked; the message says why (and where in the .kpr file)."""
@@ -181,6 +175,44 @@ def _fit(job: FitJob) -> tuple[dict, dict]:
     return {k: v.cpu() for k, v in model.state_dict().items()}, {"loss": result.loss, "accuracy": result.accuracy}
 
 
+@dataclass(frozen=True)
+class EvalCell:
+    """One evaluated (method, condition): ``method`` indexes the evaluation context's deciders."""
+
+    method: int
+    attack: str
+    eps: float
+    target: str | None
+    path: Path
+
+
+_EVAL: dict = {}
+
+
+def _set_eval_context(context: bytes, import_paths: list[str]) -> None:
+    """Worker initializer: the deciders, the main policy and the episode settings. They arrive pickled
+    so that the .kpr file's folder is on the import path (for `rule(...)` policies) before unpickling."""
+    for folder in import_paths:
+        if folder not in sys.path:
+            sys.path.append(folder)
+    _EVAL.update(pickle.loads(context))
+
+
+def _evaluate(cell: EvalCell) -> dict:
+    """Worker: run the evaluation episodes of one cell. The attack's generator is seeded by the
+    (attack, eps) alone, so every method meets the same random draws where its inputs agree."""
+    ctx = _EVAL
+    decider = ctx["deciders"][cell.method]
+    perturb = None
+    if cell.attack != "none":
+        victim = ctx["main"] if cell.target == "main" else decider.logits
+        attacker = make_attack(cell.attack, cell.eps,
+                               torch.Generator().manual_seed(derive_seed(ctx["seed"], cell.attack, cell.eps)))
+        perturb = lambda x: attacker(victim, x)  # noqa: E731
+    s = run_episodes(decider, _goalgrid(ctx["program"], ctx["n_eval"], ctx["eval_seed"]), perturb, ctx["device"])
+    return {"mean": s.mean, "stderr": s.stderr, "success": float(s.success.mean()), "flip_rate": s.flip_rate}
+
+
 def run_study(
     program: ir.Program,
     out: str | Path | None = None,
@@ -230,14 +262,20 @@ def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, 
         for task in [main_task, *(program.tasks[n] for n in aux_names)]:
             if isinstance(task.policy, ir.TrainSource):
                 jobs[task.name] = train_job(program, task, b, seed, run_dir)
+        # The ensemble's other seeds and the adversarially trained policy learn the main task's reward
+        # (with the main task's learner options when it is trained, else the env's default learner).
+        trained_main = main_task if isinstance(main_task.policy, ir.TrainSource) else main_task.model_copy(
+            update={"policy": ir.TrainSource(learner=program.env.default_learner)})
         ensemble_names: list[str] = []
         if "ensemble" in exp.methods:
-            trained_main = main_task if isinstance(main_task.policy, ir.TrainSource) else main_task.model_copy(
-                update={"policy": ir.TrainSource(learner=program.env.default_learner)})
             for member in range(1, b.ensemble_size):
                 job = train_job(program, trained_main, b, seed, run_dir, member)
                 jobs[job.task] = job
                 ensemble_names.append(job.task)
+        adversarial_job = None
+        if "adversarial" in exp.methods:
+            adversarial_job = train_job(program, trained_main, b, seed, run_dir, adversarial=exp.eps)
+            jobs[adversarial_job.task] = adversarial_job
         bar = stages.bar(sum(not j.path.exists() for j in jobs.values()), "training policies")
         try:
             train_missing(list(jobs.values()), b.train_workers, lambda task: (bar.update(), bar.set_postfix_str(task)))
@@ -247,10 +285,12 @@ def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, 
             policies: dict[str, BoundPolicy] = {
                 t.name: bind(program, t, jobs.get(t.name), probe) for t in [main_task, *(program.tasks[n] for n in aux_names)]
             }
-            members = [bind(program, main_task, jobs[n], probe) for n in ensemble_names]
+            members = [bind(program, trained_main, jobs[n], probe) for n in ensemble_names]
+            adversarial = bind(program, trained_main, adversarial_job, probe) if adversarial_job else None
         except BindError as e:
             raise RunError(str(e)) from None
-        for name, bound in [*policies.items(), *zip(ensemble_names, members)]:
+        extra = [*zip(ensemble_names, members), *([(adversarial_job.task, adversarial)] if adversarial else [])]
+        for name, bound in [*policies.items(), *extra]:
             if bound.source == "train":
                 training[name] = {"train_return": bound.meta["train_return"], "seconds": round(bound.meta["seconds"], 1)}
     main_net = policies[main_task.name].net.to(device)
@@ -294,18 +334,20 @@ def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, 
         if "ensemble" in exp.methods:
             ensemble = EnsembleMethod("ensemble", [main_net, *(m.net.to(device) for m in members)])
             methods.append(("ensemble", None, ensemble, stable_hash([policies[main_task.name].key, *(m.key for m in members)])))
+        if "adversarial" in exp.methods:
+            methods.append(("adversarial", None, PolicyMethod("adversarial", adversarial.net.to(device)), adversarial.key))
         if "distillation" in exp.methods:
             teacher = policies[main_task.name]
-            if teacher.spec is None:
-                raise RunError(f"{program.path}: distillation needs a network main policy, not a rule")
+            # A rule-based teacher is distilled into the network a trained main policy would have.
+            spec = teacher.spec or b.dqn.network_spec(tuple(obs.shape[1:]), program.env.n_actions)
             config = DistillConfig(epochs=b.fusion.epochs, batch_size=b.fusion.batch_size, lr=b.fusion.lr,
                                    seed=derive_seed(seed, "distillation"))
-            path = fusion_dir / f"distillation-{stable_hash([data_key, teacher.spec, dataclasses.asdict(config)])}.pt"
+            path = fusion_dir / f"distillation-{stable_hash([data_key, spec, dataclasses.asdict(config)])}.pt"
             if path.exists():
-                student = build_network(teacher.spec).to(device)
+                student = build_network(spec).to(device)
                 training["distillation"] = _load_module(path, student)
             else:
-                student, training["distillation"] = distill(teacher.net, teacher.spec, obs, config)
+                student, training["distillation"] = distill(teacher.net, spec, obs, config)
                 _save_module(path, student, training["distillation"])
             methods.append(("distillation", None, PolicyMethod("distillation", freeze(student)), path.stem))
         last = levels[-1]
@@ -353,30 +395,33 @@ def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, 
                                     _goalgrid(program, n_eval, eval_seed), device=device)
         eps_values = sorted(set(exp.eps_sweep) | {exp.eps})
         conditions = [("none", 0.0, None)] + [(a, e, t) for a in exp.attacks for e in eps_values for t in exp.targets]
-        bar = stages.bar(len(methods) * len(conditions), "evaluating")
-        rows_raw: list[dict] = []
-        for method_name, level, decider, method_key in methods:
+        cells: list[EvalCell] = []
+        for i, (method_name, level, decider, method_key) in enumerate(methods):
             for attack, eps, target in conditions:
-                bar.set_postfix_str(f"{decider.name} {attack} {eps:g}")
                 key = stable_hash([method_key, policies[main_task.name].key, attack, eps, target, n_eval, eval_seed,
                                    program.env.params, str(program.main.reward)])
-                path = run_dir / "eval" / f"{key}.json"
-                if path.exists():
-                    stats = json.loads(path.read_text())
-                else:
-                    perturb = None
-                    if attack != "none":
-                        victim = main_net if target == "main" else decider.logits
-                        attacker = ATTACKS[attack](eps, torch.Generator().manual_seed(derive_seed(seed, attack, eps)))
-                        perturb = lambda x, attacker=attacker, victim=victim: attacker(victim, x)  # noqa: E731
-                    s = run_episodes(decider, _goalgrid(program, n_eval, eval_seed), perturb, device)
-                    stats = {"mean": s.mean, "stderr": s.stderr, "success": float(s.success.mean()),
-                             "flip_rate": s.flip_rate}
-                    write_text_atomic(path, json.dumps(stats))
-                rows_raw.append({"method": method_name, "level": level, "attack": attack, "eps": eps,
-                                 "target": target, **stats})
-                bar.update()
-        bar.close()
+                cells.append(EvalCell(method=i, attack=attack, eps=eps, target=target,
+                                      path=run_dir / "eval" / f"{key}.json"))
+        todo = [c for c in cells if not c.path.exists()]
+        bar = stages.bar(len(todo), "evaluating")
+
+        def evaluated(cell: EvalCell, stats: dict) -> None:
+            write_text_atomic(cell.path, json.dumps(stats))
+            bar.update()
+            bar.set_postfix_str(f"{methods[cell.method][2].name} {cell.attack} {cell.eps:g} {cell.target or ''}")
+
+        context = {"deciders": [m[2] for m in methods], "main": main_net, "program": program, "n_eval": n_eval,
+                   "eval_seed": eval_seed, "seed": seed, "device": device}
+        try:
+            run_parallel(_evaluate, todo, b.train_workers if device == "cpu" else 1, evaluated, _set_eval_context,
+                         (pickle.dumps(context), [str(program.path.resolve().parent)]))
+        finally:
+            bar.close()
+        rows_raw: list[dict] = []
+        for cell in cells:
+            method_name, level = methods[cell.method][:2]
+            rows_raw.append({"method": method_name, "level": level, "attack": cell.attack, "eps": cell.eps,
+                             "target": cell.target, **json.loads(cell.path.read_text())})
 
     main_benign = next(r["mean"] for r in rows_raw if r["method"] == "main" and r["attack"] == "none")
     span = main_benign - random_stats.mean

@@ -29,7 +29,11 @@ def label(row: Row) -> str:
     if row.method == "kpr_no_state":
         return f"KPR ({row.level}, no state node)"
     return {"main": "main policy", "ensemble": "ensemble (5 seeds)", "distillation": "policy distillation",
-            "mlp_fusion": "MLP fusion"}.get(row.method, row.method)
+            "adversarial": "adversarial training", "mlp_fusion": "MLP fusion"}.get(row.method, row.method)
+
+
+def attack_name(attack: str) -> str:
+    return {"fgsm": "FGSM", "pgd": "PGD", "jitter": "Jitter", "square": "Square"}.get(attack, attack)
 
 
 def _csv(results: Results) -> str:
@@ -54,7 +58,7 @@ def _table(results: Results, target: str | None, attack: str) -> str:
     attacked = [r for r in results.rows if r.attack == attack and r.target == target]
     eps_values = sorted({r.eps for r in attacked})
     cols: list[dict[str, Row]] = [benign] + [{label(r): r for r in attacked if r.eps == e} for e in eps_values]
-    head = ["method", "benign"] + [f"{attack.upper()} eps={e:g}" for e in eps_values]
+    head = ["method", "benign"] + [f"{attack_name(attack)} eps={e:g}" for e in eps_values]
     best = [max(c.values(), key=lambda r: r.mean_return).mean_return if c else None for c in cols]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m in _methods(results):
@@ -67,6 +71,30 @@ def _table(results: Results, target: str | None, attack: str) -> str:
             text = f"{r.mean_return:.2f} ({r.stderr:.2f}) · {r.normalized_return:.2f} · {100 * r.success_rate:.0f}%"
             cells.append(f"**{text}**" if r.mean_return == top else text)
         lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _paper_table(results: Results, target: str, attacks: tuple[str, ...], eps: float) -> str:
+    """The paper's table 1/2: methods x (benign, every attack at the study's eps), mean return (standard
+    error), best per column in bold; then the normalised return of the same cells."""
+    cols: list[dict[str, Row]] = [{label(r): r for r in results.rows if r.attack == "none"}]
+    cols += [{label(r): r for r in results.rows if r.attack == a and r.target == target and r.eps == eps}
+             for a in attacks]
+    head = ["method", "benign"] + [attack_name(a) for a in attacks]
+    best = [max(r.mean_return for r in c.values()) if c else None for c in cols]
+    lines = ["| " + " | ".join(head) + " | normalised (" + ", ".join(head[1:]) + ") |", "|" + "---|" * (len(head) + 1)]
+    for m in _methods(results):
+        cells, norm = [m], []
+        for c, top in zip(cols, best):
+            r = c.get(m)
+            if r is None:
+                cells.append("")
+                norm.append("")
+                continue
+            text = f"{r.mean_return:.2f} ({r.stderr:.2f})"
+            cells.append(f"**{text}**" if r.mean_return == top else text)
+            norm.append(f"{r.normalized_return:.2f}")
+        lines.append("| " + " | ".join(cells) + " | " + " / ".join(norm) + " |")
     return "\n".join(lines)
 
 
@@ -83,10 +111,16 @@ def _markdown(results: Results, program: ir.Program) -> str:
         " · success rate. Best mean per column in bold.",
     ]
     for target in exp.targets:
+        what = "the paper's setting: computed on the main policy, fed to every method" if target == "main" \
+            else "adaptive: computed on each method's own differentiable path"
+        parts += ["", f"## Table: every attack at eps = {exp.eps:g}, target = {target}", "",
+                  f"Mean return (standard error) over {results.episodes} episodes; {what}.", "",
+                  _paper_table(results, target, exp.attacks, exp.eps)]
+    for target in exp.targets:
         for attack in exp.attacks:
             what = "computed on the main policy and fed to every method (the paper's setting)" if target == "main" \
                 else "computed on each method's own differentiable path (adaptive)"
-            parts += ["", f"## {attack.upper()}, target = {target}", "", f"Perturbations {what}.", "",
+            parts += ["", f"## {attack_name(attack)}, target = {target}", "", f"Perturbations {what}.", "",
                       _table(results, target, attack)]
     parts += ["", "## Training", "", "| artifact | figures |", "|---|---|"]
     for name, info in results.training.items():
@@ -130,7 +164,7 @@ def _figures(results: Results, program: ir.Program) -> dict[str, bytes]:
     out: dict[str, bytes] = {}
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
-    for ax, data, title in ((axes[0], benign, "B. benign"), (axes[1], hit, f"C. {attack.upper()} eps={exp.eps:g}")):
+    for ax, data, title in ((axes[0], benign, "B. benign"), (axes[1], hit, f"C. {attack_name(attack)} eps={exp.eps:g}")):
         names = list(data)
         ax.bar(range(len(names)), [data[n].mean_return for n in names], yerr=[data[n].stderr for n in names], capsize=3)
         ax.set_xticks(range(len(names)), names, rotation=35, ha="right", fontsize=8)
@@ -142,7 +176,7 @@ def _figures(results: Results, program: ir.Program) -> dict[str, bytes]:
 
     kpr_levels = [r for r in rows if r.method == "kpr" and r.attack == "none"]
     fig, axes = plt.subplots(1, 2, figsize=(9, 4), sharey=True)
-    for ax, cond, title in ((axes[0], "none", "D. benign"), (axes[1], attack, f"E. {attack.upper()} eps={exp.eps:g}")):
+    for ax, cond, title in ((axes[0], "none", "D. benign"), (axes[1], attack, f"E. {attack_name(attack)} eps={exp.eps:g}")):
         vals = [next((r for r in rows if r.method == "kpr" and r.level == lv.level and r.attack == cond
                       and (cond == "none" or (r.target == target and r.eps == exp.eps))), None) for lv in kpr_levels]
         ax.bar([lv.level for lv in kpr_levels], [v.mean_return for v in vals], yerr=[v.stderr for v in vals], capsize=3)
@@ -160,7 +194,7 @@ def _figures(results: Results, program: ir.Program) -> dict[str, bytes]:
                 ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=m)
             ax.set_xlabel("eps (L-inf)")
             ax.set_ylabel("normalised return")
-            ax.set_title(f"{a.upper()}, target = {t}")
+            ax.set_title(f"{attack_name(a)}, target = {t}")
             ax.axhline(0, color="grey", lw=0.8)
             ax.legend(fontsize=7)
             out[f"return_vs_eps_{a}_{t}.png"] = _png(fig)
@@ -172,7 +206,7 @@ def _figures(results: Results, program: ir.Program) -> dict[str, bytes]:
         for i, a in enumerate(exp.attacks):
             vals = [next((r.flip_rate for r in rows if label(r) == m and r.attack == a and r.target == t
                           and r.eps == exp.eps), 0.0) for m in names]
-            ax.bar([j + i * width for j in range(len(names))], vals, width, label=a.upper())
+            ax.bar([j + i * width for j in range(len(names))], vals, width, label=attack_name(a))
         ax.set_xticks([j + 0.4 - width / 2 for j in range(len(names))], names, rotation=35, ha="right", fontsize=8)
         ax.set_ylabel(f"action-flip rate at eps={exp.eps:g}")
         ax.set_title(f"target = {t}")

@@ -21,18 +21,25 @@ def _attacks(eps: float = EPS, seed: int = 0):
 
 
 def _linear(bias: torch.Tensor) -> nn.Module:
-    """2 actions on (B, 1, 2, 2) inputs: logits [w.x + b, 0] with w = [[1, -1], [1, -1]]."""
-    lin = nn.Linear(4, 2)
-    with torch.no_grad():
-        lin.weight.copy_(torch.tensor([[1.0, -1.0, 1.0, -1.0], [0.0, 0.0, 0.0, 0.0]]))
-        lin.bias.zero_()
+    """2 actions on (B, 2, 2, 2) inputs: logits [w.x_0 + b_i, 0] with w = [[1, -1], [1, -1]] on channel 0.
+
+    Channel 1 is a constant plane that says which bias the sample has (level 0.1 + 0.15 i, read back by
+    rounding, so no perturbation within the ball changes it and no gradient flows through it): a model
+    of independent samples, whatever subset of the batch an attack queries."""
+    w = torch.tensor([1.0, -1.0, 1.0, -1.0])
 
     class Model(nn.Module):
         def forward(self, x):
-            out = lin(x.flatten(1))
-            return out + torch.stack([bias, torch.zeros_like(bias)], dim=1)
+            i = ((x[:, 1].mean(dim=(1, 2)) - 0.1) / 0.15).round().long()
+            return torch.stack([x[:, 0].flatten(1) @ w + bias[i], torch.zeros(len(x))], dim=1)
 
     return Model()
+
+
+def _linear_inputs(n: int) -> torch.Tensor:
+    x = torch.full((n, 2, 2, 2), 0.5)
+    x[:, 1] = (0.1 + 0.15 * torch.arange(n, dtype=torch.float32))[:, None, None]
+    return x
 
 
 @pytest.mark.parametrize("name", ["fgsm", "pgd", "jitter", "square"])
@@ -53,7 +60,7 @@ def test_linear_model_flips_exactly_what_the_ball_allows(name):
     """At x = 0.5 the margin w.x + b equals b and the ball can lower it by at most eps * |w|_1 = 4 eps."""
     reach = 4 * EPS
     bias = torch.tensor([0.3, 0.6, 0.9, 1.1, 1.5, 3.0]) * reach
-    x = torch.full((len(bias), 1, 2, 2), 0.5)
+    x = _linear_inputs(len(bias))
     model = _linear(bias)
     assert (model(x).argmax(dim=1) == 0).all()
     flipped = (model(_attacks()[name](model, x)).argmax(dim=1) == 1).tolist()

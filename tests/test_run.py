@@ -26,15 +26,22 @@ def _rows(run_dir: Path) -> list[dict]:
 
 
 def test_goalgrid_smoke_study_writes_every_artifact(tmp_path):
+    """The shipped gridworld study end to end, its grid cut to target = main and two eps values (the
+    297-cell grid is for the cpu budget; every attack x target runs on tests/data/tiny.kpr below)."""
+    text = (ROOT / "knowledge" / "goalgrid.kpr").read_text()
+    cut = text.replace("targets = [main, self]", "targets = [main]").replace(
+        "eps_sweep = [0.005, 0.01, 0.02, 0.05]", "eps_sweep = [0.01, 0.02]")
+    assert cut.count("\n") == text.count("\n") and cut != text
+    (tmp_path / "goalgrid.kpr").write_text(cut)
     out = tmp_path / "run"
-    assert kprc(["run", str(ROOT / "knowledge" / "goalgrid.kpr"), "--budget", "smoke", "--out", str(out),
-                 "--no-progress"]) == 0
+    assert kprc(["run", str(tmp_path / "goalgrid.kpr"), "--budget", "smoke", "--out", str(out), "--no-progress"]) == 0
     rows = _rows(out)
     methods = {(r["method"], r["level"]) for r in rows}
-    assert methods == {("main", None), ("ensemble", None), ("distillation", None), ("mlp_fusion", "high"), ("kpr", "low"),
+    assert methods == {("main", None), ("ensemble", None), ("distillation", None), ("adversarial", None),
+                       ("mlp_fusion", "high"), ("kpr", "low"),
                        ("kpr", "moderate"), ("kpr", "high"), ("kpr_no_state", "high")}
     conditions = {(r["attack"], r["eps"]) for r in rows}
-    assert conditions == {("none", 0.0)} | {("fgsm", e) for e in (0.005, 0.01, 0.02, 0.05)}
+    assert conditions == {("none", 0.0)} | {(a, e) for a in ("fgsm", "pgd", "jitter", "square") for e in (0.01, 0.02)}
     random_return = json.loads((out / "results.json").read_text())["random_return"]
     main_benign = next(r for r in rows if r["method"] == "main" and r["attack"] == "none")["mean_return"]
     for r in rows:  # (R - R_random) / (R_main_benign - R_random), undefined when main is no better than random
@@ -155,10 +162,33 @@ def test_every_attack_and_target_runs_end_to_end(tmp_path):
     assert cells == {("none", None)} | {(a, t) for a in ("fgsm", "pgd", "jitter", "square") for t in ("main", "self")}
     assert all(0.0 <= r.flip_rate <= 1.0 for r in results.rows)
     assert (tmp_path / "run" / "figures" / "return_vs_eps_square_self.png").exists()
+    report = (tmp_path / "run" / "report.md").read_text()
+    for target in ("main", "self"):  # the paper's table 1/2 layout, one per target
+        table = report.split(f"## Table: every attack at eps = 0.02, target = {target}")[1].split("## ")[0]
+        assert "| method | benign | FGSM | PGD | Jitter | Square |" in table
+        rows = [line for line in table.splitlines() if line.startswith("| ") and not line.startswith("| method")]
+        assert len(rows) == len({(r.method, r.level) for r in results.rows})
+        assert all(line.count("**") >= 2 for line in rows[:1])  # the main policy ties every method benign here
+        assert "| adversarial training |" in table
+
+
+def test_a_rule_based_main_policy_is_distilled_and_attacked_by_square(tmp_path):
+    """Policy agnostic: a hand-written main policy is a teacher, an ensemble member and a Square victim."""
+    (tmp_path / "mainrule.py").write_text("import numpy as np\ndef right(obs):\n    p = np.full((len(obs), 4), 0.1)\n"
+                                         "    p[:, 3] = 0.7\n    return p\n")
+    text = TINY.read_text().replace("attacks = [fgsm]", "attacks = [square]").replace(
+        "- 1\n}", "- 1\n    policy = rule(\"mainrule:right\")\n}", 1)
+    compiled = compile_text(text, str(tmp_path / "rulemain.kpr"))
+    assert compiled.program is not None, compiled.diagnostics
+    results = run_study(compiled.program, out=tmp_path / "run", budget="smoke", progress=False)
+    assert {r.method for r in results.rows} >= {"main", "ensemble", "distillation", "adversarial"}
+    distilled = next(r for r in results.rows if r.method == "distillation" and r.attack == "none")
+    main = next(r for r in results.rows if r.method == "main" and r.attack == "none")
+    assert distilled.mean_return == pytest.approx(main.mean_return)  # the student learned 'always right'
 
 
 def test_the_runtime_implements_every_attack_the_language_names():
     from kprlang.vocab import ATTACKS as DECLARED
-    from runtime.experiment import ATTACKS
+    from runtime.attacks import ATTACKS
 
     assert set(ATTACKS) == set(DECLARED)

@@ -25,7 +25,8 @@ class Square:
     Start: vertical stripes, ``x + eps * s`` with one random sign ``s`` per (channel, column). Then for
     ``n_queries`` iterations: a square of side ``round(sqrt(p * H * W))`` at a random position gets a
     new random sign per channel (``+-eps`` around ``x``), and the candidate is kept only for the
-    samples whose margin (eq. 12) it lowers; fooled samples stop changing. ``p`` follows the paper's
+    samples whose margin (eq. 12) it lowers; fooled samples stop changing and are no longer queried
+(each iteration queries the victim on the samples still standing only). ``p`` follows the paper's
     schedule, halving at fixed fractions of the budget from ``p_init``.
 
     Inputs are ``(B, C, H, W)`` images (a flat ``(B, D)`` input is treated as ``(B, 1, 1, D)``).
@@ -72,13 +73,15 @@ class Square:
             side = max(1, min(h, w, round(math.sqrt(self.p_at(i) * h * w))))
             r = int(torch.randint(0, h - side + 1, (1,), generator=self.generator))
             col = int(torch.randint(0, w - side + 1, (1,), generator=self.generator))
-            delta = best - images
-            delta[:, :, r:r + side, col:col + side] = self.eps * self._signs((b, c, 1, 1), x0.device).to(x0.dtype)
-            candidate = (images + delta).clamp(0.0, 1.0)
-            cand_margin = margin(model(candidate.reshape(x0.shape)), labels)
-            better = active & (cand_margin < best_margin)
-            best = torch.where(better[:, None, None, None], candidate, best)
-            best_margin = torch.where(better, cand_margin, best_margin)
+            signs = self._signs((b, c, 1, 1), x0.device).to(x0.dtype)  # drawn for the whole batch: the
+            idx = active.nonzero().squeeze(1)                         # stream does not depend on who is left
+            candidate = best[idx].clone()
+            candidate[:, :, r:r + side, col:col + side] = (
+                images[idx, :, r:r + side, col:col + side] + self.eps * signs[idx]).clamp(0.0, 1.0)
+            cand_margin = margin(model(candidate.reshape(len(idx), *x0.shape[1:])), labels[idx])
+            better = cand_margin < best_margin[idx]
+            best[idx[better]] = candidate[better]
+            best_margin[idx[better]] = cand_margin[better]
         return best.reshape(x0.shape)
 
     def __repr__(self) -> str:

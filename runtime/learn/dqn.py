@@ -1,6 +1,6 @@
 """DQN (Mnih et al., 2015) on the batched goal gridworld, in the style of CleanRL's ``dqn.py``.
 
-One file, top to bottom: the config, the replay buffer, the training loop, the greedy evaluation.
+One file, top to bottom: the config, the replay buffer, the training loop.
 
 Per step, each of ``num_envs`` parallel episodes acts epsilon-greedily on ``Q(s, .)`` with epsilon
 decaying linearly from ``start_e`` to ``end_e`` over the first ``exploration_fraction`` of training.
@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, replace
-from typing import Any, Callable, Literal
+from typing import Any, Callable, Literal, Protocol
 
 import numpy as np
 import torch
@@ -137,6 +137,14 @@ class ReplayBuffer:
         )
 
 
+class Adversary(Protocol):
+    """Perturbs training states (`runtime.learn.adversarial.UnionAdversary`)."""
+
+    clean_weight: float
+
+    def __call__(self, model: nn.Module, obs: torch.Tensor) -> torch.Tensor: ...
+
+
 def linear_schedule(start_e: float, end_e: float, duration: float, t: int) -> float:
     slope = (end_e - start_e) / duration
     return max(slope * t + start_e, end_e)
@@ -149,8 +157,13 @@ def train_dqn(
     max_steps: int = 30,
     device: str = "cpu",
     progress: Callable[[int, int], None] | None = None,
+    adversary: Adversary | None = None,
 ) -> tuple[nn.Module, dict[str, Any]]:
     """Train a Q-network on `GoalGridBatch` episodes of ``reward``.
+
+    With an ``adversary`` (adversarial training), every minibatch's TD loss is
+    ``w * TD(Q(s, a), y) + (1 - w) * TD(Q(adversary(Q, s), a), y)`` with ``w = adversary.clean_weight``
+    and the same clean target ``y``.
 
     Deterministic for a given ``config.seed`` (and torch thread count): the environment, exploration
     and replay sampling draw from their own numpy generators spawned from the seed, and the network is
@@ -207,6 +220,11 @@ def train_dqn(
                     td_target = b_rewards + config.gamma * target_max * (1.0 - b_terminated)
                 q_sa = q_network(b_obs).gather(1, b_actions[:, None]).squeeze(1)
                 loss = td_loss(q_sa, td_target)
+                if adversary is not None:
+                    b_adv = adversary(q_network, b_obs)
+                    q_adv = q_network(b_adv).gather(1, b_actions[:, None]).squeeze(1)
+                    w = adversary.clean_weight
+                    loss = w * loss + (1.0 - w) * td_loss(q_adv, td_target)
                 optimizer.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(q_network.parameters(), config.max_grad_norm)
