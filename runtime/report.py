@@ -107,8 +107,9 @@ def _markdown(results: Results, program: ir.Program) -> str:
         f"{results.episodes} evaluation episodes per cell (the same seeded episodes for every method).",
         f"Random policy: mean return {results.random_return:.2f}.",
         "",
-        "Each cell: mean return (standard error) · normalised return `(R - R_random) / (R_main_benign - R_random)`"
-        " · success rate. Best mean per column in bold.",
+        "Normalised return: `(R - R_random) / (R_main_benign - R_random)`. Best mean per column in bold. The"
+        " tables per attack sweep eps; each of their cells: mean return (standard error) · normalised return"
+        " · success rate.",
     ]
     for target in exp.targets:
         what = "the paper's setting: computed on the main policy, fed to every method" if target == "main" \
@@ -210,7 +211,8 @@ def _figures(results: Results, program: ir.Program) -> dict[str, bytes]:
         ax.set_xticks([j + 0.4 - width / 2 for j in range(len(names))], names, rotation=35, ha="right", fontsize=8)
         ax.set_ylabel(f"action-flip rate at eps={exp.eps:g}")
         ax.set_title(f"target = {t}")
-        ax.legend(fontsize=8)
+        ax.set_ylim(0, 1.2)  # room above the bars for the legend
+        ax.legend(fontsize=8, ncol=len(exp.attacks), loc="upper center")
         out[f"flip_rate_{t}.png"] = _png(fig)
     return out
 
