@@ -125,6 +125,7 @@ def _train(job: TrainJob) -> None:
 def train_missing(jobs: list[TrainJob], workers: int, progress: Callable[[str], None] | None = None) -> None:
     """Train the jobs whose checkpoint is not there yet, ``workers`` at a time in fresh processes."""
     todo = [j for j in jobs if not j.path.exists()]
+    todo.sort(key=lambda j: j.adversarial is None)  # the longest (~10x a plain policy) first: no idle worker at the end
     run_parallel(_train, todo, workers, lambda job, _: progress(job.task) if progress else None)
 
 

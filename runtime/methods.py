@@ -3,7 +3,7 @@
 Every method has ``act(obs) -> (B,) actions`` (what is evaluated) and ``logits(obs) -> (B, |A|)``, its
 differentiable path (what an adaptive, ``target = self`` attack differentiates):
 
-* `PolicyMethod` (the main policy): its logits;
+* `PolicyMethod` (the main policy, the distilled student, the adversarially trained policy): its logits;
 * `EnsembleMethod` (5 main policies of different seeds): majority vote of their argmax actions; ties
   go to the higher mean probability, then the lower action index. Its logits: the members' mean logits;
 * `MLPFusionMethod`: the auxiliary policies' distributions through `MLPFusion`;
