@@ -12,7 +12,8 @@ recomputes only what changed or was not finished):
 4. one KPR fusion network per knowledge level (eq. 7), the no-state-node ablation on the last level,
    the MLP fusion baseline on the last level's auxiliary tasks, and the distilled student (Rusu et al.)
    of the main policy;
-5. evaluation: every method benign and under every attack and eps, on the same seeded episodes;
+5. evaluation: every method benign and under every attack, eps and target, on the same seeded
+   episodes, one cell per job in parallel processes (`EvalCell`);
 6. results.json, results.csv, report.md, figures/*.png (`runtime.report`).
 
 Run directory layout::
