@@ -140,8 +140,7 @@ class _Checker:
     def _typed(self, node: ast.Value | ast.ListValue, p: vocab.Param, key: str):
         """The checked Python value of ``node`` for ``p``, or None after reporting E107."""
         if p.is_list:
-            items = node.items if isinstance(node, ast.ListValue) else (node,)
-            values = [self._scalar(i, p, key) for i in items]
+            values = [self._scalar(i, p, key) for i in _items(node)]
             return None if any(v is None for v in values) else tuple(values)
         if isinstance(node, ast.ListValue):
             self.report("E107", f"'{key}' takes one value, not a list", node.span)
@@ -482,8 +481,7 @@ class _Checker:
             for s in d.settings:
                 if s.key.value != "levels":
                     continue
-                items = s.value.items if isinstance(s.value, ast.ListValue) else (s.value,)
-                for item in items:
+                for item in _items(s.value):
                     if str(item.value) not in rule_sets:
                         self.report("E103", f"no rule set '{item.value}'", item.span,
                                     _did_you_mean(str(item.value), rule_sets, "rule sets"))
@@ -495,7 +493,7 @@ class _Checker:
             self.report("E113", f"{' and '.join(needing)} {verb} gradients of the main policy, which is a rule",
                         main.span, "use attacks = [square] or give the main task a trained policy")
         self_span = next((item.span for s in (d.settings if d else ()) if s.key.value == "targets"
-                          for item in (s.value.items if isinstance(s.value, ast.ListValue) else (s.value,))
+                          for item in _items(s.value)
                           if item.value == "self"), None)
         last = rule_sets.get(levels[-1]) if levels else None
         if needing and self_span is not None and last is not None and last.tasks \
@@ -515,6 +513,11 @@ class _Checker:
             methods=tuple(values["methods"]), targets=tuple(values["targets"]), episodes=values.get("episodes"),
             budget=values["budget"], seed=values["seed"], levels=levels,
         )
+
+
+def _items(value: ast.Value | ast.ListValue) -> tuple[ast.Value, ...]:
+    """A setting's values: the items of a list, or the one value."""
+    return value.items if isinstance(value, ast.ListValue) else (value,)
 
 
 def _vars(e: ast.Formula) -> list[ast.Var]:

@@ -399,11 +399,16 @@ def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, 
         cells: list[EvalCell] = []
         for i, (method_name, level, decider, method_key) in enumerate(methods):
             for attack, eps, target in conditions:
-                key = stable_hash([method_key, policies[main_task.name].key, attack, eps, target, n_eval, eval_seed,
+                # The main policy's own path is the main policy: its target = self cell is its target = main one.
+                computed = "main" if method_name == "main" and target == "self" else target
+                key = stable_hash([method_key, policies[main_task.name].key, attack, eps, computed, n_eval, eval_seed,
                                    program.env.params, str(program.main.reward)])
                 cells.append(EvalCell(method=i, attack=attack, eps=eps, target=target,
                                       path=run_dir / "eval" / f"{key}.json"))
-        todo = [c for c in cells if not c.path.exists()]
+        todo: dict[Path, EvalCell] = {}  # each file once
+        for cell in cells:
+            if not cell.path.exists():
+                todo.setdefault(cell.path, cell)
         bar = stages.bar(len(todo), "evaluating")
 
         def evaluated(cell: EvalCell, stats: dict) -> None:
@@ -414,7 +419,7 @@ def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, 
         context = {"deciders": [m[2] for m in methods], "main": main_net, "program": program, "n_eval": n_eval,
                    "eval_seed": eval_seed, "seed": seed, "device": device}
         try:
-            run_parallel(_evaluate, todo, b.train_workers if device == "cpu" else 1, evaluated, _set_eval_context,
+            run_parallel(_evaluate, list(todo.values()), b.train_workers if device == "cpu" else 1, evaluated, _set_eval_context,
                          (pickle.dumps(context), [str(program.path.resolve().parent)]))
         finally:
             bar.close()

@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import io
 from pathlib import Path
+from typing import Callable
 
 from kprlang import ir
 from kprlang.files import write_bytes_atomic, write_text_atomic
@@ -52,50 +53,41 @@ def _methods(results: Results) -> list[str]:
     return list(seen)
 
 
-def _table(results: Results, target: str | None, attack: str) -> str:
-    """Methods x (benign, attack at each eps): mean return (standard error), best per column in bold."""
-    benign = {label(r): r for r in results.rows if r.attack == "none"}
-    attacked = [r for r in results.rows if r.attack == attack and r.target == target]
-    eps_values = sorted({r.eps for r in attacked})
-    cols: list[dict[str, Row]] = [benign] + [{label(r): r for r in attacked if r.eps == e} for e in eps_values]
-    head = ["method", "benign"] + [f"{attack_name(attack)} eps={e:g}" for e in eps_values]
-    best = [max(c.values(), key=lambda r: r.mean_return).mean_return if c else None for c in cols]
+def _grid(results: Results, head: list[str], cols: list[dict[str, Row]], text: Callable[[Row], str]) -> str:
+    """A markdown table: one line per method, one column per ``cols`` entry (method label -> row),
+    ``text(row)`` in each cell, the best mean return of each column in bold."""
+    best = [max(r.mean_return for r in c.values()) if c else None for c in cols]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m in _methods(results):
         cells = [m]
         for c, top in zip(cols, best):
             r = c.get(m)
-            if r is None:
-                cells.append("")
-                continue
-            text = f"{r.mean_return:.2f} ({r.stderr:.2f}) · {r.normalized_return:.2f} · {100 * r.success_rate:.0f}%"
-            cells.append(f"**{text}**" if r.mean_return == top else text)
+            cells.append("" if r is None else f"**{text(r)}**" if r.mean_return == top else text(r))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
+def _benign(results: Results) -> dict[str, Row]:
+    return {label(r): r for r in results.rows if r.attack == "none"}
+
+
+def _table(results: Results, target: str | None, attack: str) -> str:
+    """Methods x (benign, ``attack`` at each eps): mean return (standard error) · normalised · success."""
+    attacked = [r for r in results.rows if r.attack == attack and r.target == target]
+    eps_values = sorted({r.eps for r in attacked})
+    cols = [_benign(results)] + [{label(r): r for r in attacked if r.eps == e} for e in eps_values]
+    head = ["method", "benign"] + [f"{attack_name(attack)} eps={e:g}" for e in eps_values]
+    return _grid(results, head, cols, lambda r: f"{r.mean_return:.2f} ({r.stderr:.2f}) · {r.normalized_return:.2f}"
+                                                f" · {100 * r.success_rate:.0f}%")
+
+
 def _paper_table(results: Results, target: str, attacks: tuple[str, ...], eps: float) -> str:
     """The paper's table 1/2: methods x (benign, every attack at the study's eps), mean return (standard
-    error), best per column in bold; then the normalised return of the same cells."""
-    cols: list[dict[str, Row]] = [{label(r): r for r in results.rows if r.attack == "none"}]
-    cols += [{label(r): r for r in results.rows if r.attack == a and r.target == target and r.eps == eps}
-             for a in attacks]
+    error) · normalised return."""
+    cols = [_benign(results)] + [{label(r): r for r in results.rows if r.attack == a and r.target == target
+                                  and r.eps == eps} for a in attacks]
     head = ["method", "benign"] + [attack_name(a) for a in attacks]
-    best = [max(r.mean_return for r in c.values()) if c else None for c in cols]
-    lines = ["| " + " | ".join(head) + " | normalised (" + ", ".join(head[1:]) + ") |", "|" + "---|" * (len(head) + 1)]
-    for m in _methods(results):
-        cells, norm = [m], []
-        for c, top in zip(cols, best):
-            r = c.get(m)
-            if r is None:
-                cells.append("")
-                norm.append("")
-                continue
-            text = f"{r.mean_return:.2f} ({r.stderr:.2f})"
-            cells.append(f"**{text}**" if r.mean_return == top else text)
-            norm.append(f"{r.normalized_return:.2f}")
-        lines.append("| " + " | ".join(cells) + " | " + " / ".join(norm) + " |")
-    return "\n".join(lines)
+    return _grid(results, head, cols, lambda r: f"{r.mean_return:.2f} ({r.stderr:.2f}) · {r.normalized_return:.2f}")
 
 
 def _markdown(results: Results, program: ir.Program) -> str:
@@ -115,7 +107,7 @@ def _markdown(results: Results, program: ir.Program) -> str:
         what = "the paper's setting: computed on the main policy, fed to every method" if target == "main" \
             else "adaptive: computed on each method's own differentiable path"
         parts += ["", f"## Table: every attack at eps = {exp.eps:g}, target = {target}", "",
-                  f"Mean return (standard error) over {results.episodes} episodes; {what}.", "",
+                  f"Mean return (standard error) · normalised return over {results.episodes} episodes; {what}.", "",
                   _paper_table(results, target, exp.attacks, exp.eps)]
     for target in exp.targets:
         for attack in exp.attacks:
@@ -160,7 +152,7 @@ def _figures(results: Results, program: ir.Program) -> dict[str, bytes]:
     exp = program.experiment
     attack, target = exp.attacks[0], exp.targets[0]
     rows = results.rows
-    benign = {label(r): r for r in rows if r.attack == "none"}
+    benign = _benign(results)
     hit = {label(r): r for r in rows if r.attack == attack and r.target == target and r.eps == exp.eps}
     out: dict[str, bytes] = {}
 
