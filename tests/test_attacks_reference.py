@@ -2,8 +2,8 @@
 
 torchattacks pins an old `requests` and wants torchvision, which breaks beside our torch, so it is not
 a dependency: install it with ``pip install --no-deps torchattacks scipy`` to run these tests (they are
-skipped otherwise). FGSM and PGD (without random start, so both take the same path) must agree to float
-tolerance; Jitter and Square (random) must reach flip rates within a few points of it.
+skipped otherwise). FGSM and PGD must agree to float tolerance, PGD both from ``x`` and from the same
+random start (our generator and torchattacks' global RNG seeded alike draw the same uniform noise); Jitter and Square (random) must reach flip rates within a few points of it.
 """
 
 import pytest
@@ -41,6 +41,15 @@ def test_pgd_matches_without_random_start(setting):
     model, x, y = setting
     ours = PGD(0.01, alpha=0.0025, steps=10, random_start=False)(model, x, y)
     ref = torchattacks.PGD(model, eps=0.01, alpha=0.0025, steps=10, random_start=False)(x, y)
+    torch.testing.assert_close(ours, ref, atol=1e-6, rtol=0)
+
+
+def test_pgd_matches_from_the_same_random_start(setting):
+    model, x, y = setting
+    ours = PGD(0.01, alpha=0.0025, steps=10, generator=torch.Generator().manual_seed(7))(model, x, y)
+    torch.manual_seed(7)
+    ref = torchattacks.PGD(model, eps=0.01, alpha=0.0025, steps=10, random_start=True)(x, y)
+    assert not torch.equal(ref, PGD(0.01, alpha=0.0025, steps=10, random_start=False)(model, x, y))
     torch.testing.assert_close(ours, ref, atol=1e-6, rtol=0)
 
 
