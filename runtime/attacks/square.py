@@ -26,7 +26,7 @@ class Square:
     ``n_queries`` iterations: a square of side ``round(sqrt(p * H * W))`` at a random position gets a
     new random sign per channel (``+-eps`` around ``x``), and the candidate is kept only for the
     samples whose margin (eq. 12) it lowers; fooled samples stop changing and are no longer queried
-(each iteration queries the victim on the samples still standing only). ``p`` follows the paper's
+    (each iteration queries the victim on the samples still standing only). ``p`` follows the paper's
     schedule, halving at fixed fractions of the budget from ``p_init``.
 
     Inputs are ``(B, C, H, W)`` images (a flat ``(B, D)`` input is treated as ``(B, 1, 1, D)``).
