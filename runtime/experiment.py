@@ -29,7 +29,9 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import os
 import pickle
+import platform
 import sys
 import time
 from contextlib import contextmanager
@@ -75,6 +77,18 @@ def resolve_device(name: str) -> str:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise RunError(f"--device {name!r}: no CUDA device is available here")
     return name
+
+
+def describe_machine() -> dict[str, str]:
+    """The host a study ran on: CPU model, the SIMD level torch's kernels use, core count, versions."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                   if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": cpu, "cpu_capability": torch.backends.cpu.get_cpu_capability(), "cores": str(os.cpu_count()),
+            "platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__}
 
 
 class _Stages:
@@ -440,7 +454,7 @@ def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, 
     )
     results = Results(program=str(program.path), env=program.env.name, budget=b.name, seed=seed, device=device,
                       episodes=n_eval, random_return=random_stats.mean, rows=rows, timings=stages.timings,
-                      training=training)
+                      training=training, machine=describe_machine())
     with stages.stage("report"):
         write_report(results, program, run_dir)
     return results

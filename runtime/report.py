@@ -98,6 +98,7 @@ def _markdown(results: Results, program: ir.Program) -> str:
         f"Environment `{results.env}`, budget `{results.budget}`, seed {results.seed}, device `{results.device}`, "
         f"{results.episodes} evaluation episodes per cell (the same seeded episodes for every method).",
         f"Random policy: mean return {results.random_return:.2f}.",
+        "Machine: " + ", ".join(f"{k} {v}" for k, v in results.machine.items()) + ".",
         "",
         "Normalised return: `(R - R_random) / (R_main_benign - R_random)`. Best mean per column in bold. The"
         " tables per attack sweep eps; each of their cells: mean return (standard error) · normalised return"

@@ -9,7 +9,8 @@ class Row(BaseModel):
     model_config = ConfigDict(frozen=True)
 
     method: str
-    """main, ensemble, mlp_fusion, kpr, kpr_no_state (the ablation without the state node)."""
+    """main, ensemble, adversarial, distillation, mlp_fusion, kpr, kpr_no_state (the ablation without
+    the state node)."""
     level: str | None
     """The knowledge level (rule set) of a KPR row; for mlp_fusion, the rule set whose aux tasks it reads."""
     attack: str
@@ -44,3 +45,7 @@ class Results(BaseModel):
     """Wall seconds per stage of this invocation (cached stages take ~0)."""
     training: dict[str, dict]
     """Per trained policy and fusion model: what it reached in training (return, accuracy, seconds)."""
+    machine: dict[str, str]
+    """Where the numbers were computed (`runtime.experiment.describe_machine`): trained weights, and so
+    every row, are bit-reproducible on one machine but may differ in the last bits between CPUs whose
+    kernels round differently, so compare runs from different machines within their standard errors."""

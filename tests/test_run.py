@@ -11,6 +11,7 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 import pytest
+import torch
 
 from kprlang import compile_file, compile_text
 from kprlang.cli import main as kprc
@@ -42,7 +43,9 @@ def test_goalgrid_smoke_study_writes_every_artifact(tmp_path):
                        ("kpr", "moderate"), ("kpr", "high"), ("kpr_no_state", "high")}
     conditions = {(r["attack"], r["eps"]) for r in rows}
     assert conditions == {("none", 0.0)} | {(a, e) for a in ("fgsm", "pgd", "jitter", "square") for e in (0.01, 0.02)}
-    random_return = json.loads((out / "results.json").read_text())["random_return"]
+    results = json.loads((out / "results.json").read_text())
+    random_return = results["random_return"]
+    assert results["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     main_benign = next(r for r in rows if r["method"] == "main" and r["attack"] == "none")["mean_return"]
     for r in rows:  # (R - R_random) / (R_main_benign - R_random), undefined when main is no better than random
         expected = (r["mean_return"] - random_return) / (main_benign - random_return) if main_benign > random_return else None
@@ -50,6 +53,7 @@ def test_goalgrid_smoke_study_writes_every_artifact(tmp_path):
     assert all(r["episodes"] == 32 and r["budget"] == "smoke" for r in rows)
     report = (out / "report.md").read_text()
     assert "| KPR (high) |" in report and "FGSM eps=0.01" in report
+    assert f"cpu_capability {results['machine']['cpu_capability']}" in report
     for fig in ("fig4_bc", "fig4_de", "return_vs_eps_fgsm_main", "flip_rate_main"):
         assert (out / "figures" / f"{fig}.png").read_bytes()[:4] == b"\x89PNG"
     header = (out / "results.csv").read_text().splitlines()[0]
