@@ -30,9 +30,7 @@ import dataclasses
 import io
 import json
 import os
-import pickle
 import platform
-import sys
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -58,7 +56,7 @@ from runtime.fusion.train import FusionConfig, fit_fusion
 from runtime.fusion.vae import MLPVAE, fit_vae
 from runtime.learn.distill import DistillConfig, distill
 from runtime.methods import EnsembleMethod, KPRMethod, MLPFusionMethod, PolicyMethod, aux_distributions
-from runtime.parallel import run_parallel
+from runtime.parallel import run_parallel, worker_context
 from runtime.policies import build_network, freeze
 from runtime.report import write_report
 from runtime.results import Results, Row
@@ -173,20 +171,17 @@ class FitJob:
 
 
 LOSSES = {"eq7": fusion_loss, "ce": F.cross_entropy}
-_FIT_DATA: dict[str, torch.Tensor] = {}
-
-
-def _set_fit_data(aux_probs: torch.Tensor, z: torch.Tensor, targets: torch.Tensor) -> None:
-    _FIT_DATA.update(aux_probs=aux_probs, z=z, targets=targets)
 
 
 def _fit(job: FitJob) -> tuple[dict, dict]:
-    """Worker: fit one fusion model; returns its state dict and training figures."""
-    device = _FIT_DATA["targets"].device
+    """Worker: fit one fusion model on the context's ``aux_probs``, ``z`` and ``targets``; returns its
+    state dict and training figures."""
+    data = worker_context()
+    device = data["targets"].device
     model = job.model.to(device)
     idx = torch.tensor(job.aux_index, device=device)
-    result = fit_fusion(model, _FIT_DATA["aux_probs"][:, idx], _FIT_DATA["z"] if job.use_z else None,
-                        _FIT_DATA["targets"], job.config, LOSSES[job.loss])
+    result = fit_fusion(model, data["aux_probs"][:, idx], data["z"] if job.use_z else None,
+                        data["targets"], job.config, LOSSES[job.loss])
     return {k: v.cpu() for k, v in model.state_dict().items()}, {"loss": result.loss, "accuracy": result.accuracy}
 
 
@@ -201,22 +196,11 @@ class EvalCell:
     path: Path
 
 
-_EVAL: dict = {}
-
-
-def _set_eval_context(context: bytes, import_paths: list[str]) -> None:
-    """Worker initializer: the deciders, the main policy and the episode settings. They arrive pickled
-    so that the .kpr file's folder is on the import path (for `rule(...)` policies) before unpickling."""
-    for folder in import_paths:
-        if folder not in sys.path:
-            sys.path.append(folder)
-    _EVAL.update(pickle.loads(context))
-
-
 def _evaluate(cell: EvalCell) -> dict:
-    """Worker: run the evaluation episodes of one cell. The attack's generator is seeded by the
-    (attack, eps) alone, so every method meets the same random draws where its inputs agree."""
-    ctx = _EVAL
+    """Worker: run the evaluation episodes of one cell; the context holds the deciders, the main policy
+    and the episode settings. The attack's generator is seeded by the (attack, eps) alone, so every
+    method meets the same random draws where its inputs agree."""
+    ctx = worker_context()
     decider = ctx["deciders"][cell.method]
     perturb = None
     if cell.attack != "none":
@@ -396,7 +380,7 @@ def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, 
 
         try:
             run_parallel(_fit, todo, b.train_workers if device == "cpu" else 1, fitted,
-                         _set_fit_data, (all_probs.cpu(), z.cpu(), targets.cpu()))
+                         {"aux_probs": all_probs, "z": z, "targets": targets})
         finally:
             bar.close()
         for job in jobs_fit:
@@ -433,8 +417,8 @@ def _run_study(program: ir.Program, out: str | Path | None, budget: str | None, 
         context = {"deciders": [m[2] for m in methods], "main": main_net, "program": program, "n_eval": n_eval,
                    "eval_seed": eval_seed, "seed": seed, "device": device}
         try:
-            run_parallel(_evaluate, list(todo.values()), b.train_workers if device == "cpu" else 1, evaluated, _set_eval_context,
-                         (pickle.dumps(context), [str(program.path.resolve().parent)]))
+            run_parallel(_evaluate, list(todo.values()), b.train_workers if device == "cpu" else 1, evaluated,
+                         context, [str(program.path.resolve().parent)])
         finally:
             bar.close()
         rows_raw: list[dict] = []

@@ -67,6 +67,11 @@ def _grid(results: Results, head: list[str], cols: list[dict[str, Row]], text: C
     return "\n".join(lines)
 
 
+def _cell(r: Row) -> str:
+    """Mean return (standard error) · normalised return."""
+    return f"{r.mean_return:.2f} ({r.stderr:.2f}) · {r.normalized_return:.2f}"
+
+
 def _benign(results: Results) -> dict[str, Row]:
     return {label(r): r for r in results.rows if r.attack == "none"}
 
@@ -77,8 +82,7 @@ def _table(results: Results, target: str | None, attack: str) -> str:
     eps_values = sorted({r.eps for r in attacked})
     cols = [_benign(results)] + [{label(r): r for r in attacked if r.eps == e} for e in eps_values]
     head = ["method", "benign"] + [f"{attack_name(attack)} eps={e:g}" for e in eps_values]
-    return _grid(results, head, cols, lambda r: f"{r.mean_return:.2f} ({r.stderr:.2f}) · {r.normalized_return:.2f}"
-                                                f" · {100 * r.success_rate:.0f}%")
+    return _grid(results, head, cols, lambda r: f"{_cell(r)} · {100 * r.success_rate:.0f}%")
 
 
 def _paper_table(results: Results, target: str, attacks: tuple[str, ...], eps: float) -> str:
@@ -87,7 +91,7 @@ def _paper_table(results: Results, target: str, attacks: tuple[str, ...], eps: f
     cols = [_benign(results)] + [{label(r): r for r in results.rows if r.attack == a and r.target == target
                                   and r.eps == eps} for a in attacks]
     head = ["method", "benign"] + [attack_name(a) for a in attacks]
-    return _grid(results, head, cols, lambda r: f"{r.mean_return:.2f} ({r.stderr:.2f}) · {r.normalized_return:.2f}")
+    return _grid(results, head, cols, _cell)
 
 
 def _markdown(results: Results, program: ir.Program) -> str:
