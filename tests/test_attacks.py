@@ -21,7 +21,10 @@ def _attacks(eps: float = EPS, seed: int = 0):
 
 
 def _linear(bias: torch.Tensor) -> nn.Module:
-    """2 actions on (B, 2, 2, 2) inputs: logits [w.x_0 + b_i, 0] with w = [[1, -1], [1, -1]] on channel 0.
+    """2 actions on (B, 2, 2, 2) inputs: logits [w.x_0 + b_i + 1, 1] with w = [[1, -1], [1, -1]] on channel 0,
+    so the margin is w.x_0 + b_i. The common offset 1 keeps Jitter's normalised logits z / |z|_inf (eq. 11)
+    a function of the margin: with logits [m, 0] they are [1, 0] for every m > 0, the loss is flat, and
+    the sign of its gradient is float rounding (different on AVX2 and AVX-512 kernels).
 
     Channel 1 is a constant plane that says which bias the sample has (level 0.1 + 0.15 i, read back by
     rounding, so no perturbation within the ball changes it and no gradient flows through it): a model
@@ -31,7 +34,7 @@ def _linear(bias: torch.Tensor) -> nn.Module:
     class Model(nn.Module):
         def forward(self, x):
             i = ((x[:, 1].mean(dim=(1, 2)) - 0.1) / 0.15).round().long()
-            return torch.stack([x[:, 0].flatten(1) @ w + bias[i], torch.zeros(len(x))], dim=1)
+            return torch.stack([x[:, 0].flatten(1) @ w + bias[i] + 1.0, torch.ones(len(x))], dim=1)
 
     return Model()
 
@@ -55,19 +58,46 @@ def test_ball_and_range(name):
     assert all(p.grad is None for p in model.parameters())
 
 
-@pytest.mark.parametrize("name", ["fgsm", "pgd", "jitter", "square"])
-def test_linear_model_flips_exactly_what_the_ball_allows(name):
-    """At x = 0.5 the margin w.x + b equals b and the ball can lower it by at most eps * |w|_1 = 4 eps."""
-    reach = 4 * EPS
-    bias = torch.tensor([0.3, 0.6, 0.9, 1.1, 1.5, 3.0]) * reach
+def _margins(frac: list[float]) -> tuple[nn.Module, torch.Tensor]:
+    """The linear model at x = 0.5, whose margins are ``frac`` times what the ball can take away."""
+    bias = torch.tensor(frac) * 4 * EPS  # at x = 0.5 the ball lowers w.x + b by at most eps * |w|_1 = 4 eps
     x = _linear_inputs(len(bias))
     model = _linear(bias)
     assert (model(x).argmax(dim=1) == 0).all()
+    return model, x
+
+
+FRACTIONS = [0.3, 0.6, 0.9, 1.1, 1.5, 3.0]
+
+
+@pytest.mark.parametrize("name", ["fgsm", "pgd", "jitter", "square"])
+def test_nothing_beyond_the_ball_is_flipped(name):
+    """Whatever an attack's path, a sample whose margin exceeds what the ball allows stays unflipped."""
+    model, x = _margins(FRACTIONS)
     flipped = (model(_attacks()[name](model, x)).argmax(dim=1) == 1).tolist()
-    if name == "jitter":  # once fooled, its loss shrinks the perturbation again: only the easy one is sure
-        assert flipped[0] and flipped[3:] == [False, False, False]
-    else:
-        assert flipped == [True, True, True, False, False, False]
+    assert flipped[3:] == [False, False, False]
+
+
+@pytest.mark.parametrize("name", ["fgsm", "pgd", "square"])
+def test_linear_model_flips_exactly_what_the_ball_allows(name):
+    """FGSM's one step and PGD's ten (2.5 eps of travel from any start in the ball) end on the corner
+    x - eps sign(w); Square's greedy vertex search finds it within 200 queries on 4 relevant pixels."""
+    model, x = _margins(FRACTIONS)
+    flipped = (model(_attacks()[name](model, x)).argmax(dim=1) == 1).tolist()
+    assert flipped == [True, True, True, False, False, False]
+
+
+def test_jitter_ascends_eq11_towards_the_corner():
+    """Jitter returns its last iterate and, once a sample is fooled, divides its loss by the perturbation's
+    norm, so after several noisy steps a fooled sample may be pulled back: no final outcome of the
+    default attack is guaranteed. What is: eq. 11's loss grows as the margin shrinks, so one noiseless
+    step of size eps from x goes to the corner x - eps sign(w) and flips exactly what the ball allows."""
+    model, x = _margins(FRACTIONS)
+    attack = Jitter(EPS, alpha=EPS, steps=1, std=0.0, random_start=False)
+    adv = attack(model, x)
+    w = torch.tensor([[1.0, -1.0], [1.0, -1.0]])
+    torch.testing.assert_close(adv[:, 0], x[:, 0] - EPS * w, rtol=0, atol=1e-6)
+    assert (model(adv).argmax(dim=1) == 1).tolist() == [True, True, True, False, False, False]
 
 
 @pytest.mark.parametrize("name", ["pgd", "jitter", "square"])
