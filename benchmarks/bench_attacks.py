@@ -15,7 +15,7 @@ import time
 
 import torch
 
-from runtime.attacks import ATTACKS
+from runtime.attacks import ATTACKS, AttackSettings
 from runtime.policies import build_network
 
 
@@ -47,7 +47,7 @@ def main() -> None:
     print(f"Nature CNN, batch {args.batch} x 4x84x84, {args.threads} threads, eps {args.eps}")
     print(f"  plain forward: {args.batch / forward:9.1f} decisions/s")
     for name, make in ATTACKS.items():
-        attack = make(args.eps, torch.Generator().manual_seed(0))
+        attack = make(args.eps, torch.Generator().manual_seed(0), AttackSettings())
         t = timed(lambda: net(attack(net, obs)).argmax(dim=1))
         print(f"  {name:<7} {args.batch / t:9.1f} attacked decisions/s   cost x{t / forward:7.1f} of a forward")
 

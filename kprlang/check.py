@@ -2,7 +2,7 @@
 error, builds the `kprlang.ir.Program`.
 
 What is checked (codes in `kprlang.diagnostics.RULES`): declarations present and unique; environment,
-its settings and the events rewards use, against `kprlang.vocab` (no environment is imported); policy
+its settings and the events rewards use, against `kprlang.registry` (no environment is imported); policy
 sources (a `rule(...)` is never imported, a checkpoint never loaded: only its path is looked at);
 formulas: names resolve, and the logic lints, on truth tables (`kprlang.logic`).
 """
@@ -14,7 +14,7 @@ import re
 from pathlib import Path
 from typing import Iterable
 
-from kprlang import ast, ir, logic, vocab
+from kprlang import ast, ir, logic, registry, vocab
 from kprlang.ast import Span
 from kprlang.diagnostics import Diagnostic
 from kprlang.lower import task_names, to_graph, to_text
@@ -73,7 +73,7 @@ class _Checker:
         if not envs:
             self.report("E003", "no `env` declaration", self._file_span(),
                         'start the file with e.g. `env goalgrid "kpr/GoalGrid-v0"`; known environments: '
-                        + ", ".join(vocab.ENVIRONMENTS))
+                        + ", ".join(registry.ENVIRONMENTS))
         if not mains:
             self.report("E004", "no `main` task", self._file_span(),
                         'declare it with `main TM "description" { reward = ... }`')
@@ -99,10 +99,10 @@ class _Checker:
     # ---- env ---------------------------------------------------------------------------------
 
     def _env(self, decl: ast.EnvDecl) -> ir.EnvSpec | None:
-        v = vocab.ENVIRONMENTS.get(decl.name.value)
+        v = registry.ENVIRONMENTS.get(decl.name.value)
         if v is None:
             self.report("E104", f"unknown environment '{decl.name.value}'", decl.name.span,
-                        _did_you_mean(decl.name.value, vocab.ENVIRONMENTS, "known environments"))
+                        _did_you_mean(decl.name.value, registry.ENVIRONMENTS, "known environments"))
             return None
         self.vocab = v
         gym_id = v.gym_id
@@ -110,6 +110,9 @@ class _Checker:
             gym_id = str(decl.gym_id.value)
             if not gym_id.strip():
                 self.report("E107", "the environment id is empty", decl.gym_id.span, f'the default is "{v.gym_id}"')
+            elif gym_id != v.gym_id:  # the id that runs is the vocabulary's: a different one would be decorative
+                self.report("E116", f"env {v.name} runs \"{v.gym_id}\", not \"{gym_id}\"", decl.gym_id.span,
+                            f'write "{v.gym_id}" or leave the id out')
         params = self._settings(decl.settings, v.params, f"a setting of env {v.name}")
         return ir.EnvSpec(
             name=v.name, gym_id=gym_id, params=params, n_actions=v.n_actions,
@@ -212,6 +215,7 @@ class _Checker:
                             "give it `reward = ...` to train it, or `policy = checkpoint(\"...\")` / `rule(\"m:f\")`")
                 return None
             learner = self.vocab.default_learner if self.vocab else "dqn"
+            self._learner_available(learner, d.name.span)
             policy: ir.PolicySource | None = ir.TrainSource(learner=learner)
         else:
             policy = self._policy(policy_ast, d, reward_ast is not None)
@@ -223,6 +227,16 @@ class _Checker:
             return None
         return ir.Task(name=d.name.value, description=d.description, reward=reward, policy=policy,
                        is_main=d.is_main, span=d.span)
+
+    def _learner_available(self, learner: str, span: Span) -> None:
+        """E115 when the runtime can run this env but not with this learner. (An env no learner is
+        implemented for is refused by `kprc run` at its declaration; its files still check.)"""
+        if self.vocab is None or self.vocab.name not in registry.runnable_envs():
+            return
+        if self.vocab.name not in registry.LEARNERS[learner].envs:
+            ok = [lr.name for lr in registry.LEARNERS.values() if self.vocab.name in lr.envs]
+            self.report("E115", f"learner '{learner}' is not implemented for env {self.vocab.name}", span,
+                        f"env {self.vocab.name} trains with " + ", ".join(ok))
 
     def _reward(self, r: ast.Reward) -> ir.Reward | None:
         terms: list[ir.RewardTerm] = []
@@ -300,17 +314,18 @@ class _Checker:
                 self.report("E108", "train takes one learner name", positional[1].span, "as in train(dqn, steps=50000)")
                 return None
             learner = self.vocab.default_learner if self.vocab else "dqn"
+            learner_span = call.span
             if positional:
                 v = positional[0].value
-                learner = str(v.value)
-                if v.kind != "name" or learner not in vocab.LEARNERS:
+                learner, learner_span = str(v.value), v.span
+                if v.kind != "name" or learner not in registry.LEARNERS:
                     self.report("E108", f"unknown learner '{learner}'", v.span,
-                                _did_you_mean(learner, vocab.LEARNERS, "learners"))
+                                _did_you_mean(learner, registry.LEARNERS, "learners"))
                     return None
-            params = vocab.LEARNERS[learner]
+            self._learner_available(learner, learner_span)
             options = self._settings(
                 (ast.Setting(span=a.span, key=a.name, value=a.value) for a in named),
-                params, f"an option of {learner}",
+                registry.LEARNERS[learner].options, f"an option of {learner}",
             )
             if not has_reward:
                 self.report("E110", f"task '{task.name.value}' is trained but declares no reward", call.span,
@@ -475,7 +490,7 @@ class _Checker:
                     tasks: dict[str, ir.Task], main_name: str | None) -> ir.Experiment | None:
         if self.vocab is None:
             return None
-        params = vocab.experiment_params(self.vocab)
+        params = registry.experiment_params(self.vocab)
         values = self._settings(d.settings if d else (), params, "an experiment setting")
         if d is not None:
             for s in d.settings:
@@ -486,7 +501,7 @@ class _Checker:
                         self.report("E103", f"no rule set '{item.value}'", item.span,
                                     _did_you_mean(str(item.value), rule_sets, "rule sets"))
         levels = tuple(values.get("levels") or rule_sets)
-        needing = [a for a in values["attacks"] if a in vocab.DIFFERENTIABLE_ATTACKS]
+        needing = [a for a in values["attacks"] if registry.ATTACKS[a].gradient]
         verb = "needs" if len(needing) == 1 else "need"
         main = tasks.get(main_name) if main_name else None
         if needing and main is not None and isinstance(main.policy, ir.RuleSource):  # the victim or a method
@@ -499,8 +514,8 @@ class _Checker:
         if needing and self_span is not None and last is not None and last.tasks \
                 and all(isinstance(tasks[t].policy, ir.RuleSource) for t in last.tasks if t in tasks):
             # target self differentiates each method's own path; these read rule-based (constant) policies only
-            blind = [what for m, what in (("mlp_fusion", "MLP fusion"), ("kpr", "KPR's no-state ablation"))
-                     if m in values["methods"]]
+            blind = [m.label_for(last.name, 0) for m in registry.METHODS.values()
+                     if m.selected_by in values["methods"] and m.gradient_path == ("aux",)]
             if blind:
                 self.report("E114", f"under target = self, {' and '.join(needing)} {verb} gradients of "
                             f"{' and '.join(blind)} "

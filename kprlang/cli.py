@@ -1,7 +1,8 @@
 """`kprc`: check .kpr files, export their formula graphs, run the KPR study.
 
 Exit codes: 0 no error; 1 errors (or warnings with ``--strict``) or a failed run; 2 usage errors and
-unreadable files. `check` and `graph` import no torch; `run` imports the runtime only when called.
+unreadable files. `check` and `graph` import no torch. More commands come from the ``kprlang.commands``
+entry point group: `kprc run` is the runtime's (`runtime.cli`), so this package never imports it.
 """
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Sequence
 
@@ -81,7 +83,12 @@ def cmd_graph(args: argparse.Namespace) -> int:
         return 2
     if args.format == "png":
         out = Path(args.output or f"{Path(args.file).stem}.{rule_set.name}.png")
-        export.write_png(rule_set, out)
+        try:
+            export.write_png(rule_set, out)
+        except ImportError as e:
+            print(f"kprc graph: PNG output needs matplotlib ({e}); install `kprlang[run]` or use --format dot",
+                  file=sys.stderr)
+            return 2
         print(out)
         return 0
     text = export.to_dot(rule_set) if args.format == "dot" else json.dumps(export.to_json(rule_set), indent=2)
@@ -89,27 +96,6 @@ def cmd_graph(args: argparse.Namespace) -> int:
         export.write_text_atomic(Path(args.output), text + "\n")
     else:
         print(text)
-    return 0
-
-
-def cmd_run(args: argparse.Namespace) -> int:
-    result = compile_file(args.file)
-    if result.program is None:
-        _print_diagnostics([result], "text")
-        return _exit_code([result], False) or 1
-    for d in result.warnings:
-        print(render_text(d, result.source), file=sys.stderr)
-    from runtime.experiment import RunError, run_study  # the torch import happens here
-
-    try:
-        run_study(result.program, out=args.out, budget=args.budget, seed=args.seed, device=args.device,
-                  episodes=args.episodes, progress=not args.no_progress)
-    except RunError as e:
-        print(f"kprc run: {e}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("kprc run: interrupted; rerun the same command to resume from the cached artifacts", file=sys.stderr)
-        return 130
     return 0
 
 
@@ -147,20 +133,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write here (default: stdout; for png FILE-STEM.RULES.png in the current directory)")
     g.set_defaults(func=cmd_graph)
 
-    u = sub.add_parser("run", help="train what is missing, fit KPR, evaluate it under attack",
-                       description="Train the policies the file asks for (cached under the run directory and "
-                       "reused on rerun), fit the fusion models, evaluate every method under every attack, and "
-                       "write results.json, results.csv, report.md and figures/*.png. Interrupt it at any point "
-                       "and rerun the same command to resume.")
-    u.add_argument("file", metavar="FILE")
-    u.add_argument("--budget", choices=("smoke", "cpu", "paper"), default=None,
-                   help="training and evaluation scale (default: the file's experiment budget, else cpu)")
-    u.add_argument("--out", metavar="DIR", default=None, help="run directory (default: runs/<file stem>-<budget>)")
-    u.add_argument("--seed", type=int, default=None, help="master seed (default: the file's, else 0)")
-    u.add_argument("--device", default="auto", help="torch device: auto (cuda when present), cpu, cuda, cuda:1 ...")
-    u.add_argument("--episodes", type=int, default=None, help="evaluation episodes per condition (override)")
-    u.add_argument("--no-progress", action="store_true", help="no progress bars")
-    u.set_defaults(func=cmd_run)
+    commands = {e.name: e for e in entry_points(group="kprlang.commands")}  # one per name, whoever installed it
+    for entry in commands.values():  # `kprc run` lives in the runtime package
+        entry.load()(sub)
     return p
 
 

@@ -22,6 +22,7 @@ from typing import Annotated, Literal, Union
 import networkx as nx
 from pydantic import BaseModel, ConfigDict, Field
 
+from kprlang import registry
 from kprlang.ast import Span
 
 Scalar = Union[bool, int, float, str]
@@ -132,10 +133,10 @@ class EnvSpec(_Frozen):
     span: Span
 
 
-Budget = Literal["smoke", "cpu", "paper"]
-Attack = Literal["fgsm", "pgd", "jitter", "square"]
-Method = Literal["main", "ensemble", "distillation", "adversarial", "mlp_fusion", "kpr"]
-Target = Literal["main", "self"]
+Budget = Literal[tuple(registry.BUDGETS)]  # type: ignore[valid-type]
+Attack = Literal[tuple(registry.ATTACKS)]  # type: ignore[valid-type]
+Method = Literal[registry.METHOD_NAMES]  # type: ignore[valid-type]
+Target = Literal[tuple(registry.TARGETS)]  # type: ignore[valid-type]
 
 
 class Experiment(_Frozen):

@@ -2,7 +2,8 @@
 
 The checker validates `env` declarations, reward events and experiment settings against these tables
 without importing any environment; the runtime's adapters are tested against the same tables (the
-gymnasium id, the action count and meanings, the events they emit).
+gymnasium id, the action count and meanings, the events they emit). `kprlang.registry.ENVIRONMENTS`
+collects them by name.
 """
 
 from __future__ import annotations
@@ -207,49 +208,3 @@ FOODCOURT = EnvVocab(
     paper_episodes=50,
     doc="a serving robot: food from stall x to table x, then the used tray to the tray return",
 )
-
-ENVIRONMENTS: dict[str, EnvVocab] = {
-    v.name: v for v in (GOALGRID, ROADRUNNER, RIVERRAID, SPACEINVADERS, FOODCOURT)
-}
-
-# ---------------------------------------------------------------------------------------------------
-# Learners a `train(...)` policy source may name, with their options.
-
-LEARNERS: dict[str, tuple[Param, ...]] = {
-    "dqn": (
-        Param(name="steps", type="int", min=1, doc="environment steps (all parallel envs together)"),
-        Param(name="lr", type="float", min=0.0, max=1.0),
-        Param(name="gamma", type="float", min=0.0, max=1.0),
-        Param(name="seed", type="int", min=0),
-    ),
-    "ppo": (
-        Param(name="frames", type="int", min=1, doc="emulator frames (the paper: 10M)"),
-        Param(name="lr", type="float", min=0.0, max=1.0),
-        Param(name="gamma", type="float", min=0.0, max=1.0),
-        Param(name="seed", type="int", min=0),
-    ),
-}
-
-# ---------------------------------------------------------------------------------------------------
-# The `experiment { ... }` block.
-
-ATTACKS = ("fgsm", "pgd", "jitter", "square")
-METHODS = ("main", "ensemble", "distillation", "adversarial", "mlp_fusion", "kpr")
-TARGETS = ("main", "self")
-BUDGETS = ("smoke", "cpu", "paper")
-DIFFERENTIABLE_ATTACKS = ("fgsm", "pgd", "jitter")
-
-
-def experiment_params(env: EnvVocab) -> tuple[Param, ...]:
-    """The settings of an `experiment` block, with this environment's defaults."""
-    return (
-        Param(name="eps", type="float", default=env.eps, min=0.0, max=1.0, doc="L-inf radius of the attacks"),
-        Param(name="eps_sweep", type="float", default=env.eps_sweep, min=0.0, max=1.0, is_list=True),
-        Param(name="attacks", type="choice", values=ATTACKS, default=env.attacks, is_list=True),
-        Param(name="methods", type="choice", values=METHODS, default=METHODS, is_list=True),
-        Param(name="targets", type="choice", values=TARGETS, default=("main",), is_list=True),
-        Param(name="episodes", type="int", default=None, min=1, doc="evaluation episodes per condition"),
-        Param(name="budget", type="choice", values=BUDGETS, default="cpu"),
-        Param(name="seed", type="int", default=0, min=0),
-        Param(name="levels", type="str", default=(), is_list=True, doc="rule sets, loosest knowledge first"),
-    )

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from runtime.attacks import AttackSettings
 from runtime.fusion.train import FusionConfig
 from runtime.fusion.vae import VAEConfig
 from runtime.learn.dqn import DQNConfig
@@ -27,10 +28,20 @@ class Budget:
     latent_dim: int = 16
     ensemble_size: int = 5
     train_workers: int = 2
-    """Policies trained in parallel processes (one torch thread each)."""
+    """Policies trained, fusion models fitted and cells evaluated in parallel processes (one torch
+    thread each)."""
+    attacks: AttackSettings = AttackSettings()
+    kpr_hidden: tuple[int, int, int] = (64, 32, 64)
+    """KPRNet's three GCN widths (appendix E)."""
+    kpr_seeds: int = 3
+    """Seeds of the first Graph Multiset pooling."""
+    kpr_heads: int = 4
+    mlp_hidden: tuple[int, ...] = (64, 64)
+    """The MLP fusion baseline's hidden widths."""
+    vae_hidden: int = 256
 
 
-BUDGETS: dict[str, Budget] = {
+BUDGETS: dict[str, Budget] = {  # keyed as kprlang.registry.BUDGETS (a test holds them in step)
     "smoke": Budget(
         name="smoke",
         dqn=DQNConfig.smoke(total_steps=3_000, learning_starts=500, gradient_steps=1),

@@ -14,7 +14,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from runtime.envs.goalgrid import GoalGridBatch
+from gymnasium.vector import VectorEnv
+
+from runtime.envs import to_unit_float
 
 
 class Decider(Protocol):
@@ -47,23 +49,27 @@ class EpisodeStats:
 
 def run_episodes(
     decider: Decider,
-    env: GoalGridBatch,
+    env: VectorEnv,
+    success_of: Callable[[dict, np.ndarray], np.ndarray],
     attack: Callable[[Tensor], Tensor] | None = None,
     device: str = "cpu",
 ) -> EpisodeStats:
-    """Run every episode of a non-autoreset ``env`` batch to its end with ``decider``.
+    """Run every episode of a non-autoreset ``env`` batch (its ``done`` says which have ended) to its
+    end with ``decider``; ``success_of(info, terminated)`` says which episodes ended in success
+    (`runtime.envs.EnvAdapter.success`).
 
     With an ``attack``, the decider sees ``attack(obs)``; the decisions it would have taken on the clean
     observations are computed too, to count the flips.
     """
-    obs = env.reset()
-    returns = np.zeros(env.n, np.float64)
-    success = np.zeros(env.n, bool)
+    obs, _ = env.reset()
+    n, space = env.num_envs, env.single_observation_space
+    returns = np.zeros(n, np.float64)
+    success = np.zeros(n, bool)
     flips = decisions = 0
-    actions = np.zeros(env.n, np.int64)
+    actions = np.zeros(n, np.int64)
     while not env.done.all():
         live = np.flatnonzero(~env.done)  # finished episodes ignore their action: decide for the rest only
-        x = torch.from_numpy(obs[live]).to(device)
+        x = to_unit_float(obs[live], space, device)
         if attack is None:
             chosen = decider.act(x)
         else:
@@ -73,7 +79,7 @@ def run_episodes(
         actions[live] = chosen.cpu().numpy()
         obs, rewards, terminated, _, info = env.step(actions)
         returns += rewards
-        success |= terminated & (info["event_reward"] > 0)
+        success |= success_of(info, terminated)
     return EpisodeStats(returns=returns, success=success, flips=flips, decisions=decisions)
 
 

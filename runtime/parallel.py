@@ -1,8 +1,9 @@
 """Independent jobs in fresh processes (spawn), one torch thread each: the way this runtime uses both
 cores while every result stays a pure function of its job.
 
-What every job of a batch shares (the fusion data, the evaluated deciders) is the batch's *context*:
-sent once per worker, not once per job, and read there with `worker_context`.
+What every job of a batch shares (the fusion data, the evaluated deciders) is the batch's *context*, a
+typed object (`runtime.study.models.FitContext`, `runtime.study.evaluation.EvalContext`): sent once per
+worker, not once per job, and read there with `worker_context`.
 """
 
 from __future__ import annotations
@@ -18,41 +19,40 @@ import torch.multiprocessing
 J = TypeVar("J")
 R = TypeVar("R")
 
-_CONTEXT: dict[str, Any] = {}
+_CONTEXT: list[Any] = [None]
 
 
-def worker_context() -> dict[str, Any]:
+def worker_context() -> Any:
     """The context of the batch this process is working on (`run_parallel`'s ``context``)."""
-    return _CONTEXT
+    return _CONTEXT[0]
 
 
-def _init(context: bytes | dict[str, Any], import_paths: Sequence[str]) -> None:
+def _init(context: bytes | Any, import_paths: Sequence[str]) -> None:
     """Set up a worker: one torch thread, ``import_paths`` on ``sys.path`` (for `rule(...)` policies),
     then the context (unpickled only after the paths are there)."""
     torch.set_num_threads(1)
     for folder in import_paths:
         if folder not in sys.path:
             sys.path.append(folder)
-    _CONTEXT.clear()
-    _CONTEXT.update(pickle.loads(context) if isinstance(context, bytes) else context)
+    _CONTEXT[0] = pickle.loads(context) if isinstance(context, bytes) else context
 
 
 def run_parallel(fn: Callable[[J], R], jobs: Sequence[J], workers: int, on_done: Callable[[J, R], None],
-                 context: dict[str, Any] | None = None, import_paths: Sequence[str] = ()) -> None:
+                 context: Any = None, import_paths: Sequence[str] = ()) -> None:
     """Call ``fn`` on every job (``workers`` processes; in this process when 1 or one job) and hand
     each result to ``on_done`` as soon as it is ready (so a killed run keeps every finished job's
     artifact). ``fn`` must be module-level; it reads ``context`` through `worker_context`."""
     if workers <= 1 or len(jobs) <= 1:
-        _init(context or {}, import_paths)  # in this process: the context as it is, on its device
+        _init(context, import_paths)  # in this process: the context as it is, on its device
         try:
             for job in jobs:
                 on_done(job, fn(job))
         finally:
-            _CONTEXT.clear()
+            _CONTEXT[0] = None
         return
     spawn = torch.multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=spawn, initializer=_init,
-                             initargs=(pickle.dumps(context or {}), list(import_paths))) as pool:
+                             initargs=(pickle.dumps(context), list(import_paths))) as pool:
         futures = {pool.submit(fn, job): job for job in jobs}
         for future in as_completed(futures):
             on_done(futures[future], future.result())

@@ -10,8 +10,9 @@ maps an observation batch ``(B, *in_shape)`` (float32, values in [0, 1]) to acti
   al., 2015): conv 32 8x8 stride 4, conv 64 4x4 stride 2, conv 64 3x3 stride 1, Linear 512, each with a
   ReLU, then Linear to the logits.
 
-A checkpoint is ``{"spec": spec, "state_dict": ..., "meta": meta}`` written with `torch.save` and read
-back with ``torch.load(weights_only=True)``, so loading never runs pickled code.
+A checkpoint is ``{"format": version, "spec": spec, "state_dict": ..., "meta": meta}`` written with
+`torch.save` and read back with ``torch.load(weights_only=True)``, so loading never runs pickled code;
+fusion models use the same format with their constructor settings as the spec (`load_into`).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import torch
 from torch import nn
 
 from kprlang.files import write_bytes_atomic
+from runtime.store import FORMAT_VERSION
 
 
 class CheckpointError(ValueError):
@@ -81,12 +83,42 @@ def build_network(spec: dict[str, Any]) -> nn.Module:
 
 
 def save_checkpoint(path: str | os.PathLike[str], net: nn.Module, spec: dict[str, Any], meta: dict[str, Any] | None = None) -> None:
-    """Write ``{"spec", "state_dict", "meta"}`` to ``path`` atomically (temp file in the same folder,
-    then `os.replace`). ``meta`` must hold only plain data (str, numbers, lists, dicts, tensors)."""
-    payload = {"spec": spec, "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()}, "meta": meta}
+    """Write ``{"format", "spec", "state_dict", "meta"}`` to ``path`` atomically (temp file in the same
+    folder, then `os.replace`): the one checkpoint format of every network the runtime saves, policies
+    and fusion models alike. ``meta`` must hold only plain data (str, numbers, lists, dicts, tensors)."""
+    payload = {"format": FORMAT_VERSION, "spec": spec,
+               "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()}, "meta": meta}
     buf = io.BytesIO()
     torch.save(payload, buf)
     write_bytes_atomic(Path(path), buf.getvalue())
+
+
+def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The checkpoint's ``{"spec", "state_dict", "meta"}``, read with ``weights_only=True``; a
+    `CheckpointError` naming the file when it is missing, unreadable or not of that shape."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        payload = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as e:
+        raise CheckpointError(f"checkpoint {path} cannot be read: {e}") from e
+    if not isinstance(payload, dict) or not {"spec", "state_dict"} <= payload.keys():
+        raise CheckpointError(f"checkpoint {path} is not a {{'spec', 'state_dict', 'meta'}} dict")
+    return payload
+
+
+def load_into(path: str | os.PathLike[str], module: nn.Module, spec: dict[str, Any]) -> dict[str, Any] | None:
+    """Load a checkpoint into ``module``, which the caller built from ``spec`` (a fusion model); the
+    stored spec must be the same. Returns the checkpoint's meta."""
+    payload = read_checkpoint(path)
+    if payload["spec"] != spec:
+        raise CheckpointError(f"checkpoint {path} was saved for {payload['spec']!r}, not {spec!r}")
+    try:
+        module.load_state_dict(payload["state_dict"])
+    except (RuntimeError, TypeError) as e:
+        raise CheckpointError(f"checkpoint {path} does not fit its module: {e}") from e
+    return payload.get("meta")
 
 
 def freeze(net: nn.Module) -> nn.Module:
@@ -98,20 +130,12 @@ def freeze(net: nn.Module) -> nn.Module:
 
 
 def load_checkpoint(path: str | os.PathLike[str]) -> tuple[nn.Module, dict[str, Any], dict[str, Any] | None]:
-    """Read a checkpoint written by `save_checkpoint`: returns (network on the CPU, spec, meta).
+    """Read a policy checkpoint: returns (network on the CPU, spec, meta).
 
     Raises `CheckpointError` naming the file when it is missing, cannot be read with
     ``weights_only=True``, lacks the spec or state dict, or its weights do not fit its spec.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} does not exist")
-    try:
-        payload = torch.load(path, weights_only=True, map_location="cpu")
-    except Exception as e:
-        raise CheckpointError(f"checkpoint {path} cannot be read: {e}") from e
-    if not isinstance(payload, dict) or not {"spec", "state_dict"} <= payload.keys():
-        raise CheckpointError(f"checkpoint {path} is not a {{'spec', 'state_dict', 'meta'}} dict")
+    payload = read_checkpoint(path)
     spec = payload["spec"]
     try:
         net = build_network(spec)

@@ -6,7 +6,8 @@ Every file is written atomically; the figures are matplotlib (Agg) PNGs:
   with ``target = main`` (figure 4 C);
 * ``fig4_de.png``: KPR's return per knowledge level, benign and attacked (figure 4 D/E);
 * ``return_vs_eps_<attack>_<target>.png``: normalised return of every method against eps;
-* ``flip_rate_<target>.png``: the fraction of decisions each attack changed, per method, at the study's eps.
+* ``flip_rate_<target>.png``: the fraction of decisions each attack changed, per method, at the study's eps;
+* ``learning_curve_<policy>.png``: each trained policy's episodic return and TD loss against env steps.
 """
 
 from __future__ import annotations
@@ -16,25 +17,22 @@ import io
 from pathlib import Path
 from typing import Callable
 
-from kprlang import ir
+from kprlang import ir, registry
 from kprlang.files import write_bytes_atomic, write_text_atomic
+from runtime.logs import read_metrics
 from runtime.results import Results, Row
 
 COLUMNS = ("method", "level", "attack", "eps", "target", "episodes", "mean_return", "stderr", "success_rate",
            "normalized_return", "flip_rate", "seed", "budget")
 
 
-def label(row: Row) -> str:
-    if row.method == "kpr":
-        return f"KPR ({row.level})"
-    if row.method == "kpr_no_state":
-        return f"KPR ({row.level}, no state node)"
-    return {"main": "main policy", "ensemble": "ensemble (5 seeds)", "distillation": "policy distillation",
-            "adversarial": "adversarial training", "mlp_fusion": "MLP fusion"}.get(row.method, row.method)
+def label(row: Row, results: Results) -> str:
+    """The method's name in the report (`kprlang.registry.METHODS`)."""
+    return registry.METHODS[row.method].label_for(row.level, results.ensemble_size)
 
 
 def attack_name(attack: str) -> str:
-    return {"fgsm": "FGSM", "pgd": "PGD", "jitter": "Jitter", "square": "Square"}.get(attack, attack)
+    return registry.ATTACKS[attack].label
 
 
 def _csv(results: Results) -> str:
@@ -49,7 +47,7 @@ def _csv(results: Results) -> str:
 def _methods(results: Results) -> list[str]:
     seen: dict[str, None] = {}
     for r in results.rows:
-        seen.setdefault(label(r))
+        seen.setdefault(label(r, results))
     return list(seen)
 
 
@@ -73,14 +71,14 @@ def _cell(r: Row) -> str:
 
 
 def _benign(results: Results) -> dict[str, Row]:
-    return {label(r): r for r in results.rows if r.attack == "none"}
+    return {label(r, results): r for r in results.rows if r.attack == "none"}
 
 
 def _table(results: Results, target: str | None, attack: str) -> str:
     """Methods x (benign, ``attack`` at each eps): mean return (standard error) · normalised · success."""
     attacked = [r for r in results.rows if r.attack == attack and r.target == target]
     eps_values = sorted({r.eps for r in attacked})
-    cols = [_benign(results)] + [{label(r): r for r in attacked if r.eps == e} for e in eps_values]
+    cols = [_benign(results)] + [{label(r, results): r for r in attacked if r.eps == e} for e in eps_values]
     head = ["method", "benign"] + [f"{attack_name(attack)} eps={e:g}" for e in eps_values]
     return _grid(results, head, cols, lambda r: f"{_cell(r)} · {100 * r.success_rate:.0f}%")
 
@@ -88,7 +86,7 @@ def _table(results: Results, target: str | None, attack: str) -> str:
 def _paper_table(results: Results, target: str, attacks: tuple[str, ...], eps: float) -> str:
     """The paper's table 1/2: methods x (benign, every attack at the study's eps), mean return (standard
     error) · normalised return."""
-    cols = [_benign(results)] + [{label(r): r for r in results.rows if r.attack == a and r.target == target
+    cols = [_benign(results)] + [{label(r, results): r for r in results.rows if r.attack == a and r.target == target
                                   and r.eps == eps} for a in attacks]
     head = ["method", "benign"] + [attack_name(a) for a in attacks]
     return _grid(results, head, cols, _cell)
@@ -109,8 +107,7 @@ def _markdown(results: Results, program: ir.Program) -> str:
         " · success rate.",
     ]
     for target in exp.targets:
-        what = "the paper's setting: computed on the main policy, fed to every method" if target == "main" \
-            else "adaptive: computed on each method's own differentiable path"
+        what = registry.TARGETS[target]
         parts += ["", f"## Table: every attack at eps = {exp.eps:g}, target = {target}", "",
                   f"Mean return (standard error) · normalised return over {results.episodes} episodes; {what}.", "",
                   _paper_table(results, target, exp.attacks, exp.eps)]
@@ -135,7 +132,20 @@ def _figure_names(results: Results, program: ir.Program) -> list[str]:
     names = ["fig4_bc.png", "fig4_de.png"]
     names += [f"return_vs_eps_{a}_{t}.png" for a in exp.attacks for t in exp.targets]
     names += [f"flip_rate_{t}.png" for t in exp.targets]
-    return names
+    return names + ["learning_curve_<policy>.png"]
+
+
+def _learning_curve(name: str, curve: Path) -> bytes:
+    import matplotlib.pyplot as plt
+
+    metrics = read_metrics(curve)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    for ax, key in zip(axes, ("charts/episodic_return", "losses/td_loss")):
+        ax.plot(metrics.get("global_step", []), metrics.get(key, []))
+        ax.set_xlabel("environment steps")
+        ax.set_title(key)
+    fig.suptitle(name)
+    return _png(fig)
 
 
 def _png(fig) -> bytes:
@@ -158,7 +168,7 @@ def _figures(results: Results, program: ir.Program) -> dict[str, bytes]:
     attack, target = exp.attacks[0], exp.targets[0]
     rows = results.rows
     benign = _benign(results)
-    hit = {label(r): r for r in rows if r.attack == attack and r.target == target and r.eps == exp.eps}
+    hit = {label(r, results): r for r in rows if r.attack == attack and r.target == target and r.eps == exp.eps}
     out: dict[str, bytes] = {}
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
@@ -187,7 +197,7 @@ def _figures(results: Results, program: ir.Program) -> dict[str, bytes]:
         for t in exp.targets:
             fig, ax = plt.subplots(figsize=(6.5, 4.2))
             for m in _methods(results):
-                pts = sorted((r.eps, r.normalized_return) for r in rows if label(r) == m and r.attack == a and r.target == t)
+                pts = sorted((r.eps, r.normalized_return) for r in rows if label(r, results) == m and r.attack == a and r.target == t)
                 pts = [(0.0, benign[m].normalized_return)] + pts
                 ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=m)
             ax.set_xlabel("eps (L-inf)")
@@ -202,7 +212,7 @@ def _figures(results: Results, program: ir.Program) -> dict[str, bytes]:
         names = _methods(results)
         width = 0.8 / max(1, len(exp.attacks))
         for i, a in enumerate(exp.attacks):
-            vals = [next((r.flip_rate for r in rows if label(r) == m and r.attack == a and r.target == t
+            vals = [next((r.flip_rate for r in rows if label(r, results) == m and r.attack == a and r.target == t
                           and r.eps == exp.eps), 0.0) for m in names]
             ax.bar([j + i * width for j in range(len(names))], vals, width, label=attack_name(a))
         ax.set_xticks([j + 0.4 - width / 2 for j in range(len(names))], names, rotation=35, ha="right", fontsize=8)
@@ -214,9 +224,12 @@ def _figures(results: Results, program: ir.Program) -> dict[str, bytes]:
     return out
 
 
-def write_report(results: Results, program: ir.Program, run_dir: Path) -> None:
+def write_report(results: Results, program: ir.Program, run_dir: Path, curves: dict[str, Path]) -> None:
+    """Everything of the module docstring; ``curves``: each trained policy's metrics CSV."""
     write_text_atomic(run_dir / "results.json", results.model_dump_json(indent=2) + "\n")
     write_text_atomic(run_dir / "results.csv", _csv(results))
     for name, data in _figures(results, program).items():
         write_bytes_atomic(run_dir / "figures" / name, data)
+    for name, curve in curves.items():
+        write_bytes_atomic(run_dir / "figures" / f"learning_curve_{name}.png", _learning_curve(name, curve))
     write_text_atomic(run_dir / "report.md", _markdown(results, program))

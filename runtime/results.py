@@ -9,8 +9,7 @@ class Row(BaseModel):
     model_config = ConfigDict(frozen=True)
 
     method: str
-    """main, ensemble, adversarial, distillation, mlp_fusion, kpr, kpr_no_state (the ablation without
-    the state node)."""
+    """A `kprlang.registry.METHODS` key (``kpr_no_state``: KPR without the state node)."""
     level: str | None
     """The knowledge level (rule set) of a KPR row; for mlp_fusion, the rule set whose aux tasks it reads."""
     attack: str
@@ -39,6 +38,8 @@ class Results(BaseModel):
     seed: int
     device: str
     episodes: int
+    ensemble_size: int
+    """Members of the ensemble method (the budget's)."""
     random_return: float
     rows: tuple[Row, ...]
     timings: dict[str, float]
@@ -46,6 +47,6 @@ class Results(BaseModel):
     training: dict[str, dict]
     """Per trained policy and fusion model: what it reached in training (return, accuracy, seconds)."""
     machine: dict[str, str]
-    """Where the numbers were computed (`runtime.experiment.describe_machine`): trained weights, and so
+    """Where the numbers were computed (`runtime.study.plan.describe_machine`): trained weights, and so
     every row, are bit-reproducible on one machine but may differ in the last bits between CPUs whose
     kernels round differently, so compare runs from different machines within their standard errors."""

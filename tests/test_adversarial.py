@@ -4,11 +4,15 @@ import pytest
 import torch
 from torch import nn
 
-from runtime.envs.goalgrid import MAIN_REWARD
+from runtime.envs.goalgrid import MAIN_REWARD, GoalGridBatch
 from runtime.learn.adversarial import AdversarialConfig, UnionAdversary
 from runtime.learn.dqn import DQNConfig, train_dqn
 
 CONFIG = DQNConfig.smoke(total_steps=1_600, learning_starts=400)
+
+
+def MAKE(n, rng):  # noqa: N802  (the training env factory of the main task)
+    return GoalGridBatch(n, MAIN_REWARD, seed=rng)
 
 
 def _weights(net: nn.Module) -> list[torch.Tensor]:
@@ -51,12 +55,12 @@ class _Identity:
 
 
 def test_the_objective_mixes_clean_and_adversarial_td_losses():
-    plain, _ = train_dqn(MAIN_REWARD, CONFIG)
-    same, _ = train_dqn(MAIN_REWARD, CONFIG, adversary=_Identity())
+    plain, _ = train_dqn(MAKE, CONFIG)
+    same, _ = train_dqn(MAKE, CONFIG, adversary=_Identity())
     assert all(torch.equal(a, b) for a, b in zip(_weights(plain), _weights(same)))
     union = UnionAdversary(AdversarialConfig(eps=0.05, seed=3))
-    robust, _ = train_dqn(MAIN_REWARD, CONFIG, adversary=union)
+    robust, _ = train_dqn(MAKE, CONFIG, adversary=union)
     assert not all(torch.equal(a, b) for a, b in zip(_weights(plain), _weights(robust)))
     assert sum(union.counts.values()) > 0 and min(union.counts.values()) > 0
-    again, _ = train_dqn(MAIN_REWARD, CONFIG, adversary=UnionAdversary(AdversarialConfig(eps=0.05, seed=3)))
+    again, _ = train_dqn(MAKE, CONFIG, adversary=UnionAdversary(AdversarialConfig(eps=0.05, seed=3)))
     assert all(torch.equal(a, b) for a, b in zip(_weights(robust), _weights(again)))

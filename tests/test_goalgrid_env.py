@@ -21,12 +21,12 @@ def _place(env: GoalGridBatch, agent, objects) -> np.ndarray:
     """Put the agent and the objects [(row, col, triple index), ...] of episode 0 where the test says."""
     env.reset()
     env.agent[0] = agent
-    env.object_planes[0] = 0.0
+    env.object_planes[0] = 0
     for j, (r, c, t) in enumerate(objects):
         env.object_pos[0, j] = (r, c)
         env.object_triple[0, j] = t
         for a, v in enumerate(TRIPLES[t]):
-            env.object_planes[0, 1 + a * 4 + v, r, c] = 1.0
+            env.object_planes[0, 1 + a * 4 + v, r, c] = 1
     return env._obs()
 
 
@@ -38,7 +38,7 @@ def test_moves_walls_and_step_cost():
     env.step(np.array([3]))  # RIGHT
     obs, *_ = env.step(np.array([1]))  # DOWN
     assert tuple(env.agent[0]) == (1, 1) and obs[0, 0, 1, 1] == 1 and obs[0, 0].sum() == 1
-    assert obs.shape == (1, N_PLANES, 7, 7) and obs.dtype == np.float32
+    assert obs.shape == (1, N_PLANES, 7, 7) and obs.dtype == np.uint8  # {0, 1} planes, stored exactly
 
 
 @pytest.mark.parametrize("target, expected", [(ORANGE_STAR_T, 10 - 1), (BLUE_DIAMOND_O, -10 - 1)])
@@ -92,7 +92,7 @@ def test_autoreset_returns_the_next_episode_and_keeps_the_final_obs():
 
 def test_seeded_batches_are_identical():
     a, b = GoalGridBatch(64, MAIN_REWARD, seed=7), GoalGridBatch(64, MAIN_REWARD, seed=7)
-    assert np.array_equal(a.reset(), b.reset())
+    assert np.array_equal(a.reset()[0], b.reset()[0])
     acts = np.random.default_rng(0).integers(4, size=(20, 64))
     for x in acts:
         assert all(np.array_equal(u, v) for u, v in zip(a.step(x)[:4], b.step(x)[:4]))
@@ -110,3 +110,14 @@ def test_gymnasium_env_is_registered_passes_the_checker_and_emits_events():
         if term or trunc:
             env.reset()
     assert events and all(e["name"] == "reach" and set(e["args"]) == {"color", "shape", "letter"} for e in events)
+
+
+def test_the_batch_is_a_gymnasium_vector_env_with_same_step_autoreset():
+    from gymnasium.vector import AutoresetMode, VectorEnv
+
+    env = GoalGridBatch(3, MAIN_REWARD, seed=0)
+    assert isinstance(env, VectorEnv) and env.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+    obs, info = env.reset(seed=5)
+    assert obs.dtype == np.uint8 and env.single_observation_space.contains(obs[0]) and info == {}
+    assert env.observation_space.shape == (3, *env.single_observation_space.shape) and env.single_action_space.n == 4
+    assert np.array_equal(obs, GoalGridBatch(3, MAIN_REWARD, seed=1).reset(seed=5)[0])  # reset(seed) reseeds

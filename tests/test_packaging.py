@@ -1,4 +1,5 @@
-"""A non-editable install works: the grammar ships inside the wheel and `kprc check` runs from it."""
+"""A non-editable install works: the grammar ships inside the wheel and `kprc check` runs from it; the
+compiler alone (no `run` extra) installs and checks without torch."""
 
 import subprocess
 import sys
@@ -13,7 +14,7 @@ def test_wheel_ships_the_grammar_and_checks_from_it(tmp_path):
                     "-w", str(tmp_path)], check=True, capture_output=True)
     (wheel,) = tmp_path.glob("kprlang-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
-    assert "kprlang/grammars/kpr.lark" in names and "runtime/experiment.py" in names
+    assert "kprlang/grammars/kpr.lark" in names and "runtime/study/__init__.py" in names
     site = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(site)
     code = ("import sys, kprlang; assert kprlang.__file__.startswith(sys.argv[1]), kprlang.__file__;"
@@ -21,3 +22,21 @@ def test_wheel_ships_the_grammar_and_checks_from_it(tmp_path):
     r = subprocess.run([sys.executable, "-I", "-c", f"import sys; sys.path.insert(0, {str(site)!r}); {code}",
                         str(site), str(ROOT / "knowledge" / "goalgrid.kpr")], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_the_compiler_installs_and_checks_without_the_runtime(tmp_path):
+    """`pip install .` with no extra: lark, pydantic and networkx only; `kprc check` works, `kprc run`
+    says which extra it needs."""
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    pip = subprocess.run([str(venv / "bin" / "pip"), "install", "-q", str(ROOT)], capture_output=True, text=True)
+    assert pip.returncode == 0, pip.stderr[-2000:]
+    py = str(venv / "bin" / "python")
+    missing = subprocess.run([py, "-c", "import importlib.util as u; print([m for m in ('torch', 'numpy', 'gymnasium', "
+                              "'matplotlib') if u.find_spec(m)])"], capture_output=True, text=True, check=True)
+    assert missing.stdout.strip() == "[]"
+    files = sorted(str(p) for p in (ROOT / "knowledge").glob("*.kpr"))
+    check = subprocess.run([str(venv / "bin" / "kprc"), "check", *files], capture_output=True, text=True, cwd=tmp_path)
+    assert check.returncode == 0, check.stdout + check.stderr
+    run = subprocess.run([str(venv / "bin" / "kprc"), "run", files[0]], capture_output=True, text=True, cwd=tmp_path)
+    assert run.returncode == 2 and "pip install 'kprlang[run]'" in run.stderr

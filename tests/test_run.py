@@ -15,7 +15,7 @@ import torch
 
 from kprlang import compile_file, compile_text
 from kprlang.cli import main as kprc
-from runtime.experiment import RunError, run_study
+from runtime.study import RunError, run_study
 from runtime.policies import build_network, save_checkpoint
 
 ROOT = Path(__file__).parent.parent
@@ -128,24 +128,32 @@ def test_rule_that_cannot_be_imported_or_has_the_wrong_shape(tmp_path):
     assert "returned shape (8, 3)" in msg and "expected (8, 4)" in msg
 
 
-def test_unregistered_env_id_and_mismatched_action_space(tmp_path):
-    star = 'task T3 "star" { reward = 10 * reach(shape=star) - 1 }'
-    msg = _run_error(tmp_path, _program(tmp_path, star, 'env goalgrid "kpr/NoSuchGrid-v0" { size = 5, max_steps = 12 }'))
-    assert "bad.kpr:2:1" in msg and "not registered" in msg
-
-    class FiveActions(gymnasium.Env):
+def test_a_decorative_gym_id_is_refused_at_check_and_at_run(tmp_path):
+    """The id in the file is the one that runs: another registered env with 4 actions is not silently
+    replaced by the gridworld."""
+    class FourActions(gymnasium.Env):
         observation_space = gymnasium.spaces.Box(0, 1, (1,))
-        action_space = gymnasium.spaces.Discrete(5)
+        action_space = gymnasium.spaces.Discrete(4)
 
-        def __init__(self, **kwargs):
-            pass
-
-    gymnasium.register(id="kpr/TestFiveActions-v0", entry_point=FiveActions)
+    gymnasium.register(id="my/Other-v0", entry_point=FourActions)
     try:
-        msg = _run_error(tmp_path, _program(tmp_path, star, 'env goalgrid "kpr/TestFiveActions-v0" { size = 5, max_steps = 12 }'))
+        text = TINY.read_text().replace('"kpr/GoalGrid-v0"', '"my/Other-v0"')
+        compiled = compile_text(text, "other.kpr")
+        assert [(d.code, d.span.line, d.span.col) for d in compiled.diagnostics] == [("E116", 2, 14)]
+        assert 'runs "kpr/GoalGrid-v0", not "my/Other-v0"' in compiled.diagnostics[0].message
+        program = compile_file(TINY).program  # a program whose env id was changed after checking
+        forged = program.model_copy(update={"env": program.env.model_copy(update={"gym_id": "my/Other-v0"})})
+        msg = _run_error(tmp_path, forged)
+        assert "tiny.kpr:2:1" in msg and "runs 'kpr/GoalGrid-v0', not 'my/Other-v0'" in msg
     finally:
-        del gymnasium.registry["kpr/TestFiveActions-v0"]
-    assert "Discrete(5)" in msg and "declares 4 actions" in msg
+        del gymnasium.registry["my/Other-v0"]
+
+
+def test_a_learner_the_env_has_no_implementation_of_is_a_check_error():
+    text = TINY.read_text().replace("- 1\n}", "- 1\n    policy = train(ppo)\n}", 1)
+    compiled = compile_text(text, "ppo.kpr")
+    assert [d.code for d in compiled.diagnostics] == ["E115"]
+    assert compiled.diagnostics[0].message == "learner 'ppo' is not implemented for env goalgrid"
 
 
 def test_rule_policies_are_used_as_constants(tmp_path):
@@ -191,8 +199,46 @@ def test_a_rule_based_main_policy_is_distilled_and_attacked_by_square(tmp_path):
     assert distilled.mean_return == pytest.approx(main.mean_return)  # the student learned 'always right'
 
 
-def test_the_runtime_implements_every_attack_the_language_names():
-    from kprlang.vocab import ATTACKS as DECLARED
+def test_the_runtime_implements_every_name_the_registry_declares():
+    from kprlang import registry
     from runtime.attacks import ATTACKS
+    from runtime.budgets import BUDGETS
+    from runtime.envs import ADAPTERS
 
-    assert set(ATTACKS) == set(DECLARED)
+    assert set(ATTACKS) == set(registry.ATTACKS)
+    assert set(BUDGETS) == set(registry.BUDGETS) and all(b.name == k for k, b in BUDGETS.items())
+    assert set(ADAPTERS) == set(registry.runnable_envs())
+    assert all(a.vocab is registry.ENVIRONMENTS[name] for name, a in ADAPTERS.items())
+
+
+def test_artifact_keys_cover_their_inputs(tmp_path):
+    """Changing a formula refits only the fusion models that read it (no policy is touched); changing
+    PGD's step count re-evaluates only the PGD cells."""
+    import dataclasses
+
+    from runtime.attacks import AttackSettings
+    from runtime.budgets import BUDGETS
+
+    base = TINY.read_text().replace("attacks = [fgsm]", "attacks = [fgsm, pgd]").replace(
+        "methods = [main, ensemble, distillation, adversarial, mlp_fusion, kpr]", "methods = [main, mlp_fusion, kpr]")
+    out = tmp_path / "run"
+
+    def run(text: str, budget=BUDGETS["smoke"]):
+        program = compile_text(text, str(tmp_path / "tiny.kpr")).program
+        run_study(program, out=out, budget=budget, progress=False)
+        return {p.relative_to(out): p.stat().st_mtime_ns for p in out.rglob("*") if p.suffix in (".pt", ".json")
+                and p.parent.name in ("policies", "fusion", "eval")}
+
+    first = run(base)
+    changed = run(base.replace("r2: TM -> T3 & T6", "r2: TM -> T3 & !T2"))
+    new = {p for p in changed if first.get(p) != changed[p]}
+    assert {p.parent.name for p in new} == {"fusion", "eval"}
+    assert {p.name.rsplit("-", 1)[0] for p in new if p.parent.name == "fusion"} == {"kpr-two", "kpr-two-no-state"}
+    assert all(changed[p] == first[p] for p in first if p.parent.name == "policies")
+
+    steps = dataclasses.replace(BUDGETS["smoke"], attacks=AttackSettings(pgd_steps=3))
+    again = run(base.replace("r2: TM -> T3 & T6", "r2: TM -> T3 & !T2"), steps)
+    new = {p for p in again if changed.get(p) != again[p]}
+    rows = json.loads((out / "results.json").read_text())["rows"]
+    assert new and all(p.parent.name == "eval" for p in new)
+    assert len(new) == sum(r["attack"] == "pgd" for r in rows)  # one cell per PGD row, nothing else

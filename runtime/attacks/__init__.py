@@ -6,6 +6,7 @@ observations to ``(B, |A|)`` logits. `make_attack` builds one by the name a .kpr
 """
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -17,21 +18,36 @@ from runtime.attacks.square import Square
 
 Attack = Callable[[Callable[[Tensor], Tensor], Tensor], Tensor]
 
-ATTACKS: dict[str, Callable[[float, torch.Generator], Attack]] = {
-    "fgsm": lambda eps, generator: FGSM(eps),
-    "pgd": lambda eps, generator: PGD(eps, generator=generator),
-    "jitter": lambda eps, generator: Jitter(eps, generator=generator),
-    "square": lambda eps, generator: Square(eps, generator=generator),
+
+@dataclass(frozen=True)
+class AttackSettings:
+    """The attacks' own settings, the paper's defaults (appendix D): PGD and Jitter 10 steps of eps/4
+    from a random start, Square 100 queries per decision. Part of every evaluation cell's key."""
+
+    pgd_steps: int = 10
+    jitter_steps: int = 10
+    square_queries: int = 100
+
+    def of(self, attack: str) -> dict[str, int]:
+        """The settings of one attack, as its constructor's keyword arguments (and its cells' key)."""
+        return {"fgsm": {}, "pgd": {"steps": self.pgd_steps}, "jitter": {"steps": self.jitter_steps},
+                "square": {"n_queries": self.square_queries}}[attack]
+
+
+ATTACKS: dict[str, Callable[[float, torch.Generator, AttackSettings], Attack]] = {
+    "fgsm": lambda eps, generator, s: FGSM(eps),
+    "pgd": lambda eps, generator, s: PGD(eps, generator=generator, **s.of("pgd")),
+    "jitter": lambda eps, generator, s: Jitter(eps, generator=generator, **s.of("jitter")),
+    "square": lambda eps, generator, s: Square(eps, generator=generator, **s.of("square")),
 }
-"""The attacks by their .kpr names, with the paper's defaults (appendix D): PGD and Jitter 10 steps of
-eps/4 from a random start, Square 100 queries per decision. FGSM draws no random numbers."""
+"""The attacks by their `kprlang.registry.ATTACKS` names. FGSM draws no random numbers."""
 
 
-def make_attack(name: str, eps: float, generator: torch.Generator) -> Attack:
+def make_attack(name: str, eps: float, generator: torch.Generator, settings: AttackSettings = AttackSettings()) -> Attack:
     """The attack ``name`` at radius ``eps``; a ValueError names an unknown attack or a bad eps."""
     if name not in ATTACKS:
         raise ValueError(f"unknown attack {name!r}; known: {', '.join(ATTACKS)}")
-    return ATTACKS[name](eps, generator)
+    return ATTACKS[name](eps, generator, settings)
 
 
-__all__ = ["ATTACKS", "Attack", "FGSM", "PGD", "Jitter", "Square", "check_eps", "make_attack"]
+__all__ = ["ATTACKS", "Attack", "AttackSettings", "FGSM", "PGD", "Jitter", "Square", "check_eps", "make_attack"]

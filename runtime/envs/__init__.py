@@ -1,10 +1,16 @@
-"""Environments the runtime trains and evaluates on; importing this registers their gymnasium ids."""
+"""The environments the runtime trains and evaluates on, by vocabulary name (`ADAPTERS`); importing
+this registers their gymnasium ids."""
 
 import gymnasium
 
-from runtime.envs.goalgrid import MAIN_REWARD, GoalGridBatch, GoalGridEnv
+from runtime.envs.base import EnvAdapter, to_unit_float
+from runtime.envs.goalgrid import MAIN_REWARD, GoalGridAdapter, GoalGridBatch, GoalGridEnv
 
-if "kpr/GoalGrid-v0" not in gymnasium.registry:
-    gymnasium.register(id="kpr/GoalGrid-v0", entry_point="runtime.envs.goalgrid:GoalGridEnv")
+ADAPTERS: dict[str, type[EnvAdapter]] = {a.vocab.name: a for a in (GoalGridAdapter,)}
+"""One adapter per runnable vocabulary of `kprlang.registry.ENVIRONMENTS`."""
 
-__all__ = ["MAIN_REWARD", "GoalGridBatch", "GoalGridEnv"]
+for _adapter in ADAPTERS.values():
+    if _adapter.vocab.gym_id not in gymnasium.registry:
+        gymnasium.register(id=_adapter.vocab.gym_id, entry_point=_adapter.entry_point)
+
+__all__ = ["ADAPTERS", "MAIN_REWARD", "EnvAdapter", "GoalGridAdapter", "GoalGridBatch", "GoalGridEnv", "to_unit_float"]

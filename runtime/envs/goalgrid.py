@@ -6,7 +6,7 @@ DOWN (row+1), LEFT (col-1) or RIGHT (col+1); a move into the wall leaves it in p
 object fires ``reach(color=c, shape=s, letter=l)`` with that object's attributes and terminates the
 episode; after ``max_steps`` steps the episode is truncated.
 
-Observation: float32 ``(C, size, size)`` with ``C = 1 + 4 + 4 + 4 = 13`` planes in {0, 1}: plane 0 is
+Observation: uint8 ``(C, size, size)`` with ``C = 1 + 4 + 4 + 4 = 13`` planes in {0, 1}: plane 0 is
 the agent, planes 1-4 the colors, 5-8 the shapes, 9-12 the letters (in vocabulary order). An object sets
 its color, shape and letter plane at its cell.
 
@@ -37,9 +37,11 @@ from typing import Any
 import gymnasium
 import numpy as np
 from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
 
 from kprlang.ir import Event, Reward, RewardTerm
-from kprlang.vocab import GOALGRID_COLORS, GOALGRID_LETTERS, GOALGRID_SHAPES
+from kprlang.vocab import GOALGRID, GOALGRID_COLORS, GOALGRID_LETTERS, GOALGRID_SHAPES
+from runtime.envs.base import EnvAdapter
 
 ATTRIBUTES: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("color", GOALGRID_COLORS),
@@ -127,13 +129,14 @@ class Layout:
         return len(self.candidates)
 
 
-class GoalGridBatch:
-    """``n`` independent goal-grid episodes stepped together.
+class GoalGridBatch(VectorEnv):
+    """``num_envs`` independent goal-grid episodes stepped together, a gymnasium `VectorEnv`.
 
-    ``autoreset=True`` (training): an episode that ends restarts at once; the observation returned for
-    it is the new episode's first, and ``info["final_obs"]`` holds the last observation of the one that
-    ended. ``autoreset=False`` (evaluation): an ended episode stays done; later steps ignore its action,
-    pay it 0 reward and report it neither terminated nor truncated again (see `done`).
+    ``autoreset=True`` (training): gymnasium's same-step autoreset, an episode that ends restarts at
+    once; the observation returned for it is the new episode's first, and ``info["final_obs"]`` holds
+    the last observation of the one that ended. ``autoreset=False`` (evaluation): an ended episode
+    stays done; later steps ignore its action, pay it 0 reward and report it neither terminated nor
+    truncated again (see `done`).
 
     `step` returns ``info`` with, per index:
 
@@ -145,16 +148,19 @@ class GoalGridBatch:
       episode ended).
     """
 
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+
     def __init__(
         self,
-        n: int,
+        num_envs: int,
         reward: Reward = MAIN_REWARD,
         size: int = 7,
         max_steps: int = 30,
         seed: int | np.random.Generator | None = None,
         autoreset: bool = True,
     ) -> None:
-        self.n, self.size, self.max_steps, self.autoreset = n, size, max_steps, autoreset
+        n = num_envs
+        self.num_envs, self.size, self.max_steps, self.autoreset = n, size, max_steps, autoreset
         self.reward = reward
         self.layout = Layout.for_reward(reward)
         if size * size < 1 + self.layout.n_objects:
@@ -164,23 +170,22 @@ class GoalGridBatch:
         self.agent = np.zeros((n, 2), np.int64)  # (row, col)
         self.object_pos = np.zeros((n, k, 2), np.int64)
         self.object_triple = np.zeros((n, k), np.int64)  # index into TRIPLES
-        self.object_planes = np.zeros((n, N_PLANES - 1, size, size), np.float32)
+        self.object_planes = np.zeros((n, N_PLANES - 1, size, size), np.uint8)
         self.t = np.zeros(n, np.int64)
         self.done = np.zeros(n, bool)
         """With autoreset=False: which episodes have ended."""
+        self.single_observation_space = spaces.Box(0, 1, shape=(N_PLANES, size, size), dtype=np.uint8)
+        self.single_action_space = spaces.Discrete(len(MOVES))
+        self.observation_space = spaces.Box(0, 1, shape=(n, N_PLANES, size, size), dtype=np.uint8)
+        self.action_space = spaces.MultiDiscrete(np.full(n, len(MOVES)))
 
-    @property
-    def observation_shape(self) -> tuple[int, int, int]:
-        return (N_PLANES, self.size, self.size)
-
-    @property
-    def n_actions(self) -> int:
-        return len(MOVES)
-
-    def reset(self) -> np.ndarray:
-        """Start all ``n`` episodes; returns obs (n, C, size, size)."""
-        self._start(np.arange(self.n))
-        return self._obs()
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start all ``num_envs`` episodes (from a new generator when ``seed`` is given); returns obs
+        (n, C, size, size) and an empty info."""
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self._start(np.arange(self.num_envs))
+        return self._obs(), {}
 
     def _start(self, idx: np.ndarray) -> None:
         """Lay out new episodes at indices ``idx``: agent and objects on distinct random cells."""
@@ -191,21 +196,21 @@ class GoalGridBatch:
         self.object_pos[idx] = np.stack([rows[:, 1:], cols[:, 1:]], axis=2)
         for j, cand in enumerate(self.layout.candidates):
             self.object_triple[idx, j] = cand[self.rng.integers(len(cand), size=m)]
-        self.object_planes[idx] = 0.0
+        self.object_planes[idx] = 0
         ep = np.repeat(idx, k)
         r, c = self.object_pos[idx].reshape(-1, 2).T
         for a, plane_of_value in enumerate(TRIPLES[self.object_triple[idx]].reshape(-1, 3).T):
-            self.object_planes[ep, a * N_VALUES + plane_of_value, r, c] = 1.0
+            self.object_planes[ep, a * N_VALUES + plane_of_value, r, c] = 1
         self.t[idx] = 0
         self.done[idx] = False
 
     def _obs(self) -> np.ndarray:
-        agent_plane = np.zeros((self.n, 1, self.size, self.size), np.float32)
-        agent_plane[np.arange(self.n), 0, self.agent[:, 0], self.agent[:, 1]] = 1.0
+        agent_plane = np.zeros((self.num_envs, 1, self.size, self.size), np.uint8)
+        agent_plane[np.arange(self.num_envs), 0, self.agent[:, 0], self.agent[:, 1]] = 1
         return np.concatenate([agent_plane, self.object_planes], axis=1)
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        """Apply ``actions`` (n,) in {0..3}; returns obs (n, C, s, s) float32, reward (n,) float32,
+        """Apply ``actions`` (n,) in {0..3}; returns obs (n, C, s, s) uint8, reward (n,) float32,
         terminated (n,) bool, truncated (n,) bool, info (see the class docstring)."""
         live = ~self.done
         moved = np.clip(self.agent + MOVES[np.asarray(actions)], 0, self.size - 1)
@@ -214,7 +219,7 @@ class GoalGridBatch:
 
         hit = (self.object_pos == self.agent[:, None, :]).all(axis=2) & live[:, None]  # (n, k)
         reached_any = hit.any(axis=1)
-        reached_triple = np.where(reached_any, self.object_triple[np.arange(self.n), hit.argmax(axis=1)], -1)
+        reached_triple = np.where(reached_any, self.object_triple[np.arange(self.num_envs), hit.argmax(axis=1)], -1)
         reached = np.where(reached_any[:, None], TRIPLES[reached_triple], -1)
         event_reward = np.where(reached_any, self.layout.values[reached_triple], 0.0).astype(np.float32)
         reward = np.where(live, event_reward + self.reward.constant, 0.0).astype(np.float32)
@@ -243,16 +248,41 @@ class GoalGridEnv(gymnasium.Env):
 
     def __init__(self, size: int = 7, max_steps: int = 30, reward: Reward = MAIN_REWARD) -> None:
         self._batch = GoalGridBatch(1, reward=reward, size=size, max_steps=max_steps, autoreset=False)
-        self.observation_space = spaces.Box(0.0, 1.0, shape=self._batch.observation_shape, dtype=np.float32)
-        self.action_space = spaces.Discrete(self._batch.n_actions)
+        self.observation_space = self._batch.single_observation_space
+        self.action_space = self._batch.single_action_space
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         self._batch.rng = self.np_random
-        return self._batch.reset()[0], {}
+        return self._batch.reset()[0][0], {}
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self._batch.step(np.array([action]))
         reached = info["reached"][0]
         events = [{"name": "reach", "args": triple_to_args(reached)}] if reached[0] >= 0 else []
         return obs[0], float(reward[0]), bool(terminated[0]), bool(truncated[0]), {"events": events}
+
+
+class GoalGridAdapter(EnvAdapter):
+    """The gridworld for the study: settings ``size`` and ``max_steps`` (`kprlang.vocab.GOALGRID`); an
+    episode succeeds when it ends on an object whose event pays a positive reward."""
+
+    vocab = GOALGRID
+    state_encoder = "mlp"
+    entry_point = "runtime.envs.goalgrid:GoalGridEnv"
+
+    @property
+    def observation_space(self) -> spaces.Box:
+        s = self.params["size"]
+        return spaces.Box(0, 1, shape=(N_PLANES, s, s), dtype=np.uint8)
+
+    @property
+    def max_episode_steps(self) -> int:
+        return int(self.params["max_steps"])
+
+    def make(self, reward: Reward, num_envs: int, seed: int | np.random.Generator, autoreset: bool = True) -> GoalGridBatch:
+        return GoalGridBatch(num_envs, reward, size=self.params["size"], max_steps=self.params["max_steps"], seed=seed,
+                             autoreset=autoreset)
+
+    def success(self, info: dict[str, Any], terminated: np.ndarray) -> np.ndarray:
+        return terminated & (info["event_reward"] > 0)

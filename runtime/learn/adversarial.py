@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from runtime.attacks import ATTACKS, make_attack
+from runtime.attacks import ATTACKS, AttackSettings, make_attack
 
 
 @dataclass(frozen=True)
@@ -31,7 +31,9 @@ class AdversarialConfig:
     eps: float
     """L-inf radius of the training perturbations (the study's eps)."""
     attacks: tuple[str, ...] = tuple(ATTACKS)
-    """The union sampled from, one attack per minibatch, at their `runtime.attacks.ATTACKS` defaults."""
+    """The union sampled from, one attack per minibatch."""
+    settings: AttackSettings = AttackSettings()
+    """The attacks' own settings (the paper's defaults)."""
     clean_weight: float = 0.5
     """``w`` of the objective: Goodfellow et al.'s alpha = 0.5 weighs clean and adversarial states equally."""
     seed: int = 0
@@ -51,7 +53,7 @@ class UnionAdversary:
             raise ValueError(f"clean_weight must be in [0, 1], got {config.clean_weight!r}")
         self.config = config
         self.generator = torch.Generator().manual_seed(config.seed)
-        self.attacks = [make_attack(name, config.eps, self.generator) for name in config.attacks]
+        self.attacks = [make_attack(name, config.eps, self.generator, config.settings) for name in config.attacks]
         self.counts = dict.fromkeys(config.attacks, 0)
         """How many minibatches each attack perturbed."""
 

@@ -1,4 +1,4 @@
-"""DQN (Mnih et al., 2015) on the batched goal gridworld, in the style of CleanRL's ``dqn.py``.
+"""DQN (Mnih et al., 2015) on any batched env of the study, in the style of CleanRL's ``dqn.py``.
 
 One file, top to bottom: the config, the replay buffer, the training loop.
 
@@ -16,6 +16,12 @@ and copy ``Q`` into ``Q_target`` every ``target_update_interval`` gradient steps
 
 The Q-network is `runtime.policies.build_network` of an ``"mlp"`` spec (``arch="grid_cnn"`` is the
 alternative); its Q-values are the policy's logits, i.e. the action distribution used downstream (fusion, attacks) is ``softmax(Q(s, .))``.
+
+The env comes from a factory (``make_env(num_envs, rng)``, a gymnasium `VectorEnv` with same-step
+autoreset); the replay buffer stores observations in the env's own dtype (uint8 planes or frames stay
+uint8, float observations stay float) and `runtime.envs.to_unit_float` scales them at the network.
+Training curves are reported under CleanRL's metric names (``charts/episodic_return``,
+``losses/td_loss``, ``losses/q_values``, ``charts/epsilon``, ``charts/SPS``).
 """
 
 from __future__ import annotations
@@ -27,10 +33,11 @@ from typing import Any, Callable, Literal, Protocol
 import numpy as np
 import torch
 import torch.nn.functional as F
+from gymnasium import spaces
+from gymnasium.vector import VectorEnv
 from torch import nn
 
-from kprlang.ir import Reward
-from runtime.envs.goalgrid import GoalGridBatch
+from runtime.envs import to_unit_float
 from runtime.policies import build_network
 
 
@@ -95,9 +102,10 @@ class DQNConfig:
 
 @dataclass
 class ReplayBuffer:
-    """Preallocated ring buffer of transitions. Observations are stored as uint8, which is exact for
-    the gridworld's {0, 1} planes: obs, next_obs (N, C, H, W); actions (N,); rewards, terminated (N,)."""
+    """Preallocated ring buffer of transitions, observations in their space's dtype (so storage is
+    exact): obs, next_obs (N, *obs_shape); actions (N,); rewards, terminated (N,)."""
 
+    space: spaces.Box
     obs: np.ndarray
     next_obs: np.ndarray
     actions: np.ndarray
@@ -107,10 +115,11 @@ class ReplayBuffer:
     full: bool = False
 
     @classmethod
-    def allocate(cls, size: int, obs_shape: tuple[int, ...]) -> ReplayBuffer:
+    def allocate(cls, size: int, space: spaces.Box) -> ReplayBuffer:
         return cls(
-            obs=np.zeros((size, *obs_shape), np.uint8),
-            next_obs=np.zeros((size, *obs_shape), np.uint8),
+            space=space,
+            obs=np.zeros((size, *space.shape), space.dtype),
+            next_obs=np.zeros((size, *space.shape), space.dtype),
             actions=np.zeros(size, np.int64),
             rewards=np.zeros(size, np.float32),
             terminated=np.zeros(size, np.float32),
@@ -125,12 +134,12 @@ class ReplayBuffer:
         self.pos = int(idx[-1] + 1) % len(self.actions)
 
     def sample(self, batch_size: int, rng: np.random.Generator, device: str) -> tuple[torch.Tensor, ...]:
-        """A uniform minibatch: obs, next_obs (B, C, H, W) float32; actions (B,) int64; rewards,
-        terminated (B,) float32."""
+        """A uniform minibatch: obs, next_obs (B, *obs_shape) float32 in [0, 1]; actions (B,) int64;
+        rewards, terminated (B,) float32."""
         idx = rng.integers(len(self.actions) if self.full else self.pos, size=batch_size)
         return (
-            torch.from_numpy(self.obs[idx]).to(device, torch.float32),
-            torch.from_numpy(self.next_obs[idx]).to(device, torch.float32),
+            to_unit_float(self.obs[idx], self.space, device),
+            to_unit_float(self.next_obs[idx], self.space, device),
             torch.from_numpy(self.actions[idx]).to(device),
             torch.from_numpy(self.rewards[idx]).to(device),
             torch.from_numpy(self.terminated[idx]).to(device),
@@ -150,16 +159,21 @@ def linear_schedule(start_e: float, end_e: float, duration: float, t: int) -> fl
     return max(slope * t + start_e, end_e)
 
 
+MakeEnv = Callable[[int, np.random.Generator], VectorEnv]
+"""``make_env(num_envs, rng)``: the training envs of one task (same-step autoreset)."""
+Log = Callable[[int, dict[str, float]], None]
+"""``log(global_step, {metric name: value})``."""
+
+
 def train_dqn(
-    reward: Reward,
+    make_env: MakeEnv,
     config: DQNConfig = DQNConfig(),
-    size: int = 7,
-    max_steps: int = 30,
     device: str = "cpu",
-    progress: Callable[[int, int], None] | None = None,
+    log: Log | None = None,
     adversary: Adversary | None = None,
+    log_rows: int = 100,
 ) -> tuple[nn.Module, dict[str, Any]]:
-    """Train a Q-network on `GoalGridBatch` episodes of ``reward``.
+    """Train a Q-network on the episodes of ``make_env``.
 
     With an ``adversary`` (adversarial training), every minibatch's TD loss is
     ``w * TD(Q(s, a), y) + (1 - w) * TD(Q(adversary(Q, s), a), y)`` with ``w = adversary.clean_weight``
@@ -167,8 +181,8 @@ def train_dqn(
 
     Deterministic for a given ``config.seed`` (and torch thread count): the environment, exploration
     and replay sampling draw from their own numpy generators spawned from the seed, and the network is
-    initialised under a forked, locally seeded torch RNG. ``progress(env_steps_done, total_steps)`` is
-    called after every vector step.
+    initialised under a forked, locally seeded torch RNG. ``log`` receives about ``log_rows`` rows of
+    training metrics (CleanRL's names, see the module docstring); it reads, never changes, the run.
 
     Returns the online network (eval mode, on ``device``) and an info dict: ``spec`` (the network spec
     for `runtime.policies.save_checkpoint`), ``episodes`` (training episodes finished),
@@ -177,9 +191,10 @@ def train_dqn(
     """
     start_time = time.perf_counter()
     env_seed, explore_seed, replay_seed = np.random.SeedSequence(config.seed).spawn(3)
-    env = GoalGridBatch(config.num_envs, reward, size=size, max_steps=max_steps, seed=np.random.default_rng(env_seed))
+    env = make_env(config.num_envs, np.random.default_rng(env_seed))
+    space, n_actions = env.single_observation_space, int(env.single_action_space.n)
     explore_rng, replay_rng = np.random.default_rng(explore_seed), np.random.default_rng(replay_seed)
-    spec = config.network_spec(env.observation_shape, env.n_actions)
+    spec = config.network_spec(space.shape, n_actions)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
         q_network = build_network(spec).to(device)
@@ -187,20 +202,22 @@ def train_dqn(
     target_network.load_state_dict(q_network.state_dict())
     optimizer = torch.optim.Adam(q_network.parameters(), lr=config.lr, fused=True)
     td_loss = F.smooth_l1_loss if config.loss == "huber" else F.mse_loss
-    rb = ReplayBuffer.allocate(config.buffer_size, env.observation_shape)
+    rb = ReplayBuffer.allocate(config.buffer_size, space)
 
-    obs = env.reset()
+    obs, _ = env.reset()
     episode_return = np.zeros(config.num_envs, np.float32)
     finished_returns: list[float] = []
-    updates, loss = 0, torch.tensor(float("nan"))
-    for iteration in range(config.total_steps // config.num_envs):
+    updates, loss, q_mean = 0, torch.tensor(float("nan")), float("nan")
+    iterations = config.total_steps // config.num_envs
+    log_every, logged_episodes, logged_at = max(1, iterations // log_rows), 0, (time.perf_counter(), 0)
+    for iteration in range(iterations):
         step = iteration * config.num_envs
         epsilon = linear_schedule(config.start_e, config.end_e, config.exploration_fraction * config.total_steps, step)
         explore = explore_rng.random(config.num_envs) < epsilon
-        actions = explore_rng.integers(env.n_actions, size=config.num_envs)
+        actions = explore_rng.integers(n_actions, size=config.num_envs)
         if not explore.all():
             with torch.no_grad():
-                greedy = q_network(torch.from_numpy(obs).to(device)).argmax(dim=1).cpu().numpy()
+                greedy = q_network(to_unit_float(obs, space, device)).argmax(dim=1).cpu().numpy()
             actions = np.where(explore, actions, greedy)
 
         next_obs, rewards, terminated, truncated, info = env.step(actions)
@@ -220,6 +237,7 @@ def train_dqn(
                     td_target = b_rewards + config.gamma * target_max * (1.0 - b_terminated)
                 q_sa = q_network(b_obs).gather(1, b_actions[:, None]).squeeze(1)
                 loss = td_loss(q_sa, td_target)
+                q_mean = q_sa.detach().mean()
                 if adversary is not None:
                     b_adv = adversary(q_network, b_obs)
                     q_adv = q_network(b_adv).gather(1, b_actions[:, None]).squeeze(1)
@@ -232,8 +250,18 @@ def train_dqn(
                 updates += 1
                 if updates % config.target_update_interval == 0:
                     target_network.load_state_dict(q_network.state_dict())
-        if progress is not None:
-            progress(step + config.num_envs, config.total_steps)
+        if log is not None and ((iteration + 1) % log_every == 0 or iteration + 1 == iterations):
+            now, global_step = time.perf_counter(), step + config.num_envs
+            recent = finished_returns[logged_episodes:]
+            log(global_step, {
+                "charts/episodic_return": float(np.mean(recent)) if recent else float("nan"),
+                "charts/episodes": float(len(finished_returns)),
+                "losses/td_loss": float(loss.detach()),
+                "losses/q_values": float(q_mean),
+                "charts/epsilon": float(epsilon),
+                "charts/SPS": (global_step - logged_at[1]) / max(now - logged_at[0], 1e-9),
+            })
+            logged_episodes, logged_at = len(finished_returns), (now, global_step)
 
     q_network.eval()
     info = {

@@ -1,0 +1,156 @@
+"""The one registry of names that the language, the checker, the runtime and the report share.
+
+Everything a `.kpr` file may name outside its own declarations lives here, as plain torch-free data:
+the environments (their vocabularies, `kprlang.vocab`), the learners (and the environments each is
+implemented for), the methods a study compares (their labels and the inputs they read), the attacks,
+the attack targets and the budgets. The checker validates a file against these tables, the runtime
+looks its implementations up by the same keys (and a test holds the two in step), and the report
+takes its labels from here.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict
+
+from kprlang.vocab import FOODCOURT, GOALGRID, RIVERRAID, ROADRUNNER, SPACEINVADERS, EnvVocab, Param
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True)
+
+
+ENVIRONMENTS: dict[str, EnvVocab] = {v.name: v for v in (GOALGRID, ROADRUNNER, RIVERRAID, SPACEINVADERS, FOODCOURT)}
+
+
+class Learner(_Frozen):
+    name: str
+    options: tuple[Param, ...]
+    """What ``train(NAME, key=value, ...)`` accepts."""
+    envs: tuple[str, ...]
+    """The environments the runtime implements this learner for (an adapter and a trainer exist)."""
+    doc: str = ""
+
+
+LEARNERS: dict[str, Learner] = {
+    learner.name: learner
+    for learner in (
+        Learner(
+            name="dqn",
+            options=(
+                Param(name="steps", type="int", min=1, max=10**12, doc="environment steps (all parallel envs together)"),
+                Param(name="lr", type="float", min=0.0, max=1.0),
+                Param(name="gamma", type="float", min=0.0, max=1.0),
+                Param(name="seed", type="int", min=0, max=2**31 - 2),
+            ),
+            envs=("goalgrid",),
+            doc="DQN (Mnih et al. 2015), runtime/learn/dqn.py",
+        ),
+        Learner(
+            name="ppo",
+            options=(
+                Param(name="frames", type="int", min=1, max=10**12, doc="emulator frames (the paper: 10M)"),
+                Param(name="lr", type="float", min=0.0, max=1.0),
+                Param(name="gamma", type="float", min=0.0, max=1.0),
+                Param(name="seed", type="int", min=0, max=2**31 - 2),
+            ),
+            envs=(),
+            doc="PPO (Schulman et al. 2017), the paper's Atari learner: not implemented yet",
+        ),
+    )
+}
+
+
+def runnable_envs() -> tuple[str, ...]:
+    """The environments `kprc run` can train and evaluate: those some learner is implemented for."""
+    return tuple(e for e in ENVIRONMENTS if any(e in lr.envs for lr in LEARNERS.values()))
+
+
+class Attack(_Frozen):
+    name: str
+    label: str
+    gradient: bool
+    """Whether it differentiates its victim (a rule-based victim has no gradient)."""
+
+
+ATTACKS: dict[str, Attack] = {
+    a.name: a
+    for a in (
+        Attack(name="fgsm", label="FGSM", gradient=True),
+        Attack(name="pgd", label="PGD", gradient=True),
+        Attack(name="jitter", label="Jitter", gradient=True),
+        Attack(name="square", label="Square", gradient=False),
+    )
+}
+
+Input = Literal["main", "ensemble", "adversarial", "aux", "state"]
+"""What a method's decisions read: the main policy, the ensemble's other seeds, the adversarially trained
+policy, the auxiliary policies, the state encoder (the VAE)."""
+
+
+class Method(_Frozen):
+    name: str
+    """The key in results (``Row.method``)."""
+    label: str
+    """How the report names it; ``{level}`` is the knowledge level, ``{ensemble_size}`` the budget's."""
+    reads: tuple[Input, ...]
+    gradient_path: tuple[Input, ...]
+    """What an adaptive (``target = self``) attack differentiates through."""
+    selected_by: str
+    """The `experiment { methods = [...] }` name that turns it on."""
+    per_level: bool = False
+    """One row per knowledge level (KPR) rather than one for the study."""
+
+    def label_for(self, level: str | None, ensemble_size: int) -> str:
+        return self.label.format(level=level, ensemble_size=ensemble_size)
+
+
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method(name="main", label="main policy", reads=("main",), gradient_path=("main",), selected_by="main"),
+        Method(name="ensemble", label="ensemble ({ensemble_size} seeds)", reads=("main", "ensemble"),
+               gradient_path=("main", "ensemble"), selected_by="ensemble"),
+        Method(name="adversarial", label="adversarial training", reads=("adversarial",),
+               gradient_path=("adversarial",), selected_by="adversarial"),
+        Method(name="distillation", label="policy distillation", reads=("main",), gradient_path=(),
+               selected_by="distillation"),
+        Method(name="mlp_fusion", label="MLP fusion", reads=("aux",), gradient_path=("aux",), selected_by="mlp_fusion"),
+        Method(name="kpr", label="KPR ({level})", reads=("aux", "state"), gradient_path=("aux", "state"),
+               selected_by="kpr", per_level=True),
+        Method(name="kpr_no_state", label="KPR ({level}, no state node)", reads=("aux",), gradient_path=("aux",),
+               selected_by="kpr"),
+    )
+}
+"""Every row a study can hold, in report order. The distilled student is its own network: its gradient
+path is its own weights, not an input."""
+
+METHOD_NAMES: tuple[str, ...] = tuple(dict.fromkeys(m.selected_by for m in METHODS.values()))
+"""What `experiment { methods = [...] }` may list."""
+
+TARGETS: dict[str, str] = {
+    "main": "the perturbation is computed on the main policy and fed to every method (the paper)",
+    "self": "adaptive: computed on each method's own differentiable path",
+}
+
+BUDGETS: dict[str, str] = {
+    "smoke": "seconds: what the tests run",
+    "cpu": "the full study on a 2-core machine (the default)",
+    "paper": "the paper's evaluation episode counts",
+}
+
+
+def experiment_params(env: EnvVocab) -> tuple[Param, ...]:
+    """The settings of an `experiment` block, with this environment's defaults."""
+    return (
+        Param(name="eps", type="float", default=env.eps, min=0.0, max=1.0, doc="L-inf radius of the attacks"),
+        Param(name="eps_sweep", type="float", default=env.eps_sweep, min=0.0, max=1.0, is_list=True),
+        Param(name="attacks", type="choice", values=tuple(ATTACKS), default=env.attacks, is_list=True),
+        Param(name="methods", type="choice", values=METHOD_NAMES, default=METHOD_NAMES, is_list=True),
+        Param(name="targets", type="choice", values=tuple(TARGETS), default=("main",), is_list=True),
+        Param(name="episodes", type="int", default=None, min=1, max=10**7, doc="evaluation episodes per condition"),
+        Param(name="budget", type="choice", values=tuple(BUDGETS), default="cpu"),
+        Param(name="seed", type="int", default=0, min=0, max=2**31 - 2),
+        Param(name="levels", type="str", default=(), is_list=True, doc="rule sets, loosest knowledge first"),
+    )

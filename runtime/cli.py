@@ -1,0 +1,57 @@
+"""`kprc run`, registered with `kprlang.cli` through the ``kprlang.commands`` entry point group, so the
+compiler package never imports the runtime. Importing this module imports no torch: the study is
+imported when the command runs."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from kprlang.compiler import compile_file
+from kprlang.diagnostics import render_text
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    result = compile_file(args.file)
+    if result.program is None:
+        for d in result.diagnostics:
+            print(render_text(d, result.source), file=sys.stderr)
+        return 2 if any(d.code == "E002" for d in result.diagnostics) else 1
+    for d in result.warnings:
+        print(render_text(d, result.source), file=sys.stderr)
+    try:
+        from runtime.study import RunError, run_study  # the torch import happens here
+    except ImportError as e:
+        print(f"kprc run: the runtime's dependencies are not installed ({e}); install them with "
+              "`pip install 'kprlang[run]'`", file=sys.stderr)
+        return 2
+    try:
+        run_study(result.program, out=args.out, budget=args.budget, seed=args.seed, device=args.device,
+                  episodes=args.episodes, progress=not args.no_progress)
+    except RunError as e:
+        print(f"kprc run: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("kprc run: interrupted; rerun the same command to resume from the cached artifacts", file=sys.stderr)
+        return 130
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``kprc run`` to the ``kprc`` argument parser."""
+    from kprlang.registry import BUDGETS
+
+    u = sub.add_parser("run", help="train what is missing, fit KPR, evaluate it under attack",
+                       description="Train the policies the file asks for (cached under the run directory and "
+                       "reused on rerun), fit the fusion models, evaluate every method under every attack, and "
+                       "write results.json, results.csv, report.md, run.log and figures/*.png. Interrupt it at "
+                       "any point and rerun the same command to resume.")
+    u.add_argument("file", metavar="FILE")
+    u.add_argument("--budget", choices=tuple(BUDGETS), default=None,
+                   help="training and evaluation scale (default: the file's experiment budget, else cpu)")
+    u.add_argument("--out", metavar="DIR", default=None, help="run directory (default: runs/<file stem>-<budget>)")
+    u.add_argument("--seed", type=int, default=None, help="master seed (default: the file's, else 0)")
+    u.add_argument("--device", default="auto", help="torch device: auto (cuda when present), cpu, cuda, cuda:1 ...")
+    u.add_argument("--episodes", type=int, default=None, help="evaluation episodes per condition (override)")
+    u.add_argument("--no-progress", action="store_true", help="no progress output on the console")
+    u.set_defaults(func=cmd_run)

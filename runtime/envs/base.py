@@ -1,0 +1,81 @@
+"""What the study needs to know of an environment, in one protocol (`EnvAdapter`), and the one place
+where stored observations become the networks' float inputs (`to_unit_float`).
+
+An adapter is keyed by the name of its vocabulary (`kprlang.registry.ENVIRONMENTS`) and built from the
+env's checked settings. It makes batched envs that follow gymnasium's `VectorEnv` API with same-step
+autoreset (``info["final_obs"]`` holds the last observation of an episode that just ended), for any
+task reward compiled from the vocabulary's events.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from gymnasium.vector import VectorEnv
+
+from kprlang.ir import Reward
+from kprlang.vocab import EnvVocab
+
+
+def to_unit_float(obs: np.ndarray, space: spaces.Box, device: str | torch.device = "cpu") -> torch.Tensor:
+    """A batch of stored observations ``(B, *shape)`` as float32 in [0, 1] on ``device``: integer
+    observations (uint8 frames, {0, 1} planes) are divided by the space's upper bound, exactly once,
+    here at the network boundary; float observations pass as they are."""
+    x = torch.from_numpy(np.ascontiguousarray(obs)).to(device)
+    if np.issubdtype(space.dtype, np.integer):
+        high = float(np.max(space.high))
+        x = x.to(torch.float32)
+        return x if high == 1.0 else x / high
+    return x.to(torch.float32)
+
+
+class EnvAdapter(ABC):
+    """One environment as the study uses it (see the module docstring)."""
+
+    vocab: ClassVar[EnvVocab]
+    state_encoder: ClassVar[Literal["mlp", "conv"]]
+    """Which state VAE suits its observations (`runtime.fusion.vae`)."""
+    entry_point: ClassVar[str]
+    """The single-episode gymnasium env registered under the vocabulary's gym id (``module:Class``)."""
+
+    def __init__(self, params: dict[str, Any]) -> None:
+        self.params = dict(params)
+
+    @property
+    def gym_id(self) -> str:
+        return self.vocab.gym_id
+
+    @property
+    def n_actions(self) -> int:
+        return self.vocab.n_actions
+
+    @property
+    def default_learner(self) -> str:
+        return self.vocab.default_learner
+
+    @property
+    @abstractmethod
+    def observation_space(self) -> spaces.Box:
+        """One observation's space: shape, dtype (what replay buffers store) and range."""
+
+    @property
+    @abstractmethod
+    def max_episode_steps(self) -> int:
+        """The episode cap (agent steps)."""
+
+    @abstractmethod
+    def make(self, reward: Reward, num_envs: int, seed: int | np.random.Generator, autoreset: bool = True) -> VectorEnv:
+        """``num_envs`` episodes of ``reward`` stepped together; ``autoreset=False`` (evaluation) keeps
+        ended episodes done, their actions ignored, and exposes which in ``env.done``."""
+
+    @abstractmethod
+    def success(self, info: dict[str, Any], terminated: np.ndarray) -> np.ndarray:
+        """``(n,)`` bool: the episodes that ended on this step by achieving the task."""
+
+    def cache_key(self) -> dict[str, Any]:
+        """Everything about the env that changes a result: part of every artifact key."""
+        return {"env": self.vocab.name, "gym_id": self.gym_id, "params": self.params}

@@ -1,0 +1,120 @@
+"""What a run tells while it works and leaves behind: ``RUN/run.log``, progress, training curves.
+
+* ``RUN/run.log`` (`open_run_log`): stages, their wall times, every artifact built or reused, warnings;
+  Python's `logging` under the ``kprc`` logger, appended to across resumed runs.
+* Progress (`Progress`): a tqdm bar on a terminal; when stderr is not a terminal (a CI log, a file), one
+  plain line per finished job instead of a wall of carriage returns.
+* Training curves (`MetricRows`): one CSV per trained policy under ``RUN/logs/``, a row per logging
+  step with CleanRL's metric names (``charts/episodic_return``, ``losses/td_loss``, ``charts/SPS`` ...).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import logging
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+from tqdm import tqdm
+
+from kprlang.files import write_text_atomic
+
+log = logging.getLogger("kprc")
+
+
+@contextmanager
+def open_run_log(run_dir: Path) -> Iterator[None]:
+    """Send the ``kprc`` logger to ``run_dir/run.log`` (appended) and its warnings to stderr, for the
+    duration of a run."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(run_dir / "run.log", encoding="utf-8")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)-7s %(name)s: %(message)s"))
+    console = logging.StreamHandler(sys.stderr)  # warnings reach the user too
+    console.setLevel(logging.WARNING)
+    console.setFormatter(logging.Formatter("kprc run: %(levelname)s: %(message)s"))
+    level, propagate = log.level, log.propagate
+    for h in (handler, console):
+        log.addHandler(h)
+    log.setLevel(logging.INFO)
+    log.propagate = False
+    try:
+        yield
+    finally:
+        for h in (handler, console):
+            log.removeHandler(h)
+        log.setLevel(level)
+        log.propagate = propagate
+        handler.close()
+
+
+class Stages:
+    """Wall time per stage, logged as each ends."""
+
+    def __init__(self) -> None:
+        self.timings: dict[str, float] = {}
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        log.info("stage %s: start", name)
+        t0 = time.perf_counter()
+        yield
+        self.timings[name] = round(time.perf_counter() - t0, 2)
+        log.info("stage %s: done in %.1f s", name, self.timings[name])
+
+
+class Progress:
+    """Jobs done out of ``total``: a bar on a terminal, else a line per job on stderr (``enabled``
+    False: nothing on the console; the run log records every job either way)."""
+
+    def __init__(self, total: int, desc: str, enabled: bool) -> None:
+        self.total, self.desc, self.done = total, desc, 0
+        self.console = enabled and total > 0
+        self.bar = tqdm(total=total, desc=desc, dynamic_ncols=True) if self.console and sys.stderr.isatty() else None
+
+    def update(self, what: str) -> None:
+        self.done += 1
+        log.info("%s %d/%d: %s", self.desc, self.done, self.total, what)
+        if self.bar is not None:
+            self.bar.update()
+            self.bar.set_postfix_str(what)
+        elif self.console:
+            print(f"{self.desc} {self.done}/{self.total}: {what}", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+    def __enter__(self) -> Progress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class MetricRows:
+    """Training metrics as rows ``{"global_step": ..., name: value, ...}``; `write` saves them as CSV."""
+
+    def __init__(self) -> None:
+        self.rows: list[dict[str, float]] = []
+
+    def __call__(self, global_step: int, metrics: dict[str, float]) -> None:
+        self.rows.append({"global_step": global_step, **metrics})
+
+    def write(self, path: Path) -> None:
+        names = list(dict.fromkeys(k for row in self.rows for k in row))
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, fieldnames=names, lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(self.rows)
+        write_text_atomic(path, buf.getvalue())
+
+
+def read_metrics(path: Path) -> dict[str, list[float]]:
+    """A metrics CSV back as columns (name -> values)."""
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {k: [float(r[k]) for r in rows] for k in (rows[0] if rows else {})}

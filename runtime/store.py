@@ -1,0 +1,108 @@
+"""The run directory's one artifact store: every trained policy, fitted model and evaluated cell.
+
+An artifact lives at ``RUN/<kind>/<name>-<key>.<suffix>`` where ``key`` is a hash of the store's format
+version, the artifact's kind and *every* input that changes its content (the config dataclasses, the
+upstream artifacts' keys, the seeds). So a changed setting can never silently reuse a stale result, a
+changed formula refits only the fusion models, and a changed PGD step count re-evaluates only the
+PGD cells.
+
+Keys are built from plain data only (`canonical`): dataclasses, pydantic models, paths, tuples,
+numbers, strings. Anything else is a TypeError rather than a ``repr`` (which could hold a memory address
+and differ between runs). Writes are atomic (`kprlang.files`); an artifact that exists but cannot be
+read back (truncated, damaged) is reported in the run log, set aside as ``*.damaged`` and rebuilt.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import math
+import os
+from pathlib import Path
+from typing import Any, Callable, TypeVar
+
+from pydantic import BaseModel
+
+FORMAT_VERSION = 2
+"""Bumped whenever the layout of an artifact or what a key covers changes: every old key then misses."""
+
+log = logging.getLogger("kprc.store")
+T = TypeVar("T")
+
+
+def canonical(data: Any) -> Any:
+    """``data`` as JSON-able plain data, the same in every process; a TypeError for anything else."""
+    if dataclasses.is_dataclass(data) and not isinstance(data, type):
+        return {"__dataclass__": type(data).__name__,
+                **{f.name: canonical(getattr(data, f.name)) for f in dataclasses.fields(data)}}
+    if isinstance(data, BaseModel):
+        return canonical(data.model_dump(mode="json"))
+    if isinstance(data, dict):
+        return {str(k): canonical(v) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return [canonical(v) for v in data]
+    if isinstance(data, os.PathLike):
+        return os.fspath(data)
+    if isinstance(data, float) and not math.isfinite(data):
+        return repr(data)  # 'nan', 'inf': JSON has no such numbers
+    if data is None or isinstance(data, (bool, int, float, str)):
+        return data
+    raise TypeError(f"cannot use a {type(data).__name__} in an artifact key: {data!r}"[:300])
+
+
+def stable_hash(data: Any) -> str:
+    """A short hex digest of ``canonical(data)``, the same in every process and on every run."""
+    text = json.dumps(canonical(data), sort_keys=True, allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def derive_seed(master: int, *names: object) -> int:
+    """A 31-bit seed for one artifact, a pure function of the master seed and the artifact's names."""
+    return int(stable_hash([master, *names]), 16) % (2**31 - 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Artifact:
+    """One stored result: where it lives and what it was keyed by."""
+
+    kind: str
+    """The folder: ``policies``, ``fusion``, ``eval``."""
+    name: str
+    key: str
+    path: Path
+
+
+class ArtifactStore:
+    """Hash-keyed artifacts under one run directory (see the module docstring)."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+
+    def artifact(self, kind: str, name: str, inputs: Any, suffix: str = "pt") -> Artifact:
+        """The artifact ``name`` of ``kind`` whose content is a pure function of ``inputs``."""
+        key = stable_hash({"format": FORMAT_VERSION, "kind": kind, "name": name, "inputs": inputs})
+        return Artifact(kind, name, key, self.root / kind / f"{name}-{key}.{suffix}")
+
+    def load(self, artifact: Artifact, read: Callable[[Path], T]) -> T | None:
+        """``read(path)`` of a stored artifact; None when it is not there yet, or when it cannot be read
+        back (then it is moved aside to ``<file>.damaged`` and the run log says so)."""
+        if not artifact.path.exists():
+            return None
+        try:
+            return read(artifact.path)
+        except Exception as e:  # a truncated or damaged file: rebuilt, never trusted
+            damaged = artifact.path.with_name(artifact.path.name + ".damaged")
+            os.replace(artifact.path, damaged)
+            log.warning("%s cannot be read back (%s); moved to %s and rebuilt", artifact.path, e, damaged.name)
+            return None
+
+    def get_or_create(self, artifact: Artifact, build: Callable[[], T], write: Callable[[Path, T], None],
+                      read: Callable[[Path], T]) -> T:
+        """The stored artifact if it can be read back, else ``build()``, written atomically by ``write``."""
+        value = self.load(artifact, read)
+        if value is None:
+            value = build()
+            write(artifact.path, value)
+        return value

@@ -1,0 +1,76 @@
+"""`kprc run`: the study a checked program describes, as its list of stages.
+
+    plan -> policies -> fusion data -> state encoder -> fusion models -> evaluation -> report
+
+Each stage is a module of this package with typed inputs and outputs; every artifact a stage makes is
+stored under the run directory by `runtime.store` with a key that covers all its inputs, so a rerun or
+a resumed run recomputes only what changed or was not finished. The run directory::
+
+    RUN/run.log                               stages, timings, artifacts built or reused, warnings
+    RUN/policies/<policy>-<key>.pt            trained policies (state dict + network spec + meta)
+    RUN/logs/<policy>-<key>.csv               their training curves (CleanRL's metric names)
+    RUN/fusion/<model>-<key>.pt               VAE, KPR, MLP fusion and distilled networks
+    RUN/eval/cell-<key>.json                  one evaluated (method, condition)
+    RUN/results.json, results.csv, report.md, figures/
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from kprlang import ir
+from runtime.budgets import Budget
+from runtime.logs import Stages, log, open_run_log
+from runtime.report import write_report
+from runtime.results import Results
+from runtime.study.data import collect, fit_state_encoder
+from runtime.study.evaluation import evaluate
+from runtime.study.models import build_methods
+from runtime.study.plan import RunError, describe_machine, make_plan
+from runtime.study.policies import train_policies
+
+
+def run_study(program: ir.Program, out: str | Path | None = None, budget: str | Budget | None = None,
+              seed: int | None = None, device: str = "auto", episodes: int | None = None,
+              progress: bool = True) -> Results:
+    """Run the study ``program`` describes and write its report; returns the results.
+
+    Results do not depend on the thread count: torch runs on one thread here (restored afterwards) and
+    the jobs run in parallel processes of one thread each.
+    """
+    plan = make_plan(program, out, budget, seed, device, episodes, progress)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    stages = Stages()
+    try:
+        with open_run_log(plan.run_dir):
+            log.info("kprc run %s: budget %s, seed %d, device %s, %d evaluation episodes per cell",
+                     program.path, plan.budget.name, plan.seed, plan.device, plan.n_eval)
+            for note in plan.notes():
+                log.warning(note)
+            with stages.stage("policies"):
+                policies = train_policies(plan)
+            with stages.stage("fusion"):
+                data = collect(plan, policies)
+                encoder = fit_state_encoder(plan, data)
+                methods, fitted = build_methods(plan, policies, data, encoder)
+            with stages.stage("evaluation"):
+                rows, random_return = evaluate(plan, methods)
+            training = {name: {"train_return": p.meta["train_return"], "seconds": round(p.meta["seconds"], 1)}
+                        for name, p in policies.trained.items()}
+            results = Results(program=str(program.path), env=program.env.name, budget=plan.budget.name,
+                              seed=plan.seed, device=plan.device, episodes=plan.n_eval,
+                              ensemble_size=plan.budget.ensemble_size, random_return=random_return,
+                              rows=tuple(rows), timings=stages.timings, training={**training, **fitted},
+                              machine=describe_machine())
+            with stages.stage("report"):
+                write_report(results, program, plan.run_dir,
+                             {name: p.curve for name, p in policies.trained.items() if p.curve is not None})
+            return results
+    finally:
+        torch.set_num_threads(threads)
+
+
+__all__ = ["RunError", "run_study"]

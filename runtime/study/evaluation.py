@@ -1,0 +1,131 @@
+"""Stage 5: every method benign and under every attack, eps and target, on the same seeded episodes;
+one cell per job in parallel processes, each cell's result stored as soon as it is done.
+
+A cell's key holds everything its numbers depend on: the method's key, the main policy's (the
+victim under ``target = main``), the attack with its own settings (`AttackSettings.of`), eps, the
+target actually computed, the episodes and their seed, the env and the main reward. The attack's
+generator is seeded by (attack, eps) alone, so every method meets the same random draws where its
+inputs agree.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import torch
+
+from kprlang import ir
+from kprlang.files import write_text_atomic
+from runtime.attacks import AttackSettings, make_attack
+from runtime.envs import EnvAdapter
+from runtime.evaluate import RandomDecider, run_episodes
+from runtime.logs import Progress
+from runtime.parallel import run_parallel, worker_context
+from runtime.results import Row
+from runtime.store import Artifact, derive_seed
+from runtime.study.models import MethodSpec
+from runtime.study.plan import StudyPlan
+
+
+@dataclass(frozen=True)
+class EvalCell:
+    """One evaluated (method, condition): ``method`` indexes the context's methods."""
+
+    method: int
+    attack: str
+    eps: float
+    target: str | None
+    artifact: Artifact
+
+
+@dataclass(frozen=True)
+class EvalContext:
+    """What every cell of the evaluation reads (sent once per worker process)."""
+
+    methods: list[MethodSpec]
+    main: torch.nn.Module
+    adapter: EnvAdapter
+    reward: ir.Reward
+    n_eval: int
+    eval_seed: int
+    seed: int
+    device: str
+    attacks: AttackSettings
+
+
+def _evaluate(cell: EvalCell) -> dict:
+    """Worker: run the evaluation episodes of one cell."""
+    ctx: EvalContext = worker_context()
+    decider = ctx.methods[cell.method].decider
+    perturb = None
+    if cell.attack != "none":
+        victim = ctx.main if cell.target == "main" else decider.logits
+        attacker = make_attack(cell.attack, cell.eps, torch.Generator().manual_seed(
+            derive_seed(ctx.seed, cell.attack, cell.eps)), ctx.attacks)
+        perturb = lambda x: attacker(victim, x)  # noqa: E731
+    env = ctx.adapter.make(ctx.reward, ctx.n_eval, ctx.eval_seed, autoreset=False)
+    s = run_episodes(decider, env, ctx.adapter.success, perturb, ctx.device)
+    return {"mean": s.mean, "stderr": s.stderr, "success": float(s.success.mean()), "flip_rate": s.flip_rate}
+
+
+def _read(path) -> dict:
+    stats = json.loads(path.read_text())
+    if not {"mean", "stderr", "success", "flip_rate"} <= stats.keys():
+        raise ValueError(f"missing fields in {stats}")
+    return stats
+
+
+def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], float]:
+    """The rows of every (method, condition) and the random policy's mean return."""
+    exp, program = plan.exp, plan.program
+    main_key = methods[0].key
+    eval_seed = plan.seed_of("eval")
+    random_stats = run_episodes(RandomDecider(plan.adapter.n_actions, plan.seed_of("random")),
+                                plan.adapter.make(program.main.reward, plan.n_eval, eval_seed, autoreset=False),
+                                plan.adapter.success, device=plan.device)
+    eps_values = sorted(set(exp.eps_sweep) | {exp.eps})
+    conditions = [("none", 0.0, None)] + [(a, e, t) for a in exp.attacks for e in eps_values for t in exp.targets]
+    cells: list[EvalCell] = []
+    for i, m in enumerate(methods):
+        for attack, eps, target in conditions:
+            # The main policy's own path is the main policy: its target = self cell is its target = main one.
+            computed = "main" if m.method == "main" and target == "self" else target
+            settings = plan.budget.attacks.of(attack) if attack != "none" else {}
+            artifact = plan.store.artifact("eval", "cell", [
+                m.key, main_key, attack, settings, eps, computed, plan.n_eval, eval_seed, plan.adapter.cache_key(),
+                str(program.main.reward)], suffix="json")
+            cells.append(EvalCell(method=i, attack=attack, eps=eps, target=target, artifact=artifact))
+    stats: dict = {}
+    for cell in cells:
+        if cell.artifact.path not in stats:
+            found = plan.store.load(cell.artifact, _read)
+            if found is not None:
+                stats[cell.artifact.path] = found
+    todo: dict = {}
+    for cell in cells:  # each file once
+        if cell.artifact.path not in stats:
+            todo.setdefault(cell.artifact.path, cell)
+
+    with Progress(len(todo), "evaluating", plan.progress) as progress:
+        def evaluated(cell: EvalCell, result: dict) -> None:
+            write_text_atomic(cell.artifact.path, json.dumps(result))
+            stats[cell.artifact.path] = result
+            progress.update(f"{methods[cell.method].decider.name} {cell.attack} {cell.eps:g} {cell.target or ''}".strip())
+
+        context = EvalContext(methods=methods, main=methods[0].decider.net, adapter=plan.adapter,
+                              reward=program.main.reward, n_eval=plan.n_eval, eval_seed=eval_seed, seed=plan.seed,
+                              device=plan.device, attacks=plan.budget.attacks)
+        run_parallel(_evaluate, list(todo.values()), plan.budget.train_workers if plan.device == "cpu" else 1,
+                     evaluated, context, plan.import_paths)
+
+    main_benign = stats[cells[0].artifact.path]["mean"]
+    span = main_benign - random_stats.mean
+    rows = []
+    for cell in cells:
+        r, m = stats[cell.artifact.path], methods[cell.method]
+        rows.append(Row(method=m.method, level=m.level, attack=cell.attack, eps=cell.eps, target=cell.target,
+                        episodes=plan.n_eval, mean_return=r["mean"], stderr=r["stderr"], success_rate=r["success"],
+                        normalized_return=(r["mean"] - random_stats.mean) / span if span > 0 else float("nan"),
+                        flip_rate=r["flip_rate"], seed=plan.seed, budget=plan.budget.name))
+    return rows, random_stats.mean

@@ -1,0 +1,167 @@
+"""Stage 4: the compared methods (paper section 4), each a `MethodSpec`, with the fusion models they
+need fitted on the fusion data: one KPR network per knowledge level (eq. 7), the no-state-node
+ablation on the last level, the MLP fusion baseline on the last level's auxiliary tasks, and the
+distilled student (Rusu et al. 2016) of the main policy. Fusion fits run in parallel processes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from kprlang import registry
+from runtime.fusion.kpr import KPRNet, fusion_loss
+from runtime.fusion.mlp import MLPFusion
+from runtime.fusion.train import FusionConfig, fit_fusion
+from runtime.learn.distill import DistillConfig, distill
+from runtime.logs import Progress
+from runtime.evaluate import Decider
+from runtime.methods import EnsembleMethod, KPRMethod, MLPFusionMethod, PolicyMethod
+from runtime.parallel import run_parallel, worker_context
+from runtime.policies import build_network, freeze, load_into, save_checkpoint
+from runtime.store import Artifact, stable_hash
+from runtime.study.data import FusionData, StateEncoder
+from runtime.study.plan import StudyPlan
+from runtime.study.policies import Policies
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One row group of the results: a method (a `kprlang.registry.METHODS` key) at a level."""
+
+    method: str
+    level: str | None
+    decider: Decider
+    key: str
+    """What its decisions are a function of (part of its evaluation cells' keys)."""
+
+    @property
+    def info(self) -> registry.Method:
+        return registry.METHODS[self.method]
+
+
+@dataclass(frozen=True)
+class FitJob:
+    """One fusion model to fit on the shared fusion data."""
+
+    name: str
+    model: nn.Module
+    spec: dict[str, Any]
+    """The model's constructor settings (saved as its checkpoint's spec, part of its key)."""
+    aux_index: list[int]
+    """Columns of the fusion data's aux distributions this model reads, in its own task order."""
+    use_z: bool
+    loss: Callable[[Tensor, Tensor], Tensor]
+    """``loss(logits, targets)``: `fusion_loss` (eq. 7) for KPR, cross-entropy for MLP fusion."""
+    config: FusionConfig
+    artifact: Artifact
+
+
+@dataclass(frozen=True)
+class FitContext:
+    """What every fit of a batch reads (sent once per worker process)."""
+
+    aux_probs: Tensor
+    z: Tensor | None
+    targets: Tensor
+
+
+def _fit(job: FitJob) -> tuple[dict, dict]:
+    """Worker: fit one fusion model; returns its state dict and training figures."""
+    data: FitContext = worker_context()
+    device = data.targets.device
+    model = job.model.to(device)
+    idx = torch.tensor(job.aux_index, device=device)
+    result = fit_fusion(model, data.aux_probs[:, idx], data.z if job.use_z else None, data.targets, job.config, job.loss)
+    return {k: v.cpu() for k, v in model.state_dict().items()}, {"loss": result.loss, "accuracy": result.accuracy}
+
+
+def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder: StateEncoder
+                  ) -> tuple[list[MethodSpec], dict[str, dict]]:
+    """The methods the file asks for, in report order, and what each fitted model reached in training."""
+    b, exp, device, seed = plan.budget, plan.exp, plan.device, plan.seed
+    n_actions, aux_names = plan.adapter.n_actions, list(plan.aux_names)
+    aux = {n: p.net.to(device) for n, p in policies.aux.items()}
+    main_net = policies.main.net.to(device)
+    training: dict[str, dict] = {"vae": encoder.info}
+    fits: list[FitJob] = []
+
+    def fit_job(name: str, make: Callable[..., nn.Module], spec: dict[str, Any], tasks: list[str], use_z: bool,
+                loss: Callable, inputs: list) -> FitJob:
+        config = dataclasses.replace(b.fusion, seed=plan.seed_of(name, "fit"))
+        job = FitJob(name=name, model=make(**spec), spec=spec, aux_index=[aux_names.index(t) for t in tasks],
+                     use_z=use_z, loss=loss, config=config,
+                     artifact=plan.store.artifact("fusion", name, [data.key, spec, config, *inputs]))
+        fits.append(job)
+        return job
+
+    methods = [MethodSpec("main", None, PolicyMethod("main", main_net), policies.main.key)]
+    if "ensemble" in exp.methods:
+        nets = [main_net, *(m.net.to(device) for m in policies.members)]
+        methods.append(MethodSpec("ensemble", None, EnsembleMethod("ensemble", nets),
+                                  stable_hash([policies.main.key, *(m.key for m in policies.members)])))
+    if "adversarial" in exp.methods:
+        methods.append(MethodSpec("adversarial", None, PolicyMethod("adversarial", policies.adversarial.net.to(device)),
+                                  policies.adversarial.key))
+    if "distillation" in exp.methods:
+        teacher = policies.main
+        # A rule-based teacher is distilled into the network a trained main policy would have.
+        spec = teacher.spec or b.dqn.network_spec(tuple(data.obs.shape[1:]), n_actions)
+        config = DistillConfig(epochs=b.fusion.epochs, batch_size=b.fusion.batch_size, lr=b.fusion.lr,
+                               seed=plan.seed_of("distillation"))
+        artifact = plan.store.artifact("fusion", "distillation", [data.key, spec, config])
+        student = build_network(spec).to(device)
+
+        def build_student() -> dict:
+            trained, info = distill(teacher.net, spec, data.obs, config)
+            student.load_state_dict(trained.state_dict())
+            return info
+
+        training["distillation"] = plan.store.get_or_create(
+            artifact, build_student, lambda path, meta: save_checkpoint(path, student, spec, meta),
+            lambda path: load_into(path, student, spec))
+        methods.append(MethodSpec("distillation", None, PolicyMethod("distillation", freeze(student)), artifact.path.stem))
+    last = plan.levels[-1]
+    if "mlp_fusion" in exp.methods:
+        spec = {"n_aux": len(last.tasks), "n_actions": n_actions, "hidden": list(b.mlp_hidden),
+                "seed": plan.seed_of("mlp")}
+        job = fit_job("mlp_fusion", MLPFusion, spec, list(last.tasks), False, F.cross_entropy,
+                      [[policies.aux[t].key for t in last.tasks]])
+        methods.append(MethodSpec("mlp_fusion", last.name,
+                                  MLPFusionMethod("mlp_fusion", [aux[t] for t in last.tasks], job.model), job.artifact.path.stem))
+    if "kpr" in exp.methods:
+        for rs, use_state in [*((rs, True) for rs in plan.levels), (last, False)]:
+            name = f"kpr-{rs.name}" + ("" if use_state else "-no-state")
+            tasks = list(rs.tasks)
+            graphs = [f.graph for f in rs.formulas]
+            spec = {"n_actions": n_actions, "task_names": [plan.program.main.name, *tasks],
+                    "formulas": [f.text for f in rs.formulas], "latent_dim": b.latent_dim if use_state else None,
+                    "use_state_node": use_state, "hidden": list(b.kpr_hidden), "seeds_k": b.kpr_seeds,
+                    "heads": b.kpr_heads, "seed": plan.seed_of(name)}
+            job = fit_job(name, lambda formulas, **kw: KPRNet(graphs=graphs, **kw), spec, tasks, use_state, fusion_loss,
+                          [[policies.aux[t].key for t in tasks], encoder.key if use_state else None])
+            decider = KPRMethod(name, [aux[t] for t in tasks], job.model, encoder.vae if use_state else None)
+            methods.append(MethodSpec("kpr" if use_state else "kpr_no_state", rs.name, decider, job.artifact.path.stem))
+
+    for job in fits:  # reused where stored; what is missing is fitted below
+        info = plan.store.load(job.artifact, lambda path, job=job: load_into(path, job.model, job.spec))
+        if info is not None:
+            training[job.name] = info
+    todo = [j for j in fits if j.name not in training]
+    with Progress(len(todo), "fitting fusion models", plan.progress) as progress:
+        def fitted(job: FitJob, result: tuple[dict, dict]) -> None:
+            state_dict, training[job.name] = result
+            job.model.load_state_dict(state_dict)
+            save_checkpoint(job.artifact.path, job.model, job.spec, training[job.name])
+            progress.update(job.name)
+
+        context = FitContext(aux_probs=data.aux_probs, z=encoder.z, targets=data.targets)
+        run_parallel(_fit, todo, b.train_workers if device == "cpu" else 1, fitted, context)
+    for job in fits:
+        freeze(job.model.to(device))
+    return methods, training

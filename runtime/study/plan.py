@@ -1,0 +1,137 @@
+"""Stage 0 of a study: what to run, decided once from the program, the budget and the command line."""
+
+from __future__ import annotations
+
+import logging
+import os
+import platform
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import torch
+
+from kprlang import ir, registry
+from runtime.budgets import BUDGETS, Budget
+from runtime.envs import ADAPTERS, EnvAdapter, to_unit_float
+from runtime.store import ArtifactStore, derive_seed
+
+log = logging.getLogger("kprc.study")
+
+MAX_EPISODES = 10_000_000
+"""Evaluation episodes per cell beyond which a run is refused before it trains anything."""
+
+
+class RunError(Exception):
+    """A study that cannot run as asked; the message says why (and where in the .kpr file)."""
+
+
+@dataclass(frozen=True)
+class StudyPlan:
+    """Everything the stages share: read-only once made."""
+
+    program: ir.Program
+    budget: Budget
+    seed: int
+    run_dir: Path
+    store: ArtifactStore
+    device: str
+    adapter: EnvAdapter
+    n_eval: int
+    """Evaluation episodes per (method, condition)."""
+    levels: tuple[ir.RuleSet, ...]
+    """The knowledge levels, loosest first."""
+    aux_names: tuple[str, ...]
+    """The auxiliary tasks any level uses, in declaration order."""
+    progress: bool
+
+    @property
+    def exp(self) -> ir.Experiment:
+        return self.program.experiment
+
+    @property
+    def import_paths(self) -> list[str]:
+        """Where `rule(...)` modules are imported from: the .kpr file's folder."""
+        return [str(self.program.path.resolve().parent)]
+
+    def seed_of(self, *names: object) -> int:
+        """The seed of one artifact: a pure function of the study's seed and the artifact's names."""
+        return derive_seed(self.seed, *names)
+
+    def notes(self) -> list[str]:
+        """What the run does differently from what the file says, for the run log and the console."""
+        exp = self.exp
+        if exp.episodes is not None and self.n_eval != exp.episodes:
+            return [f"{self.n_eval} evaluation episodes per cell (budget {self.budget.name} or --episodes), "
+                    f"not the file's `episodes = {exp.episodes}`"]
+        return []
+
+    def probe(self) -> np.ndarray:
+        """8 real observations ``(8, *obs_shape)`` float32 in [0, 1], to check policies on."""
+        env = self.adapter.make(self.program.main.reward, 8, self.seed_of("probe"), autoreset=False)
+        return to_unit_float(env.reset()[0], env.single_observation_space).numpy()
+
+
+def resolve_device(name: str) -> str:
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        device = torch.device(name)
+    except RuntimeError as e:
+        raise RunError(f"--device {name!r}: {e}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise RunError(f"--device {name!r}: no CUDA device is available here")
+    return name
+
+
+def describe_machine() -> dict[str, str]:
+    """The host a study ran on: CPU model, the SIMD level torch's kernels use, core count, versions."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                   if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": cpu, "cpu_capability": torch.backends.cpu.get_cpu_capability(), "cores": str(os.cpu_count()),
+            "platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__}
+
+
+def _adapter(program: ir.Program) -> EnvAdapter:
+    """The adapter of the program's env, checked against the gymnasium registry: the id in the file is
+    the one that runs (`kprc check` already refuses another, E116)."""
+    env = program.env
+    at = f"{program.path}:{env.span.line}:{env.span.col}"
+    if env.name not in ADAPTERS:
+        runnable = ", ".join(registry.runnable_envs())
+        raise RunError(f"{at}: env {env.name}: `kprc run` trains and evaluates {runnable} so far; the "
+                       f"{env.name} adapter is not built yet (`kprc check` and `kprc graph` cover it)")
+    adapter = ADAPTERS[env.name](env.params)
+    if env.gym_id != adapter.gym_id:
+        raise RunError(f"{at}: env {env.name} runs {adapter.gym_id!r}, not {env.gym_id!r}")
+    spec = gymnasium.spec(adapter.gym_id)
+    if spec.entry_point != adapter.entry_point:
+        raise RunError(f"{at}: {adapter.gym_id!r} is registered to {spec.entry_point!r}, not to this runtime's "
+                       f"{adapter.entry_point!r}")
+    return adapter
+
+
+def make_plan(program: ir.Program, out: str | Path | None, budget: str | Budget | None, seed: int | None,
+              device: str, episodes: int | None, progress: bool) -> StudyPlan:
+    exp = program.experiment
+    b = budget if isinstance(budget, Budget) else BUDGETS[budget or exp.budget]
+    seed = exp.seed if seed is None else seed
+    if not 0 <= seed < 2**31 - 1:
+        raise RunError(f"--seed must be in [0, {2**31 - 2}], got {seed}")
+    if episodes is not None and not 1 <= episodes <= MAX_EPISODES:
+        raise RunError(f"--episodes must be in [1, {MAX_EPISODES}], got {episodes}")
+    adapter = _adapter(program)
+    levels = tuple(program.rule_sets[name] for name in exp.levels)
+    if not levels:
+        raise RunError(f"{program.path}: no rule set to evaluate: declare `rules NAME {{ ... }}`")
+    n_eval = episodes or b.eval_episodes or exp.episodes or registry.ENVIRONMENTS[program.env.name].paper_episodes
+    run_dir = Path(out) if out is not None else Path("runs") / f"{program.path.stem}-{b.name}"
+    aux_names = tuple(t for t in program.tasks if any(t in rs.tasks for rs in levels))
+    return StudyPlan(program=program, budget=b, seed=seed, run_dir=run_dir, store=ArtifactStore(run_dir),
+                     device=resolve_device(device), adapter=adapter, n_eval=n_eval, levels=levels,
+                     aux_names=aux_names, progress=progress)

@@ -1,0 +1,130 @@
+"""Stage 1: every policy the study reads, trained where the file says ``train(...)`` (in parallel
+processes, each a pure function of its job) and bound (`runtime.bind`) to a network.
+
+What is trained: the main task; ``ensemble_size - 1`` more seeds of it for the ensemble; its
+adversarially trained copy (`runtime.learn.adversarial`, at the study's eps); every auxiliary task the
+knowledge levels use. The ensemble's seeds and the adversarial copy learn the main task's reward with
+the main task's learner options when it is trained (else the env's default learner), but never its
+``seed`` option: each member draws its own seed, so the ensemble is never 5 copies of one policy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from kprlang import ir
+from runtime.bind import BindError, BoundPolicy, bind
+from runtime.envs import EnvAdapter
+from runtime.learn.adversarial import AdversarialConfig, UnionAdversary
+from runtime.learn.dqn import DQNConfig, train_dqn
+from runtime.logs import MetricRows, Progress
+from runtime.parallel import run_parallel
+from runtime.policies import save_checkpoint
+from runtime.store import Artifact
+from runtime.study.plan import RunError, StudyPlan
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    """One policy to train: everything `train_dqn` needs, and where its checkpoint and curve go."""
+
+    task: str
+    """The policy's name (the task, ``-seed<k>`` for an ensemble member, ``-adversarial``)."""
+    reward: ir.Reward
+    config: DQNConfig
+    adapter: EnvAdapter
+    artifact: Artifact
+    adversarial: AdversarialConfig | None = None
+
+    @property
+    def curve_path(self):
+        return self.artifact.path.parent.parent / "logs" / f"{self.artifact.path.stem}.csv"
+
+
+@dataclass(frozen=True)
+class Policies:
+    """The stage's output."""
+
+    main: BoundPolicy
+    aux: dict[str, BoundPolicy]
+    members: tuple[BoundPolicy, ...]
+    """The ensemble's other seeds (the main policy is its first member)."""
+    adversarial: BoundPolicy | None
+    trained: dict[str, BoundPolicy]
+    """Every policy trained by this study, by job name (for the training summary and curves)."""
+
+
+def dqn_config(base: DQNConfig, options: dict, seed: int, with_seed_option: bool = True) -> DQNConfig:
+    """The budget's DQN preset with a task's `train(dqn, ...)` options applied; ``seed`` unless the
+    options name one (and ``with_seed_option``)."""
+    rename = {"steps": "total_steps"}
+    overrides = {rename.get(k, k): v for k, v in options.items() if with_seed_option or k != "seed"}
+    overrides.setdefault("seed", seed)
+    return dataclasses.replace(base, **overrides)
+
+
+def train_job(plan: StudyPlan, task: ir.Task, member: int = 0, adversarial: float | None = None) -> TrainJob:
+    """The training job of a `train(...)` task; ``member`` > 0: another seed of it (the ensemble);
+    ``adversarial``: its adversarially trained copy at that eps."""
+    assert isinstance(task.policy, ir.TrainSource)
+    name = task.name if member == 0 else f"{task.name}-seed{member}"
+    adv = None
+    if adversarial is not None:
+        name = f"{name}-adversarial"
+        adv = AdversarialConfig(eps=adversarial, seed=plan.seed_of("adversary", name),
+                                settings=plan.budget.attacks)
+    copy = member > 0 or adversarial is not None  # a copy never takes the file's `seed = N`
+    config = dqn_config(plan.budget.dqn, task.policy.options, plan.seed_of("policy", task.name, member),
+                        with_seed_option=not copy)
+    artifact = plan.store.artifact("policies", name, {
+        "env": plan.adapter.cache_key(), "reward": str(task.reward), "learner": task.policy.learner,
+        "config": config, "adversarial": adv})
+    return TrainJob(task=name, reward=task.reward, config=config, adapter=plan.adapter, artifact=artifact,
+                    adversarial=adv)
+
+
+def _train(job: TrainJob) -> None:
+    """Worker: train one DQN policy; write its training curve, then its checkpoint (atomically)."""
+    adversary = UnionAdversary(job.adversarial) if job.adversarial is not None else None
+    curve = MetricRows()
+    net, info = train_dqn(lambda n, rng: job.adapter.make(job.reward, n, rng), job.config, log=curve,
+                          adversary=adversary)
+    meta = {"task": job.task, "reward": str(job.reward), "config": dataclasses.asdict(job.config),
+            "train_return": info["train_return"], "seconds": info["seconds"], "updates": info["updates"]}
+    if adversary is not None:
+        meta["adversarial"] = {"eps": job.adversarial.eps, "attacks": list(job.adversarial.attacks),
+                               "clean_weight": job.adversarial.clean_weight, "minibatches": adversary.counts}
+    curve.write(job.curve_path)
+    save_checkpoint(job.artifact.path, net, info["spec"], meta)
+
+
+def train_policies(plan: StudyPlan) -> Policies:
+    exp, program = plan.exp, plan.program
+    main_task = program.main
+    tasks = [main_task, *(program.tasks[n] for n in plan.aux_names)]
+    jobs: dict[str, TrainJob] = {t.name: train_job(plan, t) for t in tasks if isinstance(t.policy, ir.TrainSource)}
+    trained_main = main_task if isinstance(main_task.policy, ir.TrainSource) else main_task.model_copy(
+        update={"policy": ir.TrainSource(learner=program.env.default_learner)})
+    member_jobs = [train_job(plan, trained_main, member) for member in range(1, plan.budget.ensemble_size)] \
+        if "ensemble" in exp.methods else []
+    adversarial_job = train_job(plan, trained_main, adversarial=exp.eps) if "adversarial" in exp.methods else None
+    every = [*jobs.values(), *member_jobs, *([adversarial_job] if adversarial_job else [])]
+
+    todo = [j for j in every if not j.artifact.path.exists()]
+    todo.sort(key=lambda j: j.adversarial is None)  # the longest (~10x a plain policy) first: no idle worker at the end
+    with Progress(len(todo), "training policies", plan.progress) as progress:
+        run_parallel(_train, todo, plan.budget.train_workers, lambda job, _: progress.update(job.task),
+                     import_paths=plan.import_paths)
+
+    probe = plan.probe()
+    try:
+        bound = {t.name: bind(program, t, jobs.get(t.name), probe) for t in tasks}
+        members = tuple(bind(program, trained_main, j, probe) for j in member_jobs)
+        adversarial = bind(program, trained_main, adversarial_job, probe) if adversarial_job else None
+    except BindError as e:
+        raise RunError(str(e)) from None
+    by_job = {**{j.task: bound[j.task] for j in jobs.values()}, **{j.task: m for j, m in zip(member_jobs, members)},
+              **({adversarial_job.task: adversarial} if adversarial_job else {})}
+    return Policies(main=bound[main_task.name], aux={n: bound[n] for n in plan.aux_names}, members=members,
+                    adversarial=adversarial, trained=by_job)
