@@ -58,6 +58,8 @@ RULES: dict[str, Rule] = {
         Rule(code="E112", name="repeated-declaration", summary="a second `env`, `main` or `experiment` declaration"),
         Rule(code="E113", name="attack-needs-gradients", summary="a gradient attack targets a rule-based main policy"),
         Rule(code="E114", name="no-gradient-path", summary="under target = self a gradient attack meets a method that reads only rules"),
+        Rule(code="E115", name="learner-not-available", summary="a learner that is not implemented for the environment"),
+        Rule(code="E116", name="wrong-environment-id", summary="the gymnasium id is not the one the environment runs"),
         Rule(code="W201", name="formula-without-main", summary="a formula does not mention the main task"),
         Rule(code="W202", name="tautology", summary="a formula holds whatever the tasks do"),
         Rule(code="W203", name="duplicate-formula", summary="a formula is equivalent to another in its rule set"),
