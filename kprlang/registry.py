@@ -33,28 +33,27 @@ class Learner(_Frozen):
     doc: str = ""
 
 
+_LEARNER_OPTIONS = (
+    Param(name="lr", type="float", min=0.0, max=1.0),
+    Param(name="gamma", type="float", min=0.0, max=1.0),
+    Param(name="seed", type="int", min=0, max=2**31 - 2),
+)
+"""The options every learner takes besides its budget (steps or frames)."""
+
 LEARNERS: dict[str, Learner] = {
     learner.name: learner
     for learner in (
         Learner(
             name="dqn",
-            options=(
-                Param(name="steps", type="int", min=1, max=10**12, doc="environment steps (all parallel envs together)"),
-                Param(name="lr", type="float", min=0.0, max=1.0),
-                Param(name="gamma", type="float", min=0.0, max=1.0),
-                Param(name="seed", type="int", min=0, max=2**31 - 2),
-            ),
+            options=(Param(name="steps", type="int", min=1, max=10**12, doc="environment steps (all parallel envs together)"),
+                     *_LEARNER_OPTIONS),
             envs=("goalgrid",),
             doc="DQN (Mnih et al. 2015), runtime/learn/dqn.py",
         ),
         Learner(
             name="ppo",
-            options=(
-                Param(name="frames", type="int", min=1, max=10**12, doc="emulator frames (the paper: 10M)"),
-                Param(name="lr", type="float", min=0.0, max=1.0),
-                Param(name="gamma", type="float", min=0.0, max=1.0),
-                Param(name="seed", type="int", min=0, max=2**31 - 2),
-            ),
+            options=(Param(name="frames", type="int", min=1, max=10**12, doc="emulator frames (the paper: 10M)"),
+                     *_LEARNER_OPTIONS),
             envs=(),
             doc="PPO (Schulman et al. 2017), the paper's Atari learner: not implemented yet",
         ),
