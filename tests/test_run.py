@@ -58,6 +58,13 @@ def test_goalgrid_smoke_study_writes_every_artifact(tmp_path):
         assert (out / "figures" / f"{fig}.png").read_bytes()[:4] == b"\x89PNG"
     header = (out / "results.csv").read_text().splitlines()[0]
     assert header.startswith("method,level,attack,eps,target,episodes,mean_return,stderr")
+    log = (out / "run.log").read_text()
+    assert all(f"stage {stage}: done" in log for stage in ("policies", "fusion", "evaluation", "report"))
+    curves = sorted((out / "logs").glob("TM-*.csv"))
+    assert curves and all((out / "figures" / f"learning_curve_{c.stem.rsplit('-', 1)[0]}.png").exists() for c in curves)
+    columns = curves[0].read_text().splitlines()[0].split(",")
+    assert {"global_step", "charts/episodic_return", "losses/td_loss", "charts/SPS"} <= set(columns)
+    assert "| ensemble (5 seeds) |" in report  # the label carries the budget's ensemble size
 
 
 def test_rerun_reuses_artifacts_and_a_killed_run_resumes_to_the_same_results(tmp_path):
