@@ -152,7 +152,19 @@ Decl = Union[EnvDecl, TaskDecl, RulesDecl, SubsetDecl, ExperimentDecl]
 
 
 @_node
+class Comment(Node):
+    """A ``# ...`` comment as the lexer saw it (never one inside a string); the span covers it all."""
+
+    text: str
+    """From the ``#`` to the end of the line."""
+    own_line: bool
+    """Nothing but blanks before it on its line."""
+
+
+@_node
 class File:
     path: str
     decls: tuple[Decl, ...]
+    comments: tuple[Comment, ...] = ()
+    """Every comment, in source order (for ``# noqa`` and ``# kprc: allow``)."""
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import gc
 from pathlib import Path
 from typing import Iterable
 
@@ -36,17 +35,13 @@ class Compiled(BaseModel):
 def compile_text(text: str, path: str = "<input>", ignore: Iterable[str] = ()) -> Compiled:
     """Compile source text; ``path`` names it in diagnostics and anchors relative checkpoint paths."""
     text = text.replace("\r\n", "\n").replace("\r", "\n")  # lines as the parser counts them
-    gc_was_enabled = gc.isenabled()
-    gc.disable()  # the front end builds many small acyclic objects; full collections made it quadratic
     try:
         file = parse_text(text, path)
         program, diags = check(file)
     except SourceError as e:
         return Compiled(path=path, source=text, program=None, diagnostics=(e.diagnostic,))
-    finally:
-        if gc_was_enabled:
-            gc.enable()
-    return Compiled(path=path, source=text, program=program, diagnostics=tuple(suppressed(diags, text, ignore)))
+    return Compiled(path=path, source=text, program=program,
+                    diagnostics=tuple(suppressed(diags, file.comments, ignore)))
 
 
 def compile_file(path: str | Path, ignore: Iterable[str] = ()) -> Compiled:

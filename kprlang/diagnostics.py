@@ -20,7 +20,7 @@ from typing import Iterable, Literal
 
 from pydantic import BaseModel, ConfigDict
 
-from kprlang.ast import Span
+from kprlang.ast import Comment, Span
 
 Severity = Literal["error", "warning"]
 
@@ -68,6 +68,7 @@ RULES: dict[str, Rule] = {
         Rule(code="W206", name="event-never-fires", summary="an event argument names a value the environment never produces"),
         Rule(code="W207", name="constant-reward", summary="a reward has no event: every policy is equally good"),
         Rule(code="W208", name="empty-rule-set", summary="a rule set holds no formula"),
+        Rule(code="W209", name="unused-noqa", summary="a noqa comment silences nothing"),
     )
 }
 
@@ -131,25 +132,57 @@ def render_json(diags: Iterable[Diagnostic]) -> str:
     return json.dumps([d.to_json() for d in diags], indent=2)
 
 
-_NOQA = re.compile(r"#\s*noqa(?::\s*(?P<codes>[A-Z]\d{3}(?:\s*,\s*[A-Z]\d{3})*))?", re.IGNORECASE)
-_ALLOW = re.compile(r"^\s*#\s*kprc:\s*allow\s+(?P<codes>[A-Z]\d{3}(?:\s*,\s*[A-Z]\d{3})*)", re.IGNORECASE)
+_CODES = r"[A-Z]\d{3}(?:\s*,\s*[A-Z]\d{3})*"
+_NOQA = re.compile(rf"#\s*noqa\b(?::\s*(?P<codes>{_CODES}))?", re.IGNORECASE)
+_ALLOW = re.compile(rf"^#\s*kprc:\s*allow\s+(?P<codes>{_CODES})", re.IGNORECASE)
 
 
-def suppressed(diags: list[Diagnostic], source: str, ignore: Iterable[str] = ()) -> list[Diagnostic]:
-    """Drop the warnings the user silenced; errors are never suppressed.
+def _codes(text: str) -> list[str]:
+    return list(dict.fromkeys(c.strip().upper() for c in text.split(",")))
+
+
+def suppressed(
+    diags: Iterable[Diagnostic], comments: Iterable[Comment], ignore: Iterable[str] = ()
+) -> list[Diagnostic]:
+    """Drop the warnings the user silenced and report the ``# noqa`` comments that silence nothing
+    (W209); errors are never suppressed. Only real comments count (``comments``, as the lexer found
+    them), never text inside a string.
 
     * ``# noqa: W204`` at the end of a line silences those codes for diagnostics starting on it
-      (a bare ``# noqa`` silences every warning there);
+      (a bare ``# noqa`` silences every warning there but W209);
     * a comment line ``# kprc: allow W204, W205`` silences the codes in the whole file;
     * ``ignore`` (``kprc check --ignore W204``) silences them everywhere.
+
+    A noqa code is used when a warning of that code starts on its line, whether or not an allow or
+    ``ignore`` silences it too (so W209 does not depend on the command line); a bare ``# noqa`` when
+    any warning starts there. W209 is silenced like any warning: ``--ignore W209``, ``# kprc: allow
+    W209``, or W209 named in the noqa comment itself.
     """
+    diags = list(diags)
     file_wide = {c.upper() for c in ignore}
-    per_line: dict[int, set[str] | None] = {}
-    for i, line in enumerate(source.split("\n"), start=1):
-        if m := _ALLOW.match(line):
-            file_wide |= {c.strip().upper() for c in m["codes"].split(",")}
-        elif m := _NOQA.search(line):
-            per_line[i] = {c.strip().upper() for c in m["codes"].split(",")} if m["codes"] else None
+    noqas: list[tuple[Comment, re.Match, list[str] | None]] = []
+    for comment in comments:
+        if comment.own_line and (m := _ALLOW.match(comment.text)):
+            file_wide |= set(_codes(m["codes"]))
+        elif m := _NOQA.search(comment.text):
+            noqas.append((comment, m, _codes(m["codes"]) if m["codes"] else None))
+
+    warned: dict[int, set[str]] = {}  # line -> codes of the warnings starting on it
+    for d in diags:
+        if d.severity == "warning":
+            warned.setdefault(d.span.line, set()).add(d.code)
+    per_line: dict[int, list[str] | None] = {}
+    for comment, m, codes in noqas:
+        line = comment.span.line
+        per_line[line] = codes
+        here = warned.get(line, set())
+        if codes is None:
+            if not here:
+                diags.append(_unused_noqa(comment, m[0], [], partial=False))
+        else:
+            named = [c for c in codes if c != "W209"]
+            if unused := [c for c in named if c not in here]:
+                diags.append(_unused_noqa(comment, m[0], unused, partial=len(unused) < len(named)))
 
     def silenced(d: Diagnostic) -> bool:
         if d.severity == "error":
@@ -158,7 +191,31 @@ def suppressed(diags: list[Diagnostic], source: str, ignore: Iterable[str] = ())
             return True
         if d.span.line in per_line:
             codes = per_line[d.span.line]
-            return codes is None or d.code in codes
+            return d.code in codes if codes is not None else d.code != "W209"
         return False
 
-    return [d for d in diags if not silenced(d)]
+    return sorted((d for d in diags if not silenced(d)), key=lambda d: (d.span.line, d.span.col, d.code))
+
+
+def _unused_noqa(comment: Comment, noqa: str, unused: list[str], partial: bool) -> Diagnostic:
+    """W209 on ``comment``, whose ``noqa`` (the ``# noqa...`` text) silences none of the ``unused``
+    codes (none at all for a bare noqa); ``partial``: its other codes do silence something."""
+    noqa = " ".join(noqa.split())
+    listed = ", ".join(unused)
+    if partial:
+        message = f"{listed} in `{noqa}` silences nothing on this line"
+    else:
+        message = f"`{noqa}` silences nothing on this line"
+    remove = (f"remove {'it' if len(unused) == 1 else 'them'} from the comment" if partial
+              else "remove the comment")
+    unknown = [c for c in unused if c not in RULES]
+    errors = [c for c in unused if c in RULES and RULES[c].severity == "error"]
+    if unknown:
+        hint = f"{', '.join(unknown)}: no such code (`kprc rules` lists them)"
+    elif errors:
+        hint = f"errors ({', '.join(errors)}) cannot be silenced: fix the error or {remove}"
+    elif unused:
+        hint = f"no {listed} warning starts on this line; {remove}"
+    else:
+        hint = f"no warning starts on this line; {remove}"
+    return Diagnostic(code="W209", message=message, span=comment.span, hint=hint)

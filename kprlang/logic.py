@@ -33,29 +33,29 @@ def full(k: int) -> int:
 
 def table(expr: Formula, variables: tuple[str, ...]) -> int:
     index = {v: i for i, v in enumerate(variables)}
-    k, everything = len(variables), full(len(variables))
+    return _ev(expr, index, len(variables), full(len(variables)))
 
-    def ev(e: Formula) -> int:
-        if isinstance(e, Var):
-            return _column(index[e.name], k)
-        vals = [ev(a) for a in e.args]
-        if e.op == "not":
-            return everything & ~vals[0]
-        if e.op == "and":
-            out = everything
-            for v in vals:
-                out &= v
-            return out
-        if e.op == "or":
-            out = 0
-            for v in vals:
-                out |= v
-            return out
-        if e.op == "implies":
-            return everything & (~vals[0] | vals[1])
-        return everything & ~(vals[0] ^ vals[1])  # iff
 
-    return ev(expr)
+def _ev(e: Formula, index: dict[str, int], k: int, everything: int) -> int:
+    # a module function, not a closure calling itself: that would be a reference cycle per call
+    if isinstance(e, Var):
+        return _column(index[e.name], k)
+    vals = [_ev(a, index, k, everything) for a in e.args]
+    if e.op == "not":
+        return everything & ~vals[0]
+    if e.op == "and":
+        out = everything
+        for v in vals:
+            out &= v
+        return out
+    if e.op == "or":
+        out = 0
+        for v in vals:
+            out |= v
+        return out
+    if e.op == "implies":
+        return everything & (~vals[0] | vals[1])
+    return everything & ~(vals[0] ^ vals[1])  # iff
 
 
 def restrict(t: int, variables: tuple[str, ...], name: str, value: bool) -> int:

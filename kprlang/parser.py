@@ -2,11 +2,18 @@
 
 The grammar (`grammars/kpr.lark`, shipped as package data) is the spec of the syntax; `_ToAst` is the
 one place where the parse tree becomes typed AST nodes.
+
+Reentrant: the LALR parser is built once per process and shared by every call and thread; what one
+parse collects (the file's name for spans, the comments the lexer met) lives in a `_Pass` that
+`parse_text` creates and binds to the `_PASS` context variable for the duration of the call, so
+threads, and a parse started while another is running, each see their own.
 """
 
 from __future__ import annotations
 
 import re
+import threading
+from contextvars import ContextVar
 from dataclasses import replace
 from functools import lru_cache
 from importlib import resources
@@ -29,10 +36,42 @@ def grammar_text() -> str:
     return resources.files("kprlang.grammars").joinpath("kpr.lark").read_text(encoding="utf-8")
 
 
-@lru_cache(maxsize=1)
+class _Pass:
+    """What one `parse_text` call needs and collects."""
+
+    __slots__ = ("path", "comments")
+
+    def __init__(self, path: str):
+        self.path = path
+        self.comments: list[Token] = []
+
+
+_PASS: ContextVar[_Pass] = ContextVar("kprlang.parser.pass")
+"""The pass of the `parse_text` call running in this thread (context); set and reset by that call."""
+
+
+def _on_comment(tok: Token) -> Token:
+    """Lexer callback for the ignored COMMENT terminal: the token is dropped from the parse, kept here."""
+    p = _PASS.get(None)
+    if p is not None:
+        p.comments.append(tok)
+    return tok
+
+
+_LARK: Lark | None = None
+_LARK_LOCK = threading.Lock()
+
+
 def _lark() -> Lark:
-    """The parser, with `_ToAst` applied during parsing (LALR builds no intermediate tree)."""
-    return Lark(grammar_text(), parser="lalr", lexer="contextual", cache=False, transformer=_TRANSFORMER)
+    """The parser, built once per process, with `_ToAst` applied during parsing (LALR builds no
+    intermediate tree) and comments handed to `_on_comment`. Neither holds per-parse state."""
+    global _LARK
+    if _LARK is None:
+        with _LARK_LOCK:  # two threads' first parses build it once
+            if _LARK is None:
+                _LARK = Lark(grammar_text(), parser="lalr", lexer="contextual", cache=False,
+                             transformer=_ToAst(), lexer_callbacks={"COMMENT": _on_comment})
+    return _LARK
 
 
 class SourceError(Exception):
@@ -214,24 +253,29 @@ class _ToAst(Transformer):
 
     It runs inside the LALR parser (no intermediate tree), so a rule's span is computed from its
     children: from the start of the first to the end of the last (brackets are named tokens so that
-    they count).
+    they count). One instance serves every parse: it keeps no state, and reads the file's name from
+    the running call's `_Pass`.
     """
 
-    path = "<input>"
-    """The file being parsed; set by `parse_text` before each parse."""
+    @property
+    def path(self) -> str:
+        return _PASS.get().path
 
     def _tok(self, tok: Token) -> Span:
         return _S(file=self.path, line=tok.line, col=tok.column, end_line=tok.end_line, end_col=tok.end_column)
 
     def _s(self, children) -> Span:
-        a, b = _first_last(tuple(children), False), _first_last(tuple(children), True)
-        a = a if isinstance(a, Token) else a.span
-        b = b if isinstance(b, Token) else b.span
+        children = tuple(children)
+        a, b = _first_last(children, False), _first_last(children, True)
         if isinstance(a, Token):
-            a = self._tok(a)
+            line, col = a.line, a.column
+        else:
+            line, col = a.span.line, a.span.col
         if isinstance(b, Token):
-            b = self._tok(b)
-        return _S(file=self.path, line=a.line, col=a.col, end_line=b.end_line, end_col=b.end_col)
+            end_line, end_col = b.end_line, b.end_column
+        else:
+            end_line, end_col = b.span.end_line, b.span.end_col
+        return _S(file=self.path, line=line, col=col, end_line=end_line, end_col=end_col)
 
     def _name(self, tok: Token) -> ast.Name:
         return ast.Name(span=self._tok(tok), value=str(tok))
@@ -329,6 +373,8 @@ class _ToAst(Transformer):
         return _C(span=self._s(ch), op="not", args=(ch[1],))
 
     def _nary(self, ch, op: str):
+        # The grammar gives a chain `a & b & c` as one flat list of children (not nested binary
+        # nodes, which made a long chain quadratic: each level copied its left side's arguments).
         args: list = []
         for c in _nodes(ch):  # flatten a & (b & c) into one n-ary node
             args.extend(c.args if isinstance(c, ast.Op) and c.op == op else (c,))
@@ -363,17 +409,25 @@ class _ToAst(Transformer):
         return ast.File(path=self.path, decls=tuple(ch))
 
 
-_TRANSFORMER = _ToAst()
+def _comment(tok: Token, text: str, path: str) -> ast.Comment:
+    line_start = text.rfind("\n", 0, tok.start_pos) + 1
+    span = _S(file=path, line=tok.line, col=tok.column, end_line=tok.end_line, end_col=tok.end_column)
+    return ast.Comment(span=span, text=str(tok), own_line=not text[line_start:tok.start_pos].strip())
 
 
 def parse_text(text: str, path: str = "<input>") -> ast.File:
-    """Parse ``text``; raises SourceError(E001) on the first syntax error."""
+    """Parse ``text`` (its comments in ``File.comments``); raises SourceError(E001) on the first
+    syntax error. Safe to call from several threads at once."""
     parser = _lark()
-    _TRANSFORMER.path = path
+    state = _Pass(path)
+    token = _PASS.set(state)
     try:
-        return parser.parse(text)
+        file = parser.parse(text)
     except UnexpectedInput as err:
         raise SourceError(_syntax_diagnostic(err, path, text)) from None
+    finally:
+        _PASS.reset(token)
+    return replace(file, comments=tuple(_comment(t, text, path) for t in state.comments))
 
 
 def parse_file(path: str | Path) -> tuple[str, ast.File]:

@@ -55,3 +55,81 @@ def test_suppression_comments_silence_only_the_named_warnings(capsys):
     rc, out = _check_output(GOLDEN / "suppressed.kpr", capsys, "json")
     assert rc == 0
     assert json.loads(out) == []
+
+
+# ---- suppression reads the lexer's comments; unused noqa (W209) -----------------------------------
+
+HEAD = ('env goalgrid\nmain TM "m" { reward = 10 * reach(color=orange) - 1 }\n'
+        'task T1 "a" { reward = 10 * reach(shape=star) - 1 }\ntask T2 "b" { reward = -10 * reach(letter=O) - 1 }\n')
+"""Lines 1-4; in the cases below `rules h {` is line 5, r1 line 6, r2 line 7."""
+
+
+def _found(text: str, ignore=()) -> list[tuple[str, int, int]]:
+    from kprlang import compile_text
+
+    return [(d.code, d.span.line, d.span.col) for d in compile_text(text, "t.kpr", ignore).diagnostics]
+
+
+def test_comments_come_from_the_lexer_with_their_positions():
+    from kprlang.parser import parse_text
+
+    file = parse_text('# head\nenv goalgrid "x#y" { size = 7 }  # tail: W204\ntask T "a # b"\n  # last', "c.kpr")
+    got = [(c.span.line, c.span.col, c.span.end_line, c.span.end_col, c.text, c.own_line) for c in file.comments]
+    assert got == [(1, 1, 1, 7, "# head", True), (2, 34, 2, 46, "# tail: W204", False), (4, 3, 4, 9, "# last", True)]
+    assert {c.span.file for c in file.comments} == {"c.kpr"}
+
+
+def test_noqa_inside_a_string_silences_nothing():
+    text = HEAD + 'task T3 "see # noqa" { reward = 10 * reach(letter=T) - 1 }\nrules h { r1: TM -> T1 & T2 }\n'
+    assert _found(text) == [("W205", 5, 6)]  # T3 is unused, and the string is not a comment
+    text = HEAD + 'task T3 "c # noqa: W205" { reward = reach(letter=T) }  # noqa: W205\nrules h { r1: TM -> T1 & T2 }\n'
+    assert _found(text) == []  # the real comment after it does
+
+
+def test_allow_inside_a_string_is_not_file_wide():
+    text = HEAD + 'task T3 "c" { reward = reach(letter=T) }\nrules h { r1: TM -> T1 & T2 }\n'
+    assert _found(text) == [("W205", 5, 6)]
+    assert _found(text + "# kprc: allow W205\n") == []
+    assert _found(text + "rules g { r2: TM -> T1 }  # kprc: allow W205\n") == [("W205", 5, 6)]  # not on its own line
+    assert _found(HEAD + 'task T3 "# kprc: allow W205" { reward = reach(letter=T) }\n'
+                  'rules h { r1: TM -> T1 & T2 }\n') == [("W205", 5, 6)]
+
+
+def test_noqa_codes_bare_and_errors():
+    rules = "rules h {\n  r1: TM -> T1 & T2\n  r2: TM -> T1%s\n}\n"
+    assert _found(HEAD + rules % "") == [("W204", 7, 7)]
+    assert _found(HEAD + rules % "  # noqa: W204") == []
+    assert _found(HEAD + rules % "  # NOQA:w204, W205") == [("W209", 7, 17)]  # W205 named, nothing to silence
+    assert _found(HEAD + rules % "  # noqa") == []
+    assert _found(HEAD + rules % "  # noqa: W201") == [("W204", 7, 7), ("W209", 7, 17)]
+    err = HEAD + "rules h { r1: TM -> T1 & T2 & T9 }  # noqa%s\n"
+    assert _found(err % "") == [("E102", 5, 31), ("W209", 5, 37)]  # errors are never silenced
+    assert _found(err % ": E102") == [("E102", 5, 31), ("W209", 5, 37)]
+
+
+def test_unused_noqa_w209():
+    from kprlang import compile_text
+
+    text = HEAD + "rules h {\n  r1: TM -> T1 & T2  # noqa: W204\n  r2: TM -> T1  # noqa\n}\n# noqa\n"
+    result = compile_text(text, "t.kpr")
+    got = [(d.code, d.span.line, d.span.col, d.span.end_line, d.span.end_col, d.message) for d in result.diagnostics]
+    assert got == [
+        ("W209", 6, 22, 6, 34, "`# noqa: W204` silences nothing on this line"),
+        ("W209", 9, 1, 9, 7, "`# noqa` silences nothing on this line"),
+    ]
+    assert all(d.hint for d in result.diagnostics)
+    partial = HEAD + "rules h {\n  r1: TM -> T1 & T2\n  r2: TM -> T1  # noqa: W204, W202\n}\n"
+    (d,) = compile_text(partial, "t.kpr").diagnostics
+    assert (d.code, d.span.line, d.span.col, d.message) == (
+        "W209", 7, 17, "W202 in `# noqa: W204, W202` silences nothing on this line")
+
+
+def test_w209_is_silenced_like_any_warning():
+    text = HEAD + "rules h { r1: TM -> T1 & T2 }  # noqa: W204\n"
+    assert _found(text) == [("W209", 5, 32)]
+    assert _found(text, ignore=["W209"]) == []
+    assert _found("# kprc: allow W209\n" + text) == []
+    assert _found(HEAD + "rules h { r1: TM -> T1 & T2 }  # noqa: W204, W209\n") == []
+    # a noqa counts as used when its warning starts on its line, even if --ignore silences it too
+    used = HEAD + "rules h {\n  r1: TM -> T1 & T2\n  r2: TM -> T1  # noqa: W204\n}\n"
+    assert _found(used, ignore=["W204"]) == []

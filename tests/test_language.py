@@ -125,3 +125,97 @@ def test_truth_table_matches_brute_force(text):
     for row, values in enumerate(itertools.product([False, True], repeat=len(VARS))):
         env = dict(zip(VARS, reversed(values)))  # bit i of the row is variable i
         assert bool(t >> row & 1) == _brute(e, env)
+
+
+# ---- reentrancy: no per-parse state is shared between calls ------------------------------------------
+
+
+def _spans(node):
+    """Every Span inside an AST node (dataclasses all the way down)."""
+    import dataclasses
+
+    if isinstance(node, ast.Span):
+        yield node
+    elif isinstance(node, tuple):
+        for item in node:
+            yield from _spans(item)
+    elif dataclasses.is_dataclass(node):
+        for f in dataclasses.fields(node):
+            yield from _spans(getattr(node, f.name))
+
+
+def _threaded_source(tag: str, n: int) -> str:
+    """A file whose warnings depend on ``tag``: W205 for its unused task, W204 for each repeat."""
+    lines = [HEAD.rstrip("\n"), f'task {tag} "unused {tag}" {{ reward = reach(letter=T) }}  # {tag}',
+             'task T1 "a" { reward = reach(shape=star) }', "rules h {", "  r0: TM -> T1 & T1"]
+    lines += [f"  r{i}: TM -> T1" for i in range(1, n)]
+    return "\n".join(lines + ["}", ""])
+
+
+def test_threads_compiling_different_files_get_their_own_diagnostics_and_paths():
+    import sys
+    import threading
+
+    jobs = {"a.kpr": _threaded_source("TA", 300), "b.kpr": _threaded_source("TB", 450)}
+    expected = {}
+    for path, text in jobs.items():
+        r = compile_text(text, path)
+        expected[path] = [(d.code, d.span.file, d.span.line, d.span.col, d.message) for d in r.diagnostics]
+        assert {d.span.file for d in r.diagnostics} == {path}
+    assert expected["a.kpr"][0][:4] == ("W205", "a.kpr", 3, 6) and len(expected["a.kpr"]) == 1 + 299
+    assert expected["b.kpr"][0][:4] == ("W205", "b.kpr", 3, 6) and len(expected["b.kpr"]) == 1 + 449
+
+    barrier = threading.Barrier(len(jobs))
+    failures: list[str] = []
+
+    def work(path: str, text: str) -> None:
+        try:
+            barrier.wait()
+            for _ in range(4):
+                r = compile_text(text, path)
+                got = [(d.code, d.span.file, d.span.line, d.span.col, d.message) for d in r.diagnostics]
+                if got != expected[path]:
+                    failures.append(f"{path}: diagnostics differ")
+                file = parse_text(text, path)
+                if {s.file for s in _spans(file)} != {path} or file.path != path:
+                    failures.append(f"{path}: a span names another file")
+                if [c.text for c in file.comments] != [f"# T{path[0].upper()}"]:
+                    failures.append(f"{path}: comments {[c.text for c in file.comments]}")
+        except Exception as e:  # reported by the assert below
+            failures.append(f"{path}: {e!r}")
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-5)  # switch threads often, so the two parses interleave
+    try:
+        threads = [threading.Thread(target=work, args=job) for job in jobs.items()]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        sys.setswitchinterval(interval)
+    assert failures == []
+
+
+def test_a_parse_inside_a_parse_keeps_both_files_apart(monkeypatch):
+    """A parse started while another is running (here from the lexer's comment callback) has its
+    own state, and the outer parse resumes with its own file name and comments."""
+    from kprlang import parser
+
+    inner: list[ast.File] = []
+    real = parser._on_comment
+
+    def nested(tok):
+        if str(tok) == "# outer" and not inner:
+            inner.append(parse_text("rules r { f: a }  # inner", "inner.kpr"))
+        return real(tok)
+
+    monkeypatch.setattr(parser, "_on_comment", nested)
+    lark = parser._lark()
+    monkeypatch.setattr(parser, "_LARK", None)  # a parser whose callback is the nested one
+    try:
+        outer = parse_text("# outer\nrules h { g: b & c }", "outer.kpr")
+    finally:
+        monkeypatch.setattr(parser, "_LARK", lark)
+    assert {s.file for s in _spans(outer)} == {"outer.kpr"} and [c.text for c in outer.comments] == ["# outer"]
+    assert {s.file for s in _spans(inner[0])} == {"inner.kpr"} and [c.text for c in inner[0].comments] == ["# inner"]
