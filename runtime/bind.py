@@ -61,16 +61,38 @@ class BoundPolicy:
         return self.source != "rule"
 
 
+class RuleError(Exception):
+    """A rule-based policy that failed or returned something that is not action probabilities, on any
+    call of the run; the message names the task, its position in the .kpr file and the rule."""
+
+
 class RulePolicy(nn.Module):
     """A hand-written callable as a module: logits ``log p`` of the probabilities it returns, computed
-    outside autograd (a constant for every attack)."""
+    outside autograd (a constant for every attack). Every call's output is checked: shape
+    ``(B, n_actions)``, finite, non-negative; anything else (an exception, even `SystemExit`, raised by
+    the rule included) is a `RuleError` naming ``where``."""
 
-    def __init__(self, fn: Callable[[np.ndarray], np.ndarray]):
+    def __init__(self, fn: Callable[[np.ndarray], np.ndarray], n_actions: int, where: str):
         super().__init__()
-        self.fn = fn
+        self.fn, self.n_actions, self.where = fn, n_actions, where
+
+    def probabilities(self, obs: np.ndarray) -> np.ndarray:
+        """``obs`` float32 ``(B, *obs_shape)`` -> the rule's checked probabilities ``(B, n_actions)``."""
+        try:
+            out = np.asarray(self.fn(obs), dtype=np.float64)
+        except KeyboardInterrupt:
+            raise
+        except BaseException as e:  # the user's code, SystemExit included: report, do not crash
+            raise RuleError(f"{self.where} failed on a batch of {len(obs)} observations: {e!r}") from None
+        if out.shape != (len(obs), self.n_actions):
+            raise RuleError(f"{self.where} returned shape {out.shape} for {len(obs)} observations; "
+                            f"expected ({len(obs)}, {self.n_actions}) action probabilities")
+        if not np.all(np.isfinite(out)) or (out < 0).any():
+            raise RuleError(f"{self.where} returned negative or non-finite probabilities")
+        return out.astype(np.float32)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        probs = np.asarray(self.fn(obs.detach().cpu().numpy().astype(np.float32)), dtype=np.float32)
+        probs = self.probabilities(obs.detach().cpu().numpy().astype(np.float32))
         return torch.from_numpy(np.log(np.clip(probs, 1e-8, None))).to(obs.device)
 
 
@@ -88,33 +110,29 @@ def bind(program: ir.Program, task: ir.Task, job: TrainJob | None, probe: np.nda
         if folder not in sys.path:
             sys.path.append(folder)
         try:
-            fn = getattr(importlib.import_module(src.module), src.function)
+            module = importlib.import_module(src.module)
         except ImportError as e:
             raise BindError(f"{at}: cannot import rule module '{src.module}': {e}") from None
-        except AttributeError:
-            raise BindError(f"{at}: module '{src.module}' has no function '{src.function}'") from None
+        except KeyboardInterrupt:
+            raise
+        except BaseException as e:  # the module's own code failed while importing
+            raise BindError(f"{at}: importing rule module '{src.module}' failed: {e!r}") from None
+        fn = getattr(module, src.function, None)
+        if fn is None:
+            raise BindError(f"{at}: module '{src.module}' has no function '{src.function}'")
         if not callable(fn):
             raise BindError(f"{at}: '{src.module}:{src.function}' is not callable")
-        net: nn.Module = RulePolicy(fn)
+        net = RulePolicy(fn, n_actions, f"{at}: rule '{src.module}:{src.function}'")
         try:
-            out = np.asarray(fn(probe.copy()))
-        except Exception as e:  # the user's code: report, do not crash
-            raise BindError(f"{at}: rule '{src.module}:{src.function}' failed on a batch of observations: {e!r}") from None
-        if out.shape != (probe.shape[0], n_actions):
-            raise BindError(f"{at}: rule '{src.module}:{src.function}' returned shape {out.shape} for "
-                            f"{probe.shape[0]} observations; expected ({probe.shape[0]}, {n_actions}) action probabilities")
-        if not np.all(np.isfinite(out)) or (out < 0).any():
-            raise BindError(f"{at}: rule '{src.module}:{src.function}' returned negative or non-finite probabilities")
+            net.probabilities(probe.copy())
+        except RuleError as e:
+            raise BindError(str(e)) from None
         return BoundPolicy(task.name, net, "rule", stable_hash(["rule", src.module, src.function]))
     path = src.path if isinstance(src, ir.CheckpointSource) else job.artifact.path
     try:
-        net, spec, meta = load_checkpoint(path)
+        net, spec, meta = load_checkpoint(path, in_shape=list(probe.shape[1:]), n_actions=n_actions)
     except CheckpointError as e:
-        raise BindError(f"{at}: {e}") from None
-    want = list(probe.shape[1:])
-    if list(spec.get("in_shape", [])) != want or int(spec.get("n_actions", -1)) != n_actions:
-        raise BindError(f"{at}: checkpoint {path} takes observations {spec.get('in_shape')} and gives "
-                        f"{spec.get('n_actions')} actions; env {program.env.name} has {want} and {n_actions}")
+        raise BindError(f"{at}: {e} (env {program.env.name})") from None
     freeze(net)
     if isinstance(src, ir.CheckpointSource):
         key = stable_hash(["checkpoint", hashlib.sha256(path.read_bytes()).hexdigest()])

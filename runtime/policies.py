@@ -20,6 +20,8 @@ from __future__ import annotations
 import io
 import math
 import os
+import pickle
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -93,18 +95,42 @@ def save_checkpoint(path: str | os.PathLike[str], net: nn.Module, spec: dict[str
     write_bytes_atomic(Path(path), buf.getvalue())
 
 
+MAX_INFLATION = 2.0
+"""A checkpoint's records may unpack to at most this many times the file's size (+ 1 MiB): `torch.save`
+stores tensors uncompressed, so more means a crafted archive (a zip bomb)."""
+
+
 def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The checkpoint's ``{"spec", "state_dict", "meta"}``, read with ``weights_only=True``; a
-    `CheckpointError` naming the file when it is missing, unreadable or not of that shape."""
+    """The checkpoint's ``{"spec", "state_dict", "meta"}``, read with ``weights_only=True`` (never
+    unpickling code) after its archive's unpacked size is bounded; a `CheckpointError` naming the file
+    when it is missing, unreadable, inflated or not of that shape."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
+    size = path.stat().st_size
+    try:
+        with zipfile.ZipFile(path) as archive:
+            unpacked = sum(info.file_size for info in archive.infolist())
+    except (zipfile.BadZipFile, OSError) as e:
+        raise CheckpointError(f"checkpoint {path} cannot be read: not a torch.save archive ({e}); save it again "
+                              "with torch.save({'spec': ..., 'state_dict': ..., 'meta': ...})") from None
+    if unpacked > MAX_INFLATION * size + 2**20:
+        raise CheckpointError(f"checkpoint {path} unpacks to {unpacked} bytes from {size}: refused (a torch.save "
+                              "archive stores its tensors uncompressed)")
     try:
         payload = torch.load(path, weights_only=True, map_location="cpu")
+    except pickle.UnpicklingError:
+        raise CheckpointError(f"checkpoint {path} holds more than tensors and plain data, so it cannot be loaded "
+                              "safely: kprc loads checkpoints with weights_only=True only and never runs their "
+                              "pickled code; save the state dict and spec alone") from None
     except Exception as e:
-        raise CheckpointError(f"checkpoint {path} cannot be read: {e}") from e
-    if not isinstance(payload, dict) or not {"spec", "state_dict"} <= payload.keys():
+        raise CheckpointError(f"checkpoint {path} cannot be read (truncated or damaged?): {e}") from None
+    if not isinstance(payload, dict) or not {"spec", "state_dict"} <= payload.keys() \
+            or not isinstance(payload["spec"], dict) or not isinstance(payload["state_dict"], dict):
         raise CheckpointError(f"checkpoint {path} is not a {{'spec', 'state_dict', 'meta'}} dict")
+    for name, value in payload["state_dict"].items():
+        if isinstance(value, torch.Tensor) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise CheckpointError(f"checkpoint {path} has non-finite weights in {name!r}")
     return payload
 
 
@@ -129,17 +155,31 @@ def freeze(net: nn.Module) -> nn.Module:
     return net
 
 
-def load_checkpoint(path: str | os.PathLike[str]) -> tuple[nn.Module, dict[str, Any], dict[str, Any] | None]:
+def load_checkpoint(path: str | os.PathLike[str], in_shape: list[int] | None = None, n_actions: int | None = None
+                    ) -> tuple[nn.Module, dict[str, Any], dict[str, Any] | None]:
     """Read a policy checkpoint: returns (network on the CPU, spec, meta).
 
+    Memory is bounded by the file, never by its spec: the spec is checked against the env's
+    ``in_shape`` and ``n_actions`` (when given), then the network is built on the meta device (no
+    storage) and its parameter shapes compared with the stored tensors before anything is allocated.
     Raises `CheckpointError` naming the file when it is missing, cannot be read with
     ``weights_only=True``, lacks the spec or state dict, or its weights do not fit its spec.
     """
     payload = read_checkpoint(path)
-    spec = payload["spec"]
+    spec, state = payload["spec"], payload["state_dict"]
+    if in_shape is not None and (list(spec.get("in_shape") or []) != list(in_shape) or spec.get("n_actions") != n_actions):
+        raise CheckpointError(f"checkpoint {path} takes observations {spec.get('in_shape')} and gives "
+                              f"{spec.get('n_actions')} actions; the env has {list(in_shape)} and {n_actions}")
     try:
-        net = build_network(spec)
-        net.load_state_dict(payload["state_dict"])
-    except (ValueError, RuntimeError, AttributeError, TypeError) as e:
-        raise CheckpointError(f"checkpoint {path} does not fit its network spec {spec!r}: {e}") from e
+        with torch.device("meta"):
+            shapes = {k: tuple(v.shape) for k, v in build_network(spec).state_dict().items()}
+    except (ValueError, RuntimeError, TypeError, OverflowError) as e:
+        raise CheckpointError(f"checkpoint {path}: bad network spec {spec!r}: {e}"[:2000]) from None
+    stored = {k: tuple(v.shape) for k, v in state.items() if isinstance(v, torch.Tensor)}
+    if stored != shapes:
+        wrong = sorted(set(shapes) ^ set(stored)) or [k for k in shapes if shapes[k] != stored.get(k)]
+        raise CheckpointError(f"checkpoint {path} does not fit its network spec {spec!r}: "
+                              f"tensors {wrong[:4]} differ"[:2000])
+    net = build_network(spec)
+    net.load_state_dict(state)
     return net, spec, payload.get("meta")

@@ -249,3 +249,88 @@ def test_artifact_keys_cover_their_inputs(tmp_path):
     rows = json.loads((out / "results.json").read_text())["rows"]
     assert new and all(p.parent.name == "eval" for p in new)
     assert len(new) == sum(r["attack"] == "pgd" for r in rows)  # one cell per PGD row, nothing else
+
+
+# ---- hostile inputs: a clear RunError naming file, task and value; nothing computed is lost ----------
+
+
+def test_a_checkpoint_spec_cannot_decide_memory_nor_carry_nan_or_code(tmp_path):
+    import zipfile
+
+    spec = {"arch": "mlp", "in_shape": [13, 5, 5], "hidden": [8], "n_actions": 4}
+    state = build_network(spec).state_dict()
+    cases = {}
+    torch.save({"spec": {**spec, "hidden": [10**6, 10**6]}, "state_dict": state}, tmp_path / "huge.pt")
+    cases["huge.pt"] = "does not fit its network spec"  # refused before a 10^12-weight layer is allocated
+    nan = {k: v.clone() for k, v in state.items()}
+    nan["1.weight"][0, 0] = float("nan")
+    torch.save({"spec": spec, "state_dict": nan}, tmp_path / "nan.pt")
+    cases["nan.pt"] = "non-finite weights in '1.weight'"
+    with zipfile.ZipFile(tmp_path / "bomb.pt", "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("archive/data.pkl", b"\0" * 50_000_000)
+    cases["bomb.pt"] = "unpacks to 50000000 bytes"
+
+    class Payload:
+        def __reduce__(self):
+            return (print, ("a pickle payload ran",))
+
+    torch.save({"spec": spec, "state_dict": state, "meta": Payload()}, tmp_path / "code.pt")
+    cases["code.pt"] = "never runs their pickled code"
+    for name, expected in cases.items():
+        msg = _run_error(tmp_path, _program(tmp_path, f'task T3 "star" {{ policy = checkpoint("{name}") }}'))
+        assert "bad.kpr:9:1: task T3" in msg and name in msg and expected in msg, msg
+        assert "weights_only=False" not in msg  # never advise loading code
+    assert not (tmp_path / "run" / "policies").exists()  # refused before any training
+
+
+@pytest.mark.parametrize("case, body, expected", [
+    (0, "raise ValueError('boom')", "failed on a batch of"),
+    (1, "raise SystemExit(3)", "SystemExit(3)"),
+    (2, "return np.full((len(obs), 4), np.nan)", "negative or non-finite"),
+])
+def test_a_rule_that_fails_after_its_first_batch_names_task_and_position(tmp_path, case, body, expected):
+    (tmp_path / f"laterules{case}.py").write_text(
+        "import numpy as np\nCALLS = [0]\ndef late(obs):\n    CALLS[0] += 1\n    if CALLS[0] > 1:\n"
+        f"        {body}\n    return np.full((len(obs), 4), 0.25)\n")
+    program = _program(tmp_path, f'task T3 "star" {{ policy = rule("laterules{case}:late") }}')
+    msg = _run_error(tmp_path, program)
+    assert f"bad.kpr:9:1: task T3: rule 'laterules{case}:late'" in msg and expected in msg, msg
+
+
+def test_damaged_artifacts_are_rebuilt_to_the_same_results(tmp_path):
+    program = compile_file(TINY).program
+    out = tmp_path / "run"
+    fresh = run_study(program, out=out, budget="smoke", progress=False)
+    victims = [sorted((out / "eval").glob("*.json"))[0], sorted((out / "fusion").glob("kpr-*.pt"))[0],
+               sorted((out / "policies").glob("T2-*.pt"))[0]]
+    for path in victims:
+        path.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])  # truncated by a crash elsewhere
+    again = run_study(program, out=out, budget="smoke", progress=False)
+    assert again.rows == fresh.rows
+    assert all(p.with_name(p.name + ".damaged").exists() and p.exists() for p in victims)
+    assert "cannot be read back" in (out / "run.log").read_text()
+
+
+def test_ensemble_members_never_share_the_main_tasks_seed_option(tmp_path):
+    from runtime.study.plan import make_plan
+    from runtime.study.policies import train_job
+
+    text = TINY.read_text().replace("- 1\n}", "- 1\n    policy = train(dqn, seed = 7)\n}", 1)
+    program = compile_text(text, str(tmp_path / "seeded.kpr")).program
+    plan = make_plan(program, tmp_path / "run", "smoke", None, "cpu", None, False)
+    seeds = [train_job(plan, program.main, member).config.seed for member in range(5)]
+    assert seeds[0] == 7 and len(set(seeds)) == 5
+    assert train_job(plan, program.main, adversarial=0.02).config.seed != 7
+
+
+def test_unbounded_counts_are_refused_before_training(tmp_path):
+    program = compile_file(TINY).program
+    with pytest.raises(RunError, match=r"--episodes must be in \[1, 10000000\], got 1000000000000"):
+        run_study(program, out=tmp_path / "run", budget="smoke", episodes=10**12, progress=False)
+    with pytest.raises(RunError, match=r"--seed must be in"):
+        run_study(program, out=tmp_path / "run", budget="smoke", seed=10**20, progress=False)
+    assert not (tmp_path / "run").exists()
+    for setting in ("seed = 100000000000000000000", "episodes = 1000000000000"):
+        text = TINY.read_text().replace("episodes = 24", setting)
+        (d,) = compile_text(text, "big.kpr").diagnostics
+        assert d.code == "E107" and "is outside" in d.message

@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 
 from kprlang import ir
+from runtime.bind import RuleError
 from runtime.budgets import Budget
 from runtime.logs import Stages, log, open_run_log
 from runtime.report import write_report
@@ -69,6 +70,8 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
                 write_report(results, program, plan.run_dir,
                              {name: p.curve for name, p in policies.trained.items() if p.curve is not None})
             return results
+    except RuleError as e:  # a rule-based policy failed mid-run (in this process or a worker)
+        raise RunError(str(e)) from None
     finally:
         torch.set_num_threads(threads)
 

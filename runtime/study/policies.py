@@ -20,7 +20,7 @@ from runtime.learn.adversarial import AdversarialConfig, UnionAdversary
 from runtime.learn.dqn import DQNConfig, train_dqn
 from runtime.logs import MetricRows, Progress
 from runtime.parallel import run_parallel
-from runtime.policies import save_checkpoint
+from runtime.policies import read_checkpoint, save_checkpoint
 from runtime.store import Artifact
 from runtime.study.plan import RunError, StudyPlan
 
@@ -110,16 +110,20 @@ def train_policies(plan: StudyPlan) -> Policies:
         if "ensemble" in exp.methods else []
     adversarial_job = train_job(plan, trained_main, adversarial=exp.eps) if "adversarial" in exp.methods else None
     every = [*jobs.values(), *member_jobs, *([adversarial_job] if adversarial_job else [])]
+    probe = plan.probe()
+    try:  # checkpoints and rules first: a bad one is reported before any training
+        given = {t.name: bind(program, t, None, probe) for t in tasks if t.name not in jobs}
+    except BindError as e:
+        raise RunError(str(e)) from None
 
-    todo = [j for j in every if not j.artifact.path.exists()]
+    todo = [j for j in every if plan.store.load(j.artifact, read_checkpoint) is None]  # missing or damaged
     todo.sort(key=lambda j: j.adversarial is None)  # the longest (~10x a plain policy) first: no idle worker at the end
     with Progress(len(todo), "training policies", plan.progress) as progress:
         run_parallel(_train, todo, plan.budget.train_workers, lambda job, _: progress.update(job.task),
                      import_paths=plan.import_paths)
 
-    probe = plan.probe()
     try:
-        bound = {t.name: bind(program, t, jobs.get(t.name), probe) for t in tasks}
+        bound = {**given, **{t.name: bind(program, t, jobs[t.name], probe) for t in tasks if t.name in jobs}}
         members = tuple(bind(program, trained_main, j, probe) for j in member_jobs)
         adversarial = bind(program, trained_main, adversarial_job, probe) if adversarial_job else None
     except BindError as e:
