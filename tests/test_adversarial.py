@@ -46,7 +46,10 @@ def test_bad_adversarial_settings_are_refused_with_the_value():
 
 
 class _Identity:
-    """An adversary that does not perturb: w * TD + (1 - w) * TD is the plain TD loss again."""
+    """An adversary that does not perturb: w * TD + (1 - w) * TD is the plain TD loss again, and its
+    gradient is the plain one bit for bit on any CPU: w = 0.5 is a power of two, which commutes with
+    every rounding of the (linear) backward pass, so each branch's gradient is exactly half the plain
+    one and their sum is exact. Another w would make the weights equal only to rounding."""
 
     clean_weight = 0.5
 
