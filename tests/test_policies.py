@@ -40,5 +40,6 @@ def test_pickled_code_is_refused(tmp_path):
             return (print, ("pwned",))
 
     torch.save({"spec": SPECS[0], "state_dict": {}, "meta": Evil()}, tmp_path / "evil.pt")
-    with pytest.raises(CheckpointError, match="cannot be read"):
+    with pytest.raises(CheckpointError, match="evil.pt holds more than tensors and plain data") as e:
         load_checkpoint(tmp_path / "evil.pt")
+    assert "weights_only=False" not in str(e.value)  # torch's advice to load code is never passed on
