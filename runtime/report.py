@@ -113,9 +113,7 @@ def _markdown(results: Results, program: ir.Program) -> str:
                   _paper_table(results, target, exp.attacks, exp.eps)]
     for target in exp.targets:
         for attack in exp.attacks:
-            what = "computed on the main policy and fed to every method (the paper's setting)" if target == "main" \
-                else "computed on each method's own differentiable path (adaptive)"
-            parts += ["", f"## {attack_name(attack)}, target = {target}", "", f"Perturbations {what}.", "",
+            parts += ["", f"## {attack_name(attack)}, target = {target}", "", f"Target {target}: {registry.TARGETS[target]}.", "",
                       _table(results, target, attack)]
     parts += ["", "## Training", "", "| artifact | figures |", "|---|---|"]
     for name, info in results.training.items():

@@ -66,7 +66,8 @@ def collect(plan: StudyPlan, policies: Policies) -> FusionData:
         aux_probs = aux_distributions([policies.aux[n].net.to(plan.device) for n in plan.aux_names], x)
     log.info("fusion data: %d states of %d main-policy episodes", len(x), plan.budget.fusion_episodes)
     return FusionData(obs=x, targets=targets, aux_probs=aux_probs,
-                      key=[policies.main.key, plan.budget.fusion_episodes, plan.seed, plan.adapter.cache_key()])
+                      key=[policies.main.key, plan.budget.fusion_episodes, plan.seed, plan.adapter.cache_key(),
+                           plan.device])
 
 
 def fit_state_encoder(plan: StudyPlan, data: FusionData) -> StateEncoder:

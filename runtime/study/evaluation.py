@@ -94,7 +94,7 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
             settings = plan.budget.attacks.of(attack) if attack != "none" else {}
             artifact = plan.store.artifact("eval", "cell", [
                 m.key, main_key, attack, settings, eps, computed, plan.n_eval, eval_seed, plan.adapter.cache_key(),
-                str(program.main.reward)], suffix="json")
+                str(program.main.reward), plan.device], suffix="json")
             cells.append(EvalCell(method=i, attack=attack, eps=eps, target=target, artifact=artifact))
     stats: dict = {}
     for cell in cells:
