@@ -47,7 +47,7 @@ BUDGETS: dict[str, Budget] = {  # keyed as kprlang.registry.BUDGETS (a test hold
         dqn=DQNConfig.smoke(total_steps=3_000, learning_starts=500, gradient_steps=1),
         eval_episodes=32,
         fusion_episodes=64,
-        vae=VAEConfig(epochs=2, batch_size=256),
+        vae=VAEConfig(max_epochs=3, batch_size=256),
         fusion=FusionConfig(epochs=3, batch_size=256),
     ),
     "cpu": Budget(
@@ -55,7 +55,7 @@ BUDGETS: dict[str, Budget] = {  # keyed as kprlang.registry.BUDGETS (a test hold
         dqn=DQNConfig.cpu(),
         eval_episodes=None,
         fusion_episodes=1000,
-        vae=VAEConfig(epochs=15, batch_size=256),
+        vae=VAEConfig(max_epochs=300, patience=10, batch_size=256),
         fusion=FusionConfig(epochs=30, batch_size=256),
     ),
     "paper": Budget(
@@ -63,7 +63,7 @@ BUDGETS: dict[str, Budget] = {  # keyed as kprlang.registry.BUDGETS (a test hold
         dqn=DQNConfig.cpu(total_steps=2 * DQNConfig.cpu().total_steps),
         eval_episodes=None,
         fusion_episodes=5000,
-        vae=VAEConfig(epochs=20, batch_size=256),
+        vae=VAEConfig(max_epochs=500, patience=20, batch_size=256),
         fusion=FusionConfig(epochs=40, batch_size=256),
     ),
 }

@@ -18,7 +18,7 @@ from runtime.fusion.graphs import KIND_OP, KIND_PAD, KIND_STATE, KIND_TASK, drop
 from runtime.fusion.kpr import KPRNet, fusion_loss
 from runtime.fusion.mlp import MLPFusion
 from runtime.fusion.train import FusionConfig, fit_fusion
-from runtime.fusion.vae import MLPVAE, ConvVAE, VAEConfig, fit_vae
+from runtime.fusion.vae import MLPVAE, ConvVAE, VAEConfig, fit_vae, vae_quality
 from runtime.fusion.vote import entropy, vote
 
 
@@ -401,7 +401,9 @@ def test_vae_loss_decreases_and_embed_is_deterministic() -> None:
     vae = MLPVAE((2, 3, 3), latent_dim=4, hidden=32).eval()
     with torch.no_grad():
         before = vae.loss(obs).item()
-    fit_vae(vae, obs, VAEConfig(epochs=100, batch_size=16, lr=1e-2, beta=1.0), torch.Generator().manual_seed(1))
+    info = fit_vae(vae, obs, VAEConfig(max_epochs=100, patience=100, val_fraction=0.0, batch_size=16, lr=1e-2, beta=1.0),
+                   torch.Generator().manual_seed(1))
+    assert info["epochs"] == 100
     assert not vae.training  # mode restored
     with torch.no_grad():
         assert vae.loss(obs).item() < 0.85 * before
@@ -422,3 +424,24 @@ def test_conv_vae_shapes() -> None:
     ups = [m for m in vae.decoder if isinstance(m, torch.nn.ConvTranspose2d)]
     assert [m.out_channels for m in ups] == [256, 128, 64, 32, 32]
     assert vae.loss(torch.rand(2, 3, 21, 30)).ndim == 0
+
+
+def test_vae_stops_early_keeps_its_best_epoch_and_reports_collapse() -> None:
+    """16 states: 4 independent bits, each painted on 6 pixels. Encoding a bit costs the KL of about one
+    bit (~0.7 nats) and saves 6 ln 2 = 4.2 nats of reconstruction, so a VAE that learns keeps them all and
+    decodes far better than the mean image (24 ln 2 = 16.6 nats); an untrained one is flagged as collapsed."""
+    bits = torch.tensor([[(i >> k) & 1 for k in range(4)] for i in range(16)], dtype=torch.float32)
+    obs = bits.repeat_interleave(6, dim=1).reshape(16, 1, 4, 6).repeat(8, 1, 1, 1)
+    untrained = MLPVAE((1, 4, 6), latent_dim=4, hidden=64, seed=0)
+    quality = vae_quality(untrained, obs, obs)
+    assert quality["collapsed"] == 1.0 and quality["recon"] > quality["mean_image"]
+    vae = MLPVAE((1, 4, 6), latent_dim=4, hidden=64, seed=0)
+    config = VAEConfig(max_epochs=400, patience=15, batch_size=32, lr=3e-3, seed=2)
+    info = fit_vae(vae, obs, config)
+    assert info["collapsed"] == 0.0 and info["active_units"] >= 2
+    assert abs(info["mean_image"] - 24 * math.log(2)) < 1.5  # the held-out states' mean image: ~ln 2 per pixel
+    assert info["recon"] < 0.5 * info["mean_image"]
+    assert info["epochs"] < config.max_epochs  # the held-out loss stopped improving
+    with torch.no_grad():
+        z = vae.embed(obs)  # standardised over the training states
+        torch.testing.assert_close(z.mean(dim=0), torch.zeros(4), atol=0.35, rtol=0)

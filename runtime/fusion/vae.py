@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -28,6 +29,9 @@ class VAE(nn.Module):
         super().__init__()
         self.in_shape = tuple(int(d) for d in in_shape)
         self.latent_dim = latent_dim
+        # The state node reads the latent standardised over the training states (`fit_vae` sets them).
+        self.register_buffer("z_loc", torch.zeros(latent_dim))
+        self.register_buffer("z_scale", torch.ones(latent_dim))
 
     def reset_parameters(self) -> None:
         for module in self.modules():
@@ -40,9 +44,10 @@ class VAE(nn.Module):
         return mu, logvar
 
     def embed(self, x: Tensor) -> Tensor:
-        """The state feature ``z_s``: the posterior mean ``(B, latent_dim)``; deterministic and
-        differentiable in ``x``."""
-        return self.encode(x)[0]
+        """The state feature ``z_s``: the posterior mean ``(B, latent_dim)``, standardised by the
+        training states' per-unit mean and standard deviation (``z_loc``, ``z_scale``); deterministic
+        and differentiable in ``x``."""
+        return (self.encode(x)[0] - self.z_loc) / self.z_scale
 
     def forward(self, x: Tensor, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """``(recon_logits (B, *in_shape), mu, logvar)``. In training mode the decoder reads a
@@ -132,12 +137,46 @@ class ConvVAE(VAE):
 
 @dataclass(frozen=True)
 class VAEConfig:
-    epochs: int = 10
+    max_epochs: int = 300
+    patience: int = 10
+    """Stop once the held-out loss has not improved for this many epochs; the best epoch's weights stay."""
+    val_fraction: float = 0.1
+    """States held out (never trained on) for early stopping and the quality figures."""
     batch_size: int = 128
     lr: float = 1e-3
     beta: float = 1.0
     seed: int = 0
-    """Seeds the shuffling and the reparameterisation noise when `fit_vae` gets no generator."""
+    """Seeds the split, the shuffling and the reparameterisation noise when `fit_vae` gets no generator."""
+
+
+ACTIVE_UNIT_VARIANCE = 0.01
+"""A latent unit is active when its posterior mean varies across states by more than this (Burda et
+al. 2016): an inactive unit carries nothing about the state."""
+
+
+def vae_quality(vae: VAE, observations: Tensor, reference: Tensor) -> dict[str, float]:
+    """How much of the state the frozen latent keeps, on ``observations`` ``(n, *in_shape)``:
+
+    * ``recon``: the Bernoulli cross-entropy of decoding the posterior mean, summed per state;
+    * ``mean_image``: the same for the per-pixel mean of ``reference`` (the training states), the
+      baseline a collapsed VAE falls to;
+    * ``kl``: the mean KL to the prior, in nats; ``active_units``: units whose posterior mean varies
+      by more than `ACTIVE_UNIT_VARIANCE`;
+    * ``collapsed``: 1.0 when no unit is active or decoding does no better than the mean image.
+    """
+    was_training = vae.training
+    vae.eval()
+    with torch.no_grad():
+        logits, mu, logvar = vae(observations)
+        recon = F.binary_cross_entropy_with_logits(logits, observations, reduction="none").flatten(1).sum(1).mean()
+        mean = reference.mean(dim=0, keepdim=True).clamp(1e-6, 1 - 1e-6).expand_as(observations)
+        baseline = F.binary_cross_entropy(mean, observations, reduction="none").flatten(1).sum(1).mean()
+        kl = 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).sum(dim=1).mean()
+        active = int((mu.var(dim=0) > ACTIVE_UNIT_VARIANCE).sum()) if len(mu) > 1 else 0
+    vae.train(was_training)
+    collapsed = active == 0 or float(recon) >= float(baseline)
+    return {"recon": float(recon), "mean_image": float(baseline), "kl": float(kl), "active_units": float(active),
+            "collapsed": float(collapsed)}
 
 
 def fit_vae(
@@ -146,13 +185,16 @@ def fit_vae(
     config: VAEConfig,
     generator: torch.Generator | None = None,
     progress: Callable[[int, float], None] | None = None,
-) -> float:
-    """Train ``vae`` on ``observations`` ``(n, *in_shape)`` (float in ``[0, 1]``) with Adam on `VAE.loss`.
+) -> dict[str, float]:
+    """Train ``vae`` on ``observations`` ``(n, *in_shape)`` (float in ``[0, 1]``) with Adam on `VAE.loss`
+    until the held-out loss stops improving (``config.patience`` epochs, at most ``max_epochs``), keep
+    the best epoch's weights, and set the latent standardisation (``z_loc``, ``z_scale``) from the
+    training states.
 
-    ``generator`` (a CPU generator; built from ``config.seed`` when None) drives the shuffling and the
-    reparameterisation noise, so the global RNG is not used. ``progress`` is called after every epoch
-    with ``(epoch, mean loss of that epoch)``. The VAE's previous train/eval mode is restored. Returns
-    the last epoch's mean loss.
+    ``generator`` (a CPU generator; built from ``config.seed`` when None) drives the split, the
+    shuffling and the reparameterisation noise, so the global RNG is not used. ``progress`` is called
+    after every epoch with ``(epoch, held-out loss)``. The VAE's previous train/eval mode is restored.
+    Returns ``{"loss": best held-out loss, "epochs": epochs run, **vae_quality(held-out states)}``.
     """
     n = observations.shape[0]
     if n == 0:
@@ -161,21 +203,37 @@ def fit_vae(
         raise ValueError(f"fit_vae needs float observations in [0, 1], got dtype {observations.dtype}")
     if generator is None:
         generator = torch.Generator().manual_seed(config.seed)
+    order = torch.randperm(n, generator=generator, device=generator.device).to(observations.device)
+    n_val = int(n * config.val_fraction) if n * config.val_fraction >= 1 else 0
+    val, train = observations[order[:n_val]], observations[order[n_val:]]
+    if n_val == 0:
+        val = train  # too few states to hold any out: stop on the training loss
     optimizer = torch.optim.Adam(vae.parameters(), lr=config.lr)
     was_training = vae.training
-    vae.train()
-    mean_loss = float("nan")
-    for epoch in range(config.epochs):
-        total = 0.0
-        for idx in torch.randperm(n, generator=generator, device=generator.device).split(config.batch_size):
-            batch = observations[idx.to(observations.device)]
-            loss = vae.loss(batch, config.beta, generator)
+    best_loss, best_state, since_best, epochs = float("inf"), copy.deepcopy(vae.state_dict()), 0, 0
+    for epoch in range(config.max_epochs):
+        vae.train()
+        for idx in torch.randperm(len(train), generator=generator, device=generator.device).split(config.batch_size):
+            loss = vae.loss(train[idx.to(train.device)], config.beta, generator)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-            total += loss.item() * batch.shape[0]
-        mean_loss = total / n
+        vae.eval()
+        with torch.no_grad():
+            val_loss = vae.loss(val, config.beta).item()  # eval mode: decodes the posterior mean, no noise
+        epochs = epoch + 1
         if progress is not None:
-            progress(epoch, mean_loss)
+            progress(epoch, val_loss)
+        if val_loss < best_loss:
+            best_loss, best_state, since_best = val_loss, copy.deepcopy(vae.state_dict()), 0
+        else:
+            since_best += 1
+            if since_best >= config.patience:
+                break
+    vae.load_state_dict(best_state)
+    with torch.no_grad():
+        mu = vae.encode(train)[0]
+        vae.z_loc.copy_(mu.mean(dim=0))
+        vae.z_scale.copy_(mu.std(dim=0).nan_to_num(1.0).clamp_min(1e-3) if len(mu) > 1 else torch.ones_like(mu[0]))
     vae.train(was_training)
-    return mean_loss
+    return {"loss": best_loss, "epochs": float(epochs), **vae_quality(vae, val, train)}

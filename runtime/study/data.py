@@ -79,12 +79,18 @@ def fit_state_encoder(plan: StudyPlan, data: FusionData) -> StateEncoder:
     vae = MLPVAE(spec["in_shape"], spec["latent_dim"], hidden=spec["hidden"], seed=spec["seed"]).to(plan.device)
 
     def build() -> dict:
-        with Progress(b.vae.epochs, "fitting state VAE", plan.progress) as progress:
-            loss = fit_vae(vae, data.obs, config, progress=lambda epoch, loss: progress.update(f"loss {loss:.2f}"))
-        return {"loss": loss}
+        with Progress(b.vae.max_epochs, "fitting state VAE (early stopping)", plan.progress) as progress:
+            return fit_vae(vae, data.obs, config, progress=lambda epoch, loss: progress.update(f"held-out loss {loss:.2f}"))
 
     info = plan.store.get_or_create(artifact, build, lambda path, meta: save_checkpoint(path, vae, spec, meta),
                                     lambda path: load_into(path, vae, spec))
+    log.info("state VAE: %d epochs; held-out reconstruction %.2f nats against %.2f for the mean image, KL %.2f, "
+             "%d of %d units active", info["epochs"], info["recon"], info["mean_image"], info["kl"],
+             info["active_units"], b.latent_dim)
+    if info["collapsed"]:
+        log.warning("the state VAE has collapsed (held-out reconstruction %.2f nats, mean image %.2f, %d active "
+                    "units): the state node carries almost nothing; raise the budget's VAE epochs",
+                    info["recon"], info["mean_image"], info["active_units"])
     freeze(vae)
     with torch.no_grad():
         z = vae.embed(data.obs)
