@@ -134,9 +134,10 @@ TARGETS: dict[str, str] = {
 }
 
 BUDGETS: dict[str, str] = {
-    "smoke": "seconds: what the tests run",
-    "cpu": "the full study on a 2-core machine (the default)",
-    "paper": "the paper's evaluation episode counts",
+    "smoke": "about a minute: what the tests run",
+    "cpu": "tables 1/2 and figure 4 on a 2-core machine (the default)",
+    "full": "cpu plus the eps sweep",
+    "paper": "the paper's evaluation episode counts, with the eps sweep",
 }
 
 

@@ -1,7 +1,9 @@
 """Named budgets (DESIGN.md section 4): how much training and evaluation one `kprc run` does.
 
-``smoke`` takes seconds and is what tests and CI run; ``cpu`` is the default study on a 2-core machine
-(minutes); ``paper`` uses the paper's evaluation episode counts. Every number lives here, once.
+``smoke`` takes about a minute and is what tests and CI run; ``cpu`` is the default study on a 2-core
+machine: tables 1/2 (every method benign and under every attack at the study's eps, every target) and
+figure 4; ``full`` is ``cpu`` plus the file's eps sweep; ``paper`` uses the paper's evaluation episode
+counts and the sweep. Every number lives here, once.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ class Budget:
     train_workers: int = 2
     """Policies trained, fusion models fitted and cells evaluated in parallel processes (one torch
     thread each)."""
+    eps_sweep: bool = False
+    """Evaluate every eps of the file's ``eps_sweep`` (else the study's ``eps`` alone)."""
     attacks: AttackSettings = AttackSettings()
     kpr_hidden: tuple[int, int, int] = (64, 32, 64)
     """KPRNet's three GCN widths (appendix E)."""
@@ -58,6 +62,15 @@ BUDGETS: dict[str, Budget] = {  # keyed as kprlang.registry.BUDGETS (a test hold
         vae=VAEConfig(max_epochs=300, patience=10, batch_size=256),
         fusion=FusionConfig(epochs=30, batch_size=256),
     ),
+    "full": Budget(
+        name="full",
+        dqn=DQNConfig.cpu(),
+        eval_episodes=None,
+        fusion_episodes=1000,
+        vae=VAEConfig(max_epochs=300, patience=10, batch_size=256),
+        fusion=FusionConfig(epochs=30, batch_size=256),
+        eps_sweep=True,
+    ),
     "paper": Budget(
         name="paper",
         dqn=DQNConfig.cpu(total_steps=2 * DQNConfig.cpu().total_steps),
@@ -65,5 +78,6 @@ BUDGETS: dict[str, Budget] = {  # keyed as kprlang.registry.BUDGETS (a test hold
         fusion_episodes=5000,
         vae=VAEConfig(max_epochs=500, patience=20, batch_size=256),
         fusion=FusionConfig(epochs=40, batch_size=256),
+        eps_sweep=True,
     ),
 }

@@ -5,7 +5,8 @@ Every file is written atomically; the figures are matplotlib (Agg) PNGs:
 * ``fig4_bc.png``: each method's return, benign (figure 4 B) and under the study's attack at its eps
   with ``target = main`` (figure 4 C);
 * ``fig4_de.png``: KPR's return per knowledge level, benign and attacked (figure 4 D/E);
-* ``return_vs_eps_<attack>_<target>.png``: normalised return of every method against eps;
+* ``return_vs_eps_<attack>_<target>.png``: normalised return of every method against eps (the raw
+  return where normalisation is undefined);
 * ``flip_rate_<target>.png``: the fraction of decisions each attack changed, per method, at the study's eps;
 * ``learning_curve_<policy>.png``: each trained policy's episodic return and TD loss against env steps.
 """
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 from pathlib import Path
 from typing import Callable
 
@@ -66,8 +68,14 @@ def _grid(results: Results, head: list[str], cols: list[dict[str, Row]], text: C
 
 
 def _cell(r: Row) -> str:
-    """Mean return (standard error) · normalised return."""
-    return f"{r.mean_return:.2f} ({r.stderr:.2f}) · {r.normalized_return:.2f}"
+    """Mean return (standard error) · normalised return (left out where it is undefined)."""
+    raw = f"{r.mean_return:.2f} ({r.stderr:.2f})"
+    return raw if math.isnan(r.normalized_return) else f"{raw} · {r.normalized_return:.2f}"
+
+
+def _normalised(results: Results) -> bool:
+    """Whether the normalised return is defined: the main policy is above the random policy benign."""
+    return not any(math.isnan(r.normalized_return) for r in results.rows)
 
 
 def _benign(results: Results) -> dict[str, Row]:
@@ -102,9 +110,10 @@ def _markdown(results: Results, program: ir.Program) -> str:
         f"Random policy: mean return {results.random_return:.2f}.",
         "Machine: " + ", ".join(f"{k} {v}" for k, v in results.machine.items()) + ".",
         "",
-        "Normalised return: `(R - R_random) / (R_main_benign - R_random)`. Best mean per column in bold. The"
-        " tables per attack sweep eps; each of their cells: mean return (standard error) · normalised return"
-        " · success rate.",
+        ("Normalised return: `(R - R_random) / (R_main_benign - R_random)`." if _normalised(results) else
+         "Normalised return: undefined here (the main policy is not above the random policy benign), so the"
+         " tables and figures give raw returns.") + " Best mean per column in bold. The tables per attack"
+        " sweep eps; each of their cells: mean return (standard error) · normalised return · success rate.",
     ]
     for target in exp.targets:
         what = registry.TARGETS[target]
@@ -194,14 +203,15 @@ def _figures(results: Results, program: ir.Program) -> dict[str, bytes]:
     for a in exp.attacks:
         for t in exp.targets:
             fig, ax = plt.subplots(figsize=(6.5, 4.2))
+            value = (lambda r: r.normalized_return) if _normalised(results) else (lambda r: r.mean_return)
             for m in _methods(results):
-                pts = sorted((r.eps, r.normalized_return) for r in rows if label(r, results) == m and r.attack == a and r.target == t)
-                pts = [(0.0, benign[m].normalized_return)] + pts
+                pts = sorted((r.eps, value(r)) for r in rows if label(r, results) == m and r.attack == a and r.target == t)
+                pts = [(0.0, value(benign[m]))] + pts
                 ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=m)
             ax.set_xlabel("eps (L-inf)")
-            ax.set_ylabel("normalised return")
+            ax.set_ylabel("normalised return" if _normalised(results) else "episode return")
             ax.set_title(f"{attack_name(a)}, target = {t}")
-            ax.axhline(0, color="grey", lw=0.8)
+            ax.axhline(0 if _normalised(results) else results.random_return, color="grey", lw=0.8)
             ax.legend(fontsize=7)
             out[f"return_vs_eps_{a}_{t}.png"] = _png(fig)
 

@@ -41,8 +41,8 @@ def test_goalgrid_smoke_study_writes_every_artifact(tmp_path):
     assert methods == {("main", None), ("ensemble", None), ("distillation", None), ("adversarial", None),
                        ("mlp_fusion", "high"), ("kpr", "low"),
                        ("kpr", "moderate"), ("kpr", "high"), ("kpr_no_state", "high")}
-    conditions = {(r["attack"], r["eps"]) for r in rows}
-    assert conditions == {("none", 0.0)} | {(a, e) for a in ("fgsm", "pgd", "jitter", "square") for e in (0.01, 0.02)}
+    conditions = {(r["attack"], r["eps"]) for r in rows}  # the smoke budget evaluates the study's eps, no sweep
+    assert conditions == {("none", 0.0)} | {(a, 0.02) for a in ("fgsm", "pgd", "jitter", "square")}
     results = json.loads((out / "results.json").read_text())
     random_return = results["random_return"]
     assert results["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
@@ -52,7 +52,7 @@ def test_goalgrid_smoke_study_writes_every_artifact(tmp_path):
         assert r["normalized_return"] == (pytest.approx(expected) if expected is not None else None)
     assert all(r["episodes"] == 32 and r["budget"] == "smoke" for r in rows)
     report = (out / "report.md").read_text()
-    assert "| KPR (high) |" in report and "FGSM eps=0.01" in report
+    assert "| KPR (high) |" in report and "FGSM eps=0.02" in report and "nan" not in report
     assert f"cpu_capability {results['machine']['cpu_capability']}" in report
     for fig in ("fig4_bc", "fig4_de", "return_vs_eps_fgsm_main", "flip_rate_main"):
         assert (out / "figures" / f"{fig}.png").read_bytes()[:4] == b"\x89PNG"
@@ -334,3 +334,13 @@ def test_unbounded_counts_are_refused_before_training(tmp_path):
         text = TINY.read_text().replace("episodes = 24", setting)
         (d,) = compile_text(text, "big.kpr").diagnostics
         assert d.code == "E107" and "is outside" in d.message
+
+
+def test_the_eps_sweep_belongs_to_the_full_and_paper_budgets(tmp_path):
+    from runtime.study.evaluation import evaluated_eps
+    from runtime.study.plan import make_plan
+
+    program = compile_file(ROOT / "knowledge" / "goalgrid.kpr").program
+    eps = {b: evaluated_eps(make_plan(program, tmp_path, b, None, "cpu", None, False)) for b in ("smoke", "cpu", "full", "paper")}
+    assert eps["smoke"] == eps["cpu"] == [0.02]
+    assert eps["full"] == eps["paper"] == [0.005, 0.01, 0.02, 0.05]

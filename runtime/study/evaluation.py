@@ -76,6 +76,12 @@ def _read(path) -> dict:
     return stats
 
 
+def evaluated_eps(plan: StudyPlan) -> list[float]:
+    """The study's eps, and the file's eps sweep where the budget asks for it (``full``, ``paper``)."""
+    exp = plan.exp
+    return sorted(set(exp.eps_sweep) | {exp.eps}) if plan.budget.eps_sweep else [exp.eps]
+
+
 def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], float]:
     """The rows of every (method, condition) and the random policy's mean return."""
     exp, program = plan.exp, plan.program
@@ -84,7 +90,7 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
     random_stats = run_episodes(RandomDecider(plan.adapter.n_actions, plan.seed_of("random")),
                                 plan.adapter.make(program.main.reward, plan.n_eval, eval_seed, autoreset=False),
                                 plan.adapter.success, device=plan.device)
-    eps_values = sorted(set(exp.eps_sweep) | {exp.eps})
+    eps_values = evaluated_eps(plan)
     conditions = [("none", 0.0, None)] + [(a, e, t) for a in exp.attacks for e in eps_values for t in exp.targets]
     cells: list[EvalCell] = []
     for i, m in enumerate(methods):
