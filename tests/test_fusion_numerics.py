@@ -442,6 +442,9 @@ def test_vae_stops_early_keeps_its_best_epoch_and_reports_collapse() -> None:
     assert abs(info["mean_image"] - 24 * math.log(2)) < 1.5  # the held-out states' mean image: ~ln 2 per pixel
     assert info["recon"] < 0.5 * info["mean_image"]
     assert info["epochs"] < config.max_epochs  # the held-out loss stopped improving
+    patient = fit_vae(MLPVAE((1, 4, 6), latent_dim=4, hidden=64, seed=0), obs,
+                      VAEConfig(max_epochs=400, min_epochs=150, patience=1, batch_size=32, lr=3e-3, seed=2))
+    assert 150 <= patient["epochs"] < 400  # no stop before min_epochs, then the first non-improving epoch
     with torch.no_grad():
         z = vae.embed(obs)  # standardised over the training states
         torch.testing.assert_close(z.mean(dim=0), torch.zeros(4), atol=0.35, rtol=0)

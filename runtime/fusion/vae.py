@@ -138,6 +138,10 @@ class ConvVAE(VAE):
 @dataclass(frozen=True)
 class VAEConfig:
     max_epochs: int = 300
+    min_epochs: int = 0
+    """No early stop before this many epochs: the held-out loss is not monotone early on (measured on the
+    gridworld's fusion states: it falls to 51 nats, climbs to 86 by epoch 30 while the encoder starts to
+    use its latent, then falls to 14.5 by epoch 100), so a stop there would keep a collapsed VAE."""
     patience: int = 10
     """Stop once the held-out loss has not improved for this many epochs; the best epoch's weights stay."""
     val_fraction: float = 0.1
@@ -187,7 +191,8 @@ def fit_vae(
     progress: Callable[[int, float], None] | None = None,
 ) -> dict[str, float]:
     """Train ``vae`` on ``observations`` ``(n, *in_shape)`` (float in ``[0, 1]``) with Adam on `VAE.loss`
-    until the held-out loss stops improving (``config.patience`` epochs, at most ``max_epochs``), keep
+    until the held-out loss stops improving (``config.patience`` epochs, after at least ``min_epochs``,
+    at most ``max_epochs``), keep
     the best epoch's weights, and set the latent standardisation (``z_loc``, ``z_scale``) from the
     training states.
 
@@ -228,7 +233,7 @@ def fit_vae(
             best_loss, best_state, since_best = val_loss, copy.deepcopy(vae.state_dict()), 0
         else:
             since_best += 1
-            if since_best >= config.patience:
+            if since_best >= config.patience and epochs >= config.min_epochs:
                 break
     vae.load_state_dict(best_state)
     with torch.no_grad():
