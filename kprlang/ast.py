@@ -8,10 +8,31 @@ does. They are frozen slotted dataclasses rather than pydantic models (DESIGN.md
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import MISSING, dataclass, fields
 from typing import Union
 
-_node = dataclass(frozen=True, slots=True)
+
+def _node(cls):
+    """A frozen slotted dataclass whose ``__init__`` stores the fields through their slots directly.
+
+    A frozen dataclass's own ``__init__`` goes through ``object.__setattr__`` for every field, about
+    1 us for a Span against 0.35 us here, and the parser makes some 25 nodes per task. Everything
+    else (frozen, eq, hash, repr, ``replace``, the signature) is the dataclass's."""
+    cls = dataclass(frozen=True, slots=True)(cls)
+    names = [f.name for f in fields(cls)]
+    env: dict = {f"_set_{n}": getattr(cls, n).__set__ for n in names}  # the slots' member descriptors
+    params = []
+    for f in fields(cls):
+        if f.default is not MISSING:
+            env[f"_default_{f.name}"] = f.default
+            params.append(f"{f.name}=_default_{f.name}")
+        else:
+            params.append(f.name)
+    body = "".join(f"    _set_{n}(self, {n})\n" for n in names) or "    pass\n"
+    exec(f"def __init__(self, {', '.join(params)}):\n{body}", env)  # noqa: S102 - our own field names
+    env["__init__"].__qualname__ = f"{cls.__qualname__}.__init__"
+    cls.__init__ = env["__init__"]
+    return cls
 
 
 @_node

@@ -11,8 +11,12 @@ threads, and a parse started while another is running, each see their own.
 
 from __future__ import annotations
 
+import math
+import os
 import re
+import stat
 import threading
+import unicodedata
 from contextvars import ContextVar
 from dataclasses import replace
 from functools import lru_cache
@@ -86,26 +90,42 @@ class SourceError(Exception):
 
 
 def read_source(path: str | Path) -> str:
-    """The file's text, or SourceError(E002) for a missing, unreadable, non-UTF-8 or huge file."""
+    """The file's text, or SourceError(E002) for a missing, unreadable, non-UTF-8 or huge file, or one
+    that is not a regular file (a FIFO, a device such as /dev/zero, a socket, a directory).
+
+    The cost is bounded whatever the file claims: the path is looked at (`os.stat`, following
+    symlinks) before it is opened, so a FIFO is refused without opening it (opening one blocks until
+    a writer comes); it is opened non-blocking and checked again on the descriptor (the path may have
+    been replaced in between); and at most `MAX_BYTES` + 1 bytes are read, whatever ``st_size`` says
+    (it is 0 for /proc files and devices)."""
     p = Path(path)
     where = Span(file=str(path), line=1, col=1, end_line=1, end_col=1)
 
     def fail(msg: str, hint: str | None = None) -> SourceError:
         return SourceError(Diagnostic(code="E002", message=msg, span=where, hint=hint))
 
+    too_big = f"the limit is {MAX_BYTES // 2**20} MiB"
     try:
-        size = p.stat().st_size
-        if p.is_dir():
-            raise fail("is a directory, not a .kpr file")
-        if size > MAX_BYTES:
-            raise fail(f"file is {size / 2**20:.1f} MiB; the limit is {MAX_BYTES // 2**20} MiB")
-        data = p.read_bytes()
+        _regular_or_fail(os.stat(p).st_mode, fail)
+        fd = os.open(p, os.O_RDONLY | _O_NONBLOCK | _O_NOCTTY | _O_BINARY)
+        with os.fdopen(fd, "rb", buffering=0) as fh:
+            st = os.fstat(fh.fileno())
+            _regular_or_fail(st.st_mode, fail)
+            if st.st_size > MAX_BYTES:
+                raise fail(f"file is {st.st_size / 2**20:.1f} MiB; {too_big}")
+            data = _read_at_most(fh, MAX_BYTES + 1)
+        if len(data) > MAX_BYTES:
+            raise fail(f"file is larger than {MAX_BYTES // 2**20} MiB; {too_big}")
     except FileNotFoundError:
         raise fail("no such file") from None
     except PermissionError:
         raise fail("permission denied") from None
+    except IsADirectoryError:
+        raise fail("is a directory, not a .kpr file") from None
     except OSError as e:
         raise fail(f"cannot read file: {e.strerror or e}") from None
+    except ValueError as e:  # a NUL in the path
+        raise fail(f"cannot read file: {e}") from None
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as e:
@@ -117,6 +137,34 @@ def read_source(path: str | Path) -> str:
                        hint="save the file as UTF-8")
         ) from None
     return text.removeprefix("\ufeff")
+
+
+_O_NONBLOCK = getattr(os, "O_NONBLOCK", 0)
+_O_NOCTTY = getattr(os, "O_NOCTTY", 0)
+_O_BINARY = getattr(os, "O_BINARY", 0)
+_NOT_REGULAR = ((stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),
+                (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def _regular_or_fail(mode: int, fail) -> None:
+    if stat.S_ISREG(mode):
+        return
+    if stat.S_ISDIR(mode):
+        raise fail("is a directory, not a .kpr file")
+    what = next((name for test, name in _NOT_REGULAR if test(mode)), "not a regular file")
+    raise fail(f"is {what}, not a regular file", "kprc reads only regular files (a symlink to one is fine)")
+
+
+def _read_at_most(fh, n: int) -> bytes:
+    """Up to ``n`` bytes (fewer only at the end of the file)."""
+    chunks: list[bytes] = []
+    while n > 0:
+        chunk = fh.read(min(n, 1 << 20))
+        if not chunk:
+            break
+        chunks.append(chunk)
+        n -= len(chunk)
+    return b"".join(chunks)
 
 
 # ---- syntax errors in a domain expert's words --------------------------------------------------
@@ -165,10 +213,12 @@ def _hint_for(found: str, expected: set[str]) -> str | None:
 
 
 def _syntax_diagnostic(err: UnexpectedInput, path: str, text: str) -> Diagnostic:
+    """E001 for lark's error. Lines and columns are lark's (only ``\n`` ends a line, as in
+    `render_text`; ``str.splitlines`` also splits at form feeds, U+2028, ``\x85``...)."""
     if isinstance(err, UnexpectedCharacters):
-        line, col = err.line, err.column
-        found = text[err.pos_in_stream] if err.pos_in_stream < len(text) else ""
-        two = text[err.pos_in_stream: err.pos_in_stream + 2]
+        line, col, pos = err.line, err.column, err.pos_in_stream
+        found = text[pos] if pos < len(text) else ""
+        two = text[pos: pos + 2]
         if two in ("=>", "&&", "||", "=="):
             found = two
         message = f"unexpected character '{found}'"
@@ -176,7 +226,7 @@ def _syntax_diagnostic(err: UnexpectedInput, path: str, text: str) -> Diagnostic
         width = len(found)
     elif isinstance(err, UnexpectedToken) and err.token.type != "$END":
         tok = err.token
-        line, col, found = tok.line, tok.column, str(tok)
+        line, col, pos, found = tok.line, tok.column, tok.start_pos, str(tok)
         kind = {"NAME": "name ", "NUMBER": "number ", "STRING": "string "}.get(tok.type, "")
         message = f"unexpected {kind}'{found}'"
         expected = set(err.expected)
@@ -184,44 +234,122 @@ def _syntax_diagnostic(err: UnexpectedInput, path: str, text: str) -> Diagnostic
         if found in ("&", "|") and text[tok.start_pos - 1: tok.start_pos] == found:
             found *= 2
     else:
-        lines = text.splitlines() or [""]
-        line, col, found = len(lines), len(lines[-1]) + 1, ""
+        # The end of the file, shown where the last token ends (lark's $END token borrows its position;
+        # a file of no token cannot end too early). A point, not a character: the span is empty.
+        end = getattr(err, "token", None)
+        if end is not None and end.end_line is not None and end.end_pos is not None:
+            line, col, pos = end.end_line, end.end_column, end.end_pos
+        else:
+            line = text.count("\n") + 1
+            pos = len(text)
+            col = pos - (text.rfind("\n") + 1) + 1
+        found = ""
         message = "unexpected end of file"
         expected = set(getattr(err, "expected", ()) or ())
-        width = 1
+        width = 0
     words = _expected_words(expected)
     if words:
         message += f"; expected {words}"
     span = Span(file=path, line=line, col=col, end_line=line, end_col=col + width)
     hint = _hint_for(found, expected)
-    before = _WORD_BEFORE.search(text, 0, _offset(text, line, col))
-    if before and before["word"].lower() in _OPERATOR_WORDS:
+    before = _word_before(text, pos)
+    if before.lower() in _OPERATOR_WORDS:
         # `TM -> T1 and T2` parses `and` as the next formula's name and fails one token later.
-        hint = _hint_for(before["word"], expected)
+        hint = _hint_for(before, expected)
     return Diagnostic(code="E001", message=message, span=span, hint=hint)
 
 
 _OPERATOR_WORDS = ("and", "or", "not", "implies", "iff")
-_WORD_BEFORE = re.compile(r"(?P<word>[A-Za-z_]+)\s*$")
+_WORD_AT_END = re.compile(r"[A-Za-z_]{1,8}\Z")
 
 
-def _offset(text: str, line: int, col: int) -> int:
-    """0-based offset of a 1-based (line, col)."""
-    start = 0
-    for _ in range(line - 1):
-        start = text.index("\n", start) + 1
-    return start + col - 1
+def _word_before(text: str, pos: int) -> str:
+    """The word (ASCII letters and underscores, whitespace after it skipped) that ends just before
+    ``pos``, when it is short enough to be an operator word; "" otherwise. Only the 1,000 characters
+    before ``pos`` are looked at (a regex searched up to ``pos`` was quadratic on a long run of
+    letters)."""
+    window = text[max(0, pos - 1000):pos].rstrip()
+    m = _WORD_AT_END.search(window, max(0, len(window) - 9))
+    if m is None or (m.start() > 0 and window[m.start() - 1] in _LETTERS):
+        return ""  # no word, or longer than any operator word
+    return m[0]
+
+
+_LETTERS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz_")
 
 
 # ---- tree -> AST --------------------------------------------------------------------------------
 
 
-def _unquote(s: str) -> str:
-    return bytes(s[1:-1], "utf-8").decode("unicode_escape") if "\\" in s else s[1:-1]
+_ESCAPE = re.compile(r"""\\(?:(?P<simple>[\\"'abfnrtv])|(?P<oct>[0-7]{1,3})|x(?P<x>[0-9A-Fa-f]{2})"""
+                     r"|u(?P<u>[0-9A-Fa-f]{4})|U(?P<U>[0-9A-Fa-f]{8})|N\{(?P<N>[^}\"]{1,100})\}|(?P<bad>.?))")
+_SIMPLE = {"\\": "\\", '"': '"', "'": "'", "a": "\a", "b": "\b", "f": "\f", "n": "\n", "r": "\r", "t": "\t",
+           "v": "\v"}
+_DIGITS = {"x": "2 hex digits", "u": "4 hex digits", "U": "8 hex digits", "N": "a name in braces, as in \\N{BULLET}"}
+_ESCAPES_HINT = ('a backslash starts an escape: \\n, \\t, \\", \\\\, \\xe9, \\u00e9, \\N{...}; '
+                 "write \\\\ for a backslash itself (or / in a path)")
 
 
-def _number(s: str) -> int | float:
-    return int(s) if s.isdigit() else float(s)
+def _unquote(tok: Token) -> str:
+    """The text of a STRING token, its escapes (Python's: ``\\n \\t \\" \\\\ \\xhh \\uhhhh \\Uhhhhhhhh
+    \\N{name} \\ooo``) applied; any other backslash is an E001 at that escape. (The text is already
+    str: decoding it again as bytes garbled every non-ASCII character of a string with an escape.)"""
+    s = str(tok)[1:-1]
+    if "\\" not in s:
+        return s
+    return _ESCAPE.sub(lambda m: _escaped(m, tok), s)
+
+
+def _escaped(m: re.Match, tok: Token) -> str:
+    if m["simple"] is not None:
+        return _SIMPLE[m["simple"]]
+    if m["oct"] is not None:
+        return chr(int(m["oct"], 8))
+    if m["N"] is not None:
+        try:
+            return unicodedata.lookup(m["N"])
+        except KeyError:
+            return _bad_escape(m, tok, f"unknown character name in '{m[0]}'")
+    if m["bad"] is not None:
+        c = m["bad"]
+        if c in _DIGITS:
+            return _bad_escape(m, tok, f"incomplete escape '{m[0]}' in a string: \\{c} takes {_DIGITS[c]}",
+                               _ESCAPES_HINT)
+        return _bad_escape(m, tok, f"unknown escape '{m[0]}' in a string", _ESCAPES_HINT)
+    code = int(m["x"] or m["u"] or m["U"], 16)
+    if code > 0x10FFFF:
+        return _bad_escape(m, tok, f"'{m[0]}' is beyond the last Unicode character (\\U0010ffff)")
+    if 0xD800 <= code <= 0xDFFF:
+        return _bad_escape(m, tok, f"'{m[0]}' is a surrogate, not a character")
+    return chr(code)
+
+
+def _bad_escape(m: re.Match, tok: Token, message: str, hint: str | None = None):
+    col = tok.column + 1 + m.start()  # strings hold no newline: the escape is on the token's line
+    span = _S(file=_PASS.get().path, line=tok.line, col=col, end_line=tok.line, end_col=col + len(m[0]))
+    raise SourceError(Diagnostic(code="E001", message=message, span=span, hint=hint))
+
+
+MAX_NUMBER_CHARS = 100
+"""A number is at most this many characters long (an int of more digits is beyond every range a
+setting has, and beyond what Python converts without a limit)."""
+
+
+def _number(tok: Token) -> int | float:
+    """The value of a NUMBER token; E001 for one longer than `MAX_NUMBER_CHARS` or beyond the float
+    range (``1e999``)."""
+    s = str(tok)
+    if len(s) > MAX_NUMBER_CHARS:
+        _bad_number(tok, f"number too long: {len(s)} characters (at most {MAX_NUMBER_CHARS})")
+    value = int(s) if s.isdigit() else float(s)
+    if not math.isfinite(value):
+        _bad_number(tok, f"number too large: {s} is beyond the float range (about 1.8e308)")
+    return value
+
+
+def _bad_number(tok: Token, message: str):
+    span = _S(file=_PASS.get().path, line=tok.line, col=tok.column, end_line=tok.end_line, end_col=tok.end_column)
+    raise SourceError(Diagnostic(code="E001", message=message, span=span))
 
 
 def _nodes(children) -> list:
@@ -248,6 +376,33 @@ _C = ast.Op
 _S = Span
 
 
+class _Chain:
+    """An `&` or `|` chain not yet made an `ast.Op`: its parts are formulas and chains of the same
+    operator (parenthesised inside it), flattened once, by `_op`, when something else takes it."""
+
+    __slots__ = ("span", "op", "parts")
+
+    def __init__(self, span: Span, op: str, parts: list):
+        self.span, self.op, self.parts = span, op, parts
+
+
+def _op(e):
+    """``e`` as a formula: a `_Chain` flattened (iteratively, left to right) into one n-ary Op."""
+    if not isinstance(e, _Chain):
+        return e
+    args: list = []
+    stack = [iter(e.parts)]
+    while stack:
+        for part in stack[-1]:
+            if isinstance(part, _Chain):
+                stack.append(iter(part.parts))
+                break
+            args.append(part)
+        else:
+            stack.pop()
+    return _C(span=e.span, op=e.op, args=tuple(args))
+
+
 class _ToAst(Transformer):
     """The single place where parse results become `kprlang.ast` nodes.
 
@@ -262,11 +417,12 @@ class _ToAst(Transformer):
         return _PASS.get().path
 
     def _tok(self, tok: Token) -> Span:
-        return _S(file=self.path, line=tok.line, col=tok.column, end_line=tok.end_line, end_col=tok.end_column)
+        return _S(_PASS.get().path, tok.line, tok.column, tok.end_line, tok.end_column)
 
     def _s(self, children) -> Span:
-        children = tuple(children)
-        a, b = _first_last(children, False), _first_last(children, True)
+        a, b = children[0], children[-1]
+        if type(a) is tuple or type(b) is tuple:  # a task body or settings: a tuple of tokens and nodes
+            a, b = _first_last(tuple(children), False), _first_last(tuple(children), True)
         if isinstance(a, Token):
             line, col = a.line, a.column
         else:
@@ -275,10 +431,10 @@ class _ToAst(Transformer):
             end_line, end_col = b.end_line, b.end_column
         else:
             end_line, end_col = b.span.end_line, b.span.end_col
-        return _S(file=self.path, line=line, col=col, end_line=end_line, end_col=end_col)
+        return _S(_PASS.get().path, line, col, end_line, end_col)
 
     def _name(self, tok: Token) -> ast.Name:
-        return ast.Name(span=self._tok(tok), value=str(tok))
+        return ast.Name(self._tok(tok), str(tok))
 
     # -- values and calls
     def value(self, ch):
@@ -287,7 +443,7 @@ class _ToAst(Transformer):
         tok = ch[0]
         kind = {"STRING": "string", "NUMBER": "number"}.get(tok.type, "name")
         value = _unquote(tok) if kind == "string" else _number(tok) if kind == "number" else str(tok)
-        return ast.Value(span=self._tok(tok), kind=kind, value=value)
+        return ast.Value(self._tok(tok), kind, value)
 
     def list(self, ch):
         return ast.ListValue(span=self._s(ch), items=tuple(_nodes(ch)))
@@ -296,7 +452,7 @@ class _ToAst(Transformer):
         return ast.Arg(span=self._s(ch), name=self._name(ch[0]), value=ch[1])
 
     def positional_arg(self, ch):
-        return ast.Arg(span=self._s(ch), name=None, value=ch[0])
+        return ast.Arg(ch[0].span, None, ch[0])
 
     def call(self, ch):
         return ast.Call(span=self._s(ch), func=self._name(ch[0]), args=tuple(_nodes(ch[1:])))
@@ -311,13 +467,13 @@ class _ToAst(Transformer):
 
     # -- rewards
     def scaled_event(self, ch):
-        return ast.RewardTerm(span=self._s(ch), coef=float(ch[0]), event=ch[1])
+        return ast.RewardTerm(span=self._s(ch), coef=float(_number(ch[0])), event=ch[1])
 
     def unit_event(self, ch):
-        return ast.RewardTerm(span=self._s(ch), coef=1.0, event=ch[0])
+        return ast.RewardTerm(ch[0].span, 1.0, ch[0])
 
     def constant(self, ch):
-        return ast.RewardTerm(span=self._s(ch), coef=float(ch[0]), event=None)
+        return ast.RewardTerm(self._tok(ch[0]), float(_number(ch[0])), None)
 
     def reward(self, ch):
         terms, sign = [], 1.0
@@ -325,7 +481,7 @@ class _ToAst(Transformer):
             if isinstance(c, Token):
                 sign = -1.0 if c.type == "MINUS" else 1.0
             else:
-                terms.append(replace(c, coef=sign * c.coef))
+                terms.append(c if sign == 1.0 else ast.RewardTerm(c.span, sign * c.coef, c.event))
                 sign = 1.0
         return ast.Reward(span=self._s(ch), terms=tuple(terms))
 
@@ -364,21 +520,20 @@ class _ToAst(Transformer):
 
     # -- formulas
     def var(self, ch):
-        return ast.Var(span=self._tok(ch[0]), name=str(ch[0]))
+        return ast.Var(self._tok(ch[0]), str(ch[0]))
 
     def group(self, ch):
         return ch[1]  # the parenthesised formula; the parentheses only group
 
     def not_(self, ch):
-        return _C(span=self._s(ch), op="not", args=(ch[1],))
+        return _C(span=self._s(ch), op="not", args=(_op(ch[1]),))
 
     def _nary(self, ch, op: str):
         # The grammar gives a chain `a & b & c` as one flat list of children (not nested binary
         # nodes, which made a long chain quadratic: each level copied its left side's arguments).
-        args: list = []
-        for c in _nodes(ch):  # flatten a & (b & c) into one n-ary node
-            args.extend(c.args if isinstance(c, ast.Op) and c.op == op else (c,))
-        return _C(span=self._s(ch), op=op, args=tuple(args))
+        # A chain inside it, `a & (b & c)`, is flattened into it; chains are kept as `_Chain`s until
+        # an other operator or the formula takes them, so a deep nest of parentheses stays linear.
+        return _Chain(self._s(ch), op, [c if isinstance(c, _Chain) and c.op == op else _op(c) for c in _nodes(ch)])
 
     def and_(self, ch):
         return self._nary(ch, "and")
@@ -387,13 +542,13 @@ class _ToAst(Transformer):
         return self._nary(ch, "or")
 
     def implies(self, ch):
-        return _C(span=self._s(ch), op="implies", args=tuple(_nodes(ch)))
+        return _C(span=self._s(ch), op="implies", args=tuple(map(_op, _nodes(ch))))
 
     def iff(self, ch):
-        return _C(span=self._s(ch), op="iff", args=tuple(_nodes(ch)))
+        return _C(span=self._s(ch), op="iff", args=tuple(map(_op, _nodes(ch))))
 
     def formula_decl(self, ch):
-        return ast.FormulaDecl(span=self._s(ch), name=self._name(ch[0]), expr=ch[1])
+        return ast.FormulaDecl(span=self._s(ch), name=self._name(ch[0]), expr=_op(ch[1]))
 
     def rules_decl(self, ch):
         return ast.RulesDecl(span=self._s(ch), name=self._name(ch[1]), formulas=tuple(_nodes(ch[2:])))
@@ -418,16 +573,294 @@ def _comment(tok: Token, text: str, path: str) -> ast.Comment:
 def parse_text(text: str, path: str = "<input>") -> ast.File:
     """Parse ``text`` (its comments in ``File.comments``); raises SourceError(E001) on the first
     syntax error. Safe to call from several threads at once."""
+    return _parse(text, path, fast=True)
+
+
+def _parse(text: str, path: str, fast: bool) -> ast.File:
+    """``fast``: `_drive` (lark's tables, callbacks and lexing rules, driven in one loop); otherwise
+    lark's own parser, the reference `_drive` is tested against."""
     parser = _lark()
+    tables = _tables(parser) if fast else None
     state = _Pass(path)
     token = _PASS.set(state)
     try:
-        file = parser.parse(text)
+        file = _drive(tables, text, state) if tables is not None else parser.parse(text)
     except UnexpectedInput as err:
         raise SourceError(_syntax_diagnostic(err, path, text)) from None
     finally:
         _PASS.reset(token)
     return replace(file, comments=tuple(_comment(t, text, path) for t in state.comments))
+
+
+# ---- the parse loop -----------------------------------------------------------------------------
+#
+# Lark's LALR parser with its contextual lexer costs about 15 us a token (a 20,000-task file took 6 s):
+# each token goes through a lexer object per parser state, a line counter and a chain of wrappers.
+# `_drive` runs the same machine in one loop: lark's own parse table and rule callbacks (so the same
+# `_ToAst` calls with the same children), and a lexer that follows lark's rules for each parser state
+# (the terminals that state accepts, ordered as lark orders them, keywords recognised inside NAME as
+# lark does), so that it yields lark's tokens and raises lark's errors. tests/test_fuzz.py compares the
+# two on generated text. Where lark's internals are not as expected, `_tables` returns None and lark
+# parses.
+
+
+class _Lexer:
+    """What lark's lexer for one parser state does: one regex over the state's terminals (and the
+    ignored ones) in lark's order; ``unless``: keyword values a regex terminal's match turns into."""
+
+    __slots__ = ("regex", "unless", "allowed")
+
+    def __init__(self, terminals, ignore: frozenset[str], flags: int, skip: str = ""):
+        terminals = sorted(terminals, key=lambda t: (-t.priority, -t.pattern.max_width, -len(t.pattern.value), t.name))
+        strings = [t for t in terminals if t.pattern.type == "str"]
+        embedded: set[str] = set()
+        self.unless: dict[str, dict[str, str]] = {}
+        for rt in terminals:
+            if rt.pattern.type != "re":
+                continue
+            words = {}
+            for st in strings:
+                if st.priority == rt.priority and re.fullmatch(rt.pattern.to_regexp(), st.pattern.value, flags):
+                    words[str(st.pattern.value)] = str(st.name)
+                    if st.pattern.flags <= rt.pattern.flags:
+                        embedded.add(str(st.name))
+            if words:
+                self.unless[str(rt.name)] = words
+        kept = [t for t in terminals if str(t.name) not in embedded]
+        alternatives = "|".join(f"(?P<{t.name}>{t.pattern.to_regexp()})" for t in kept if str(t.name) != skip)
+        prefix = "" if not skip else next(f"(?:{t.pattern.to_regexp()})?" for t in kept if str(t.name) == skip)
+        self.regex = re.compile(f"{prefix}(?:{alternatives})", flags)
+        self.allowed = {str(t.name) for t in kept} - ignore or {"<END-OF-FILE>"}
+
+
+class _Splice(list):
+    """The children of an inlined rule (``_item``, ``_args``, a repetition), spliced into its
+    parent's (lark builds a Tree whose children its parent's filter splices)."""
+
+    __slots__ = ()
+
+
+def _reducer(rule, transformer: "_ToAst"):
+    """The callback of ``rule`` as lark's tree builder makes it for an LALR parser without
+    placeholders: anonymous tokens dropped, inlined rules' children spliced in, a ``?rule`` with one
+    child replaced by it, else the transformer's method; None where that is not all it would do."""
+    options = rule.options
+    if options.keep_all_tokens or any(getattr(options, "empty_indices", ()) or ()):
+        return None
+    plan = [(i, not sym.is_term and sym.name.startswith("_")) for i, sym in enumerate(rule.expansion)
+            if not (sym.is_term and sym.filter_out)]
+    filtered = len(plan) < len(rule.expansion) or any(expand for _, expand in plan)
+    name = rule.origin.name
+    splice = name.startswith("_")
+    method = None if splice else getattr(transformer, rule.alias or options.template_source or name, None)
+    one = bool(options.expand1) and not rule.alias
+    always_one = one and len(plan) == 1 and not plan[0][1]  # `?formula: implication`: never a node
+    if not splice and not always_one and (method is None or getattr(method, "visit_wrapper", None) is not None):
+        return None
+
+    def reduce(children: list):
+        if filtered:
+            out: list = []
+            for i, expand in plan:
+                if not expand:
+                    out.append(children[i])
+                elif out:
+                    out += children[i]
+                else:
+                    out = children[i]  # reused, as lark does: a left-recursive repetition stays linear
+            children = out
+        if splice:
+            return children if type(children) is _Splice else _Splice(children)
+        if one and len(children) == 1:
+            return children[0]
+        return method(children)
+
+    return reduce
+
+
+class _Tables:
+    __slots__ = ("lark", "actions", "start", "end", "lexers", "root", "ignore", "newline", "lexer_callbacks",
+                 "dropped", "skip", "skip_regex")
+
+
+_TABLES: _Tables | None = None
+
+
+def _tables(parser: Lark) -> _Tables | None:
+    """What `_drive` runs for ``parser``, built once per parser: its LALR table with each reduce action
+    as (callback, number of symbols, rule name), a lexer per parser state; None when lark's internals
+    are not those this was written against (lark then parses, slower, with the same results)."""
+    global _TABLES
+    t = _TABLES
+    if t is not None and t.lark is parser:
+        return t
+    try:
+        from lark.parsers.lalr_analysis import Shift
+
+        inner = parser.parser.parser.parser  # ParsingFrontend -> LALR_Parser -> _Parser
+        table, conf, transformer = inner.parse_table, parser.lexer_conf, parser.options.transformer
+        if (parser.options.postlex is not None or any(term.pattern.flags for term in conf.terminals)
+                or not isinstance(transformer, _ToAst)
+                or any(isinstance(k, str) for k in inner.callbacks)):  # terminal callbacks: none here
+            return None
+        reducers = {}
+        for rule in inner.callbacks:
+            # plain str, not lark's Token names: a Token key costs a Python __eq__ on every lookup
+            reducers[rule] = (_reducer(rule, transformer), len(rule.expansion), str(rule.origin.name))
+            if reducers[rule][0] is None:
+                return None
+        t = _Tables()
+        t.lark = parser
+        t.actions = {state: {str(sym): (True, arg) if action is Shift else (False, *reducers[arg])
+                             for sym, (action, arg) in acts.items()}
+                     for state, acts in table.states.items()}
+        t.start, t.end = table.start_states["start"], table.end_states["start"]
+        t.ignore = frozenset(map(str, conf.ignore))
+        by_name = {str(term.name): term for term in conf.terminals}
+        t.newline = frozenset(n for n, term in by_name.items() if _may_hold_newline(term.pattern.to_regexp()))
+        t.lexer_callbacks = {str(k): f for k, f in conf.callbacks.items()}
+        kept = {str(sym.name) for rule in inner.callbacks for sym in rule.expansion if sym.is_term and not sym.filter_out}
+        t.dropped = frozenset(by_name) - kept - t.ignore - set(t.lexer_callbacks)
+        flags = conf.g_regex_flags
+        t.skip = _skippable(by_name, t.ignore, t.lexer_callbacks, flags)
+        made: dict[frozenset, _Lexer] = {}
+        t.lexers = {}
+        for state, acts in table.states.items():
+            key = frozenset(n for n in acts if n in by_name) | t.ignore
+            if key not in made:
+                made[key] = _Lexer([by_name[n] for n in key], t.ignore, flags, t.skip)
+            t.lexers[state] = made[key]
+        t.root = _Lexer(list(conf.terminals), t.ignore, flags)
+        t.skip_regex = re.compile(by_name[t.skip].pattern.to_regexp(), flags) if t.skip else None
+    except (AttributeError, KeyError, TypeError, ImportError, re.error):
+        return None
+    _TABLES = t
+    return t
+
+
+def _skippable(by_name: dict, ignore: frozenset[str], callbacks: dict, flags: int) -> str:
+    """The whitespace terminal, when each state's regex may skip it before the token (one match per
+    token, not two): lark's WS, ignored, with no callback, and no other terminal starting with its
+    characters. "" when there is none such."""
+    ws = by_name.get("WS")
+    if ws is None or "WS" not in ignore or "WS" in callbacks or ws.pattern.to_regexp() != "(?:[ \t\f\r\n])+":
+        return ""
+    others = [re.compile(term.pattern.to_regexp(), flags) for name, term in by_name.items() if name != "WS"]
+    probes = [c + tail for c in " \t\f\r\n" for tail in ("", "a", "1", '"', "#", "-", " ")]
+    return "" if any(r.match(p) for r in others for p in probes) else "WS"
+
+
+def _may_hold_newline(regexp: str) -> bool:
+    """lark's test (``_regexp_has_newline``): which terminals' line counts must be updated."""
+    return "\n" in regexp or "\\n" in regexp or "\\s" in regexp or "[^" in regexp or ("(?s" in regexp and "." in regexp)
+
+
+def _drive(t: _Tables, text: str, state: _Pass):
+    """Parse ``text`` as lark's LALR parser with its contextual lexer does, and raise the errors it
+    raises. The loop is lark's `ParserState.feed_token` inlined, fed by the lexer of each state. A
+    token that every rule drops (``=``, ``:``, ``,``, ``*``) is pushed as None, and made a Token only
+    for an error message."""
+    actions, lexers = t.actions, t.lexers
+    ignore, newline, lexer_callbacks, dropped = t.ignore, t.newline, t.lexer_callbacks, t.dropped
+    new_token = Token._future_new if hasattr(Token, "_future_new") else Token
+    state_stack = [t.start]
+    value_stack: list = []
+    pos, line, line_start, n = 0, 1, 0, len(text)
+    last = None  # the last token's arguments to Token, for the end of the file and errors
+    skip = t.skip_regex
+    while True:
+        lexer = lexers[state_stack[-1]]
+        m = lexer.regex.match(text, pos)
+        if m is None:
+            if skip is not None and (w := skip.match(text, pos)) is not None:  # whitespace, then no token
+                line += text.count("\n", pos, w.end())
+                line_start = max(line_start, text.rfind("\n", pos, w.end()) + 1)
+                pos = w.end()
+            if pos >= n:
+                break
+            _lex_error(t, lexer, text, pos, line, line_start, last and new_token(*last))
+        kind = m.lastgroup
+        start = m.start(kind)
+        if start != pos:  # skipped whitespace
+            if (breaks := text.count("\n", pos, start)):
+                line += breaks
+                line_start = text.rindex("\n", pos, start) + 1
+            pos = start
+        value, end = m.group(kind), m.end()
+        col = pos - line_start + 1
+        if kind in newline and "\n" in value:
+            end_line, end_line_start = line + value.count("\n"), pos + value.rindex("\n") + 1
+        else:
+            end_line, end_line_start = line, line_start
+        if kind in ignore:
+            if kind in lexer_callbacks:
+                lexer_callbacks[kind](new_token(kind, value, pos, line, col, end_line, end - end_line_start + 1, end))
+            pos, line, line_start = end, end_line, end_line_start
+            continue
+        words = lexer.unless.get(kind)
+        if words is not None:
+            kind = words.get(value, kind)
+        last = (kind, value, pos, line, col, end_line, end - end_line_start + 1, end)
+        if kind in dropped:
+            tok = None
+        else:
+            tok = new_token(*last)
+            if kind in lexer_callbacks:
+                tok = lexer_callbacks[kind](tok)
+        pos, line, line_start = end, end_line, end_line_start
+        while True:  # feed the token: reduce as long as the table says so, then shift it
+            acts = actions[state_stack[-1]]
+            try:
+                action = acts[kind]
+            except KeyError:
+                raise UnexpectedToken(tok or new_token(*last), {s for s in acts if s.isupper()}) from None
+            if action[0]:
+                state_stack.append(action[1])
+                value_stack.append(tok)
+                break
+            _, reduce, size, origin = action
+            if size == 1:
+                state_stack.pop()
+                children = [value_stack.pop()]
+            elif size:
+                children = value_stack[-size:]
+                del state_stack[-size:]
+                del value_stack[-size:]
+            else:
+                children = []
+            value_stack.append(reduce(children))
+            state_stack.append(actions[state_stack[-1]][origin][1])
+    end_tok = Token.new_borrow_pos("$END", "", new_token(*last)) if last is not None else Token("$END", "", 0, 1, 1)
+    while True:
+        acts = actions[state_stack[-1]]
+        try:
+            _, reduce, size, origin = acts["$END"]
+        except KeyError:
+            raise UnexpectedToken(end_tok, {s for s in acts if s.isupper()}) from None
+        if size:
+            children = value_stack[-size:]
+            del state_stack[-size:]
+            del value_stack[-size:]
+        else:
+            children = []
+        value_stack.append(reduce(children))
+        state_stack.append(actions[state_stack[-1]][origin][1])
+        if state_stack[-1] == t.end:
+            return value_stack[-1]
+
+
+def _lex_error(t: _Tables, lexer: _Lexer, text: str, pos: int, line: int, line_start: int, last: Token | None):
+    """No terminal of this state matches at ``pos``. Like lark's contextual lexer: when one of the
+    grammar's terminals does (it is just not expected here), an UnexpectedToken for it, with this
+    state's terminals as expected; otherwise UnexpectedCharacters."""
+    col = pos - line_start + 1
+    m = t.root.regex.match(text, pos)
+    if m is not None:
+        kind, value = m.lastgroup, m.group()
+        kind = t.root.unless.get(kind, {}).get(value, kind)
+        tok = Token(kind, value, pos, line, col, line, col + len(value), m.end())
+        raise UnexpectedToken(tok, lexer.allowed, token_history=last and [last])
+    raise UnexpectedCharacters(text, pos, line, col, allowed=lexer.allowed, token_history=last and [last])
 
 
 def parse_file(path: str | Path) -> tuple[str, ast.File]:
