@@ -10,28 +10,61 @@ formulas: names resolve, and the logic lints, on truth tables (`kprlang.logic`).
 from __future__ import annotations
 
 import difflib
+import itertools
 import re
 from pathlib import Path
-from typing import Iterable
+from typing import Collection, Iterable
 
 from kprlang import ast, ir, logic, registry, vocab
 from kprlang.ast import Span
 from kprlang.diagnostics import Diagnostic
-from kprlang.lower import task_names, to_graph, to_text
+from kprlang.lower import task_names, to_graph, to_text, walk
 
 SUBSUMPTION_BUDGET = 1 << 30
-"""W204 compares every pair of a rule set's formulas over all the tasks it mentions: n^2 * 2^k bit
-operations. Rule sets above this budget are not checked for subsumption (duplicates still are)."""
+"""W204 compares every pair of a rule set's formulas over all the k tasks they mention: (n^2 + s) * 2^k
+bit operations for n formulas of s nodes in all. Rule sets above this budget are not checked for
+subsumption (duplicates still are)."""
+
+FORMULA_BUDGET = 1 << 29
+"""E111, W202 and W203 evaluate a formula of s nodes over its k tasks: s * 2^k bit operations, and up
+to that many bits held at once (64 MiB). A formula above it is not linted, like one over more than
+`logic.MAX_VARS` tasks."""
+
+FILE_BUDGET = 1 << 33
+"""What the per-formula lints of one file may spend in all (about 0.1 s); formulas past it are not
+linted."""
 
 _RULE_REF = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*:[A-Za-z_][A-Za-z0-9_]*$")
 
 
+SUGGESTION_BUDGET = 200_000
+"""The `did you mean` comparisons (difflib, one per candidate name) one file may make among its own
+names (tasks, rule sets, formulas); past it a hint lists the names instead of guessing. 20,000
+undefined tasks among 20,000 declared ones made 4 * 10^8 comparisons."""
+
+_SMALL = 64
+"""Choice sets up to this size (a vocabulary's events, a learner's options) are not budgeted."""
+
+
+_GUESSED_CHARS = 64
+"""Names longer than this are never compared (difflib's ratio is quadratic in the length) and are
+shown cut in a listing."""
+
+
 def _did_you_mean(word: str, choices: Iterable[str], what: str) -> str:
     choices = list(choices)
-    close = difflib.get_close_matches(word, choices, n=1, cutoff=0.6)
-    if close:
-        return f"did you mean '{close[0]}'?"
-    shown = ", ".join(choices[:12]) + (", ..." if len(choices) > 12 else "")
+    if len(word) <= _GUESSED_CHARS:
+        close = difflib.get_close_matches(word, [c for c in choices if len(c) <= _GUESSED_CHARS], n=1, cutoff=0.6)
+        if close:
+            return f"did you mean '{close[0]}'?"
+    return _listing(choices, what)
+
+
+def _listing(choices: Collection[str], what: str) -> str:
+    """The first 12 ``choices``; ``what`` names them."""
+    shown = ", ".join(c if len(c) <= _GUESSED_CHARS else c[:_GUESSED_CHARS] + "..."
+                      for c in itertools.islice(choices, 12))
+    shown += ", ..." if len(choices) > 12 else ""
     return f"{what}: {shown}" if choices else f"no {what} are declared"
 
 
@@ -46,6 +79,13 @@ class _Checker:
         """Every task name any formula mentions (W205), including formulas with errors."""
         self.formula_names: dict[str, Iterable[str]] = {}
         """Every formula name a rule set declares, including those with errors (for subsets)."""
+        self.logic_left = FILE_BUDGET
+        self.suggest_left = SUGGESTION_BUDGET
+        self.runnable = registry.runnable_envs()
+        self.suggested: dict[tuple[str, str, int], str] = {}
+        self.by_name: dict[str, dict[str, ir.Formula]] = {}
+        """A rule set's formulas by name, built once (subsets of it look them up)."""
+        """What the per-formula logic lints may still spend (bit operations)."""
 
     # ---- reporting ---------------------------------------------------------------------------
 
@@ -58,6 +98,21 @@ class _Checker:
 
     def _file_span(self) -> Span:
         return Span(file=self.file.path, line=1, col=1, end_line=1, end_col=1)
+
+    def suggest(self, word: str, choices: Collection[str], what: str) -> str:
+        """`_did_you_mean` among the file's own names, within `SUGGESTION_BUDGET` (the same word among
+        the same names asked again costs nothing)."""
+        n = len(choices)
+        if n <= _SMALL:
+            return _did_you_mean(word, choices, what)
+        key = (word, what, n)
+        if key not in self.suggested:
+            if n <= self.suggest_left:
+                self.suggest_left -= n
+                self.suggested[key] = _did_you_mean(word, choices, what)
+            else:
+                self.suggested[key] = _listing(choices, what)
+        return self.suggested[key]
 
     # ---- the pass ----------------------------------------------------------------------------
 
@@ -231,7 +286,7 @@ class _Checker:
     def _learner_available(self, learner: str, span: Span) -> None:
         """E115 when the runtime can run this env but not with this learner. (An env no learner is
         implemented for is refused by `kprc run` at its declaration; its files still check.)"""
-        if self.vocab is None or self.vocab.name not in registry.runnable_envs():
+        if self.vocab is None or self.vocab.name not in self.runnable:
             return
         if self.vocab.name not in registry.LEARNERS[learner].envs:
             ok = [lr.name for lr in registry.LEARNERS.values() if self.vocab.name in lr.envs]
@@ -362,7 +417,8 @@ class _Checker:
         declared = set(tasks) | ({main} if main else set())
         # Names of every task declaration, even the ones with errors, so they do not also count as undefined.
         declared |= {d.name.value for d in decls if isinstance(d, ast.TaskDecl)}
-        order = [t for t in tasks if t != main]
+        rank = {t: i for i, t in enumerate(t for t in tasks if t != main)}  # a rule set lists its tasks in this order
+        declared_sorted = tuple(sorted(declared))
         out: dict[str, ir.RuleSet] = {}
         first: dict[str, Span] = {}
         for d in decls:
@@ -374,13 +430,14 @@ class _Checker:
                             f"first declared on line {first[name].line}")
                 continue
             first[name] = d.span
-            formulas = self._formulas(d, declared, main) if isinstance(d, ast.RulesDecl) else self._subset(d, out)
+            formulas = (self._formulas(d, declared, declared_sorted, main) if isinstance(d, ast.RulesDecl)
+                        else self._subset(d, out))
             if formulas is None:
                 continue
             if not (d.formulas if isinstance(d, ast.RulesDecl) else d.members):
                 self.report("W208", f"rule set '{name}' holds no formula", d.name.span)
-            used = {t for f in formulas for t in f.tasks}
-            out[name] = ir.RuleSet(name=name, formulas=tuple(formulas), tasks=tuple(t for t in order if t in used),
+            used = {t for f in formulas for t in f.tasks if t in rank}
+            out[name] = ir.RuleSet(name=name, formulas=tuple(formulas), tasks=tuple(sorted(used, key=rank.__getitem__)),
                                    span=d.span)
         return out
 
@@ -388,9 +445,11 @@ class _Checker:
         base = known.get(d.base.value)
         if base is None:
             self.report("E103", f"no rule set '{d.base.value}' is declared before this line", d.base.span,
-                        _did_you_mean(d.base.value, known, "rule sets declared so far"))
+                        self.suggest(d.base.value, known, "rule sets declared so far"))
             return None
-        by_name = {f.name: f for f in base.formulas}
+        if base.name not in self.by_name:
+            self.by_name[base.name] = {f.name: f for f in base.formulas}
+        by_name = self.by_name[base.name]
         declared = self.formula_names.get(base.name, by_name.keys())
         out: list[ir.Formula] = []
         seen: set[str] = set()
@@ -401,13 +460,14 @@ class _Checker:
                 seen.add(m.value)  # declared with an error, reported there
             elif m.value not in by_name:
                 self.report("E103", f"rule set '{base.name}' has no formula '{m.value}'", m.span,
-                            _did_you_mean(m.value, declared, f"formulas of {base.name}"))
+                            self.suggest(m.value, declared, f"formulas of {base.name}"))
             else:
                 seen.add(m.value)
                 out.append(by_name[m.value])
         return out
 
-    def _formulas(self, d: ast.RulesDecl, declared: set[str], main: str | None) -> list[ir.Formula]:
+    def _formulas(self, d: ast.RulesDecl, declared: set[str], declared_sorted: tuple[str, ...],
+                  main: str | None) -> list[ir.Formula]:
         out: list[ir.Formula] = []
         first: dict[str, Span] = {}
         self.formula_names[d.name.value] = first.keys()
@@ -419,12 +479,13 @@ class _Checker:
                             f.name.span, f"first declared on line {first[name].line}")
                 continue
             first[name] = f.span
-            names = task_names(f.expr)
+            variables = _vars(f.expr)
+            names = tuple(dict.fromkeys(v.name for v in variables))
             self.mentioned.update(names)
-            undefined = [v for v in _vars(f.expr) if v.name not in declared]
+            undefined = [v for v in variables if v.name not in declared]
             for v in undefined:
                 self.report("E102", f"undefined task '{v.name}'", v.span,
-                            _did_you_mean(v.name, sorted(declared), "declared tasks"))
+                            self.suggest(v.name, declared_sorted, "declared tasks"))
             if undefined:
                 continue
             if main is not None and main not in names:
@@ -433,20 +494,24 @@ class _Checker:
             # Built by the compiler from checked parts: skip re-validation, it is the hot path of big files.
             out.append(ir.Formula.model_construct(name=name, text=to_text(f.expr), tasks=names,
                                                   graph=to_graph(f.expr), span=f.span))
-            linted.append((f, names))
+            linted.append((f, names, _size(f.expr)))
         self._logic(linted, main)
         return out
 
-    def _logic(self, formulas: list[tuple[ast.FormulaDecl, tuple[str, ...]]], main: str | None) -> None:
-        """E111, W202 and W203 per formula (linear); W204 over pairs when the budget allows."""
+    def _logic(self, formulas: list[tuple[ast.FormulaDecl, tuple[str, ...], int]], main: str | None) -> None:
+        """E111, W202 and W203 per formula (linear, within `FORMULA_BUDGET` and `FILE_BUDGET`); W204 over
+        pairs within `SUBSUMPTION_BUDGET`."""
         canonical: dict[tuple[tuple[str, ...], int], ast.FormulaDecl] = {}
         contingent: list[ast.FormulaDecl] = []
-        for f, names in formulas:
-            if len(names) > logic.MAX_VARS:
+        sizes: list[int] = []
+        for f, names, size in formulas:
+            k = len(names)
+            cost = size << k if k <= logic.MAX_VARS else None
+            if cost is None or cost > FORMULA_BUDGET or cost > self.logic_left:
                 continue
+            self.logic_left -= cost
             variables = tuple(sorted(names))
             t = logic.table(f.expr, variables)
-            k = len(variables)
             if t == logic.full(k):
                 self.report("W202", f"formula '{f.name.value}' is a tautology: it holds whatever the tasks do",
                             f.expr.span, "it carries no knowledge about the main task")
@@ -466,9 +531,10 @@ class _Checker:
                 continue
             canonical[key] = f
             contingent.append(f)
+            sizes.append(size)
         variables = tuple(sorted({v for f in contingent for v in task_names(f.expr)}))
         n, k = len(contingent), len(variables)
-        if n < 2 or k > logic.MAX_VARS or n * n * (1 << k) > SUBSUMPTION_BUDGET:
+        if n < 2 or k > logic.MAX_VARS or (n * n + sum(sizes)) << k > SUBSUMPTION_BUDGET:
             return
         tables = [logic.table(f.expr, variables) for f in contingent]
         for j, fb in enumerate(contingent):
@@ -499,7 +565,7 @@ class _Checker:
                 for item in _items(s.value):
                     if str(item.value) not in rule_sets:
                         self.report("E103", f"no rule set '{item.value}'", item.span,
-                                    _did_you_mean(str(item.value), rule_sets, "rule sets"))
+                                    self.suggest(str(item.value), rule_sets, "rule sets"))
         levels = tuple(values.get("levels") or rule_sets)
         needing = [a for a in values["attacks"] if registry.ATTACKS[a].gradient]
         verb = "needs" if len(needing) == 1 else "need"
@@ -536,9 +602,12 @@ def _items(value: ast.Value | ast.ListValue) -> tuple[ast.Value, ...]:
 
 
 def _vars(e: ast.Formula) -> list[ast.Var]:
-    if isinstance(e, ast.Var):
-        return [e]
-    return [v for a in e.args for v in _vars(a)]
+    """The task occurrences of ``e``, left to right."""
+    return [v for v in walk(e) if isinstance(v, ast.Var)]
+
+
+def _size(e: ast.Formula) -> int:
+    return sum(1 for _ in walk(e))
 
 
 def check(file: ast.File) -> tuple[ir.Program | None, list[Diagnostic]]:

@@ -32,30 +32,48 @@ def full(k: int) -> int:
 
 
 def table(expr: Formula, variables: tuple[str, ...]) -> int:
+    """The truth table of ``expr`` over ``variables`` (which hold all its tasks). Iterative: a formula
+    may nest as deep as its file is long. The cost is about ``size(expr) * 2**len(variables)`` bit
+    operations (the checker keeps it within a budget)."""
     index = {v: i for i, v in enumerate(variables)}
-    return _ev(expr, index, len(variables), full(len(variables)))
+    k = len(variables)
+    everything = full(k)
+    if isinstance(expr, Var):
+        return _column(index[expr.name], k)
+    stack: list[list] = [[expr, 0, None]]  # [op, operands done, value so far]
+    while True:
+        frame = stack[-1]
+        e, i, acc = frame
+        if i < len(e.args):
+            arg = e.args[i]
+            if not isinstance(arg, Var):
+                stack.append([arg, 0, None])
+                continue
+            v = _column(index[arg.name], k)
+        else:
+            stack.pop()
+            v = acc
+            if not stack:
+                return v
+            frame = stack[-1]
+            e, i, acc = frame
+        frame[1] = i + 1
+        frame[2] = _fold(e.op, i, acc, v, everything)
 
 
-def _ev(e: Formula, index: dict[str, int], k: int, everything: int) -> int:
-    # a module function, not a closure calling itself: that would be a reference cycle per call
-    if isinstance(e, Var):
-        return _column(index[e.name], k)
-    vals = [_ev(a, index, k, everything) for a in e.args]
-    if e.op == "not":
-        return everything & ~vals[0]
-    if e.op == "and":
-        out = everything
-        for v in vals:
-            out &= v
-        return out
-    if e.op == "or":
-        out = 0
-        for v in vals:
-            out |= v
-        return out
-    if e.op == "implies":
-        return everything & (~vals[0] | vals[1])
-    return everything & ~(vals[0] ^ vals[1])  # iff
+def _fold(op: str, i: int, acc: int | None, v: int, everything: int) -> int:
+    """The value of an ``op`` node so far, after its operand ``i`` turned out ``v``."""
+    if op == "not":
+        return everything & ~v
+    if op == "and":
+        return v if i == 0 else acc & v
+    if op == "or":
+        return v if i == 0 else acc | v
+    if i == 0:
+        return v  # the left side of -> or <->, kept until the right one
+    if op == "implies":
+        return everything & (~acc | v)
+    return everything & ~(acc ^ v)  # iff
 
 
 def restrict(t: int, variables: tuple[str, ...], name: str, value: bool) -> int:

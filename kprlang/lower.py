@@ -16,20 +16,37 @@ PRECEDENCE = {"iff": 0, "implies": 1, "or": 2, "and": 3, "not": 4}
 SYMBOL = {"iff": "<->", "implies": "->", "or": "|", "and": "&", "not": "!"}
 
 
-# The recursive helpers are module functions, not closures: a nested function that calls itself is a
-# reference cycle (function -> cell -> function), garbage that only the cyclic collector frees, made
-# once per formula.
+# Every walk below is iterative (an explicit stack, not Python recursion): a formula may nest as deep
+# as its file is long (`!!!...!T`, a 100,000-term `->` chain), and each walk is linear in its size.
 
 
-def _visit(e: Formula, nodes: list[tuple[int, dict]], edges: list[tuple[int, int]]) -> int:
-    node = len(nodes)
-    if isinstance(e, Var):
-        nodes.append((node, {"kind": "task", "name": e.name}))
-        return node
-    nodes.append((node, {"kind": "op", "name": e.op}))
-    for arg in e.args:
-        edges.append((node, _visit(arg, nodes, edges)))
-    return node
+def _visit(root: Formula, nodes: list[tuple[int, dict]], edges: list[tuple[int, int]]) -> int:
+    """Number ``root``'s nodes in pre-order; an edge (op, operand) is added once the operand's subtree
+    is done (the order of a recursive walk, which fixes the graphs' edge order)."""
+    if isinstance(root, Var):
+        nodes.append((len(nodes), {"kind": "task", "name": root.name}))
+        return nodes[-1][0]
+    top = len(nodes)
+    nodes.append((top, {"kind": "op", "name": root.op}))
+    stack: list[list] = [[root, top, 0]]  # [op, its node, next operand]
+    while stack:
+        frame = stack[-1]
+        e, node, i = frame
+        if i == len(e.args):
+            stack.pop()
+            if stack:
+                edges.append((stack[-1][1], node))
+            continue
+        frame[2] = i + 1
+        arg = e.args[i]
+        child = len(nodes)
+        if isinstance(arg, Var):
+            nodes.append((child, {"kind": "task", "name": arg.name}))
+            edges.append((node, child))
+        else:
+            nodes.append((child, {"kind": "op", "name": arg.op}))
+            stack.append([arg, child, 0])
+    return top
 
 
 def to_graph(expr: Formula, state_node: bool = True) -> nx.Graph:
@@ -46,37 +63,55 @@ def to_graph(expr: Formula, state_node: bool = True) -> nx.Graph:
     return g
 
 
+def walk(expr: Formula):
+    """Every node of ``expr``, in pre-order (iterative)."""
+    stack = [expr]
+    while stack:
+        e = stack.pop()
+        yield e
+        if not isinstance(e, Var):
+            stack.extend(reversed(e.args))
+
+
 def task_names(expr: Formula) -> tuple[str, ...]:
     """Distinct task names in order of first appearance."""
-    seen: dict[str, None] = {}
-    _names(expr, seen)
-    return tuple(seen)
+    return tuple(dict.fromkeys(e.name for e in walk(expr) if isinstance(e, Var)))
 
 
-def _names(e: Formula, seen: dict[str, None]) -> None:
-    if isinstance(e, Var):
-        seen.setdefault(e.name)
-    else:
-        for a in e.args:
-            _names(a, seen)
+def size(expr: Formula) -> int:
+    """The number of nodes (task occurrences and operators)."""
+    return sum(1 for _ in walk(expr))
 
 
 def to_text(expr: Formula) -> str:
     """The formula in .kpr syntax with the fewest parentheses that keep its structure."""
-    return _show(expr, -1)
-
-
-def _show(e: Formula, parent: int, right_of_arrow: bool = False) -> str:
-    if isinstance(e, Var):
-        return e.name
-    prec = PRECEDENCE[e.op]
-    if e.op == "not":
-        text = "!" + _show(e.args[0], prec)
-    elif e.op == "implies":
-        text = f"{_show(e.args[0], prec + 1)} -> {_show(e.args[1], prec, True)}"
-    elif e.op == "iff":
-        text = f"{_show(e.args[0], prec)} <-> {_show(e.args[1], prec + 1)}"
-    else:
-        text = f" {SYMBOL[e.op]} ".join([_show(a, prec + 1) for a in e.args])
-    needs = prec < parent or (prec == parent and e.op in ("implies", "iff") and not right_of_arrow)
-    return f"({text})" if needs else text
+    out: list[str] = []
+    todo: list = [(expr, -1, False)]  # a str to write, or (formula, parent precedence, right of an arrow)
+    while todo:
+        item = todo.pop()
+        if isinstance(item, str):
+            out.append(item)
+            continue
+        e, parent, right_of_arrow = item
+        if isinstance(e, Var):
+            out.append(e.name)
+            continue
+        prec = PRECEDENCE[e.op]
+        needs = prec < parent or (prec == parent and e.op in ("implies", "iff") and not right_of_arrow)
+        parts: list = ["("] if needs else []
+        if e.op == "not":
+            parts += ["!", (e.args[0], prec, False)]
+        elif e.op == "implies":
+            parts += [(e.args[0], prec + 1, False), " -> ", (e.args[1], prec, True)]
+        elif e.op == "iff":
+            parts += [(e.args[0], prec, False), " <-> ", (e.args[1], prec + 1, False)]
+        else:
+            sep = f" {SYMBOL[e.op]} "
+            for j, a in enumerate(e.args):
+                if j:
+                    parts.append(sep)
+                parts.append((a, prec + 1, False))
+        if needs:
+            parts.append(")")
+        todo.extend(reversed(parts))
+    return "".join(out)
