@@ -1,15 +1,22 @@
 """`kprc`: check .kpr files, export their formula graphs, run the KPR study.
 
-Exit codes: 0 no error; 1 errors (or warnings with ``--strict``) or a failed run; 2 usage errors and
-unreadable files. `check` and `graph` import no torch. More commands come from the ``kprlang.commands``
+Exit codes: 0 no error; 1 errors (or warnings with ``--strict``) or a failed run; 2 usage errors,
+unreadable files (and a file the checker failed on: a bug, reported on stderr while the other files are
+still checked); 141 when the reader of stdout goes away (`kprc graph f.kpr | head`), as for a process
+that SIGPIPE ends, without a traceback. `check` and `graph` import no torch. More commands come from the ``kprlang.commands``
 entry point group: `kprc run` is the runtime's (`runtime.cli`), so this package never imports it.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
+import io
 import json
+import os
 import sys
+import threading
+from contextlib import contextmanager
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Sequence
@@ -23,8 +30,9 @@ def _print_diagnostics(results: Sequence[Compiled], fmt: str) -> None:
         print(render_json(d for r in results for d in r.diagnostics))
         return
     for r in results:
+        lines = r.source.split("\n") if r.source and r.diagnostics else None
         for d in r.diagnostics:
-            print(render_text(d, r.source))
+            print(render_text(d, r.source, lines))
             print()
     errors = sum(len(r.errors) for r in results)
     warnings = sum(len(r.warnings) for r in results)
@@ -33,8 +41,48 @@ def _print_diagnostics(results: Sequence[Compiled], fmt: str) -> None:
           f"{warnings} warning{'s' * (warnings != 1)}", file=sys.stderr)
 
 
-def _exit_code(results: Sequence[Compiled], strict: bool) -> int:
-    if any(d.code == "E002" for r in results for d in r.diagnostics):
+_GC_LOCK = threading.Lock()
+_gc_holders = 0
+_gc_resume = False
+
+
+@contextmanager
+def _collector_paused():
+    """Python's cyclic garbage collector off while `check` or `graph` runs (the library itself never
+    touches it).
+
+    The front end makes some 50 objects per task (tree, then program) and no cyclic garbage, so the
+    collector frees nothing, but its full passes over the growing heap (one each time it grows by a
+    quarter) were half the time of a 20,000-task file. Counted across threads (`main` called from
+    several: the last one out restores it); a collector that was off stays off."""
+    global _gc_holders, _gc_resume
+    with _GC_LOCK:
+        if _gc_holders == 0:
+            _gc_resume = gc.isenabled()
+            gc.disable()
+        _gc_holders += 1
+    try:
+        yield
+    finally:
+        with _GC_LOCK:
+            _gc_holders -= 1
+            if _gc_holders == 0 and _gc_resume:
+                gc.enable()
+
+
+def _compile(path: str, ignore: Sequence[str] = ()) -> Compiled | None:
+    """`compile_file`, or None after saying on stderr that the checker itself failed on ``path`` (a
+    bug: every input is meant to give diagnostics), so that the other files are still checked."""
+    try:
+        return compile_file(path, ignore)
+    except Exception as e:  # noqa: BLE001 - a safety net around a bug, reported and counted
+        print(f"kprc: internal error while checking {path}: {type(e).__name__}: {e} "
+              "(please report it with the file)", file=sys.stderr)
+        return None
+
+
+def _exit_code(results: Sequence[Compiled], strict: bool, failed: bool = False) -> int:
+    if failed or any(d.code == "E002" for r in results for d in r.diagnostics):
         return 2
     if any(r.errors for r in results) or (strict and any(r.warnings for r in results)):
         return 1
@@ -47,9 +95,11 @@ def cmd_check(args: argparse.Namespace) -> int:
     if unknown:
         print(f"kprc check: unknown rule code {', '.join(unknown)} in --ignore (see `kprc rules`)", file=sys.stderr)
         return 2
-    results = [compile_file(f, ignore) for f in args.files]
-    _print_diagnostics(results, args.format)
-    return _exit_code(results, args.strict)
+    with _collector_paused():
+        compiled = [_compile(f, ignore) for f in args.files]
+        results = [r for r in compiled if r is not None]
+        _print_diagnostics(results, args.format)
+        return _exit_code(results, args.strict, failed=len(results) < len(compiled))
 
 
 def cmd_rules(args: argparse.Namespace) -> int:
@@ -65,7 +115,10 @@ def cmd_rules(args: argparse.Namespace) -> int:
 def cmd_graph(args: argparse.Namespace) -> int:
     from kprlang import export  # networkx/matplotlib only; kept out of `check`'s import path
 
-    result = compile_file(args.file)
+    with _collector_paused():
+        result = _compile(args.file)
+    if result is None:
+        return 2
     if result.program is None:
         _print_diagnostics([result], "text")
         return _exit_code([result], False) or 1
@@ -142,7 +195,24 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    return args.func(args)
+    try:
+        rc = args.func(args)
+        sys.stdout.flush()  # here, not at exit, where a closed pipe would print a traceback-like message
+    except BrokenPipeError:
+        _stdout_to_devnull()
+        return 141
+    return rc
+
+
+def _stdout_to_devnull() -> None:
+    """After the reader of stdout went away: point stdout at /dev/null, so that flushing what is still
+    buffered at exit raises nothing."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, io.UnsupportedOperation):  # stdout is not a file (a test's capture)
+        pass
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 import re
-from typing import Iterable, Literal
+from typing import Iterable, Literal, Sequence
 
 from pydantic import BaseModel, ConfigDict
 
@@ -105,27 +105,42 @@ class Diagnostic(BaseModel):
         }
 
 
-def render_text(diag: Diagnostic, source: str | None) -> str:
-    """``path:line:col: CODE message``, then the source line with carets under the span and the hint."""
+SHOWN_CHARS = 160
+"""A source line longer than this is shown as a window around the span (``...`` where cut): the
+output stays proportional to the number of diagnostics, not to it times the line's length."""
+
+
+def render_text(diag: Diagnostic, source: str | None, lines: Sequence[str] | None = None) -> str:
+    """``path:line:col: CODE message``, then the source line with carets under the span and the hint.
+    ``lines``: ``source.split("\n")``, when the caller renders many diagnostics of one file (splitting
+    it for each was quadratic)."""
     s = diag.span
-    head = f"{s.file}:{s.line}:{s.col}: {diag.code} {diag.message}"
-    lines = [head]
-    src_lines = source.split("\n") if source else []
+    out = [f"{s.file}:{s.line}:{s.col}: {diag.code} {diag.message}"]
+    src_lines = lines if lines is not None else source.split("\n") if source else []
     if 1 <= s.line <= len(src_lines):
-        text = src_lines[s.line - 1].expandtabs(1)
-        gutter = " " * len(str(s.line))
+        text = src_lines[s.line - 1]
         end = s.end_col if s.end_line == s.line else len(text) + 1
-        width = max(1, min(end, len(text) + 1) - s.col)
-        lines += [
+        end = min(end, len(text) + 1)
+        col = s.col
+        if len(text) > SHOWN_CHARS:  # a window: 40 characters before the span, the rest after it
+            lo = min(max(0, col - 1 - 40), max(0, len(text) - SHOWN_CHARS))
+            hi = lo + SHOWN_CHARS
+            head, tail = ("..." if lo > 0 else ""), ("..." if hi < len(text) else "")
+            text = head + text[lo:hi] + tail
+            col, end = col - lo + len(head), min(end, hi + 1) - lo + len(head)
+        text = text.expandtabs(1)
+        gutter = " " * len(str(s.line))
+        width = max(1, end - col)
+        out += [
             f"{gutter} |",
             f"{s.line} | {text}",
-            f"{gutter} | {' ' * (s.col - 1)}{'^' * width}",
+            f"{gutter} | {' ' * (col - 1)}{'^' * width}",
         ]
         if diag.hint:
-            lines.append(f"{gutter} = hint: {diag.hint}")
+            out.append(f"{gutter} = hint: {diag.hint}")
     elif diag.hint:
-        lines.append(f"  = hint: {diag.hint}")
-    return "\n".join(lines)
+        out.append(f"  = hint: {diag.hint}")
+    return "\n".join(out)
 
 
 def render_json(diags: Iterable[Diagnostic]) -> str:
