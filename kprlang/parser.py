@@ -633,6 +633,10 @@ class _Lexer:
         self.allowed = {str(t.name) for t in kept} - ignore or {"<END-OF-FILE>"}
 
 
+_PASS_THROUGH = "pass through"
+"""The reducer of a rule whose value is its one child's (`_drive` keeps that value on the stack)."""
+
+
 class _Splice(list):
     """The children of an inlined rule (``_item``, ``_args``, a repetition), spliced into its
     parent's (lark builds a Tree whose children its parent's filter splices)."""
@@ -654,8 +658,9 @@ def _reducer(rule, transformer: "_ToAst"):
     splice = name.startswith("_")
     method = None if splice else getattr(transformer, rule.alias or options.template_source or name, None)
     one = bool(options.expand1) and not rule.alias
-    always_one = one and len(plan) == 1 and not plan[0][1]  # `?formula: implication`: never a node
-    if not splice and not always_one and (method is None or getattr(method, "visit_wrapper", None) is not None):
+    if one and len(rule.expansion) == 1 and plan == [(0, False)]:
+        return _PASS_THROUGH  # `?formula: implication`: never a node, its one child stays as it is
+    if not splice and (method is None or getattr(method, "visit_wrapper", None) is not None):
         return None
 
     def reduce(children: list):
@@ -680,7 +685,7 @@ def _reducer(rule, transformer: "_ToAst"):
 
 class _Tables:
     __slots__ = ("lark", "actions", "start", "end", "lexers", "root", "ignore", "newline", "lexer_callbacks",
-                 "dropped", "skip", "skip_regex")
+                 "dropped", "skip", "skip_regex", "shortcuts")
 
 
 _TABLES: _Tables | None = None
@@ -715,6 +720,7 @@ def _tables(parser: Lark) -> _Tables | None:
                              for sym, (action, arg) in acts.items()}
                      for state, acts in table.states.items()}
         t.start, t.end = table.start_states["start"], table.end_states["start"]
+        t.shortcuts = {}
         t.ignore = frozenset(map(str, conf.ignore))
         by_name = {str(term.name): term for term in conf.terminals}
         t.newline = frozenset(n for n, term in by_name.items() if _may_hold_newline(term.pattern.to_regexp()))
@@ -760,13 +766,13 @@ def _drive(t: _Tables, text: str, state: _Pass):
     raises. The loop is lark's `ParserState.feed_token` inlined, fed by the lexer of each state. A
     token that every rule drops (``=``, ``:``, ``,``, ``*``) is pushed as None, and made a Token only
     for an error message."""
-    actions, lexers = t.actions, t.lexers
+    actions, lexers, shortcuts = t.actions, t.lexers, t.shortcuts
     ignore, newline, lexer_callbacks, dropped = t.ignore, t.newline, t.lexer_callbacks, t.dropped
     new_token = Token._future_new if hasattr(Token, "_future_new") else Token
     state_stack = [t.start]
     value_stack: list = []
     pos, line, line_start, n = 0, 1, 0, len(text)
-    last = None  # the last token's arguments to Token, for the end of the file and errors
+    last = None  # the last token (or, for a dropped one, its arguments to Token): for the end and errors
     skip = t.skip_regex
     while True:
         lexer = lexers[state_stack[-1]]
@@ -778,7 +784,7 @@ def _drive(t: _Tables, text: str, state: _Pass):
                 pos = w.end()
             if pos >= n:
                 break
-            _lex_error(t, lexer, text, pos, line, line_start, last and new_token(*last))
+            _lex_error(t, lexer, text, pos, line, line_start, _token(last))
         kind = m.lastgroup
         start = m.start(kind)
         if start != pos:  # skipped whitespace
@@ -800,25 +806,32 @@ def _drive(t: _Tables, text: str, state: _Pass):
         words = lexer.unless.get(kind)
         if words is not None:
             kind = words.get(value, kind)
-        last = (kind, value, pos, line, col, end_line, end - end_line_start + 1, end)
         if kind in dropped:
             tok = None
+            last = (kind, value, pos, line, col, end_line, end - end_line_start + 1, end)
         else:
-            tok = new_token(*last)
+            tok = last = new_token(kind, value, pos, line, col, end_line, end - end_line_start + 1, end)
             if kind in lexer_callbacks:
-                tok = lexer_callbacks[kind](tok)
+                tok = last = lexer_callbacks[kind](tok)
         pos, line, line_start = end, end_line, end_line_start
         while True:  # feed the token: reduce as long as the table says so, then shift it
             acts = actions[state_stack[-1]]
             try:
                 action = acts[kind]
             except KeyError:
-                raise UnexpectedToken(tok or new_token(*last), {s for s in acts if s.isupper()}) from None
+                raise UnexpectedToken(_token(last), {s for s in acts if s.isupper()}) from None
             if action[0]:
                 state_stack.append(action[1])
                 value_stack.append(tok)
                 break
             _, reduce, size, origin = action
+            if reduce is _PASS_THROUGH:  # and the pass-throughs after it, at once (a formula's operand)
+                key = (state_stack[-2], state_stack[-1], kind)
+                top = shortcuts.get(key)
+                if top is None:
+                    top = shortcuts[key] = _pass_through(actions, key)
+                state_stack[-1] = top
+                continue
             if size == 1:
                 state_stack.pop()
                 children = [value_stack.pop()]
@@ -830,13 +843,17 @@ def _drive(t: _Tables, text: str, state: _Pass):
                 children = []
             value_stack.append(reduce(children))
             state_stack.append(actions[state_stack[-1]][origin][1])
-    end_tok = Token.new_borrow_pos("$END", "", new_token(*last)) if last is not None else Token("$END", "", 0, 1, 1)
+    end_tok = Token.new_borrow_pos("$END", "", _token(last)) if last is not None else Token("$END", "", 0, 1, 1)
     while True:
         acts = actions[state_stack[-1]]
         try:
             _, reduce, size, origin = acts["$END"]
         except KeyError:
             raise UnexpectedToken(end_tok, {s for s in acts if s.isupper()}) from None
+        if reduce is _PASS_THROUGH:
+            state_stack.pop()
+            state_stack.append(actions[state_stack[-1]][origin][1])
+            continue
         if size:
             children = value_stack[-size:]
             del state_stack[-size:]
@@ -847,6 +864,23 @@ def _drive(t: _Tables, text: str, state: _Pass):
         state_stack.append(actions[state_stack[-1]][origin][1])
         if state_stack[-1] == t.end:
             return value_stack[-1]
+
+
+def _pass_through(actions: dict, key: tuple) -> int:
+    """The state a run of pass-through reductions on lookahead ``kind`` ends in, from ``top`` above
+    ``below``: each pops ``top`` and goes from ``below``, so the run depends on these three only
+    (memoised by `_drive`: a formula's every operand takes 4 of them)."""
+    below, top, kind = key
+    while True:
+        action = actions[top].get(kind)
+        if action is None or action[0] or action[1] is not _PASS_THROUGH:
+            return top
+        top = actions[below][action[3]][1]
+
+
+def _token(last) -> Token | None:
+    """`_drive`'s ``last`` as a Token."""
+    return Token(*last) if isinstance(last, tuple) else last
 
 
 def _lex_error(t: _Tables, lexer: _Lexer, text: str, pos: int, line: int, line_start: int, last: Token | None):
