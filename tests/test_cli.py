@@ -1,6 +1,8 @@
 """`kprc` as a user runs it: exit codes, formats, graph export, and what `check` must never do."""
 
 import json
+import os
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -97,3 +99,113 @@ def test_check_imports_no_torch_runs_no_rule_and_loads_no_checkpoint(tmp_path):
     r = subprocess.run([sys.executable, "-c", code, str(kpr)], cwd=tmp_path, capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
     assert not (tmp_path / "IMPORTED").exists()
+
+
+# ---- hostile inputs (issue 8): bounded reads, no traceback ---------------------------------------
+
+_CHECK_JSON = [sys.executable, "-m", "kprlang.cli", "check", "--format", "json"]
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs FIFOs")
+def test_fifo_and_dev_zero_are_e002_without_reading_them(tmp_path):
+    """A FIFO is refused before it is opened (opening one blocks until a writer comes) and a symlink
+    to /dev/zero is refused without reading (st_size is 0 for both); the other files are still checked."""
+    fifo = tmp_path / "pipe.kpr"
+    os.mkfifo(fifo)
+    zero = tmp_path / "zero.kpr"
+    zero.symlink_to("/dev/zero")
+    bad = tmp_path / "bad.kpr"
+    bad.write_text(OK + "rules h { r: TM -> T1 & T2 }\n")
+    r = subprocess.run([*_CHECK_JSON, str(fifo), str(zero), str(bad)], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    got = [(d["file"], d["code"], d["message"]) for d in json.loads(r.stdout)]
+    assert got == [(str(fifo), "E002", "is a FIFO (named pipe), not a regular file"),
+                   (str(zero), "E002", "is a character device, not a regular file"),
+                   (str(bad), "E102", "undefined task 'T2'")]
+
+
+def test_read_stops_after_the_limit_whatever_st_size_says(tmp_path, monkeypatch):
+    """The guard reads at most MAX_BYTES + 1 bytes: a file that grows (or claims 0 bytes, as /proc files
+    do) is still refused as too large."""
+    from kprlang import parser
+
+    f = tmp_path / "big.kpr"
+    f.write_bytes(b"# " + b"x" * 200 + b"\n")
+    monkeypatch.setattr(parser, "MAX_BYTES", 100)
+    reads: list[int] = []
+    real = parser._read_at_most
+    monkeypatch.setattr(parser, "_read_at_most", lambda fh, n: reads.append(n) or real(fh, n))
+    real_fstat = os.fstat
+    monkeypatch.setattr(parser.os, "fstat", lambda fd: os.stat_result((*real_fstat(fd)[:6], 0, *real_fstat(fd)[7:])))
+    with pytest.raises(parser.SourceError) as e:
+        parser.read_source(f)
+    assert reads == [101] and e.value.diagnostic.code == "E002" and "larger than" in e.value.diagnostic.message
+
+
+def _many_formulas(tmp_path) -> Path:
+    f = tmp_path / "many.kpr"
+    f.write_text(OK + "rules h {\n" + "".join(f"  r{i}: TM -> T1 & !T1 | T1\n" for i in range(3000)) + "}\n")
+    return f
+
+
+def test_graph_into_a_closed_pipe_exits_without_a_traceback(tmp_path):
+    f = _many_formulas(tmp_path)  # ~1 MB of DOT: more than a pipe holds
+    for argv in (["graph", str(f)], ["check", "--format", "json", str(f)]):
+        p = subprocess.Popen([sys.executable, "-m", "kprlang.cli", *argv], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE)
+        first = p.stdout.readline()  # what `| head -1` reads, then it goes away
+        p.stdout.close()
+        err = p.stderr.read().decode()
+        assert p.wait(timeout=60) == 141, err
+        assert first and "Traceback" not in err and "BrokenPipeError" not in err and "Exception ignored" not in err
+
+
+def test_head_1_in_a_shell_pipe(tmp_path):
+    f = _many_formulas(tmp_path)
+    r = subprocess.run(f"{shlex.quote(sys.executable)} -m kprlang.cli graph {shlex.quote(str(f))} | head -1",
+                       shell=True, capture_output=True, text=True, timeout=60)
+    assert r.stdout == 'graph "h" {\n' and r.stderr == ""
+
+
+def test_a_checker_bug_on_one_file_loses_nothing_of_the_others(tmp_path, capsys, monkeypatch):
+    from kprlang import cli
+
+    real = cli.compile_file
+
+    def compile_file(path, ignore=()):
+        if path.endswith("boom.kpr"):
+            raise RuntimeError("boom")
+        return real(path, ignore)
+
+    monkeypatch.setattr(cli, "compile_file", compile_file)
+    bad = tmp_path / "bad.kpr"
+    bad.write_text(OK + "rules h { r: TM -> T1 & T2 }\n")
+    (tmp_path / "boom.kpr").write_text(OK)
+    assert main(["check", "--format", "json", str(tmp_path / "boom.kpr"), str(bad)]) == 2
+    out, err = capsys.readouterr()
+    assert [d["code"] for d in json.loads(out)] == ["E102"]
+    assert "internal error while checking" in err and "boom.kpr" in err and "RuntimeError: boom" in err
+
+
+def test_check_leaves_the_garbage_collector_as_it_was(tmp_path, capsys):
+    import gc
+
+    f = tmp_path / "ok.kpr"
+    f.write_text(OK + "rules h { r: TM -> T1 }\n")
+    assert gc.isenabled()
+    assert main(["check", str(f)]) == 0 and gc.isenabled()
+    gc.disable()
+    try:
+        assert main(["check", str(f)]) == 0 and not gc.isenabled()
+    finally:
+        gc.enable()
+
+
+def test_end_of_file_error_span_ends_on_its_line(tmp_path, capsys):
+    f = tmp_path / "eof.kpr"
+    f.write_text(OK + 'task T2 "b" { reward = 10 * reach(shape=star) - 1\n\n# trailing comment\n')
+    assert main(["check", "--format", "json", str(f)]) == 1
+    (d,) = json.loads(capsys.readouterr().out)
+    line = (OK + 'task T2 "b" { reward = 10 * reach(shape=star) - 1').split("\n")[-1]
+    assert (d["code"], d["line"], d["column"], d["end_line"], d["end_column"]) == ("E001", 4, len(line) + 1, 4,
+                                                                                     len(line) + 1)

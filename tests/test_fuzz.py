@@ -1,8 +1,12 @@
 """Property: whatever the text, the compiler returns diagnostics (never raises) and every span lies in
 the file."""
 
+import json
+import subprocess
+import sys
 from pathlib import Path
 
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -50,3 +54,140 @@ def test_mutated_knowledge_never_raises(source, data):
 @given(st.text(max_size=200))
 def test_arbitrary_unicode_never_raises(text):
     _assert_spans_inside(text)
+
+
+# ---- the crash classes a hostile-user campaign found (issue 8), as explicit seeds -----------------
+
+HEAD = 'env goalgrid\nmain TM "m" { reward = 10 * reach(color=orange) - 1 }\ntask T1 "a" { reward = reach(shape=star) }\n'
+
+SEEDS = {
+    "bad escape \\x": 'main TM "\\x" { reward = 1 }',
+    "bad escape \\q": HEAD + 'task T2 "a\\q" { reward = 1 }',
+    "truncated \\u": HEAD + 'task T2 "\\u12" { reward = 1 }',
+    "surrogate escape": HEAD + 'task T2 "\\ud800" { policy = rule("a:b") }',
+    "escape beyond unicode": 'env goalgrid "\\U00110000"',
+    "unknown \\N name": 'env goalgrid "\\N{NO SUCH CHARACTER}"',
+    "non-ascii with escape": HEAD + 'task T2 "café\\t" { reward = 1 }',
+    "4,301-digit int": HEAD + "experiment { episodes = " + "9" * 4301 + " }",
+    "300-digit int setting": HEAD + "experiment { episodes = " + "9" * 300 + " }",
+    "long int coefficient": HEAD + 'task T2 "b" { reward = ' + "9" * 5000 + " * reach(shape=star) }",
+    "1e999": HEAD + "experiment { eps = 1e999 }",
+    "600 nots": HEAD + "rules h { r1: TM -> " + "!" * 600 + "T1 }",
+    "600 nots in parens": HEAD + "rules h { r1: TM -> " + "!(" * 600 + "T1" + ")" * 600 + " }",
+    "600-term -> chain": HEAD + "rules h { r1: " + " -> ".join(["TM"] * 600) + " }",
+    "600-term <-> chain": HEAD + "rules h { r1: " + " <-> ".join(["TM", "T1"] * 300) + " }",
+    "5,000 nested parentheses": HEAD + "rules h { r1: TM -> " + "(" * 5000 + "T1" + ")" * 5000 + " }",
+    "3,000 nested & groups": HEAD + "rules h { r1: TM -> " + "(" * 3000 + "T1" + " & T1)" * 3000 + " }",
+    "right-nested & groups": HEAD + "rules h { r1: TM -> " + "T1 & (" * 3000 + "T1" + ")" * 3000 + " }",
+    "form feed before EOF": HEAD + '\f task X "a" {',
+    "U+2028 before EOF": HEAD + 'task X "a" { # c\u2028\n',
+    "\\x85 before EOF": HEAD + 'task X "a" { #\x85 x\n\n',
+    "U+2028 outside a comment": HEAD + "\u2028",
+    "vertical tab": HEAD + "\v",
+    "NUL": HEAD + "\x00",
+    "long letter run before an error": "a" * 20000 + " b @",
+    "unterminated string": 'env goalgrid "abc',
+    "keyword glued to a name": 'env goalgrid\ntaskT1 "x"\nrewardx',
+    "huge name": HEAD + "rules h { r1: TM -> " + "X" * 20000 + " }",
+    "lone EOF after arrow": HEAD + "rules h { r1: TM ->",
+    "empty": "",
+}
+
+
+@pytest.mark.parametrize("name", list(SEEDS))
+def test_crash_class_seeds_give_diagnostics(name):
+    _assert_spans_inside(SEEDS[name])
+
+
+def test_crash_class_seeds_in_one_kprc_check_call_give_json_for_every_file(tmp_path):
+    """One `kprc check --format json` call over every seed (and a good file): exit 1, JSON that parses,
+    no traceback, and the diagnostics of every file (one bad file loses nothing of the others)."""
+    files = []
+    for i, text in enumerate(SEEDS.values()):
+        f = tmp_path / f"seed{i}.kpr"
+        f.write_text(text, encoding="utf-8")
+        files.append(str(f))
+    good = tmp_path / "good.kpr"
+    good.write_text(HEAD + "rules h { r1: TM -> !T1 }\n", encoding="utf-8")
+    r = subprocess.run([sys.executable, "-m", "kprlang.cli", "check", "--format", "json", *files, str(good)],
+                       capture_output=True, text=True, timeout=120)
+    assert "Traceback" not in r.stderr and "internal error" not in r.stderr, r.stderr
+    assert r.returncode == 1
+    reported = {d["file"] for d in json.loads(r.stdout)}
+    expected = {f for f, text in zip(files, SEEDS.values()) if compile_text(text, f).diagnostics}
+    assert reported == expected and str(good) not in reported
+
+
+# ---- the fast parse loop is lark's parser --------------------------------------------------------
+
+def _reference(text: str):
+    """What lark's own LALR parser (contextual lexer, `_ToAst` inline) makes of ``text``: the tree, or
+    the diagnostic."""
+    from kprlang.parser import SourceError, _parse
+
+    try:
+        return _parse(text, "t.kpr", fast=False)
+    except SourceError as e:
+        return e.diagnostic
+
+
+def _same(a, b) -> bool:
+    """``a == b`` for syntax trees and diagnostics, without recursion (a seed nests 600 deep)."""
+    import dataclasses
+
+    todo = [(a, b)]
+    while todo:
+        x, y = todo.pop()
+        if type(x) is not type(y):
+            return False
+        if isinstance(x, tuple):
+            if len(x) != len(y):
+                return False
+            todo.extend(zip(x, y))
+        elif dataclasses.is_dataclass(x):
+            todo.extend((getattr(x, f.name), getattr(y, f.name)) for f in dataclasses.fields(x))
+        elif x != y:
+            return False
+    return True
+
+
+def _fast(text: str):
+    from kprlang.parser import SourceError, _parse
+
+    try:
+        return _parse(text, "t.kpr", fast=True)
+    except SourceError as e:
+        return e.diagnostic
+
+
+CONTEXTUAL = ['env goalgrid\ntaskT1 "x"', 'task T "x" { rewardx = 1 }', 'task T "x" { reward = 10 -> 1 }',
+              "rules r { f: a - b }", "rules r { f: a <- b }", 'task reward "x" { reward = reward }',
+              "rules rules { task: env & main }", "experiment { env = [task, rules] }", 'env env "x" { a = -.5e3 }',
+              "rules h { r: !a }  # c\n# d", "rules r { f: a } rules s = r[f, g,]", "task T 'x'", "rules r { f: (a }",
+              'main M "m" { reward = - 2 * x(y=-1) + 3 policy = train(dqn, steps=1e3, lr=.5,) }']
+
+
+@pytest.mark.parametrize("text", [*CONTEXTUAL, *KNOWLEDGE, *(t for t in SEEDS.values() if len(t) < 2000)])
+def test_fast_parse_matches_lark_on_examples(text):
+    assert _same(_fast(text), _reference(text))
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.sampled_from(TOKENS + ["taskx", "rewardy", "-", ">", "<", "->-", "!!", "\\", '"\\t"', "1e5", ".5",
+                                          "main", "policy", "=", "\f", "\u2028", "# noqa\n", '"é\\n"', '"\\x"']),
+                max_size=40).map(" ".join))
+def test_fast_parse_matches_lark_on_token_soup(text):
+    assert _same(_fast(text), _reference(text))
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.sampled_from(KNOWLEDGE), st.data())
+def test_fast_parse_matches_lark_on_mutated_knowledge(source, data):
+    n = len(source)
+    edits = data.draw(st.lists(st.tuples(st.integers(0, n), st.integers(0, 6), st.sampled_from(TOKENS + [""])),
+                               max_size=3))
+    text = source
+    for pos, length, insert in edits:
+        pos = min(pos, len(text))
+        text = text[:pos] + insert + text[pos + length:]
+    assert _same(_fast(text), _reference(text))

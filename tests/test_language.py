@@ -219,3 +219,131 @@ def test_a_parse_inside_a_parse_keeps_both_files_apart(monkeypatch):
         monkeypatch.setattr(parser, "_LARK", lark)
     assert {s.file for s in _spans(outer)} == {"outer.kpr"} and [c.text for c in outer.comments] == ["# outer"]
     assert {s.file for s in _spans(inner[0])} == {"inner.kpr"} and [c.text for c in inner[0].comments] == ["# inner"]
+
+
+# ---- hostile inputs (issue 8): escapes, numbers, the end of the file, depth and size ---------------
+
+
+def _diag(text: str):
+    (d,) = [d for d in compile_text(text, "t.kpr").diagnostics if d.code == "E001"]
+    return d
+
+
+def test_escapes_keep_non_ascii_text():
+    file = parse_text('task T "café\\t\\u00e9\\N{BULLET}\\x41\\101\\\\\\"" { policy = rule("a:b") }', "t.kpr")
+    assert file.decls[0].description == 'café\té•AA\\"'
+
+
+@pytest.mark.parametrize("escape, col, message", [
+    ("\\x", 15, "incomplete escape '\\x' in a string: \\x takes 2 hex digits"),
+    ("ab\\q", 17, "unknown escape '\\q' in a string"),
+    ("\\u12", 15, "incomplete escape '\\u' in a string: \\u takes 4 hex digits"),
+    ("\\ud800", 15, "'\\ud800' is a surrogate, not a character"),
+    ("\\U00110000", 15, "'\\U00110000' is beyond the last Unicode character (\\U0010ffff)"),
+    ("\\N{NOPE}", 15, "unknown character name in '\\N{NOPE}'"),
+])
+def test_a_bad_escape_is_an_e001_at_the_escape(escape, col, message):
+    d = _diag(f'env goalgrid "{escape}"')
+    assert (d.span.line, d.span.col, d.message) == (1, col, message)
+    assert d.span.end_col > d.span.col
+
+
+def test_a_number_too_long_or_too_large_is_an_e001():
+    d = _diag(HEAD + "experiment { episodes = " + "9" * 5000 + " }")
+    assert (d.span.line, d.span.col, d.span.end_col) == (3, 25, 5025)
+    assert d.message == "number too long: 5000 characters (at most 100)"
+    d = _diag(HEAD + 'task T1 "a" { reward = 1e999 * reach(shape=star) }')
+    assert d.message.startswith("number too large: 1e999")
+    p = compile_text(HEAD + "rules h { r: TM }\nexperiment { seed = " + "9" * 30 + " }", "t.kpr")
+    (d,) = p.diagnostics  # 30 digits: a number, out of range
+    assert d.code == "E107" and d.message.startswith(f"'seed' = {'9' * 30} is outside [0, ")
+
+
+@pytest.mark.parametrize("tail", ["", "\n", "\n\n# a comment\n", "\f", " # c\u2028\n", "# x\x85 y\n"])
+def test_end_of_file_is_a_point_after_the_last_token(tail):
+    text = HEAD + 'task T1 "a" { reward = 10 * reach(shape=star) - 1' + tail
+    d = _diag(text)
+    assert (d.span.line, d.span.col, d.span.end_line, d.span.end_col) == (3, 50, 3, 50)
+    assert text.split("\n")[2][49:] == tail.split("\n")[0] and d.message.startswith("unexpected end of file")
+
+
+def _recursive_graph(e, nodes, edges):
+    """The recursive walk `to_graph` replaced: its node and edge order is the reference."""
+    node = len(nodes)
+    nodes.append(e.name if isinstance(e, ast.Var) else e.op)
+    for a in () if isinstance(e, ast.Var) else e.args:
+        edges.append((node, _recursive_graph(a, nodes, edges)))
+    return node
+
+
+@settings(max_examples=200, deadline=None)
+@given(formulas)
+def test_iterative_graph_has_the_recursive_order(text):
+    e = _expr(text)
+    nodes, edges = [], []
+    _recursive_graph(e, nodes, edges)
+    g = to_graph(e, state_node=False)
+    assert [d["name"] for _, d in g.nodes(data=True)] == nodes
+    reference = to_graph(e, state_node=False).__class__()
+    reference.add_nodes_from(range(len(nodes)))
+    reference.add_edges_from(edges)
+    assert list(g.edges()) == list(reference.edges())
+
+
+@pytest.mark.parametrize("body, shape", [
+    ("!" * 20000 + "T1", None),
+    (" -> ".join(["T1"] * 20000), None),
+    (" <-> ".join(["T1"] * 20000), None),
+    ("(" * 20000 + "T1" + " & T1)" * 20000, ("and", 20001)),
+    ("T1 | (" * 20000 + "T1" + ")" * 20000, ("or", 20001)),
+])
+def test_deep_formulas_are_walked_without_recursion(body, shape):
+    result = compile_text(HEAD + f'task T1 "a" {{ reward = reach(shape=star) }}\nrules h {{ r1: TM -> {body} }}', "t.kpr")
+    assert not result.errors, result.errors
+    (f,) = result.program.rule_sets["h"].formulas
+    assert f.tasks == ("TM", "T1") and f.graph.number_of_nodes() > 20000
+    e = _expr(f"TM -> {body}")
+    assert _shape_top(_expr(to_text(e))) == _shape_top(e)
+    if shape:
+        assert (e.args[1].op, len(e.args[1].args)) == shape
+
+
+def _shape_top(e):
+    """The operators along the right spine (deep formulas cannot be compared recursively)."""
+    out = []
+    while not isinstance(e, ast.Var):
+        out.append((e.op, len(e.args)))
+        e = e.args[-1]
+    return out
+
+
+def test_the_logic_lints_stay_within_their_budget(monkeypatch):
+    from kprlang import check
+
+    names = [f"T{i}" for i in range(12)]
+    tasks = "".join(f'task {n} "x" {{ reward = reach(shape=star) }}\n' for n in names)
+    big = " & ".join(names * 50) + " & !T0"  # a contradiction under the main task, over 13 tasks
+    text = HEAD + tasks + f"rules h {{ r1: TM -> {big} }}"
+    assert [d.code for d in compile_text(text).diagnostics] == ["E111"]
+    monkeypatch.setattr(check, "FORMULA_BUDGET", 600 << 13)  # below its cost: not linted
+    assert [d.code for d in compile_text(text).diagnostics] == []
+
+
+def test_many_undefined_tasks_among_many_declared_stay_linear():
+    n = 3000
+    tasks = "".join(f'task A{i} "x" {{ reward = reach(shape=star) }}\n' for i in range(n))
+    refs = " & ".join(f"A{i}x" for i in range(n))
+    diags = compile_text(HEAD + tasks + f"rules h {{ r1: TM -> {refs} }}").diagnostics
+    hints = [d.hint for d in diags if d.code == "E102"]
+    assert len(hints) == n and hints[0] == "did you mean 'A0'?"
+    assert hints[-1].startswith("declared tasks: A0, A1, A10,")  # past the suggestion budget: a listing
+
+
+def test_long_source_lines_are_shown_as_a_window():
+    from kprlang.diagnostics import render_text
+
+    text = HEAD + 'task T1 "a" { reward = reach(shape=star) }\nrules h { r1: TM -> ' + " & ".join(["T1"] * 200) + " & T9 }"
+    (d,) = [d for d in compile_text(text, "t.kpr").diagnostics if d.code == "E102"]
+    shown = render_text(d, text).split("\n")
+    assert len(shown[2]) < 200 and shown[2].startswith("4 | ...") and "T9" in shown[2]
+    assert shown[3].index("^") == shown[2].index("T9")
