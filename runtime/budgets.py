@@ -8,6 +8,7 @@ counts and the sweep. Every number lives here, once.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 from runtime.attacks import AttackSettings
@@ -45,6 +46,15 @@ class Budget:
     vae_hidden: int = 256
 
 
+_CPU = Budget(
+    name="cpu",
+    dqn=DQNConfig.cpu(),
+    eval_episodes=None,
+    fusion_episodes=1000,
+    vae=VAEConfig(max_epochs=300, min_epochs=60, patience=20, batch_size=256),
+    fusion=FusionConfig(epochs=30, batch_size=256),
+)
+
 BUDGETS: dict[str, Budget] = {  # keyed as kprlang.registry.BUDGETS (a test holds them in step)
     "smoke": Budget(
         name="smoke",
@@ -54,23 +64,8 @@ BUDGETS: dict[str, Budget] = {  # keyed as kprlang.registry.BUDGETS (a test hold
         vae=VAEConfig(max_epochs=3, batch_size=256),
         fusion=FusionConfig(epochs=3, batch_size=256),
     ),
-    "cpu": Budget(
-        name="cpu",
-        dqn=DQNConfig.cpu(),
-        eval_episodes=None,
-        fusion_episodes=1000,
-        vae=VAEConfig(max_epochs=300, min_epochs=60, patience=20, batch_size=256),
-        fusion=FusionConfig(epochs=30, batch_size=256),
-    ),
-    "full": Budget(
-        name="full",
-        dqn=DQNConfig.cpu(),
-        eval_episodes=None,
-        fusion_episodes=1000,
-        vae=VAEConfig(max_epochs=300, min_epochs=60, patience=20, batch_size=256),
-        fusion=FusionConfig(epochs=30, batch_size=256),
-        eps_sweep=True,
-    ),
+    "cpu": _CPU,
+    "full": dataclasses.replace(_CPU, name="full", eps_sweep=True),
     "paper": Budget(
         name="paper",
         dqn=DQNConfig.cpu(total_steps=2 * DQNConfig.cpu().total_steps),
