@@ -10,6 +10,7 @@ formulas: names resolve, and the logic lints, on truth tables (`kprlang.logic`).
 from __future__ import annotations
 
 import difflib
+import functools
 import itertools
 import re
 from pathlib import Path
@@ -37,7 +38,7 @@ linted."""
 _RULE_REF = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*:[A-Za-z_][A-Za-z0-9_]*$")
 
 
-SUGGESTION_BUDGET = 200_000
+SUGGESTION_BUDGET = 50_000
 """The `did you mean` comparisons (difflib, one per candidate name) one file may make among its own
 names (tasks, rule sets, formulas); past it a hint lists the names instead of guessing. 20,000
 undefined tasks among 20,000 declared ones made 4 * 10^8 comparisons."""
@@ -52,7 +53,18 @@ shown cut in a listing."""
 
 
 def _did_you_mean(word: str, choices: Iterable[str], what: str) -> str:
-    choices = list(choices)
+    choices = tuple(choices)
+    if len(choices) <= _SMALL:  # a vocabulary's names: the same few questions again and again
+        return _did_you_mean_among_few(word, choices, what)
+    return _guess(word, choices, what)
+
+
+@functools.lru_cache(maxsize=1024)
+def _did_you_mean_among_few(word: str, choices: tuple[str, ...], what: str) -> str:
+    return _guess(word, choices, what)
+
+
+def _guess(word: str, choices: tuple[str, ...], what: str) -> str:
     if len(word) <= _GUESSED_CHARS:
         close = difflib.get_close_matches(word, [c for c in choices if len(c) <= _GUESSED_CHARS], n=1, cutoff=0.6)
         if close:

@@ -34,6 +34,14 @@ from kprlang.diagnostics import Diagnostic
 MAX_BYTES = 16 * 1024 * 1024
 """Files larger than this are refused (E002) rather than parsed."""
 
+MAX_FORMULA_NODES = 500_000
+"""The tasks and operators all of a file's formulas may hold: past it the parse stops with E005.
+
+A formula node costs about 1.6 KB once lowered (its graph node, its edges to its operand and to the
+state node, its syntax node): a 16 MiB `&` chain (3.4 million tasks) took 5.3 GB and 44 s. This keeps
+a file's formulas under about 0.8 GB, and is 2.5 times the largest sizes benchmarked (a 100,000-term
+`->` chain is 200,000 nodes; 20,000 formulas of bench_compile, 180,000)."""
+
 
 @lru_cache(maxsize=1)
 def grammar_text() -> str:
@@ -43,11 +51,13 @@ def grammar_text() -> str:
 class _Pass:
     """What one `parse_text` call needs and collects."""
 
-    __slots__ = ("path", "comments")
+    __slots__ = ("path", "comments", "formula_nodes")
 
     def __init__(self, path: str):
         self.path = path
         self.comments: list[Token] = []
+        self.formula_nodes = 0
+        """Tasks and operators the file's formulas hold so far (`MAX_FORMULA_NODES`)."""
 
 
 _PASS: ContextVar[_Pass] = ContextVar("kprlang.parser.pass")
@@ -376,6 +386,19 @@ _C = ast.Op
 _S = Span
 
 
+def _count_formula_node(tok: Token) -> None:
+    """One more task or operator; E005 at ``tok`` past `MAX_FORMULA_NODES` (``&`` and ``|`` chains
+    are n-ary: their operands are counted, as tasks or operators)."""
+    p = _PASS.get()
+    p.formula_nodes += 1
+    if p.formula_nodes > MAX_FORMULA_NODES:
+        span = _S(p.path, tok.line, tok.column, tok.end_line, tok.end_column)
+        raise SourceError(Diagnostic(
+            code="E005", span=span,
+            message=f"the formulas hold more than {MAX_FORMULA_NODES:,} tasks and operators (the limit)",
+            hint="a KPR formula relates a few tasks to the main one; split the knowledge into smaller files"))
+
+
 class _Chain:
     """An `&` or `|` chain not yet made an `ast.Op`: its parts are formulas and chains of the same
     operator (parenthesised inside it), flattened once, by `_op`, when something else takes it."""
@@ -520,12 +543,14 @@ class _ToAst(Transformer):
 
     # -- formulas
     def var(self, ch):
+        _count_formula_node(ch[0])
         return ast.Var(self._tok(ch[0]), str(ch[0]))
 
     def group(self, ch):
         return ch[1]  # the parenthesised formula; the parentheses only group
 
     def not_(self, ch):
+        _count_formula_node(ch[0])
         return _C(span=self._s(ch), op="not", args=(_op(ch[1]),))
 
     def _nary(self, ch, op: str):
@@ -542,9 +567,11 @@ class _ToAst(Transformer):
         return self._nary(ch, "or")
 
     def implies(self, ch):
+        _count_formula_node(ch[1])
         return _C(span=self._s(ch), op="implies", args=tuple(map(_op, _nodes(ch))))
 
     def iff(self, ch):
+        _count_formula_node(ch[1])
         return _C(span=self._s(ch), op="iff", args=tuple(map(_op, _nodes(ch))))
 
     def formula_decl(self, ch):
@@ -662,6 +689,15 @@ def _reducer(rule, transformer: "_ToAst"):
         return _PASS_THROUGH  # `?formula: implication`: never a node, its one child stays as it is
     if not splice and (method is None or getattr(method, "visit_wrapper", None) is not None):
         return None
+
+    if not filtered and not splice and not one:
+        return method  # the children as they are: no wrapper at all (most rules)
+    keep = [i for i, _ in plan]
+    if filtered and not any(expand for _, expand in plan) and not splice and not one:
+        if len(keep) == 1:
+            (k,) = keep
+            return lambda children: method([children[k]])
+        return lambda children: method([children[i] for i in keep])
 
     def reduce(children: list):
         if filtered:

@@ -347,3 +347,18 @@ def test_long_source_lines_are_shown_as_a_window():
     shown = render_text(d, text).split("\n")
     assert len(shown[2]) < 200 and shown[2].startswith("4 | ...") and "T9" in shown[2]
     assert shown[3].index("^") == shown[2].index("T9")
+
+
+def test_formulas_past_the_node_limit_stop_the_parse_with_e005(monkeypatch):
+    from kprlang import parser
+
+    monkeypatch.setattr(parser, "MAX_FORMULA_NODES", 10)
+    text = HEAD + "rules r {\n  f: TM -> T1 & !T2 <-> T3\n  g: TM & T1 & T2 & T4\n}\n"  # f: 7 nodes (& is n-ary, not counted), g: T4 is the 11th
+    for fast in (True, False):
+        with pytest.raises(SourceError) as e:
+            parser._parse(text, "t.kpr", fast=fast)
+        d = e.value.diagnostic
+        assert (d.code, d.span.line, d.span.col, d.span.end_col) == ("E005", 5, 21, 23)
+        assert d.message == "the formulas hold more than 10 tasks and operators (the limit)"
+    monkeypatch.setattr(parser, "MAX_FORMULA_NODES", 11)
+    assert parser.parse_text(text).decls[-1].formulas[1].expr.args[-1].name == "T4"
