@@ -1,16 +1,24 @@
-"""Front-end speed: checking the five knowledge files, and compiling synthetic files of 10k and 20k
-formulas over 100 tasks (target: 10k formulas under 2 s, 20k/10k ratio near 2, i.e. linear).
+"""Front-end speed: checking the five knowledge files, compiling synthetic files of 10k and 20k
+formulas over 100 tasks (target: 10k formulas under 2 s, 20k/10k ratio near 2, i.e. linear), and the
+sizes issue 8 named: 100,000-term chains of each operator, 100,000 nested parentheses and a
+20,000-task file (target: each under 2 s).
 
     python benchmarks/bench_compile.py [--repeats 3]
 
-Each figure is the median of the repeats, measured in this one run.
+Each figure is the median of the repeats, measured in this one run: `compile_text` in this process
+(the cyclic collector paused, as `kprc check` runs it, and not), and `kprc check` end to end (a new
+process: Python's start and the imports included).
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import random
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -40,6 +48,40 @@ def synthetic(n_formulas: int, n_tasks: int = 100, seed: int = 0) -> str:
         lines.append(f"  f{j}: TM -> {body}")
     lines.append("}")
     return "\n".join(lines) + "\n"
+
+
+HEAD = ('env goalgrid\nmain TM "m" { reward = 10 * reach(color=orange) - 1 }\n'
+        'task T1 "a" { reward = 10 * reach(shape=star) - 1 }\n')
+
+
+def hostile(n: int = 100_000, tasks: int = 20_000) -> dict[str, str]:
+    """Issue 8's sizes: a chain of ``n`` terms per operator, ``n`` nested ``!`` and parentheses, and a
+    file of ``tasks`` tasks (half of them in one formula)."""
+    def rules(body: str) -> str:
+        return HEAD + f"rules h {{ r1: TM -> {body} }}\n"
+
+    many = "".join(f'task A{i} "aux {i}" {{ reward = 10 * reach(color=orange) - 1 }}\n' for i in range(tasks))
+    return {
+        f"{n:,}-term & chain": rules(" & ".join(["T1"] * n)),
+        f"{n:,}-term | chain": rules(" | ".join(["T1"] * n)),
+        f"{n:,}-term -> chain": rules(" -> ".join(["T1"] * n)),
+        f"{n:,}-term <-> chain": rules(" <-> ".join(["T1"] * n)),
+        f"{n:,} nested !": rules("!" * n + "T1"),
+        f"{n:,} nested ( & )": rules("(" * n + "T1" + " & T1)" * n),
+        f"{tasks:,} tasks": HEAD + many + "rules r { f: TM -> " + " & ".join(f"A{i}" for i in range(0, tasks, 2)) + " }\n",
+    }
+
+
+def paused(fn):
+    def run():
+        enabled = gc.isenabled()
+        gc.disable()
+        try:
+            fn()
+        finally:
+            if enabled:
+                gc.enable()
+    return run
 
 
 def timed(fn, repeats: int) -> float:
@@ -78,6 +120,21 @@ def main() -> None:
     ratio = results[20_000] / results[10_000]
     print(f"ratio 20k/10k: {ratio:.2f} (linear = 2.00)")
     print(f"target 10k < 2 s: {'met' if results[10_000] < 2 else 'NOT met'}")
+
+    print("issue 8's sizes (target: each under 2 s): compile_text collector paused / running; kprc check")
+    worst = 0.0
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, text in hostile().items():
+            def run(text=text):
+                assert not compile_text(text, "hostile.kpr").errors
+            t_paused, t_gc = timed(paused(run), args.repeats), timed(run, args.repeats)
+            path = Path(tmp) / "hostile.kpr"
+            path.write_text(text, encoding="utf-8")
+            cmd = [sys.executable, "-m", "kprlang.cli", "check", "--format", "json", str(path)]
+            t_cli = timed(lambda: subprocess.run(cmd, capture_output=True, check=False), args.repeats)
+            worst = max(worst, t_paused, t_cli)
+            print(f"  {name:24s} ({len(text) / 1e6:.2f} MB): {t_paused:.2f} s / {t_gc:.2f} s; kprc check {t_cli:.2f} s")
+    print(f"target < 2 s (kprc check, paused compile): {'met' if worst < 2 else 'NOT met'} (worst {worst:.2f} s)")
 
 
 if __name__ == "__main__":
