@@ -448,3 +448,10 @@ def test_vae_stops_early_keeps_its_best_epoch_and_reports_collapse() -> None:
     with torch.no_grad():
         z = vae.embed(obs)  # standardised over the training states
         torch.testing.assert_close(z.mean(dim=0), torch.zeros(4), atol=0.35, rtol=0)
+    collapsed = MLPVAE((1, 4, 6), latent_dim=4, hidden=64, seed=0)
+    fit_vae(collapsed, obs, VAEConfig(max_epochs=1, batch_size=32, lr=1e-5, seed=2))
+    with torch.no_grad():  # an inactive unit is centred, never divided by its tiny spread
+        mu = collapsed.encode(obs)[0]
+        inactive = mu.var(dim=0) <= 0.01
+        assert inactive.any() and bool((collapsed.z_scale[inactive] == 1.0).all())
+        assert collapsed.embed(obs).std(dim=0)[inactive].max() < 0.1

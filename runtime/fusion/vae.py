@@ -44,9 +44,9 @@ class VAE(nn.Module):
         return mu, logvar
 
     def embed(self, x: Tensor) -> Tensor:
-        """The state feature ``z_s``: the posterior mean ``(B, latent_dim)``, standardised by the
-        training states' per-unit mean and standard deviation (``z_loc``, ``z_scale``); deterministic
-        and differentiable in ``x``."""
+        """The state feature ``z_s``: the posterior mean ``(B, latent_dim)``, centred on the training
+        states' mean and, for active units, divided by their standard deviation (``z_loc``, ``z_scale``);
+        deterministic and differentiable in ``x``."""
         return (self.encode(x)[0] - self.z_loc) / self.z_scale
 
     def forward(self, x: Tensor, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
@@ -239,6 +239,10 @@ def fit_vae(
     with torch.no_grad():
         mu = vae.encode(train)[0]
         vae.z_loc.copy_(mu.mean(dim=0))
-        vae.z_scale.copy_(mu.std(dim=0).nan_to_num(1.0).clamp_min(1e-3) if len(mu) > 1 else torch.ones_like(mu[0]))
+        std = mu.std(dim=0).nan_to_num(1.0) if len(mu) > 1 else torch.ones_like(mu[0])
+        # Only active units are scaled: dividing an inactive unit by its tiny spread would hand the state node
+        # (and an attacker) an amplified copy of noise. Measured at the cpu budget with a collapsed 15-epoch
+        # VAE: scaling every unit took KPR (high) under FGSM from ~the no-state ablation's 0.90 to 0.26.
+        vae.z_scale.copy_(torch.where(std.pow(2) > ACTIVE_UNIT_VARIANCE, std, torch.ones_like(std)))
     vae.train(was_training)
     return {"loss": best_loss, "epochs": float(epochs), **vae_quality(vae, val, train)}
