@@ -25,6 +25,10 @@ from runtime.study.policies import Policies
 
 log = logging.getLogger("kprc.study")
 
+EMBEDDING = "centred; active units scaled to unit variance"
+"""How `VAE.embed` normalises the latent (set by `fit_vae`): part of the VAE's spec, so a change of rule
+refits the VAE and what reads it."""
+
 
 @dataclass(frozen=True)
 class FusionData:
@@ -73,7 +77,7 @@ def collect(plan: StudyPlan, policies: Policies) -> FusionData:
 def fit_state_encoder(plan: StudyPlan, data: FusionData) -> StateEncoder:
     b = plan.budget
     spec = {"arch": "mlp_vae", "in_shape": list(data.obs.shape[1:]), "latent_dim": b.latent_dim,
-            "hidden": b.vae_hidden, "seed": plan.seed_of("vae")}
+            "hidden": b.vae_hidden, "seed": plan.seed_of("vae"), "embedding": EMBEDDING}
     config = dataclasses.replace(b.vae, seed=plan.seed_of("vae-fit"))
     artifact = plan.store.artifact("fusion", "vae", [data.key, spec, config])
     vae = MLPVAE(spec["in_shape"], spec["latent_dim"], hidden=spec["hidden"], seed=spec["seed"]).to(plan.device)
