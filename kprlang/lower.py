@@ -58,9 +58,28 @@ def to_graph(expr: Formula, state_node: bool = True) -> nx.Graph:
         nodes.append((s, {"kind": "state", "name": "state"}))
         edges.extend((v, s) for v in range(s))
     g = nx.Graph()
-    g.add_nodes_from(nodes)
-    g.add_edges_from(edges)
+    if _PLAIN_DICTS:
+        # networkx's documented layout (dict of dicts, one edge-data dict shared by both directions),
+        # filled in add_edges_from's order: 3.5x faster than add_*_from, a third of the time of a
+        # 100,000-term formula. Any other Graph class goes through the API.
+        node = g._node
+        adj = g._adj
+        for v, data in nodes:
+            node[v] = data
+            adj[v] = {}
+        for u, v in edges:
+            data = {}
+            adj[u][v] = data
+            adj[v][u] = data
+    else:
+        g.add_nodes_from(nodes)
+        g.add_edges_from(edges)
     return g
+
+
+_PLAIN_DICTS = all(getattr(nx.Graph, f, None) is dict for f in (
+    "node_dict_factory", "node_attr_dict_factory", "adjlist_outer_dict_factory", "adjlist_inner_dict_factory",
+    "edge_attr_dict_factory")) and isinstance(getattr(nx.Graph(), "_adj", None), dict)
 
 
 def walk(expr: Formula):

@@ -284,10 +284,15 @@ def test_iterative_graph_has_the_recursive_order(text):
     _recursive_graph(e, nodes, edges)
     g = to_graph(e, state_node=False)
     assert [d["name"] for _, d in g.nodes(data=True)] == nodes
-    reference = to_graph(e, state_node=False).__class__()
+    reference = nx.Graph()  # built through networkx's API (to_graph fills its dicts directly)
     reference.add_nodes_from(range(len(nodes)))
     reference.add_edges_from(edges)
     assert list(g.edges()) == list(reference.edges())
+    s = len(nodes)
+    reference.add_edges_from((v, s) for v in range(s))
+    with_state = to_graph(e)
+    assert list(with_state.edges()) == list(reference.edges()) and with_state.adj == reference.adj
+    assert dict(with_state.nodes(data=True))[s] == {"kind": "state", "name": "state"}
 
 
 @pytest.mark.parametrize("body, shape", [
