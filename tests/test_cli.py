@@ -209,3 +209,19 @@ def test_end_of_file_error_span_ends_on_its_line(tmp_path, capsys):
     line = (OK + 'task T2 "b" { reward = 10 * reach(shape=star) - 1').split("\n")[-1]
     assert (d["code"], d["line"], d["column"], d["end_line"], d["end_column"]) == ("E001", 4, len(line) + 1, 4,
                                                                                      len(line) + 1)
+
+
+def test_json_output_is_what_json_dumps_writes():
+    """render_json writes the text of json.dumps(indent=2) itself (the json module's indenting encoder
+    is pure Python)."""
+    from kprlang import compile_text
+    from kprlang.diagnostics import render_json
+
+    texts = [p.read_text(encoding="latin-1") for p in sorted((ROOT / "tests" / "golden").glob("*.kpr"))]
+    texts += ["", 'env goalgrid "\\u00e9\\x"', 'task T "é\u2028\\\\" {', OK + "rules h { r: TM -> T9 }  # noqa: W204\n"]
+    seen = 0
+    for text in texts:
+        diags = compile_text(text, 'dir ü/"x".kpr').diagnostics
+        assert render_json(diags) == json.dumps([d.to_json() for d in diags], indent=2)
+        seen += len(diags)
+    assert seen > 40
