@@ -18,11 +18,12 @@ worker checks the whole batch in one call, which must report exactly what the si
   JSON list of diagnostics, an exit code other than 0/1/2, a worker that died, or the batch call
   disagreeing with the single ones;
 * hang: no result within ``--timeout`` seconds;
-* overrun: an input that took more than ``--overrun`` seconds, or a MemoryError under the worker's
+* overrun: an input that took more than ``--overrun`` seconds of CPU (the worker's own time, so that
+  other processes on the machine do not make an overrun), or a MemoryError under the worker's
   address-space limit (``--memory-gib``).
 
-Prints the three counts (target 0/0/0), the slowest input's time and the figures per kind. Timings
-are of this machine, measured in this run; nothing is asserted on them.
+Prints the three counts (target 0/0/0), the slowest input's CPU and wall-clock time and the figures
+per kind. Timings are of this machine, measured in this run; nothing is asserted on them.
 """
 
 from __future__ import annotations
@@ -213,9 +214,9 @@ def _worker(paths: list[str], memory_gib: float) -> None:
     os.unlink(warm.name)
     single: list = []
     for i, path in enumerate(paths):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         rc, out, err, problem = check([path])
-        seconds = time.perf_counter() - t0
+        seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
         diags = None
         if problem is None:
             if rc not in (0, 1, 2):
@@ -229,7 +230,7 @@ def _worker(paths: list[str], memory_gib: float) -> None:
                 except (ValueError, AssertionError):
                     problem = "stdout is not a JSON list of diagnostics: " + out[:200]
         single.extend(diags or [])
-        print(json.dumps({"i": i, "s": seconds, "problem": problem,
+        print(json.dumps({"i": i, "s": seconds, "cpu": cpu, "problem": problem,
                           "n": None if diags is None else len(diags)}), flush=True)
     rc, out, err, problem = check(paths)
     if problem is None:
@@ -245,8 +246,8 @@ def _worker(paths: list[str], memory_gib: float) -> None:
 
 
 def _run_batch(paths: list[str], timeout: float, memory_gib: float):
-    """Yield (index in ``paths``, seconds or None, problem or None, "ok"|"crash"|"hang") for each path,
-    then (None, None, batch problem, "batch"). A worker that hangs or dies is replaced."""
+    """Yield (index in ``paths``, (wall, CPU seconds) or None, problem or None, "ok"|"crash"|"hang") for
+    each path, then (None, None, batch problem, "batch"). A worker that hangs or dies is replaced."""
     start = 0
     while start < len(paths):
         rest = paths[start:]
@@ -280,7 +281,8 @@ def _run_batch(paths: list[str], timeout: float, memory_gib: float):
                 proc.wait()
                 yield None, None, result["problem"], "batch"
                 return
-            yield start + result["i"], result["s"], result["problem"], "crash" if result["problem"] else "ok"
+            yield (start + result["i"], (result["s"], result["cpu"]), result["problem"],
+                   "crash" if result["problem"] else "ok")
             done += 1
     yield None, None, None, "batch"  # the batch call was lost with a replaced worker: not counted
 
@@ -321,7 +323,7 @@ def main() -> None:
     indices = [args.only] if args.only is not None else list(range(args.n))
     crashes, hangs, overruns, batch_problems = [], [], [], []
     per_kind: dict[str, list[float]] = defaultdict(list)
-    slowest = (0.0, None, "")
+    slowest = (0.0, 0.0, None, "")  # CPU, wall, input, what
     with tempfile.TemporaryDirectory(prefix="kpr-fuzz-") as tmp:
         folder = Path(tmp)
         inputs: list[tuple[str, str, int | None]] = []  # (kind, path, index)
@@ -335,7 +337,7 @@ def main() -> None:
         n_batches = (len(inputs) + args.batch - 1) // args.batch
         for b in range(n_batches):
             batch = inputs[b * args.batch:(b + 1) * args.batch]
-            for j, seconds, problem, status in _run_batch([p for _, p, _ in batch], args.timeout, args.memory_gib):
+            for j, times, problem, status in _run_batch([p for _, p, _ in batch], args.timeout, args.memory_gib):
                 if status == "batch":
                     if problem:
                         batch_problems.append((b, problem))
@@ -348,13 +350,15 @@ def main() -> None:
                     overruns.append((label, kind, "MemoryError"))
                 elif status == "crash":
                     crashes.append((label, kind, problem))
-                if seconds is not None:
-                    per_kind[kind].append(seconds)
-                    if seconds > args.overrun:
-                        overruns.append((label, kind, f"{seconds:.2f} s"))
-                    if seconds > slowest[0]:
-                        slowest = (seconds, label, f"{kind}, {os.path.getsize(path) if os.path.isfile(path) else 0:,} bytes")
-                over = seconds is not None and seconds > args.overrun
+                if times is not None:
+                    wall, cpu = times
+                    per_kind[kind].append(cpu)
+                    if cpu > args.overrun:
+                        overruns.append((label, kind, f"{cpu:.2f} s of CPU ({wall:.2f} s wall)"))
+                    if cpu > slowest[0]:
+                        size = os.path.getsize(path) if os.path.isfile(path) else 0
+                        slowest = (cpu, wall, label, f"{kind}, {size:,} bytes")
+                over = times is not None and times[1] > args.overrun
                 if args.keep and (status != "ok" or over) and os.path.isfile(path):
                     Path(args.keep).mkdir(parents=True, exist_ok=True)
                     Path(args.keep, Path(path).name).write_bytes(Path(path).read_bytes())
@@ -371,11 +375,11 @@ def main() -> None:
         print(f"  batch call {b + 1}: {problem}")
     print(f"crashes/hangs/overruns: {len(crashes) + len(batch_problems)}/{len(hangs)}/{len(overruns)} "
           f"(overrun: over {args.overrun:g} s or out of memory under {args.memory_gib:g} GiB)")
-    if slowest[1] is not None:
-        print(f"slowest input: {slowest[0]:.2f} s ({slowest[1]}: {slowest[2]})")
+    if slowest[2] is not None:
+        print(f"slowest input: {slowest[0]:.2f} s of CPU, {slowest[1]:.2f} s wall ({slowest[2]}: {slowest[3]})")
     for kind in sorted(per_kind, key=lambda k: -len(per_kind[k])):
         times = sorted(per_kind[kind])
-        print(f"  {kind:9s} {len(times):5d} inputs, median {times[len(times) // 2] * 1000:7.1f} ms, "
+        print(f"  {kind:9s} {len(times):5d} inputs, CPU median {times[len(times) // 2] * 1000:7.1f} ms, "
               f"max {times[-1] * 1000:7.1f} ms")
     sys.exit(1 if crashes or hangs or overruns or batch_problems else 0)
 

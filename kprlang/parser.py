@@ -888,15 +888,14 @@ def _drive(t: _Tables, text: str, state: _Pass):
             raise UnexpectedToken(end_tok, {s for s in acts if s.isupper()}) from None
         if reduce is _PASS_THROUGH:
             state_stack.pop()
-            state_stack.append(actions[state_stack[-1]][origin][1])
-            continue
-        if size:
-            children = value_stack[-size:]
-            del state_stack[-size:]
-            del value_stack[-size:]
         else:
-            children = []
-        value_stack.append(reduce(children))
+            if size:
+                children = value_stack[-size:]
+                del state_stack[-size:]
+                del value_stack[-size:]
+            else:
+                children = []
+            value_stack.append(reduce(children))
         state_stack.append(actions[state_stack[-1]][origin][1])
         if state_stack[-1] == t.end:
             return value_stack[-1]
