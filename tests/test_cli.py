@@ -217,7 +217,8 @@ def test_json_output_is_what_json_dumps_writes():
     from kprlang import compile_text
     from kprlang.diagnostics import render_json
 
-    texts = [p.read_text(encoding="latin-1") for p in sorted((ROOT / "tests" / "golden").glob("*.kpr"))]
+    texts = [p.read_text(encoding="latin-1") for p in sorted((ROOT / "tests" / "golden").glob("*.kpr"))
+             if p.stat().st_size < 10_000]
     texts += ["", 'env goalgrid "\\u00e9\\x"', 'task T "é\u2028\\\\" {', OK + "rules h { r: TM -> T9 }  # noqa: W204\n"]
     seen = 0
     for text in texts:

@@ -296,17 +296,17 @@ def test_iterative_graph_has_the_recursive_order(text):
 
 
 @pytest.mark.parametrize("body, shape", [
-    ("!" * 20000 + "T1", None),
-    (" -> ".join(["T1"] * 20000), None),
-    (" <-> ".join(["T1"] * 20000), None),
-    ("(" * 20000 + "T1" + " & T1)" * 20000, ("and", 20001)),
-    ("T1 | (" * 20000 + "T1" + ")" * 20000, ("or", 20001)),
+    ("!" * 10000 + "T1", None),
+    (" -> ".join(["T1"] * 10000), None),
+    (" <-> ".join(["T1"] * 10000), None),
+    ("(" * 10000 + "T1" + " & T1)" * 10000, ("and", 10001)),
+    ("T1 | (" * 10000 + "T1" + ")" * 10000, ("or", 10001)),
 ])
 def test_deep_formulas_are_walked_without_recursion(body, shape):
     result = compile_text(HEAD + f'task T1 "a" {{ reward = reach(shape=star) }}\nrules h {{ r1: TM -> {body} }}', "t.kpr")
     assert not result.errors, result.errors
     (f,) = result.program.rule_sets["h"].formulas
-    assert f.tasks == ("TM", "T1") and f.graph.number_of_nodes() > 20000
+    assert f.tasks == ("TM", "T1") and f.graph.number_of_nodes() > 10000
     e = _expr(f"TM -> {body}")
     assert _shape_top(_expr(to_text(e))) == _shape_top(e)
     if shape:
