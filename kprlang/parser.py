@@ -457,7 +457,7 @@ class _ToAst(Transformer):
         return _S(_PASS.get().path, line, col, end_line, end_col)
 
     def _name(self, tok: Token) -> ast.Name:
-        return ast.Name(self._tok(tok), str(tok))
+        return ast.Name(self._tok(tok), tok.value)
 
     # -- values and calls
     def value(self, ch):
@@ -544,7 +544,7 @@ class _ToAst(Transformer):
     # -- formulas
     def var(self, ch):
         _count_formula_node(ch[0])
-        return ast.Var(self._tok(ch[0]), str(ch[0]))
+        return ast.Var(self._tok(ch[0]), ch[0].value)
 
     def group(self, ch):
         return ch[1]  # the parenthesised formula; the parentheses only group
@@ -810,8 +810,9 @@ def _drive(t: _Tables, text: str, state: _Pass):
     pos, line, line_start, n = 0, 1, 0, len(text)
     last = None  # the last token (or, for a dropped one, its arguments to Token): for the end and errors
     skip = t.skip_regex
+    top = t.start  # state_stack[-1]
     while True:
-        lexer = lexers[state_stack[-1]]
+        lexer = lexers[top]
         m = lexer.regex.match(text, pos)
         if m is None:
             if skip is not None and (w := skip.match(text, pos)) is not None:  # whitespace, then no token
@@ -851,18 +852,19 @@ def _drive(t: _Tables, text: str, state: _Pass):
                 tok = last = lexer_callbacks[kind](tok)
         pos, line, line_start = end, end_line, end_line_start
         while True:  # feed the token: reduce as long as the table says so, then shift it
-            acts = actions[state_stack[-1]]
+            acts = actions[top]
             try:
                 action = acts[kind]
             except KeyError:
                 raise UnexpectedToken(_token(last), {s for s in acts if s.isupper()}) from None
             if action[0]:
-                state_stack.append(action[1])
+                top = action[1]
+                state_stack.append(top)
                 value_stack.append(tok)
                 break
             _, reduce, size, origin = action
             if reduce is _PASS_THROUGH:  # and the pass-throughs after it, at once (a formula's operand)
-                key = (state_stack[-2], state_stack[-1], kind)
+                key = (state_stack[-2], top, kind)
                 top = shortcuts.get(key)
                 if top is None:
                     top = shortcuts[key] = _pass_through(actions, key)
@@ -878,7 +880,8 @@ def _drive(t: _Tables, text: str, state: _Pass):
             else:
                 children = []
             value_stack.append(reduce(children))
-            state_stack.append(actions[state_stack[-1]][origin][1])
+            top = actions[state_stack[-1]][origin][1]
+            state_stack.append(top)
     end_tok = Token.new_borrow_pos("$END", "", _token(last)) if last is not None else Token("$END", "", 0, 1, 1)
     while True:
         acts = actions[state_stack[-1]]
