@@ -693,6 +693,17 @@ def _reducer(rule, transformer: "_ToAst"):
     if not filtered and not splice and not one:
         return method  # the children as they are: no wrapper at all (most rules)
     keep = [i for i, _ in plan]
+    if splice and len(plan) == 1 and not plan[0][1]:  # `_item: task_decl`, `_args: arg`, ...
+        (k,) = keep
+        return lambda children: _Splice((children[k],))
+    if splice and len(plan) == 2 and plan[0][1] and not plan[1][1]:  # a repetition: `xs: xs x`
+        k0, k1 = keep
+
+        def grow(children: list):
+            out = children[k0]
+            out.append(children[k1])  # in place, as lark does: a left-recursive repetition stays linear
+            return out
+        return grow
     if filtered and not any(expand for _, expand in plan) and not splice and not one:
         if len(keep) == 1:
             (k,) = keep
