@@ -37,16 +37,22 @@ def test_token_soup_never_raises(text):
     _assert_spans_inside(text)
 
 
+def _mutate(source: str, data, cut: int, edits: int) -> str:
+    """``source`` with up to ``edits`` drawn edits, each cutting up to ``cut`` characters at a drawn
+    position and inserting a token there."""
+    drawn = data.draw(st.lists(st.tuples(st.integers(0, len(source)), st.integers(0, cut),
+                                         st.sampled_from(TOKENS + [""])), max_size=edits))
+    text = source
+    for pos, length, insert in drawn:
+        pos = min(pos, len(text))
+        text = text[:pos] + insert + text[pos + length:]
+    return text
+
+
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.sampled_from(KNOWLEDGE), st.data())
 def test_mutated_knowledge_never_raises(source, data):
-    n = len(source)
-    edits = data.draw(st.lists(st.tuples(st.integers(0, n), st.integers(0, 12), st.sampled_from(TOKENS + [""])),
-                               max_size=4))
-    text = source
-    for pos, length, insert in edits:
-        pos = min(pos, len(text))
-        text = text[:pos] + insert + text[pos + length:]
+    text = _mutate(source, data, cut=12, edits=4)
     _assert_spans_inside(text)
 
 
@@ -183,11 +189,5 @@ def test_fast_parse_matches_lark_on_token_soup(text):
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.sampled_from(KNOWLEDGE), st.data())
 def test_fast_parse_matches_lark_on_mutated_knowledge(source, data):
-    n = len(source)
-    edits = data.draw(st.lists(st.tuples(st.integers(0, n), st.integers(0, 6), st.sampled_from(TOKENS + [""])),
-                               max_size=3))
-    text = source
-    for pos, length, insert in edits:
-        pos = min(pos, len(text))
-        text = text[:pos] + insert + text[pos + length:]
+    text = _mutate(source, data, cut=6, edits=3)
     assert _same(_fast(text), _reference(text))
