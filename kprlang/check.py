@@ -210,8 +210,15 @@ class _Checker:
     def _typed(self, node: ast.Value | ast.ListValue, p: vocab.Param, key: str):
         """The checked Python value of ``node`` for ``p``, or None after reporting E107."""
         if p.is_list:
-            values = [self._scalar(i, p, key) for i in _items(node)]
-            return None if any(v is None for v in values) else tuple(values)
+            items = _items(node)
+            values = [self._scalar(i, p, key) for i in items]
+            if any(v is None for v in values):
+                return None
+            for j, (item, v) in enumerate(zip(items, values)):
+                if v in values[:j]:
+                    self.report("E107", f"'{key}' lists {item.value} twice", item.span)
+                    return None
+            return tuple(values)
         if isinstance(node, ast.ListValue):
             self.report("E107", f"'{key}' takes one value, not a list", node.span)
             return None
@@ -604,7 +611,8 @@ class _Checker:
         return ir.Experiment(
             eps=values["eps"], eps_sweep=tuple(values["eps_sweep"]), attacks=tuple(values["attacks"]),
             methods=tuple(values["methods"]), targets=tuple(values["targets"]), episodes=values.get("episodes"),
-            budget=values["budget"], seed=values["seed"], levels=levels,
+            budget=values["budget"], seed=values["seed"], seeds=tuple(values["seeds"]),
+            fusion_data=values["fusion_data"], levels=levels,
         )
 
 

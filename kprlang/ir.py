@@ -151,6 +151,10 @@ class Experiment(_Frozen):
     """None: the budget's default (``paper`` uses the paper's episode count)."""
     budget: Budget
     seed: int
+    seeds: tuple[int, ...] = ()
+    """The study seeds the file names (each a whole replicate); empty: the budget's count from `seed`."""
+    fusion_data: str = "greedy"
+    """A `kprlang.registry.FUSION_DATA` key."""
     levels: tuple[str, ...]
     """The rule sets evaluated as knowledge levels, loosest first."""
 

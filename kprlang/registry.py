@@ -133,6 +133,14 @@ TARGETS: dict[str, str] = {
     "self": "adaptive: computed on each method's own differentiable path",
 }
 
+FUSION_DATA: dict[str, str] = {
+    "greedy": "the states of the main policy's greedy episodes (eq. 7 read literally)",
+    "epsilon": "the states of epsilon-greedy main-policy episodes (a random action with probability 0.1)",
+    "noise": "the states visited when the main policy acts on uniformly noised observations (|noise| <= eps)",
+}
+"""How the fusion models' training states are collected; every state is labelled with the main policy's
+greedy action on the clean observation."""
+
 BUDGETS: dict[str, str] = {
     "smoke": "about a minute: what the tests run",
     "cpu": "tables 1/2 and figure 4 on a 2-core machine (the default)",
@@ -152,5 +160,9 @@ def experiment_params(env: EnvVocab) -> tuple[Param, ...]:
         Param(name="episodes", type="int", default=None, min=1, max=10**7, doc="evaluation episodes per condition"),
         Param(name="budget", type="choice", values=tuple(BUDGETS), default="cpu"),
         Param(name="seed", type="int", default=0, min=0, max=2**31 - 2),
+        Param(name="seeds", type="int", default=(), min=0, max=2**31 - 2, is_list=True,
+              doc="study seeds, each a whole replicate (default: the budget's count, from `seed`)"),
+        Param(name="fusion_data", type="choice", values=tuple(FUSION_DATA), default="greedy",
+              doc="how the fusion models' training states are collected"),
         Param(name="levels", type="str", default=(), is_list=True, doc="rule sets, loosest knowledge first"),
     )
