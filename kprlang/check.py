@@ -19,7 +19,7 @@ from typing import Collection, Iterable
 from kprlang import ast, ir, logic, registry, vocab
 from kprlang.ast import Span
 from kprlang.diagnostics import Diagnostic
-from kprlang.lower import task_names, to_graph, to_text, walk
+from kprlang.lower import task_names, to_text, walk
 
 SUBSUMPTION_BUDGET = 1 << 30
 """W204 compares every pair of a rule set's formulas over all the k tasks they mention: (n^2 + s) * 2^k
@@ -511,8 +511,9 @@ class _Checker:
                 self.report("W201", f"formula '{name}' does not mention the main task {main}", f.expr.span,
                             f"KPR formulas relate the auxiliary tasks to {main}, as in `{main} -> ...`")
             # Built by the compiler from checked parts: skip re-validation, it is the hot path of big files.
-            out.append(ir.Formula.model_construct(name=name, text=to_text(f.expr), tasks=names,
-                                                  graph=to_graph(f.expr), span=f.span))
+            formula = ir.Formula.model_construct(name=name, text=to_text(f.expr), tasks=names, span=f.span)
+            formula._expr = f.expr
+            out.append(formula)
             linted.append((f, names, _size(f.expr)))
         self._logic(linted, main)
         return out

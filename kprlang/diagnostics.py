@@ -46,6 +46,8 @@ RULES: dict[str, Rule] = {
         Rule(code="E004", name="missing-main", summary="no `main` task"),
         Rule(code="E005", name="formulas-too-large",
              summary="the formulas hold more than 500,000 tasks and operators in all"),
+        Rule(code="E006", name="too-many-declarations",
+             summary="the file holds more than 30,000 declarations (tasks, rule sets, env, experiment)"),
         Rule(code="E101", name="duplicate-name", summary="a name is declared twice in the same scope"),
         Rule(code="E102", name="undefined-task", summary="a formula names a task that is not declared"),
         Rule(code="E103", name="undefined-rule", summary="a rule set or formula reference names nothing"),

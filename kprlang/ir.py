@@ -1,6 +1,6 @@
 """The compiler's output: a checked, lowered program that the runtime consumes.
 
-Everything here is plain data (pydantic models, networkx graphs). Nothing here imports torch, and the
+Everything here is plain data (pydantic models; networkx graphs, built on first use). Nothing here imports torch, and the
 runtime only ever reads these objects; it never looks at the syntax tree.
 
 Formula graphs (paper section 3.1) are undirected `networkx.Graph`s whose nodes are consecutive ints
@@ -16,14 +16,17 @@ Each operator node is linked to its operands; n-ary ``and``/``or`` chains are fl
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
-from typing import Annotated, Literal, Union
+from typing import TYPE_CHECKING, Annotated, Literal, Union
 
-import networkx as nx
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr
 
-from kprlang import registry
+from kprlang import ast, registry
 from kprlang.ast import Span
+
+if TYPE_CHECKING:
+    import networkx as nx
 
 Scalar = Union[bool, int, float, str]
 
@@ -111,8 +114,16 @@ class Formula(_Frozen):
     text: str
     tasks: tuple[str, ...]
     """The distinct task names the formula mentions, in order of first appearance."""
-    graph: nx.Graph
     span: Span
+    _expr: ast.Formula | None = PrivateAttr(default=None)
+    """Its checked syntax tree (set by the checker): what `graph` lowers."""
+
+    @functools.cached_property
+    def graph(self) -> nx.Graph:
+        """The formula's graph, lowered on first use (`kprc check` never needs it, nor networkx)."""
+        from kprlang.lower import to_graph
+
+        return to_graph(self._expr)
 
 
 class RuleSet(_Frozen):

@@ -8,9 +8,13 @@ in pre-order, so the numbering is a pure function of the formula.
 
 from __future__ import annotations
 
-import networkx as nx
+import functools
+from typing import TYPE_CHECKING
 
 from kprlang.ast import Formula, Var
+
+if TYPE_CHECKING:
+    import networkx as nx
 
 PRECEDENCE = {"iff": 0, "implies": 1, "or": 2, "and": 3, "not": 4}
 SYMBOL = {"iff": "<->", "implies": "->", "or": "|", "and": "&", "not": "!"}
@@ -50,6 +54,8 @@ def _visit(root: Formula, nodes: list[tuple[int, dict]], edges: list[tuple[int, 
 
 
 def to_graph(expr: Formula, state_node: bool = True) -> nx.Graph:
+    import networkx as nx  # here, not at the top: `kprc check` never lowers a graph
+
     nodes: list[tuple[int, dict]] = []
     edges: list[tuple[int, int]] = []
     _visit(expr, nodes, edges)
@@ -58,7 +64,7 @@ def to_graph(expr: Formula, state_node: bool = True) -> nx.Graph:
         nodes.append((s, {"kind": "state", "name": "state"}))
         edges.extend((v, s) for v in range(s))
     g = nx.Graph()
-    if _PLAIN_DICTS:
+    if _plain_dicts():
         # networkx's documented layout (dict of dicts, one edge-data dict shared by both directions),
         # filled in add_edges_from's order: 3.5x faster than add_*_from, a third of the time of a
         # 100,000-term formula. Any other Graph class goes through the API.
@@ -77,9 +83,14 @@ def to_graph(expr: Formula, state_node: bool = True) -> nx.Graph:
     return g
 
 
-_PLAIN_DICTS = all(getattr(nx.Graph, f, None) is dict for f in (
-    "node_dict_factory", "node_attr_dict_factory", "adjlist_outer_dict_factory", "adjlist_inner_dict_factory",
-    "edge_attr_dict_factory")) and isinstance(getattr(nx.Graph(), "_adj", None), dict)
+@functools.cache
+def _plain_dicts() -> bool:
+    """Whether this networkx's Graph is the documented dict-of-dicts (to_graph's fast path)."""
+    import networkx as nx
+
+    return all(getattr(nx.Graph, f, None) is dict for f in (
+        "node_dict_factory", "node_attr_dict_factory", "adjlist_outer_dict_factory", "adjlist_inner_dict_factory",
+        "edge_attr_dict_factory")) and isinstance(getattr(nx.Graph(), "_adj", None), dict)
 
 
 def walk(expr: Formula):

@@ -42,6 +42,13 @@ state node, its syntax node): a 16 MiB `&` chain (3.4 million tasks) took 5.3 GB
 a file's formulas under about 0.8 GB, and is 2.5 times the largest sizes benchmarked (a 100,000-term
 `->` chain is 200,000 nodes; 20,000 formulas of bench_compile, 180,000)."""
 
+MAX_DECLARATIONS = 30_000
+"""The declarations (env, tasks, rule sets, experiment) a file may hold: past it the parse stops with E006.
+
+A task costs about 8 KB once parsed and checked (its syntax nodes, its reward, its diagnostics): a
+16 MiB file of tasks (270,000) took 2.2 GB and 23 s. This keeps a file under about 0.25 GB and 3 s, and
+is 1.5 times the largest size benchmarked (20,000 tasks); a KPR study holds tens of tasks."""
+
 
 @lru_cache(maxsize=1)
 def grammar_text() -> str:
@@ -51,13 +58,15 @@ def grammar_text() -> str:
 class _Pass:
     """What one `parse_text` call needs and collects."""
 
-    __slots__ = ("path", "comments", "formula_nodes")
+    __slots__ = ("path", "comments", "formula_nodes", "declarations")
 
     def __init__(self, path: str):
         self.path = path
         self.comments: list[Token] = []
         self.formula_nodes = 0
         """Tasks and operators the file's formulas hold so far (`MAX_FORMULA_NODES`)."""
+        self.declarations = 0
+        """Declarations so far (`MAX_DECLARATIONS`)."""
 
 
 _PASS: ContextVar[_Pass] = ContextVar("kprlang.parser.pass")
@@ -399,6 +408,18 @@ def _count_formula_node(tok: Token) -> None:
             hint="a KPR formula relates a few tasks to the main one; split the knowledge into smaller files"))
 
 
+def _declared(span: Span) -> Span:
+    """One more declaration, spanning ``span``; E006 at its start past `MAX_DECLARATIONS`."""
+    p = _PASS.get()
+    p.declarations += 1
+    if p.declarations > MAX_DECLARATIONS:
+        raise SourceError(Diagnostic(
+            code="E006", span=_S(span.file, span.line, span.col, span.line, span.col + 1),
+            message=f"the file holds more than {MAX_DECLARATIONS:,} declarations (the limit)",
+            hint="a KPR study relates tens of tasks; split the knowledge into smaller files"))
+    return span
+
+
 class _Chain:
     """An `&` or `|` chain not yet made an `ast.Op`: its parts are formulas and chains of the same
     operator (parenthesised inside it), flattened once, by `_op`, when something else takes it."""
@@ -520,7 +541,7 @@ class _ToAst(Transformer):
     def _task(self, ch, is_main: bool):
         fields = tuple(_nodes(ch[3])) if len(ch) > 3 else ()
         return ast.TaskDecl(
-            span=self._s(ch), is_main=is_main, name=self._name(ch[1]), description=_unquote(ch[2]), fields=fields
+            span=_declared(self._s(ch)), is_main=is_main, name=self._name(ch[1]), description=_unquote(ch[2]), fields=fields
         )
 
     def main_decl(self, ch):
@@ -536,10 +557,10 @@ class _ToAst(Transformer):
                 gym_id = ast.Value(span=self._tok(c), kind="string", value=_unquote(c))
             else:
                 settings = c
-        return ast.EnvDecl(span=self._s(ch), name=self._name(ch[1]), gym_id=gym_id, settings=settings)
+        return ast.EnvDecl(span=_declared(self._s(ch)), name=self._name(ch[1]), gym_id=gym_id, settings=settings)
 
     def experiment_decl(self, ch):
-        return ast.ExperimentDecl(span=self._s(ch), settings=ch[1])
+        return ast.ExperimentDecl(span=_declared(self._s(ch)), settings=ch[1])
 
     # -- formulas
     def var(self, ch):
@@ -578,12 +599,12 @@ class _ToAst(Transformer):
         return ast.FormulaDecl(span=self._s(ch), name=self._name(ch[0]), expr=_op(ch[1]))
 
     def rules_decl(self, ch):
-        return ast.RulesDecl(span=self._s(ch), name=self._name(ch[1]), formulas=tuple(_nodes(ch[2:])))
+        return ast.RulesDecl(span=_declared(self._s(ch)), name=self._name(ch[1]), formulas=tuple(_nodes(ch[2:])))
 
     def subset_decl(self, ch):
         names = [t for t in _tokens(ch) if t.type == "NAME"]
         return ast.SubsetDecl(
-            span=self._s(ch), name=self._name(names[0]), base=self._name(names[1]),
+            span=_declared(self._s(ch)), name=self._name(names[0]), base=self._name(names[1]),
             members=tuple(self._name(t) for t in names[2:]),
         )
 

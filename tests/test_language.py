@@ -367,3 +367,18 @@ def test_formulas_past_the_node_limit_stop_the_parse_with_e005(monkeypatch):
         assert d.message == "the formulas hold more than 10 tasks and operators (the limit)"
     monkeypatch.setattr(parser, "MAX_FORMULA_NODES", 11)
     assert parser.parse_text(text).decls[-1].formulas[1].expr.args[-1].name == "T4"
+
+
+def test_declarations_past_the_limit_stop_the_parse_with_e006(monkeypatch):
+    from kprlang import parser
+
+    monkeypatch.setattr(parser, "MAX_DECLARATIONS", 3)
+    text = HEAD + 'rules r { f: TM -> T1 }\nexperiment { eps = 0.1 }\n'  # HEAD: env and main
+    for fast in (True, False):
+        with pytest.raises(SourceError) as e:
+            parser._parse(text, "t.kpr", fast=fast)
+        d = e.value.diagnostic
+        assert (d.code, d.span.line, d.span.col, d.span.end_col) == ("E006", 4, 1, 2)
+        assert d.message == "the file holds more than 3 declarations (the limit)"
+    monkeypatch.setattr(parser, "MAX_DECLARATIONS", 4)
+    assert len(parser.parse_text(text).decls) == 4
