@@ -165,11 +165,19 @@ class SubsetDecl(Node):
 
 
 @_node
+class SampleDecl(Node):
+    """``rules low = sample(high, formulas = 2, tasks = 4, draws = 5, seed = 0)``: ``draws`` random subsets."""
+
+    name: Name
+    call: Call
+
+
+@_node
 class ExperimentDecl(Node):
     settings: tuple[Setting, ...]
 
 
-Decl = Union[EnvDecl, TaskDecl, RulesDecl, SubsetDecl, ExperimentDecl]
+Decl = Union[EnvDecl, TaskDecl, RulesDecl, SubsetDecl, SampleDecl, ExperimentDecl]
 
 
 @_node

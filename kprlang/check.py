@@ -19,6 +19,7 @@ from typing import Collection, Iterable
 from kprlang import ast, ir, logic, registry, vocab
 from kprlang.ast import Span
 from kprlang.diagnostics import Diagnostic
+from kprlang.levels import SampleError, draw_subsets
 from kprlang.lower import task_names, to_text, walk
 
 SUBSUMPTION_BUDGET = 1 << 30
@@ -441,7 +442,7 @@ class _Checker:
         out: dict[str, ir.RuleSet] = {}
         first: dict[str, Span] = {}
         for d in decls:
-            if not isinstance(d, (ast.RulesDecl, ast.SubsetDecl)):
+            if not isinstance(d, (ast.RulesDecl, ast.SubsetDecl, ast.SampleDecl)):
                 continue
             name = d.name.value
             if name in first:
@@ -449,6 +450,11 @@ class _Checker:
                             f"first declared on line {first[name].line}")
                 continue
             first[name] = d.span
+            if isinstance(d, ast.SampleDecl):
+                sampled = self._sample(d, out, rank)
+                if sampled is not None:
+                    out[name] = sampled
+                continue
             formulas = (self._formulas(d, declared, declared_sorted, main) if isinstance(d, ast.RulesDecl)
                         else self._subset(d, out))
             if formulas is None:
@@ -460,11 +466,58 @@ class _Checker:
                                    span=d.span)
         return out
 
-    def _subset(self, d: ast.SubsetDecl, known: dict[str, ir.RuleSet]) -> list[ir.Formula] | None:
-        base = known.get(d.base.value)
+    def _base(self, name: ast.Name, known: dict[str, ir.RuleSet]) -> ir.RuleSet | None:
+        """The rule set a subset or a sample is taken from (declared before it), or None after E103."""
+        base = known.get(name.value)
         if base is None:
-            self.report("E103", f"no rule set '{d.base.value}' is declared before this line", d.base.span,
-                        self.suggest(d.base.value, known, "rule sets declared so far"))
+            self.report("E103", f"no rule set '{name.value}' is declared before this line", name.span,
+                        self.suggest(name.value, known, "rule sets declared so far"))
+        return base
+
+    def _sample(self, d: ast.SampleDecl, known: dict[str, ir.RuleSet], rank: dict[str, int]) -> ir.RuleSet | None:
+        """``rules low = sample(high, formulas = 2, tasks = 4, draws = 5, seed = 0)`` (`kprlang.levels`)."""
+        call = d.call
+        if call.func.value != "sample":
+            self.report("E117", f"'{call.func.value}' does not make a rule set", call.func.span,
+                        "a rule set is `{ r1: ... }`, `base[r1, r2]` or `sample(base, formulas = n, ...)`")
+            return None
+        positional = [a for a in call.args if a.name is None]
+        if len(positional) != 1 or positional[0].value.kind != "name":
+            self.report("E117", "sample takes one rule set name, then named arguments", call.span,
+                        "as in sample(high, formulas = 2, tasks = 4, draws = 5)")
+            return None
+        base_name = positional[0].value
+        base = self._base(ast.Name(span=base_name.span, value=str(base_name.value)), known)
+        reported = len(self.diags)
+        values = self._settings((ast.Setting(span=a.span, key=a.name, value=a.value) for a in call.args if a.name),
+                                registry.SAMPLE_PARAMS, "an argument of sample")
+        if base is None or len(self.diags) > reported:
+            return None
+        if "formulas" not in values:
+            self.report("E117", "sample needs `formulas = n`, the formulas in each draw", call.span)
+            return None
+        if base.sample is not None:
+            self.report("E117", f"rule set '{base.name}' is itself sampled", base_name.span,
+                        "sample from a rule set written out or a subset of one")
+            return None
+        spec = ir.Sample(base=base.name, formulas=values["formulas"], tasks=values.get("tasks"),
+                         draws=values["draws"], seed=values["seed"])
+        try:
+            chosen = draw_subsets([frozenset(t for t in f.tasks if t in rank) for f in base.formulas],
+                                  spec.formulas, spec.tasks, spec.draws, spec.seed)
+        except SampleError as e:
+            self.report("E117", f"cannot sample rule set '{base.name}': {e}", call.span)
+            return None
+        picked = sorted({i for c in chosen for i in c})
+        formulas = tuple(base.formulas[i] for i in picked)
+        used = {t for f in formulas for t in f.tasks if t in rank}
+        return ir.RuleSet(name=d.name.value, formulas=formulas, tasks=tuple(sorted(used, key=rank.__getitem__)),
+                          span=d.span, sample=spec,
+                          draws=tuple(tuple(base.formulas[i].name for i in c) for c in chosen))
+
+    def _subset(self, d: ast.SubsetDecl, known: dict[str, ir.RuleSet]) -> list[ir.Formula] | None:
+        base = self._base(d.base, known)
+        if base is None:
             return None
         if base.name not in self.by_name:
             self.by_name[base.name] = {f.name: f for f in base.formulas}

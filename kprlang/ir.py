@@ -126,12 +126,43 @@ class Formula(_Frozen):
         return to_graph(self._expr)
 
 
+class Sample(_Frozen):
+    """How a sampled knowledge level is drawn: ``draws`` distinct subsets of ``formulas`` formulas of the
+    rule set ``base`` (that mention ``tasks`` auxiliary tasks in all, when given), seeded by ``seed``."""
+
+    base: str
+    formulas: int
+    tasks: int | None
+    draws: int
+    seed: int
+
+
 class RuleSet(_Frozen):
     name: str
     formulas: tuple[Formula, ...]
+    """Its formulas; a sampled level's: those of any of its draws, in the base's order."""
     tasks: tuple[str, ...]
     """The auxiliary tasks (main task excluded) its formulas mention, in declaration order."""
     span: Span
+    sample: Sample | None = None
+    """How a sampled level was drawn (`kprlang.levels`); None for a rule set written out."""
+    draws: tuple[tuple[str, ...], ...] = ()
+    """A sampled level's draws: the formula names of each, in the base's order."""
+    draw: int | None = None
+    """The index of this draw, for a rule set `drawn` from a sampled level."""
+
+    def drawn(self) -> tuple[RuleSet, ...]:
+        """What a study evaluates for this level: the rule set itself, or one rule set per draw."""
+        if self.sample is None:
+            return (self,)
+        out = []
+        for i, names in enumerate(self.draws):
+            chosen = set(names)
+            formulas = tuple(f for f in self.formulas if f.name in chosen)
+            used = {t for f in formulas for t in f.tasks}
+            out.append(self.model_copy(update={"formulas": formulas, "tasks": tuple(t for t in self.tasks if t in used),
+                                               "draws": (), "draw": i}))
+        return tuple(out)
 
 
 class EnvSpec(_Frozen):

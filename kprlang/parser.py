@@ -608,6 +608,9 @@ class _ToAst(Transformer):
             members=tuple(self._name(t) for t in names[2:]),
         )
 
+    def sample_decl(self, ch):
+        return ast.SampleDecl(span=_declared(self._s(ch)), name=self._name(ch[1]), call=ch[2])
+
     def start(self, ch):
         return ast.File(path=self.path, decls=tuple(ch))
 

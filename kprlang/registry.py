@@ -120,10 +120,14 @@ METHODS: dict[str, Method] = {
                selected_by="kpr", per_level=True),
         Method(name="kpr_no_state", label="KPR ({level}, no state node)", reads=("aux",), gradient_path=("aux",),
                selected_by="kpr"),
+        Method(name="kpr_at", label="KPR ({level}, adversarially trained fusion)", reads=("aux", "state"),
+               gradient_path=("aux", "state"), selected_by="kpr_at", per_level=True),
     )
 }
 """Every row a study can hold, in report order. The distilled student is its own network: its gradient
-path is its own weights, not an input."""
+path is its own weights, not an input. ``kpr_at`` is KPR's network (same graphs, state node and
+initialisation) fitted on the fusion data plus those states attacked against the main policy (PGD at the
+study's eps), each labelled with the clean state's action; its own row, beside KPR's."""
 
 METHOD_NAMES: tuple[str, ...] = tuple(dict.fromkeys(m.selected_by for m in METHODS.values()))
 """What `experiment { methods = [...] }` may list."""
@@ -147,6 +151,15 @@ BUDGETS: dict[str, str] = {
     "full": "cpu plus the eps sweep",
     "paper": "the paper's evaluation episode counts, with the eps sweep",
 }
+
+
+SAMPLE_PARAMS: tuple[Param, ...] = (
+    Param(name="formulas", type="int", min=1, max=10**6, doc="formulas in each draw (required)"),
+    Param(name="tasks", type="int", min=1, max=10**6, doc="auxiliary tasks a draw's formulas mention in all"),
+    Param(name="draws", type="int", default=5, min=1, max=100, doc="distinct subsets drawn"),
+    Param(name="seed", type="int", default=0, min=0, max=2**31 - 2, doc="the draws' seed"),
+)
+"""The named arguments of ``rules NAME = sample(BASE, ...)`` (`kprlang.levels`)."""
 
 
 def experiment_params(env: EnvVocab) -> tuple[Param, ...]:
