@@ -30,8 +30,8 @@ def test_goalgrid_matches_appendix_a():
     assert p.env.gym_id == "kpr/GoalGrid-v0" and p.env.n_actions == 4
     assert p.env.params == {"size": 7, "max_steps": 30}
     assert list(p.tasks) == [f"T{i}" for i in range(1, 18)]
-    levels = {n: (len(p.rule_sets[n].tasks), len(p.rule_sets[n].formulas)) for n in p.experiment.levels}
-    assert levels == {"low": (4, 2), "moderate": (11, 5), "high": (17, 12)}
+    levels = {n: {(len(d.tasks), len(d.formulas)) for d in p.rule_sets[n].drawn()} for n in p.experiment.levels}
+    assert levels == {"low": {(4, 2)}, "moderate": {(11, 5)}, "high": {(17, 12)}}  # every draw
     r10 = {f.name: f for f in p.rule_sets["high"].formulas}["r10"]
     assert r10.text == "TM -> (T2 | T3 | T4) & (T6 | T7 | T8)"
     assert _counts(r10) == (4, 7, 1)
