@@ -148,8 +148,8 @@ greedy action on the clean observation."""
 BUDGETS: dict[str, str] = {
     "smoke": "about a minute: what the tests run",
     "cpu": "tables 1/2 and figure 4 on a 2-core machine (the default)",
-    "full": "cpu plus the eps sweep",
-    "paper": "the paper's evaluation episode counts, with the eps sweep",
+    "full": "cpu at 3 seeds (confidence intervals across them) plus the eps sweep",
+    "paper": "the paper's evaluation episode counts, with the eps sweep, at 3 seeds",
 }
 
 

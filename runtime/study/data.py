@@ -1,9 +1,22 @@
 """Stages 2 and 3: the fusion data (eq. 7) and the state encoder fitted on it.
 
-Fusion data: the states of ``fusion_episodes`` greedy main-policy episodes in the benign env, labelled
-with the main policy's argmax, and the auxiliary policies' distributions on them. The state encoder:
-a VAE trained on reconstruction alone and then frozen (DESIGN.md section 3); its posterior mean is
-the state node's feature ``z_s``.
+Fusion data: the states of ``fusion_episodes`` main-policy episodes in the benign env, labelled with the
+main policy's greedy argmax on the clean observation (eq. 7's label), and the auxiliary policies'
+distributions on them. How the episodes are driven is the experiment's ``fusion_data``
+(`kprlang.registry.FUSION_DATA`):
+
+* ``greedy``: the main policy's argmax (eq. 7 read literally);
+* ``epsilon``: a uniformly random action with probability `EPSILON`, else the argmax;
+* ``noise``: the argmax on the observation plus uniform noise of L-inf radius ``eps`` (the study's attack
+  radius), clipped to [0, 1].
+
+The noise only steers the episodes: the state stored (and labelled, and fed to the VAE and the auxiliary
+policies) is the clean observation the env produced. The mode decides which states the fusion models
+see, not how their inputs are perturbed; training on perturbed inputs is the ``kpr_at`` method's
+`attacked_states`, which keeps that a separate, separately labelled row.
+
+The state encoder: a VAE trained on reconstruction alone and then frozen (DESIGN.md section 3); its
+posterior mean is the state node's feature ``z_s``.
 """
 
 from __future__ import annotations
@@ -15,6 +28,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from runtime.attacks import make_attack
+from runtime.bind import RulePolicy
 from runtime.envs import to_unit_float
 from runtime.fusion.vae import MLPVAE, VAE, fit_vae
 from runtime.logs import Progress
@@ -30,6 +45,17 @@ EMBEDDING = "centred; active units scaled to unit variance"
 refits the VAE and what reads it."""
 
 
+EPSILON = 0.1
+"""The random-action probability of ``fusion_data = epsilon`` (as `kprlang.registry.FUSION_DATA` says)."""
+
+_HOW = {"greedy": "greedy", "epsilon": f"epsilon-greedy, epsilon {EPSILON}",
+        "noise": "greedy on uniformly noised observations"}
+
+AT_ATTACK = "pgd"
+"""The attack (against the main policy, at the study's eps) whose outputs train ``kpr_at``; a rule-based
+main policy has no gradient, and is attacked by ``square`` instead."""
+
+
 @dataclass(frozen=True)
 class FusionData:
     obs: Tensor
@@ -40,6 +66,8 @@ class FusionData:
     """``(N, n_aux, |A|)`` in the plan's ``aux_names`` order."""
     key: list
     """What the data are a function of (part of every fusion model's key)."""
+    info: dict
+    """How they were collected (the run log and the results' ``training["fusion_data"]``)."""
 
 
 @dataclass(frozen=True)
@@ -53,25 +81,44 @@ class StateEncoder:
 
 
 def collect(plan: StudyPlan, policies: Policies) -> FusionData:
+    """The fusion data of the experiment's ``fusion_data`` mode (see the module docstring)."""
+    mode, eps = plan.exp.fusion_data, plan.exp.eps
+    if mode not in ("greedy", "epsilon", "noise"):
+        raise ValueError(f"unknown fusion_data {mode!r}")
     main = policies.main.net
     env = plan.adapter.make(plan.program.main.reward, plan.budget.fusion_episodes,
                             plan.seed_of("fusion-data"), autoreset=False)
+    generator = torch.Generator().manual_seed(plan.seed_of("fusion-data", mode))
     obs, _ = env.reset()
     states = []
     with torch.no_grad():
         while not env.done.all():
             x = to_unit_float(obs, env.single_observation_space)
             states.append(x[torch.from_numpy(~env.done)])
-            obs, *_ = env.step(main(x).argmax(dim=1).numpy())
+            if mode == "noise":
+                noise = torch.rand(x.shape, generator=generator, dtype=x.dtype)
+                actions = main((x + (2 * noise - 1) * eps).clamp(0.0, 1.0)).argmax(dim=1)
+            else:
+                actions = main(x).argmax(dim=1)
+            if mode == "epsilon":
+                explore = torch.rand(len(x), generator=generator) < EPSILON
+                random = torch.randint(plan.adapter.n_actions, (len(x),), generator=generator)
+                actions = torch.where(explore, random, actions)
+            obs, *_ = env.step(actions.numpy())
         x = torch.cat(states)
-        targets = main(x).argmax(dim=1)
+        targets = main(x).argmax(dim=1)  # eq. 7's label: the greedy action on the clean observation
     x, targets = x.to(plan.device), targets.to(plan.device)
     with torch.no_grad():
         aux_probs = aux_distributions([policies.aux[n].net.to(plan.device) for n in plan.aux_names], x)
-    log.info("fusion data: %d states of %d main-policy episodes", len(x), plan.budget.fusion_episodes)
-    return FusionData(obs=x, targets=targets, aux_probs=aux_probs,
-                      key=[policies.main.key, plan.budget.fusion_episodes, plan.seed, plan.adapter.cache_key(),
-                           plan.device])
+    info = {"mode": mode, "episodes": plan.budget.fusion_episodes, "states": len(x),
+            "distinct_states": len(torch.unique(x.flatten(1), dim=0))}
+    how = _HOW[mode] + (f" of radius {eps:g}" if mode == "noise" else "")
+    log.info("fusion data (%s): %d states (%d distinct) of %d main-policy episodes", how, len(x),
+             info["distinct_states"], plan.budget.fusion_episodes)
+    key = [policies.main.key, plan.budget.fusion_episodes, plan.seed, plan.adapter.cache_key(), plan.device]
+    if mode != "greedy":  # greedy data keep the key they had before the modes existed
+        key.append({"fusion_data": mode, **({"epsilon": EPSILON} if mode == "epsilon" else {"eps": eps})})
+    return FusionData(obs=x, targets=targets, aux_probs=aux_probs, key=key, info=info)
 
 
 def fit_state_encoder(plan: StudyPlan, data: FusionData) -> StateEncoder:
@@ -101,4 +148,32 @@ def fit_state_encoder(plan: StudyPlan, data: FusionData) -> StateEncoder:
     return StateEncoder(vae=vae, z=z, key=artifact.path.name, info=info)
 
 
-__all__ = ["FusionData", "StateEncoder", "collect", "fit_state_encoder"]
+def attack_spec(plan: StudyPlan, policies: Policies) -> dict:
+    """What `attacked_states` are a function of besides the fusion data and the state encoder (part of
+    the ``kpr_at`` models' keys)."""
+    attack = "square" if isinstance(policies.main.net, RulePolicy) else AT_ATTACK
+    return {"attack": attack, "settings": plan.budget.attacks.of(attack), "eps": plan.exp.eps,
+            "victim": policies.main.key, "seed": plan.seed_of("kpr_at", attack, plan.exp.eps)}
+
+
+def attacked_states(plan: StudyPlan, policies: Policies, data: FusionData, encoder: StateEncoder
+                    ) -> tuple[Tensor, Tensor]:
+    """``kpr_at``'s extra training states: every fusion-data state attacked by `AT_ATTACK` against the main
+    policy (target main) at the study's eps, deterministically (seeded by `attack_spec`). Returns the
+    auxiliary distributions ``(N, n_aux, |A|)`` and the VAE latents ``(N, latent_dim)`` of the attacked
+    observations; their labels are the clean states' (``data.targets``)."""
+    spec = attack_spec(plan, policies)
+    main = policies.main.net.to(plan.device)
+    attack = make_attack(spec["attack"], spec["eps"], torch.Generator().manual_seed(spec["seed"]), plan.budget.attacks)
+    adv = attack(main, data.obs)
+    with torch.no_grad():
+        aux_probs = aux_distributions([policies.aux[n].net.to(plan.device) for n in plan.aux_names], adv)
+        z = encoder.vae.embed(adv)
+        flipped = float((main(adv).argmax(dim=1) != data.targets).float().mean())
+    log.info("kpr_at: %d fusion-data states attacked by %s at eps %g against the main policy (%.0f%% of its "
+             "actions changed)", len(adv), spec["attack"], spec["eps"], 100 * flipped)
+    return aux_probs, z
+
+
+__all__ = ["AT_ATTACK", "EPSILON", "FusionData", "StateEncoder", "attack_spec", "attacked_states", "collect",
+           "fit_state_encoder"]

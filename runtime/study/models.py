@@ -1,7 +1,9 @@
 """Stage 4: the compared methods (paper section 4), each a `MethodSpec`, with the fusion models they
 need fitted on the fusion data: one KPR network per knowledge level (eq. 7), the no-state-node
-ablation on the last level, the MLP fusion baseline on the last level's auxiliary tasks, and the
-distilled student (Rusu et al. 2016) of the main policy. Fusion fits run in parallel processes.
+ablation on the last level, the MLP fusion baseline on the last level's auxiliary tasks, the
+distilled student (Rusu et al. 2016) of the main policy, and ``kpr_at``: per level, KPR's network fitted
+on the fusion data plus their states attacked against the main policy (`runtime.study.data.attacked_states`),
+labelled with the clean action. Fusion fits run in parallel processes.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from runtime.methods import EnsembleMethod, KPRMethod, MLPFusionMethod, PolicyMe
 from runtime.parallel import run_parallel, worker_context
 from runtime.policies import build_network, freeze, load_into, save_checkpoint
 from runtime.store import Artifact, stable_hash
-from runtime.study.data import FusionData, StateEncoder
+from runtime.study.data import FusionData, StateEncoder, attack_spec, attacked_states
 from runtime.study.plan import StudyPlan
 from runtime.study.policies import Policies
 
@@ -39,6 +41,8 @@ class MethodSpec:
     decider: Decider
     key: str
     """What its decisions are a function of (part of its evaluation cells' keys)."""
+    draw: int | None = None
+    """The draw of a sampled level (`ir.RuleSet.drawn`)."""
 
     @property
     def info(self) -> registry.Method:
@@ -60,6 +64,8 @@ class FitJob:
     """``loss(logits, targets)``: `fusion_loss` (eq. 7) for KPR, cross-entropy for MLP fusion."""
     config: FusionConfig
     artifact: Artifact
+    attacked: bool = False
+    """Also train on the attacked copies of the states (``kpr_at``), labelled with the clean targets."""
 
 
 @dataclass(frozen=True)
@@ -69,6 +75,8 @@ class FitContext:
     aux_probs: Tensor
     z: Tensor | None
     targets: Tensor
+    attacked: tuple[Tensor, Tensor] | None = None
+    """The attacked states' aux distributions and latents (`attacked_states`), where a job needs them."""
 
 
 def _fit(job: FitJob) -> tuple[dict, dict]:
@@ -77,7 +85,11 @@ def _fit(job: FitJob) -> tuple[dict, dict]:
     device = data.targets.device
     model = job.model.to(device)
     idx = torch.tensor(job.aux_index, device=device)
-    result = fit_fusion(model, data.aux_probs[:, idx], data.z if job.use_z else None, data.targets, job.config, job.loss)
+    aux_probs, z, targets = data.aux_probs, data.z, data.targets
+    if job.attacked:
+        adv_aux, adv_z = data.attacked
+        aux_probs, z, targets = torch.cat([aux_probs, adv_aux]), torch.cat([z, adv_z]), targets.repeat(2)
+    result = fit_fusion(model, aux_probs[:, idx], z if job.use_z else None, targets, job.config, job.loss)
     return {k: v.cpu() for k, v in model.state_dict().items()}, {"loss": result.loss, "accuracy": result.accuracy}
 
 
@@ -88,15 +100,16 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
     n_actions, aux_names = plan.adapter.n_actions, list(plan.aux_names)
     aux = {n: p.net.to(device) for n, p in policies.aux.items()}
     main_net = policies.main.net.to(device)
-    training: dict[str, dict] = {"vae": encoder.info}
+    training: dict[str, dict] = {"fusion_data": data.info, "vae": encoder.info}
     fits: list[FitJob] = []
 
     def fit_job(name: str, make: Callable[..., nn.Module], spec: dict[str, Any], tasks: list[str], use_z: bool,
-                loss: Callable, inputs: list) -> FitJob:
+                loss: Callable, inputs: list, attacked: bool = False) -> FitJob:
         config = dataclasses.replace(b.fusion, seed=plan.seed_of(name, "fit"))
         job = FitJob(name=name, model=make(**spec), spec=spec, aux_index=[aux_names.index(t) for t in tasks],
                      use_z=use_z, loss=loss, config=config,
-                     artifact=plan.store.artifact("fusion", name, [data.key, spec, config, *inputs]))
+                     artifact=plan.store.artifact("fusion", name, [data.key, spec, config, *inputs]),
+                     attacked=attacked)
         fits.append(job)
         return job
 
@@ -134,19 +147,26 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
                       [[policies.aux[t].key for t in last.tasks]])
         methods.append(MethodSpec("mlp_fusion", last.name,
                                   MLPFusionMethod("mlp_fusion", [aux[t] for t in last.tasks], job.model), job.artifact.path.stem))
-    if "kpr" in exp.methods:
-        for rs, use_state in [*((rs, True) for rs in plan.levels), (last, False)]:
-            name = f"kpr-{rs.name}" + ("" if use_state else "-no-state")
-            tasks = list(rs.tasks)
-            graphs = [f.graph for f in rs.formulas]
-            spec = {"n_actions": n_actions, "task_names": [plan.program.main.name, *tasks],
-                    "formulas": [f.text for f in rs.formulas], "latent_dim": b.latent_dim if use_state else None,
-                    "use_state_node": use_state, "hidden": list(b.kpr_hidden), "seeds_k": b.kpr_seeds,
-                    "heads": b.kpr_heads, "seed": plan.seed_of(name)}
-            job = fit_job(name, lambda formulas, **kw: KPRNet(graphs=graphs, **kw), spec, tasks, use_state, fusion_loss,
-                          [[policies.aux[t].key for t in tasks], encoder.key if use_state else None])
-            decider = KPRMethod(name, [aux[t] for t in tasks], job.model, encoder.vae if use_state else None)
-            methods.append(MethodSpec("kpr" if use_state else "kpr_no_state", rs.name, decider, job.artifact.path.stem))
+    kpr_models = [("kpr", rs, True) for rs in plan.levels] + [("kpr_no_state", last, False)] \
+        if "kpr" in exp.methods else []
+    if "kpr_at" in exp.methods:
+        kpr_models += [("kpr_at", rs, True) for rs in plan.levels]
+    for method, rs, use_state in kpr_models:
+        attacked = method == "kpr_at"
+        name = {"kpr": f"kpr-{rs.ident}", "kpr_no_state": f"kpr-{rs.ident}-no-state", "kpr_at": f"kpr_at-{rs.ident}"}[method]
+        tasks = list(rs.tasks)
+        graphs = [f.graph for f in rs.formulas]
+        spec = {"n_actions": n_actions, "task_names": [plan.program.main.name, *tasks],
+                "formulas": [f.text for f in rs.formulas], "latent_dim": b.latent_dim if use_state else None,
+                "use_state_node": use_state, "hidden": list(b.kpr_hidden), "seeds_k": b.kpr_seeds,
+                "heads": b.kpr_heads,
+                # kpr_at starts from KPR's initialisation: its attacked training states are all that differs
+                "seed": plan.seed_of(f"kpr-{rs.ident}" if attacked else name)}
+        job = fit_job(name, lambda formulas, **kw: KPRNet(graphs=graphs, **kw), spec, tasks, use_state, fusion_loss,
+                      [[policies.aux[t].key for t in tasks], encoder.key if use_state else None,
+                       *([attack_spec(plan, policies)] if attacked else [])], attacked)
+        decider = KPRMethod(name, [aux[t] for t in tasks], job.model, encoder.vae if use_state else None)
+        methods.append(MethodSpec(method, rs.name, decider, job.artifact.path.stem, draw=rs.draw))
 
     for job in fits:  # reused where stored; what is missing is fitted below
         info = plan.store.load(job.artifact, lambda path, job=job: load_into(path, job.model, job.spec))
@@ -160,7 +180,9 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
             save_checkpoint(job.artifact.path, job.model, job.spec, training[job.name])
             progress.update(job.name)
 
-        context = FitContext(aux_probs=data.aux_probs, z=encoder.z, targets=data.targets)
+        context = FitContext(aux_probs=data.aux_probs, z=encoder.z, targets=data.targets,
+                             attacked=attacked_states(plan, policies, data, encoder) if any(j.attacked for j in todo)
+                             else None)
         run_parallel(_fit, todo, b.train_workers if device == "cpu" else 1, fitted, context)
     for job in fits:
         freeze(job.model.to(device))
