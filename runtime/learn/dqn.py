@@ -126,12 +126,22 @@ class ReplayBuffer:
         )
 
     def add(self, obs: np.ndarray, next_obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, terminated: np.ndarray) -> None:
-        """Append a batch of n transitions (obs (n, C, H, W), ...), overwriting the oldest."""
-        idx = (self.pos + np.arange(len(actions))) % len(self.actions)
-        self.obs[idx], self.next_obs[idx] = obs, next_obs
-        self.actions[idx], self.rewards[idx], self.terminated[idx] = actions, rewards, terminated
-        self.full |= self.pos + len(actions) >= len(self.actions)
-        self.pos = int(idx[-1] + 1) % len(self.actions)
+        """Append a batch of n transitions (obs (n, C, H, W), ...), overwriting the oldest.
+
+        Written as at most two slices (the batch, split where it wraps around the ring): the same
+        rows as fancy indexing, several times faster for a 256 x 637-byte batch."""
+        n, size = len(actions), len(self.actions)
+        if n > size:  # only the last `size` transitions survive, as with fancy indexing
+            obs, next_obs, actions, rewards, terminated = (a[n - size:] for a in (obs, next_obs, actions, rewards, terminated))
+            self.pos, n = (self.pos + n - size) % size, size
+        first = min(n, size - self.pos)
+        for start, stop, rows in ((self.pos, self.pos + first, slice(0, first)), (0, n - first, slice(first, n))):
+            if stop > start:
+                self.obs[start:stop], self.next_obs[start:stop] = obs[rows], next_obs[rows]
+                self.actions[start:stop], self.rewards[start:stop] = actions[rows], rewards[rows]
+                self.terminated[start:stop] = terminated[rows]
+        self.full |= self.pos + n >= size
+        self.pos = (self.pos + n) % size
 
     def sample(self, batch_size: int, rng: np.random.Generator, device: str) -> tuple[torch.Tensor, ...]:
         """A uniform minibatch: obs, next_obs (B, *obs_shape) float32 in [0, 1]; actions (B,) int64;
