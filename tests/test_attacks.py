@@ -114,3 +114,50 @@ def test_own_generator_reproducible_and_no_global_rng_use(name):
 def test_eps_outside_unit_interval_is_refused(cls):
     with pytest.raises(ValueError, match=r"eps must be in \[0, 1\], got 1.5"):
         cls(1.5)
+
+
+def _square_reference(attack: Square, model, obs: torch.Tensor) -> torch.Tensor:
+    """Square's loop in its general form only (gather the samples still standing, scatter back the
+    improved ones), with no shortcut for a batch that is still all standing."""
+    import math
+
+    from runtime.attacks.square import margin
+
+    x0 = obs.detach()
+    images = x0 if x0.dim() == 4 else x0.reshape(x0.shape[0], 1, 1, -1)
+    b, c, h, w = images.shape
+    labels = model(x0).argmax(dim=1)
+    stripes = attack._signs((b, c, 1, w), x0.device).to(x0.dtype).expand(b, c, h, w)
+    best = (images + attack.eps * stripes).clamp(0.0, 1.0)
+    best_margin = margin(model(best.reshape(x0.shape)), labels)
+    for i in range(attack.n_queries):
+        active = best_margin > 0
+        if not active.any():
+            break
+        side = max(1, min(h, w, round(math.sqrt(attack.p_at(i) * h * w))))
+        r = int(torch.randint(0, h - side + 1, (1,), generator=attack.generator))
+        col = int(torch.randint(0, w - side + 1, (1,), generator=attack.generator))
+        signs = attack._signs((b, c, 1, 1), x0.device).to(x0.dtype)
+        idx = active.nonzero().squeeze(1)
+        candidate = best[idx].clone()
+        candidate[:, :, r:r + side, col:col + side] = (
+            images[idx, :, r:r + side, col:col + side] + attack.eps * signs[idx]).clamp(0.0, 1.0)
+        cand_margin = margin(model(candidate.reshape(len(idx), *x0.shape[1:])), labels[idx])
+        better = cand_margin < best_margin[idx]
+        best[idx[better]] = candidate[better]
+        best_margin[idx[better]] = cand_margin[better]
+    return best.reshape(x0.shape)
+
+
+@pytest.mark.parametrize("eps", [0.01, 0.3])
+def test_square_all_standing_shortcut_is_the_general_loop(eps):
+    """The shortcut for a batch whose samples all still stand computes what the general gather/scatter
+    loop computes, bit for bit: the same model inputs, the same draws, the same kept candidates (a small
+    eps leaves every sample standing for many queries, a large one fools some early)."""
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Flatten(), nn.Linear(3 * 5 * 5, 16), nn.ReLU(), nn.Linear(16, 4)).eval()
+    obs = torch.rand(64, 3, 5, 5)
+    with torch.no_grad():
+        fast = Square(eps, n_queries=40, generator=torch.Generator().manual_seed(3))(model, obs)
+        reference = _square_reference(Square(eps, n_queries=40, generator=torch.Generator().manual_seed(3)), model, obs)
+    assert torch.equal(fast, reference)

@@ -74,8 +74,19 @@ class Square:
             r = int(torch.randint(0, h - side + 1, (1,), generator=self.generator))
             col = int(torch.randint(0, w - side + 1, (1,), generator=self.generator))
             signs = self._signs((b, c, 1, 1), x0.device).to(x0.dtype)  # drawn for the whole batch: the
-            idx = active.nonzero().squeeze(1)                         # stream does not depend on who is left
-            candidate = best[idx].clone()
+            if bool(active.all()):                                    # stream does not depend on who is left
+                # Every sample still standing (the common case against a robust victim): the same
+                # candidates and margins without gathering and scattering the whole batch.
+                candidate = best.clone()
+                candidate[:, :, r:r + side, col:col + side] = (
+                    images[:, :, r:r + side, col:col + side] + self.eps * signs).clamp(0.0, 1.0)
+                cand_margin = margin(model(candidate.reshape(x0.shape)), labels)
+                better = cand_margin < best_margin
+                best = torch.where(better[:, None, None, None], candidate, best)
+                best_margin = torch.where(better, cand_margin, best_margin)
+                continue
+            idx = active.nonzero().squeeze(1)
+            candidate = best[idx]  # advanced indexing: already a copy
             candidate[:, :, r:r + side, col:col + side] = (
                 images[idx, :, r:r + side, col:col + side] + self.eps * signs[idx]).clamp(0.0, 1.0)
             cand_margin = margin(model(candidate.reshape(len(idx), *x0.shape[1:])), labels[idx])
