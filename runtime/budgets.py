@@ -1,8 +1,9 @@
 """Named budgets (DESIGN.md section 4): how much training and evaluation one `kprc run` does.
 
-``smoke`` takes about a minute and is what tests and CI run; ``cpu`` is the default study on a 2-core
+``smoke`` takes about a minute and is what tests and CI run (every stage, every method and attack, on
+barely trained policies and attacks of a few steps: `SMOKE_ATTACKS`); ``cpu`` is the default study on a 2-core
 machine: tables 1/2 (every method benign and under every attack at the study's eps, every target) and
-figure 4; ``full`` is ``cpu`` plus the file's eps sweep; ``paper`` uses the paper's evaluation episode
+figure 4; ``full`` is ``cpu`` at 3 seeds plus the file's eps sweep; ``paper`` (3 seeds) uses the paper's evaluation episode
 counts and the sweep. Every number lives here, once.
 """
 
@@ -33,6 +34,8 @@ class Budget:
     train_workers: int = 2
     """Policies trained, fusion models fitted and cells evaluated in parallel processes (one torch
     thread each)."""
+    seeds: int = 1
+    """Replicates (study seeds from ``seed`` on) where neither the file's ``seeds`` nor ``--seeds`` say."""
     eps_sweep: bool = False
     """Evaluate every eps of the file's ``eps_sweep`` (else the study's ``eps`` alone)."""
     attacks: AttackSettings = AttackSettings()
@@ -45,6 +48,13 @@ class Budget:
     """The MLP fusion baseline's hidden widths."""
     vae_hidden: int = 256
 
+
+SMOKE_ATTACKS = AttackSettings(pgd_steps=2, jitter_steps=2, square_queries=10)
+"""The smoke budget's attacks: every attack runs (evaluation and adversarial training), with a fifth of
+PGD's and Jitter's steps and a tenth of Square's queries. Its barely trained policies never reach the
+target, so every smoke episode lasts ``max_steps`` and the paper's settings (10 steps, 100 queries)
+made the evaluation most of the smoke run's time (measured: 217 s of 4 min 26 s, the adaptive Square
+and PGD cells on KPR alone over 100 s)."""
 
 _CPU = Budget(
     name="cpu",
@@ -63,9 +73,10 @@ BUDGETS: dict[str, Budget] = {  # keyed as kprlang.registry.BUDGETS (a test hold
         fusion_episodes=64,
         vae=VAEConfig(max_epochs=3, batch_size=256),
         fusion=FusionConfig(epochs=3, batch_size=256),
+        attacks=SMOKE_ATTACKS,
     ),
     "cpu": _CPU,
-    "full": dataclasses.replace(_CPU, name="full", eps_sweep=True),
+    "full": dataclasses.replace(_CPU, name="full", seeds=3, eps_sweep=True),
     "paper": Budget(
         name="paper",
         dqn=DQNConfig.cpu(total_steps=2 * DQNConfig.cpu().total_steps),
@@ -73,6 +84,7 @@ BUDGETS: dict[str, Budget] = {  # keyed as kprlang.registry.BUDGETS (a test hold
         fusion_episodes=5000,
         vae=VAEConfig(max_epochs=500, min_epochs=60, patience=20, batch_size=256),
         fusion=FusionConfig(epochs=40, batch_size=256),
+        seeds=3,
         eps_sweep=True,
     ),
 }
