@@ -151,6 +151,11 @@ class RuleSet(_Frozen):
     draw: int | None = None
     """The index of this draw, for a rule set `drawn` from a sampled level."""
 
+    @property
+    def ident(self) -> str:
+        """Its name, with the draw's index for a draw of a sampled level (``low-2``): artifact names."""
+        return self.name if self.draw is None else f"{self.name}-{self.draw}"
+
     def drawn(self) -> tuple[RuleSet, ...]:
         """What a study evaluates for this level: the rule set itself, or one rule set per draw."""
         if self.sample is None:

@@ -27,7 +27,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 2
     try:
         run_study(result.program, out=args.out, budget=args.budget, seed=args.seed, device=args.device,
-                  episodes=args.episodes, progress=not args.no_progress)
+                  episodes=args.episodes, progress=not args.no_progress, seeds=args.seeds)
     except RunError as e:
         print(f"kprc run: {e}", file=sys.stderr)
         return 1
@@ -35,6 +35,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         print("kprc run: interrupted; rerun the same command to resume from the cached artifacts", file=sys.stderr)
         return 130
     return 0
+
+
+def _seed_list(text: str) -> tuple[int, ...]:
+    try:
+        seeds = tuple(int(t) for t in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of seeds, as in 0,1,2") from None
+    return seeds
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -51,6 +59,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="training and evaluation scale (default: the file's experiment budget, else cpu)")
     u.add_argument("--out", metavar="DIR", default=None, help="run directory (default: runs/<file stem>-<budget>)")
     u.add_argument("--seed", type=int, default=None, help="master seed (default: the file's, else 0)")
+    u.add_argument("--seeds", type=_seed_list, default=None, metavar="S,S,...",
+                   help="study seeds, each a whole replicate, e.g. 0,1,2 (default: the file's `seeds`, else the "
+                   "budget's count from --seed)")
     u.add_argument("--device", default="auto", help="torch device: auto (cuda when present), cpu, cuda, cuda:1 ...")
     u.add_argument("--episodes", type=int, default=None, help="evaluation episodes per condition (override)")
     u.add_argument("--no-progress", action="store_true", help="no progress output on the console")

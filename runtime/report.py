@@ -19,16 +19,19 @@ import math
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from kprlang import ir, registry
 from kprlang.files import write_bytes_atomic, write_text_atomic
 from runtime.logs import read_metrics
-from runtime.results import Results, Row
+from runtime import stats
+from runtime.results import Aggregate, Results, Row, Summary
 
-COLUMNS = ("method", "level", "attack", "eps", "target", "episodes", "mean_return", "stderr", "success_rate",
+COLUMNS = ("method", "level", "draw", "attack", "eps", "target", "episodes", "mean_return", "stderr", "success_rate",
            "normalized_return", "flip_rate", "seed", "budget")
 
 
-def label(row: Row, results: Results) -> str:
+def label(row: Row | Summary | Aggregate, results: Results) -> str:
     """The method's name in the report (`kprlang.registry.METHODS`)."""
     return registry.METHODS[row.method].label_for(row.level, results.ensemble_size)
 
@@ -47,79 +50,139 @@ def _csv(results: Results) -> str:
 
 
 def _methods(results: Results) -> list[str]:
-    seen: dict[str, None] = {}
-    for r in results.rows:
-        seen.setdefault(label(r, results))
-    return list(seen)
+    return list(dict.fromkeys(label(c, results) for c in results.summary))
 
 
-def _grid(results: Results, head: list[str], cols: list[dict[str, Row]], text: Callable[[Row], str]) -> str:
-    """A markdown table: one line per method, one column per ``cols`` entry (method label -> row),
-    ``text(row)`` in each cell, the best mean return of each column in bold."""
-    best = [max(r.mean_return for r in c.values()) if c else None for c in cols]
+def _normalised(results: Results) -> bool:
+    """Whether the normalised return is defined: the main policy is above the random policy benign in
+    every seed."""
+    return stats.score_name(results.rows) == "normalized_return"
+
+
+def _one_row(results: Results) -> dict[tuple, Row]:
+    return {(r.method, r.level, r.attack, r.eps, r.target): r for r in results.rows}
+
+
+def _cell_text(results: Results) -> Callable[[Summary], str]:
+    """One seed, one draw: mean return (standard error over episodes) · normalised return. Otherwise:
+    the score's mean [95% interval over seeds], and a sampled level's range over its draws."""
+    rows = _one_row(results)
+
+    def text(c: Summary) -> str:
+        if c.seeds == 1 and c.draws == 1:
+            r = rows[(c.method, c.level, c.attack, c.eps, c.target)]
+            raw = f"{r.mean_return:.2f} ({r.stderr:.2f})"
+            return raw if math.isnan(r.normalized_return) else f"{raw} · {r.normalized_return:.2f}"
+        out = f"{c.mean:.2f}" + (f" [{c.ci_low:.2f}, {c.ci_high:.2f}]" if c.seeds > 1 else "")
+        if c.draw_means:
+            out += f" (draws {min(c.draw_means):.2f} to {max(c.draw_means):.2f})"
+        return out
+    return text
+
+
+def _grid(results: Results, head: list[str], cols: list[dict[str, Summary]], text: Callable[[Summary], str]) -> str:
+    """A markdown table: one line per method that has a cell past the first column, one column per
+    ``cols`` entry (method label -> cell), ``text(cell)`` in each, the best mean of each column in bold."""
+    best = [max(c.mean for c in col.values()) if col else None for col in cols]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m in _methods(results):
+        if len(cols) > 1 and not any(m in col for col in cols[1:]):
+            continue
         cells = [m]
-        for c, top in zip(cols, best):
-            r = c.get(m)
-            cells.append("" if r is None else f"**{text(r)}**" if r.mean_return == top else text(r))
+        for col, top in zip(cols, best):
+            c = col.get(m)
+            cells.append("" if c is None else f"**{text(c)}**" if c.mean == top else text(c))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def _cell(r: Row) -> str:
-    """Mean return (standard error) · normalised return (left out where it is undefined)."""
-    raw = f"{r.mean_return:.2f} ({r.stderr:.2f})"
-    return raw if math.isnan(r.normalized_return) else f"{raw} · {r.normalized_return:.2f}"
-
-
-def _normalised(results: Results) -> bool:
-    """Whether the normalised return is defined: the main policy is above the random policy benign."""
-    return not any(math.isnan(r.normalized_return) for r in results.rows)
-
-
-def _benign(results: Results) -> dict[str, Row]:
-    return {label(r, results): r for r in results.rows if r.attack == "none"}
+def _benign(results: Results) -> dict[str, Summary]:
+    return {label(c, results): c for c in results.summary if c.attack == "none"}
 
 
 def _table(results: Results, target: str | None, attack: str) -> str:
-    """Methods x (benign, ``attack`` at each eps): mean return (standard error) · normalised · success."""
-    attacked = [r for r in results.rows if r.attack == attack and r.target == target]
-    eps_values = sorted({r.eps for r in attacked})
-    cols = [_benign(results)] + [{label(r, results): r for r in attacked if r.eps == e} for e in eps_values]
+    """Methods x (benign, ``attack`` at each eps), with the success rate."""
+    attacked = [c for c in results.summary if c.attack == attack and c.target == target]
+    eps_values = sorted({c.eps for c in attacked})
+    cols = [_benign(results)] + [{label(c, results): c for c in attacked if c.eps == e} for e in eps_values]
     head = ["method", "benign"] + [f"{attack_name(attack)} eps={e:g}" for e in eps_values]
-    return _grid(results, head, cols, lambda r: f"{_cell(r)} · {100 * r.success_rate:.0f}%")
+    text = _cell_text(results)
+    return _grid(results, head, cols, lambda c: f"{text(c)} · {100 * c.success_rate:.0f}%")
 
 
 def _paper_table(results: Results, target: str, attacks: tuple[str, ...], eps: float) -> str:
-    """The paper's table 1/2: methods x (benign, every attack at the study's eps), mean return (standard
-    error) · normalised return."""
-    cols = [_benign(results)] + [{label(r, results): r for r in results.rows if r.attack == a and r.target == target
-                                  and r.eps == eps} for a in attacks]
+    """The paper's table 1/2: methods x (benign, every attack at the study's eps)."""
+    cols = [_benign(results)] + [{label(c, results): c for c in results.summary if c.attack == a and c.target == target
+                                  and c.eps == eps} for a in attacks]
     head = ["method", "benign"] + [attack_name(a) for a in attacks]
-    return _grid(results, head, cols, _cell)
+    return _grid(results, head, cols, _cell_text(results))
+
+
+def _aggregate_table(results: Results, target: str) -> str:
+    aggs = [a for a in results.aggregates if a.target == target]
+    lines = ["| method | IQM over the attacks | 95% interval |", "|---|---|---|"]
+    for a in sorted(aggs, key=lambda a: -a.iqm):
+        interval = f"[{a.ci_low:.3f}, {a.ci_high:.3f}]" if len(results.seeds) > 1 else "(one seed)"
+        lines.append(f"| {label(a, results)} | {a.iqm:.3f} | {interval} |")
+    return "\n".join(lines)
+
+
+def _levels_table(results: Results, program: ir.Program) -> str:
+    """KPR per knowledge level: its draws, benign and each attack at the study's eps (target main)."""
+    exp = program.experiment
+    text = _cell_text(results)
+    conds = [("none", None)] + [(a, "main") for a in exp.attacks]
+    head = ["level", "draws", "formulas / tasks per draw"] + [
+        "benign" if a == "none" else attack_name(a) for a, _ in conds]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name in exp.levels:
+        rs = program.rule_sets[name]
+        drawn = rs.drawn()
+        cells = {(c.attack, c.target): c for c in results.summary if c.method == "kpr" and c.level == name
+                 and (c.attack == "none" or c.eps == exp.eps)}
+        if not cells:
+            continue
+        size = f"{len(drawn[0].formulas)} / {len(drawn[0].tasks)}"
+        lines.append("| " + " | ".join([name, str(len(drawn)), size] + [
+            text(cells[k]) if k in cells else "" for k in conds]) + " |")
+    return "\n".join(lines)
 
 
 def _markdown(results: Results, program: ir.Program) -> str:
     exp = program.experiment
+    seeds = ", ".join(map(str, results.seeds))
+    score = "normalised return" if _normalised(results) else "mean return"
     parts = [
         f"# KPR study: {Path(results.program).name}",
         "",
-        f"Environment `{results.env}`, budget `{results.budget}`, seed {results.seed}, device `{results.device}`, "
-        f"{results.episodes} evaluation episodes per cell (the same seeded episodes for every method).",
+        f"Environment `{results.env}`, budget `{results.budget}`, seed{'s' * (len(results.seeds) > 1)} {seeds}, "
+        f"device `{results.device}`, {results.episodes} evaluation episodes per cell (the same seeded episodes "
+        "for every method).",
         f"Random policy: mean return {results.random_return:.2f}.",
         "Machine: " + ", ".join(f"{k} {v}" for k, v in results.machine.items()) + ".",
         "",
-        ("Normalised return: `(R - R_random) / (R_main_benign - R_random)`." if _normalised(results) else
+        ("Normalised return: `(R - R_random) / (R_main_benign - R_random)`, per seed." if _normalised(results) else
          "Normalised return: undefined here (the main policy is not above the random policy benign), so the"
-         " tables and figures give raw returns.") + " Best mean per column in bold. The tables per attack"
-        " sweep eps; each of their cells: mean return (standard error) · normalised return · success rate.",
+         " tables and figures give raw returns.") + " Best mean per column in bold.",
+        "Each cell: " + (f"the {score}'s mean over the {len(results.seeds)} seeds [95% percentile bootstrap interval"
+                         " over seeds]" if len(results.seeds) > 1 else
+                         "mean return (standard error over episodes) · normalised return") +
+        "; a sampled level's cell is the mean over its draws (in each seed), with the range of the draws' means."
+        " The per-attack tables add the success rate.",
     ]
     for target in exp.targets:
         what = registry.TARGETS[target]
         parts += ["", f"## Table: every attack at eps = {exp.eps:g}, target = {target}", "",
-                  f"Mean return (standard error) · normalised return over {results.episodes} episodes; {what}.", "",
+                  f"Over {results.episodes} episodes per cell; {what}.", "",
                   _paper_table(results, target, exp.attacks, exp.eps)]
+    for target in exp.targets:
+        parts += ["", f"## Aggregate: interquartile mean over the attacks at eps = {exp.eps:g}, target = {target}", "",
+                  f"The IQM of the {score} over every (seed, attack), with a stratified bootstrap 95% interval "
+                  "(attacks as strata, seeds resampled; rliable's method).", "",
+                  _aggregate_table(results, target)]
+    parts += ["", "## Knowledge levels (figure 4 D/E)", "",
+              f"KPR per level, benign and under each attack at eps = {exp.eps:g} with target = main.", "",
+              _levels_table(results, program)]
     for target in exp.targets:
         for attack in exp.attacks:
             parts += ["", f"## {attack_name(attack)}, target = {target}", "", f"Target {target}: {registry.TARGETS[target]}.", "",
@@ -173,55 +236,89 @@ def _figures(results: Results, program: ir.Program) -> dict[str, bytes]:
 
     exp = program.experiment
     attack, target = exp.attacks[0], exp.targets[0]
-    rows = results.rows
+    summary = results.summary
+    rows = _one_row(results)
+    seeds = len(results.seeds) > 1
+    normalised = _normalised(results)
+    ylabel = "normalised return" if normalised else "episode return"
+    main = rows.get(("main", None, "none", 0.0, None))
+    scale = 1.0 / (main.mean_return - results.random_return) if normalised and main is not None else 1.0
+
+    def bar(c: Summary) -> tuple[float, tuple[float, float]]:
+        """The plotted score and its error bar: the interval over seeds (several seeds), the range over a
+        sampled level's draws (one seed), or the standard error over episodes (one seed, one draw)."""
+        if seeds:
+            return c.mean, (c.mean - c.ci_low, c.ci_high - c.mean)
+        if c.draw_means:
+            return c.mean, (c.mean - min(c.draw_means), max(c.draw_means) - c.mean)
+        r = rows[(c.method, c.level, c.attack, c.eps, c.target)]
+        return c.mean, (r.stderr * scale, r.stderr * scale)
+
+    def baseline(ax) -> None:
+        if ylabel == "episode return":
+            ax.axhline(results.random_return, color="grey", ls=":", lw=1, label="random policy")
+        else:
+            ax.axhline(0, color="grey", lw=0.8)
+
+    def bars(ax, cells: list[Summary], names: list[str]) -> None:
+        vals = [bar(c) for c in cells]
+        ax.bar(range(len(cells)), [v for v, _ in vals], yerr=[[e[0] for _, e in vals], [e[1] for _, e in vals]],
+               capsize=3)
+        ax.set_xticks(range(len(cells)), names, rotation=35, ha="right", fontsize=8)
+
     benign = _benign(results)
-    hit = {label(r, results): r for r in rows if r.attack == attack and r.target == target and r.eps == exp.eps}
+    hit = {label(c, results): c for c in summary if c.attack == attack and c.target == target and c.eps == exp.eps}
     out: dict[str, bytes] = {}
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     for ax, data, title in ((axes[0], benign, "B. benign"), (axes[1], hit, f"C. {attack_name(attack)} eps={exp.eps:g}")):
-        names = list(data)
-        ax.bar(range(len(names)), [data[n].mean_return for n in names], yerr=[data[n].stderr for n in names], capsize=3)
-        ax.set_xticks(range(len(names)), names, rotation=35, ha="right", fontsize=8)
+        bars(ax, list(data.values()), list(data))
         ax.set_title(title)
-        ax.axhline(results.random_return, color="grey", ls=":", lw=1, label="random policy")
-    axes[0].set_ylabel("episode return")
-    axes[0].legend(fontsize=8)
+        baseline(ax)
+    axes[0].set_ylabel(ylabel)
+    if ylabel == "episode return":
+        axes[0].legend(fontsize=8)
     out["fig4_bc.png"] = _png(fig)
 
-    kpr_levels = [r for r in rows if r.method == "kpr" and r.attack == "none"]
+    levels = [name for name in exp.levels if any(c.method == "kpr" and c.level == name for c in summary)]
     fig, axes = plt.subplots(1, 2, figsize=(9, 4), sharey=True)
     for ax, cond, title in ((axes[0], "none", "D. benign"), (axes[1], attack, f"E. {attack_name(attack)} eps={exp.eps:g}")):
-        vals = [next((r for r in rows if r.method == "kpr" and r.level == lv.level and r.attack == cond
-                      and (cond == "none" or (r.target == target and r.eps == exp.eps))), None) for lv in kpr_levels]
-        ax.bar([lv.level for lv in kpr_levels], [v.mean_return for v in vals], yerr=[v.stderr for v in vals], capsize=3)
-        ax.set_title(title)
+        cells = [next(c for c in summary if c.method == "kpr" and c.level == name and c.attack == cond
+                      and (cond == "none" or (c.target == "main" and c.eps == exp.eps))) for name in levels]
+        bars(ax, cells, levels)
+        for i, c in enumerate(cells):  # each draw of a sampled level (its mean over seeds)
+            if c.draw_means:
+                ax.scatter([i] * len(c.draw_means), c.draw_means, color="black", s=12, zorder=3)
+        ax.set_title(title + ("" if cond == "none" else ", target = main"))
         ax.set_xlabel("knowledge level")
-    axes[0].set_ylabel("KPR episode return")
+    axes[0].set_ylabel("KPR " + ylabel + " (dots: draws)")
     out["fig4_de.png"] = _png(fig)
 
     for a in exp.attacks:
         for t in exp.targets:
             fig, ax = plt.subplots(figsize=(6.5, 4.2))
-            value = (lambda r: r.normalized_return) if _normalised(results) else (lambda r: r.mean_return)
             for m in _methods(results):
-                pts = sorted((r.eps, value(r)) for r in rows if label(r, results) == m and r.attack == a and r.target == t)
-                pts = [(0.0, value(benign[m]))] + pts
+                pts = sorted((c.eps, c.mean) for c in summary if label(c, results) == m and c.attack == a
+                             and c.target == t)
+                if not pts:
+                    continue
+                pts = [(0.0, benign[m].mean)] + pts
                 ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="o", label=m)
             ax.set_xlabel("eps (L-inf)")
-            ax.set_ylabel("normalised return" if _normalised(results) else "episode return")
+            ax.set_ylabel(ylabel)
             ax.set_title(f"{attack_name(a)}, target = {t}")
-            ax.axhline(0 if _normalised(results) else results.random_return, color="grey", lw=0.8)
+            ax.axhline(0 if normalised else results.random_return, color="grey", lw=0.8)
             ax.legend(fontsize=7)
             out[f"return_vs_eps_{a}_{t}.png"] = _png(fig)
 
     for t in exp.targets:
         fig, ax = plt.subplots(figsize=(7, 4))
-        names = _methods(results)
+        names = [m for m in _methods(results)
+                 if any(label(c, results) == m and c.target == t for c in summary)]
         width = 0.8 / max(1, len(exp.attacks))
         for i, a in enumerate(exp.attacks):
-            vals = [next((r.flip_rate for r in rows if label(r, results) == m and r.attack == a and r.target == t
-                          and r.eps == exp.eps), 0.0) for m in names]
+            vals = [np.mean([r.flip_rate for r in results.rows if label(r, results) == m and r.attack == a
+                             and r.target == t and r.eps == exp.eps] or [0.0]) for m in names]
             ax.bar([j + i * width for j in range(len(names))], vals, width, label=attack_name(a))
         ax.set_xticks([j + 0.4 - width / 2 for j in range(len(names))], names, rotation=35, ha="right", fontsize=8)
         ax.set_ylabel(f"action-flip rate at eps={exp.eps:g}")

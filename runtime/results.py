@@ -12,6 +12,8 @@ class Row(BaseModel):
     """A `kprlang.registry.METHODS` key (``kpr_no_state``: KPR without the state node)."""
     level: str | None
     """The knowledge level (rule set) of a KPR row; for mlp_fusion, the rule set whose aux tasks it reads."""
+    draw: int | None = None
+    """Which draw of a sampled level (`rules NAME = sample(...)`); None for a rule set written out."""
     attack: str
     """``none`` (benign) or the attack's name."""
     eps: float
@@ -26,7 +28,49 @@ class Row(BaseModel):
     flip_rate: float
     """Fraction of decisions the attack changed (0 benign)."""
     seed: int
+    """The study seed (replicate) the row belongs to."""
     budget: str
+
+
+class Summary(BaseModel):
+    """One (method, level, attack, eps, target) over the study's seeds and a sampled level's draws
+    (`runtime.stats.summarise`)."""
+
+    model_config = ConfigDict(frozen=True)
+
+    method: str
+    level: str | None
+    attack: str
+    eps: float
+    target: str | None
+    seeds: int
+    draws: int
+    score: str
+    """``normalized_return``, or ``mean_return`` where normalisation is undefined for some seed."""
+    mean: float
+    """The mean over seeds of each seed's mean over draws."""
+    ci_low: float
+    ci_high: float
+    """95% percentile bootstrap interval of ``mean`` over seeds (equal to ``mean`` for one seed)."""
+    draw_means: tuple[float, ...] = ()
+    """A sampled level's per-draw score, averaged over seeds: the spread due to which formulas were drawn."""
+    mean_return: float
+    success_rate: float
+
+
+class Aggregate(BaseModel):
+    """One method's interquartile mean over every attack at the study's eps for one target, with a
+    stratified bootstrap 95% interval (strata: the attacks; resampled: seeds), as in rliable."""
+
+    model_config = ConfigDict(frozen=True)
+
+    method: str
+    level: str | None
+    target: str
+    score: str
+    iqm: float
+    ci_low: float
+    ci_high: float
 
 
 class Results(BaseModel):
@@ -36,12 +80,19 @@ class Results(BaseModel):
     env: str
     budget: str
     seed: int
+    """The first study seed."""
+    seeds: tuple[int, ...]
+    """Every study seed (replicate); `rows` hold each seed's rows."""
     device: str
     episodes: int
     ensemble_size: int
     """Members of the ensemble method (the budget's)."""
     random_return: float
+    """The random policy's mean return, averaged over seeds."""
     rows: tuple[Row, ...]
+    """One per (method, level, draw, attack, eps, target, seed)."""
+    summary: tuple[Summary, ...]
+    aggregates: tuple[Aggregate, ...]
     timings: dict[str, float]
     """Wall seconds per stage of this invocation (cached stages take ~0)."""
     training: dict[str, dict]

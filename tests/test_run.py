@@ -57,7 +57,13 @@ def test_goalgrid_smoke_study_writes_every_artifact(tmp_path):
     for fig in ("fig4_bc", "fig4_de", "return_vs_eps_fgsm_main", "flip_rate_main"):
         assert (out / "figures" / f"{fig}.png").read_bytes()[:4] == b"\x89PNG"
     header = (out / "results.csv").read_text().splitlines()[0]
-    assert header.startswith("method,level,attack,eps,target,episodes,mean_return,stderr")
+    assert header.startswith("method,level,draw,attack,eps,target,episodes,mean_return,stderr")
+    draws = {(r["level"], r["draw"]) for r in rows if r["method"] == "kpr"}  # goalgrid's sampled levels: 3 draws each
+    assert draws == {("low", 0), ("low", 1), ("low", 2), ("moderate", 0), ("moderate", 1), ("moderate", 2),
+                     ("high", None)}
+    low = next(c for c in results["summary"] if c["method"] == "kpr" and c["level"] == "low" and c["attack"] == "none")
+    assert low["draws"] == 3 and len(low["draw_means"]) == 3 and low["seeds"] == 1
+    assert "## Knowledge levels (figure 4 D/E)" in report and "| low | 3 | 2 / 4 |" in report
     log = (out / "run.log").read_text()
     assert all(f"stage {stage}: done" in log for stage in ("policies", "fusion", "evaluation", "report"))
     curves = sorted((out / "logs").glob("TM-*.csv"))
@@ -344,3 +350,21 @@ def test_the_eps_sweep_belongs_to_the_full_and_paper_budgets(tmp_path):
     eps = {b: evaluated_eps(make_plan(program, tmp_path, b, None, "cpu", None, False)) for b in ("smoke", "cpu", "full", "paper")}
     assert eps["smoke"] == eps["cpu"] == [0.02]
     assert eps["full"] == eps["paper"] == [0.005, 0.01, 0.02, 0.05]
+
+
+def test_study_seeds_come_from_the_command_line_the_file_or_the_budget(tmp_path):
+    from runtime.study.plan import make_plan
+
+    program = compile_file(ROOT / "knowledge" / "goalgrid.kpr").program
+    seeds = lambda budget, seed=None, cli=None, p=program: make_plan(  # noqa: E731
+        p, tmp_path, budget, seed, "cpu", None, False, cli).seeds
+    assert seeds("cpu") == (0,) and seeds("full") == seeds("paper") == (0, 1, 2)
+    assert seeds("full", seed=5) == (5, 6, 7) and seeds("cpu", cli=(4, 2)) == (4, 2)
+    text = (ROOT / "knowledge" / "goalgrid.kpr").read_text().replace("episodes = 500", "episodes = 500\n    seeds = [3, 1]")
+    listed = compile_text(text, "s.kpr").program
+    assert seeds("full", p=listed) == (3, 1)  # the file's list, whatever the budget's count
+    assert seeds("full", seed=9, p=listed) == (9, 10, 11)  # --seed names the first of the budget's count
+    for cli, message in (((1, 1), "lists a seed twice"), ((-1,), r"seeds must be in \[0,")):
+        with pytest.raises(RunError, match=message):
+            seeds("cpu", cli=cli)
+    assert not any(tmp_path.iterdir())  # a plan writes nothing

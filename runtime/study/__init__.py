@@ -1,6 +1,6 @@
 """`kprc run`: the study a checked program describes, as its list of stages.
 
-    plan -> policies -> fusion data -> state encoder -> fusion models -> evaluation -> report
+    plan -> (per seed) policies -> fusion data -> state encoder -> fusion models -> evaluation -> report
 
 Each stage is a module of this package with typed inputs and outputs; every artifact a stage makes is
 stored under the run directory by `runtime.store` with a key that covers all its inputs, so a rerun or
@@ -26,6 +26,7 @@ from runtime.budgets import Budget
 from runtime.logs import Stages, log, open_run_log
 from runtime.report import write_report
 from runtime.results import Results
+from runtime.stats import summarise
 from runtime.study.data import collect, fit_state_encoder
 from runtime.study.evaluation import evaluate
 from runtime.study.models import build_methods
@@ -35,40 +36,53 @@ from runtime.study.policies import train_policies
 
 def run_study(program: ir.Program, out: str | Path | None = None, budget: str | Budget | None = None,
               seed: int | None = None, device: str = "auto", episodes: int | None = None,
-              progress: bool = True) -> Results:
+              progress: bool = True, seeds: tuple[int, ...] | None = None) -> Results:
     """Run the study ``program`` describes and write its report; returns the results.
 
-    Results do not depend on the thread count: torch runs on one thread here (restored afterwards) and
-    the jobs run in parallel processes of one thread each.
+    Each study seed is a whole replicate (policies, fusion data and models, evaluation), its artifacts
+    keyed by the seed, so a run whose seeds overlap another's reuses them. Results do not depend on the
+    thread count: torch runs on one thread here (restored afterwards) and the jobs run in parallel
+    processes of one thread each.
     """
-    plan = make_plan(program, out, budget, seed, device, episodes, progress)
+    plan = make_plan(program, out, budget, seed, device, episodes, progress, seeds)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     stages = Stages()
     try:
         with open_run_log(plan.run_dir):
-            log.info("kprc run %s: budget %s, seed %d, device %s, %d evaluation episodes per cell",
-                     program.path, plan.budget.name, plan.seed, plan.device, plan.n_eval)
+            log.info("kprc run %s: budget %s, seeds %s, device %s, %d evaluation episodes per cell",
+                     program.path, plan.budget.name, ", ".join(map(str, plan.seeds)), plan.device, plan.n_eval)
             for note in plan.notes():
                 log.warning(note)
-            with stages.stage("policies"):
-                policies = train_policies(plan)
-            with stages.stage("fusion"):
-                data = collect(plan, policies)
-                encoder = fit_state_encoder(plan, data)
-                methods, fitted = build_methods(plan, policies, data, encoder)
-            with stages.stage("evaluation"):
-                rows, random_return = evaluate(plan, methods)
-            training = {name: {"train_return": p.meta["train_return"], "seconds": round(p.meta["seconds"], 1)}
-                        for name, p in policies.trained.items()}
+            rows, random_returns, training, curves = [], [], {}, {}
+            for s in plan.seeds:
+                replicate = plan.at(s)
+                tag = "" if len(plan.seeds) == 1 else f" (seed {s})"
+                with stages.stage("policies" + tag):
+                    policies = train_policies(replicate)
+                with stages.stage("fusion" + tag):
+                    data = collect(replicate, policies)
+                    encoder = fit_state_encoder(replicate, data)
+                    methods, fitted = build_methods(replicate, policies, data, encoder)
+                with stages.stage("evaluation" + tag):
+                    seed_rows, random_return = evaluate(replicate, methods)
+                rows += seed_rows
+                random_returns.append(random_return)
+                trained = {name: {"train_return": p.meta["train_return"], "seconds": round(p.meta["seconds"], 1)}
+                           for name, p in policies.trained.items()}
+                training.update({name + tag: info for name, info in {**trained, **fitted}.items()})
+                suffix = "" if len(plan.seeds) == 1 else f"-seed{s}"
+                curves.update({name + suffix: p.curve for name, p in policies.trained.items() if p.curve is not None})
+            exp = plan.exp
+            summary, aggregates = summarise(rows, exp.eps, exp.attacks, exp.targets)
             results = Results(program=str(program.path), env=program.env.name, budget=plan.budget.name,
-                              seed=plan.seed, device=plan.device, episodes=plan.n_eval,
-                              ensemble_size=plan.budget.ensemble_size, random_return=random_return,
-                              rows=tuple(rows), timings=stages.timings, training={**training, **fitted},
+                              seed=plan.seeds[0], seeds=plan.seeds, device=plan.device, episodes=plan.n_eval,
+                              ensemble_size=plan.budget.ensemble_size,
+                              random_return=sum(random_returns) / len(random_returns), rows=tuple(rows),
+                              summary=summary, aggregates=aggregates, timings=stages.timings, training=training,
                               machine=describe_machine())
             with stages.stage("report"):
-                write_report(results, program, plan.run_dir,
-                             {name: p.curve for name, p in policies.trained.items() if p.curve is not None})
+                write_report(results, program, plan.run_dir, curves)
             return results
     except RuleError as e:  # a rule-based policy failed mid-run (in this process or a worker)
         raise RunError(str(e)) from None

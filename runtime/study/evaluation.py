@@ -92,9 +92,13 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
                                 plan.adapter.success, device=plan.device)
     eps_values = evaluated_eps(plan)
     conditions = [("none", 0.0, None)] + [(a, e, t) for a in exp.attacks for e in eps_values for t in exp.targets]
+    # A level below the last (figure 4 D/E) is evaluated benign and under each attack at the study's eps
+    # with target = main; the last level, as every other method, under every condition (tables 1/2).
+    figure4 = [c for c in conditions if c[0] == "none" or (c[1] == exp.eps and c[2] == "main")]
+    last = plan.levels[-1].name
     cells: list[EvalCell] = []
     for i, m in enumerate(methods):
-        for attack, eps, target in conditions:
+        for attack, eps, target in (figure4 if m.info.per_level and m.level != last else conditions):
             # The main policy's own path is the main policy: its target = self cell is its target = main one.
             computed = "main" if m.method == "main" and target == "self" else target
             settings = plan.budget.attacks.of(attack) if attack != "none" else {}
@@ -130,7 +134,7 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
     rows = []
     for cell in cells:
         r, m = stats[cell.artifact.path], methods[cell.method]
-        rows.append(Row(method=m.method, level=m.level, attack=cell.attack, eps=cell.eps, target=cell.target,
+        rows.append(Row(method=m.method, level=m.level, draw=m.draw, attack=cell.attack, eps=cell.eps, target=cell.target,
                         episodes=plan.n_eval, mean_return=r["mean"], stderr=r["stderr"], success_rate=r["success"],
                         normalized_return=(r["mean"] - random_stats.mean) / span if span > 0 else float("nan"),
                         flip_rate=r["flip_rate"], seed=plan.seed, budget=plan.budget.name))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import platform
@@ -22,6 +23,10 @@ log = logging.getLogger("kprc.study")
 MAX_EPISODES = 10_000_000
 """Evaluation episodes per cell beyond which a run is refused before it trains anything."""
 
+MAX_SEED = 2**31 - 2
+MAX_SEEDS = 100
+"""Study seeds a run may hold (each is a whole replicate: every policy, fusion model and cell)."""
+
 
 class RunError(Exception):
     """A study that cannot run as asked; the message says why (and where in the .kpr file)."""
@@ -34,6 +39,10 @@ class StudyPlan:
     program: ir.Program
     budget: Budget
     seed: int
+    """The seed of the replicate the stages are computing (`at`)."""
+    seeds: tuple[int, ...]
+    """Every replicate of the study, in order; artifacts are keyed by seed, so runs whose seeds overlap
+    share them."""
     run_dir: Path
     store: ArtifactStore
     device: str
@@ -41,7 +50,7 @@ class StudyPlan:
     n_eval: int
     """Evaluation episodes per (method, condition)."""
     levels: tuple[ir.RuleSet, ...]
-    """The knowledge levels, loosest first."""
+    """The knowledge levels, loosest first, a sampled level as its draws (`ir.RuleSet.drawn`)."""
     aux_names: tuple[str, ...]
     """The auxiliary tasks any level uses, in declaration order."""
     progress: bool
@@ -54,6 +63,10 @@ class StudyPlan:
     def import_paths(self) -> list[str]:
         """Where `rule(...)` modules are imported from: the .kpr file's folder."""
         return [str(self.program.path.resolve().parent)]
+
+    def at(self, seed: int) -> StudyPlan:
+        """The plan of the replicate ``seed``."""
+        return dataclasses.replace(self, seed=seed)
 
     def seed_of(self, *names: object) -> int:
         """The seed of one artifact: a pure function of the study's seed and the artifact's names."""
@@ -116,22 +129,42 @@ def _adapter(program: ir.Program) -> EnvAdapter:
     return adapter
 
 
+def study_seeds(exp: ir.Experiment, budget: Budget, seed: int | None, seeds: tuple[int, ...] | None) -> tuple[int, ...]:
+    """The replicates: ``--seeds``, else the file's ``seeds``, else the budget's count from ``--seed`` (else
+    the file's ``seed``) on."""
+    if seeds:
+        if len(set(seeds)) != len(seeds):
+            raise RunError(f"--seeds lists a seed twice: {','.join(map(str, seeds))}")
+        if len(seeds) > MAX_SEEDS:
+            raise RunError(f"--seeds: at most {MAX_SEEDS} seeds, got {len(seeds)}")
+        chosen = tuple(seeds)
+    elif exp.seeds and seed is None:
+        chosen = exp.seeds
+    else:
+        first = exp.seed if seed is None else seed
+        chosen = tuple(range(first, first + budget.seeds))
+    for s in chosen:
+        if not 0 <= s <= MAX_SEED:
+            raise RunError(f"seeds must be in [0, {MAX_SEED}], got {s}")
+    return chosen
+
+
 def make_plan(program: ir.Program, out: str | Path | None, budget: str | Budget | None, seed: int | None,
-              device: str, episodes: int | None, progress: bool) -> StudyPlan:
+              device: str, episodes: int | None, progress: bool, seeds: tuple[int, ...] | None = None) -> StudyPlan:
     exp = program.experiment
     b = budget if isinstance(budget, Budget) else BUDGETS[budget or exp.budget]
-    seed = exp.seed if seed is None else seed
-    if not 0 <= seed < 2**31 - 1:
-        raise RunError(f"--seed must be in [0, {2**31 - 2}], got {seed}")
+    if seed is not None and not 0 <= seed <= MAX_SEED:
+        raise RunError(f"--seed must be in [0, {MAX_SEED}], got {seed}")
+    chosen = study_seeds(exp, b, seed, seeds)
     if episodes is not None and not 1 <= episodes <= MAX_EPISODES:
         raise RunError(f"--episodes must be in [1, {MAX_EPISODES}], got {episodes}")
     adapter = _adapter(program)
-    levels = tuple(program.rule_sets[name] for name in exp.levels)
+    levels = tuple(d for name in exp.levels for d in program.rule_sets[name].drawn())
     if not levels:
         raise RunError(f"{program.path}: no rule set to evaluate: declare `rules NAME {{ ... }}`")
     n_eval = episodes or b.eval_episodes or exp.episodes or registry.ENVIRONMENTS[program.env.name].paper_episodes
     run_dir = Path(out) if out is not None else Path("runs") / f"{program.path.stem}-{b.name}"
     aux_names = tuple(t for t in program.tasks if any(t in rs.tasks for rs in levels))
-    return StudyPlan(program=program, budget=b, seed=seed, run_dir=run_dir, store=ArtifactStore(run_dir),
+    return StudyPlan(program=program, budget=b, seed=chosen[0], seeds=chosen, run_dir=run_dir, store=ArtifactStore(run_dir),
                      device=resolve_device(device), adapter=adapter, n_eval=n_eval, levels=levels,
                      aux_names=aux_names, progress=progress)
