@@ -62,12 +62,14 @@ def test_huge_and_binary_files_get_e002(tmp_path, capsys):
 
 def test_graph_json_dot_png(tmp_path, capsys):
     gg = str(ROOT / "knowledge" / "goalgrid.kpr")
-    assert main(["graph", gg, "--rules", "low", "--format", "json"]) == 0
+    assert main(["graph", gg, "--rules", "high", "--format", "json"]) == 0
     data = json.loads(capsys.readouterr().out)
-    assert list(data) == ["r1", "r9"]
+    assert list(data) == [f"r{i}" for i in range(1, 13)]
     r1 = data["r1"]
     assert [n["kind"] for n in r1["nodes"]] == ["op", "task", "op", "task", "task", "state"]
     assert len(r1["edges"]) == 4 + 5 and r1["graph"]["formula"] == "TM -> T1 & T5"
+    assert main(["graph", gg, "--rules", "low", "--format", "json"]) == 0  # a sampled level: its draws' formulas
+    assert list(json.loads(capsys.readouterr().out)) == ["r3", "r5", "r7", "r9"]
     assert main(["graph", gg, "--format", "dot"]) == 0
     dot = capsys.readouterr().out
     assert dot.startswith('graph "high"') and dot.count("subgraph") == 12
