@@ -192,7 +192,9 @@ def test_every_attack_and_target_runs_end_to_end(tmp_path):
         table = report.split(f"## Table: every attack at eps = 0.02, target = {target}")[1].split("## ")[0]
         assert "| method | benign | FGSM | PGD | Jitter | Square |" in table
         rows = [line for line in table.splitlines() if line.startswith("| ") and not line.startswith("| method")]
-        assert len(rows) == len({(r.method, r.level) for r in results.rows})
+        # a level below the last is evaluated for figure 4 (target = main) alone: no row under target = self
+        assert len(rows) == len({(r.method, r.level) for r in results.rows if r.target == target})
+        assert ("| KPR (one) |" in table) == (target == "main")
         assert all(line.count("**") >= 2 for line in rows[:1])  # the main policy ties every method benign here
         assert "| adversarial training |" in table
 
