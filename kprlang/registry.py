@@ -100,6 +100,8 @@ class Method(_Frozen):
     """The `experiment { methods = [...] }` name that turns it on."""
     per_level: bool = False
     """One row per knowledge level (KPR) rather than one for the study."""
+    beyond_paper: bool = False
+    """Not one of the paper's methods: run only where `experiment { methods = [...] }` lists it."""
 
     def label_for(self, level: str | None, ensemble_size: int) -> str:
         return self.label.format(level=level, ensemble_size=ensemble_size)
@@ -121,7 +123,7 @@ METHODS: dict[str, Method] = {
         Method(name="kpr_no_state", label="KPR ({level}, no state node)", reads=("aux",), gradient_path=("aux",),
                selected_by="kpr"),
         Method(name="kpr_at", label="KPR ({level}, adversarially trained fusion)", reads=("aux", "state"),
-               gradient_path=("aux", "state"), selected_by="kpr_at", per_level=True),
+               gradient_path=("aux", "state"), selected_by="kpr_at", per_level=True, beyond_paper=True),
     )
 }
 """Every row a study can hold, in report order. The distilled student is its own network: its gradient
@@ -131,6 +133,9 @@ study's eps), each labelled with the clean state's action; its own row, beside K
 
 METHOD_NAMES: tuple[str, ...] = tuple(dict.fromkeys(m.selected_by for m in METHODS.values()))
 """What `experiment { methods = [...] }` may list."""
+
+DEFAULT_METHODS: tuple[str, ...] = tuple(dict.fromkeys(m.selected_by for m in METHODS.values() if not m.beyond_paper))
+"""What a study runs where the file lists no methods: the paper's."""
 
 TARGETS: dict[str, str] = {
     "main": "the perturbation is computed on the main policy and fed to every method (the paper)",
@@ -168,7 +173,7 @@ def experiment_params(env: EnvVocab) -> tuple[Param, ...]:
         Param(name="eps", type="float", default=env.eps, min=0.0, max=1.0, doc="L-inf radius of the attacks"),
         Param(name="eps_sweep", type="float", default=env.eps_sweep, min=0.0, max=1.0, is_list=True),
         Param(name="attacks", type="choice", values=tuple(ATTACKS), default=env.attacks, is_list=True),
-        Param(name="methods", type="choice", values=METHOD_NAMES, default=METHOD_NAMES, is_list=True),
+        Param(name="methods", type="choice", values=METHOD_NAMES, default=DEFAULT_METHODS, is_list=True),
         Param(name="targets", type="choice", values=tuple(TARGETS), default=("main",), is_list=True),
         Param(name="episodes", type="int", default=None, min=1, max=10**7, doc="evaluation episodes per condition"),
         Param(name="budget", type="choice", values=tuple(BUDGETS), default="cpu"),
