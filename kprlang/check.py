@@ -291,7 +291,7 @@ class _Checker:
                 return None
             learner = self.vocab.default_learner if self.vocab else "dqn"
             self._learner_available(learner, d.name.span)
-            policy: ir.PolicySource | None = ir.TrainSource.model_construct(learner=learner)
+            policy: ir.PolicySource | None = ir.TrainSource(learner=learner)
         else:
             policy = self._policy(policy_ast, d, reward_ast is not None)
         if d.is_main and reward_ast is None:
@@ -300,9 +300,8 @@ class _Checker:
             ok = False
         if policy is None or not ok:
             return None
-        # Built from checked parts (as every model below): not validated again, the hot path of big files.
-        return ir.Task.model_construct(name=d.name.value, description=d.description, reward=reward, policy=policy,
-                                       is_main=d.is_main, span=d.span)
+        return ir.Task(name=d.name.value, description=d.description, reward=reward, policy=policy,
+                       is_main=d.is_main, span=d.span)
 
     def _learner_available(self, learner: str, span: Span) -> None:
         """E115 when the runtime can run this env but not with this learner. (An env no learner is
@@ -319,17 +318,17 @@ class _Checker:
         ok = True
         for t in r.terms:
             if t.event is None:
-                terms.append(ir.RewardTerm.model_construct(coef=float(t.coef)))
+                terms.append(ir.RewardTerm(coef=t.coef))
                 continue
             event = self._event(t.event)
             if event is None:
                 ok = False
             else:
-                terms.append(ir.RewardTerm.model_construct(coef=float(t.coef), event=event))
+                terms.append(ir.RewardTerm(coef=t.coef, event=event))
         if ok and not any(t.event for t in terms):
             self.report("W207", "this reward has no event: every policy earns the same", r.span,
                         "add an event term such as " + (f"`10 * {self.vocab.events[0].name}(...)`" if self.vocab else "one"))
-        return ir.Reward.model_construct(terms=tuple(terms)) if ok else None
+        return ir.Reward(terms=tuple(terms)) if ok else None
 
     def _event(self, call: ast.Call) -> ir.Event | None:
         if self.vocab is None:
@@ -379,7 +378,7 @@ class _Checker:
                 self.report("W206", f"{name}({key}={value}) can never fire in {self.vocab.name}", v.span,
                             f"{key} is one of " + ", ".join(map(str, spec.values)))
             args[key] = value
-        return ir.Event.model_construct(name=name, args=args) if ok else None
+        return ir.Event(name=name, args=args) if ok else None
 
     def _policy(self, call: ast.Call, task: ast.TaskDecl, has_reward: bool) -> ir.PolicySource | None:
         func = call.func.value
