@@ -152,7 +152,12 @@ def cmd_graph(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+BUILTIN_COMMANDS = ("check", "rules", "graph")
+"""The commands of this package; any other (`kprc run`) comes from the ``kprlang.commands`` entry points."""
+
+
+def build_parser(plugins: bool = True) -> argparse.ArgumentParser:
+    """The ``kprc`` parser; ``plugins`` False leaves out the entry points' commands (not looked up)."""
     p = argparse.ArgumentParser(
         prog="kprc",
         description="Knowledge-based Policy Recycling: check .kpr knowledge files, export their formula "
@@ -186,14 +191,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write here (default: stdout; for png FILE-STEM.RULES.png in the current directory)")
     g.set_defaults(func=cmd_graph)
 
-    commands = {e.name: e for e in entry_points(group="kprlang.commands")}  # one per name, whoever installed it
-    for entry in commands.values():  # `kprc run` lives in the runtime package
-        entry.load()(sub)
+    if plugins:
+        commands = {e.name: e for e in entry_points(group="kprlang.commands")}  # one per name, whoever installed it
+        for entry in commands.values():  # `kprc run` lives in the runtime package
+            entry.load()(sub)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    # `kprc check` and `kprc graph` neither look up nor import the entry points' commands (0.2 s)
+    parser = build_parser(plugins=command not in BUILTIN_COMMANDS)
     args = parser.parse_args(argv)
     try:
         rc = args.func(args)

@@ -89,7 +89,7 @@ def test_help_is_complete(capsys):
         assert word in out
 
 
-def test_check_imports_no_torch_runs_no_rule_and_loads_no_checkpoint(tmp_path):
+def test_check_imports_no_torch_nor_the_runtime_runs_no_rule_and_loads_no_checkpoint(tmp_path):
     probe = tmp_path / "probe_rules.py"
     probe.write_text(f"open({str(tmp_path / 'IMPORTED')!r}, 'w').close()\ndef f(obs): return obs\n")
     (tmp_path / "t2.pt").write_bytes(b"not a checkpoint")
@@ -97,7 +97,9 @@ def test_check_imports_no_torch_runs_no_rule_and_loads_no_checkpoint(tmp_path):
     kpr.write_text(OK + 'task T2 "b" { policy = checkpoint("t2.pt") }\ntask T3 "c" { policy = rule("probe_rules:f") }\n'
                    "rules h { r: TM -> T1 & T2 & T3 }\n")
     code = ("import sys; from kprlang.cli import main; rc = main(['check', '--strict', sys.argv[1]]);"
-            "assert 'torch' not in sys.modules, 'torch imported'; sys.exit(rc)")
+            "assert 'torch' not in sys.modules, 'torch imported';"
+            "assert not [m for m in sys.modules if m.split('.')[0] in ('runtime', 'networkx')], 'runtime imported';"
+            "sys.exit(rc)")
     r = subprocess.run([sys.executable, "-c", code, str(kpr)], cwd=tmp_path, capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
     assert not (tmp_path / "IMPORTED").exists()
