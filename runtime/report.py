@@ -73,7 +73,10 @@ def _cell_text(results: Results) -> Callable[[Summary], str]:
             r = rows[(c.method, c.level, c.attack, c.eps, c.target)]
             raw = f"{r.mean_return:.2f} ({r.stderr:.2f})"
             return raw if math.isnan(r.normalized_return) else f"{raw} · {r.normalized_return:.2f}"
-        out = f"{c.mean:.2f}" + (f" [{c.ci_low:.2f}, {c.ci_high:.2f}]" if c.seeds > 1 else "")
+        if c.seeds > 1:
+            out = f"{c.mean:.2f} [{c.ci_low:.2f}, {c.ci_high:.2f}]"
+        else:  # one seed, several draws: as the other rows, the mean return, then the normalised one
+            out = f"{c.mean_return:.2f}" + (f" · {c.mean:.2f}" if c.score == "normalized_return" else "")
         if c.draw_means:
             out += f" (draws {min(c.draw_means):.2f} to {max(c.draw_means):.2f})"
         return out
@@ -157,7 +160,7 @@ def _markdown(results: Results, program: ir.Program) -> str:
         "",
         f"Environment `{results.env}`, budget `{results.budget}`, seed{'s' * (len(results.seeds) > 1)} {seeds}, "
         f"device `{results.device}`, {results.episodes} evaluation episodes per cell (the same seeded episodes "
-        "for every method).",
+        f"for every method); fusion data `{results.fusion_data}` ({registry.FUSION_DATA[results.fusion_data]}).",
         f"Random policy: mean return {results.random_return:.2f}.",
         "Machine: " + ", ".join(f"{k} {v}" for k, v in results.machine.items()) + ".",
         "",

@@ -85,6 +85,8 @@ class Results(BaseModel):
     """Every study seed (replicate); `rows` hold each seed's rows."""
     device: str
     episodes: int
+    fusion_data: str = "greedy"
+    """How the fusion models' training states were collected (`kprlang.registry.FUSION_DATA`)."""
     ensemble_size: int
     """Members of the ensemble method (the budget's)."""
     random_return: float

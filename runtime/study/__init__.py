@@ -77,6 +77,7 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
             summary, aggregates = summarise(rows, exp.eps, exp.attacks, exp.targets)
             results = Results(program=str(program.path), env=program.env.name, budget=plan.budget.name,
                               seed=plan.seeds[0], seeds=plan.seeds, device=plan.device, episodes=plan.n_eval,
+                              fusion_data=exp.fusion_data,
                               ensemble_size=plan.budget.ensemble_size,
                               random_return=sum(random_returns) / len(random_returns), rows=tuple(rows),
                               summary=summary, aggregates=aggregates, timings=stages.timings, training=training,
