@@ -224,6 +224,8 @@ def test_the_runtime_implements_every_name_the_registry_declares():
     assert set(BUDGETS) == set(registry.BUDGETS) and all(b.name == k for k, b in BUDGETS.items())
     assert set(ADAPTERS) == set(registry.runnable_envs())
     assert all(a.vocab is registry.ENVIRONMENTS[name] for name, a in ADAPTERS.items())
+    from runtime.study.data import _HOW
+    assert set(_HOW) == set(registry.FUSION_DATA)
 
 
 def test_artifact_keys_cover_their_inputs(tmp_path):

@@ -83,7 +83,7 @@ class StateEncoder:
 def collect(plan: StudyPlan, policies: Policies) -> FusionData:
     """The fusion data of the experiment's ``fusion_data`` mode (see the module docstring)."""
     mode, eps = plan.exp.fusion_data, plan.exp.eps
-    if mode not in ("greedy", "epsilon", "noise"):
+    if mode not in _HOW:  # one entry per `kprlang.registry.FUSION_DATA` mode (a test holds them in step)
         raise ValueError(f"unknown fusion_data {mode!r}")
     main = policies.main.net
     env = plan.adapter.make(plan.program.main.reward, plan.budget.fusion_episodes,
