@@ -236,6 +236,27 @@ class GoalGridBatch(VectorEnv):
             self.done |= ended
         return self._obs(), reward, terminated, truncated, info
 
+    STATE_ARRAYS = ("agent", "object_pos", "object_triple", "object_planes", "t", "done")
+    """The arrays that, with the generator, are the whole state of a running batch."""
+
+    def get_state(self) -> dict[str, Any]:
+        """Everything `step` depends on, as plain data: copies of `STATE_ARRAYS` and the generator's
+        ``bit_generator.state`` (a dict of str and int); `set_state` restores it exactly, so a run
+        resumed from it takes the same steps."""
+        return {"rng": self.rng.bit_generator.state, **{name: getattr(self, name).copy() for name in self.STATE_ARRAYS}}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore a `get_state` of a batch with the same settings; a ValueError if an array's shape
+        or dtype differs."""
+        for name in self.STATE_ARRAYS:
+            mine, theirs = getattr(self, name), np.asarray(state[name])
+            if mine.shape != theirs.shape or mine.dtype != theirs.dtype:
+                raise ValueError(f"goalgrid state {name!r} is {theirs.dtype}{list(theirs.shape)}, this batch has "
+                                 f"{mine.dtype}{list(mine.shape)}")
+            mine[...] = theirs
+        self.rng = np.random.Generator(type(self.rng.bit_generator)())
+        self.rng.bit_generator.state = state["rng"]
+
 
 class GoalGridEnv(gymnasium.Env):
     """One goal-grid episode as a gymnasium env (``kpr/GoalGrid-v0``), on the dynamics of `GoalGridBatch`.
