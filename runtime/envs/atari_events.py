@@ -74,12 +74,11 @@ def riverraid_refuel(ram: np.ndarray, rewards: np.ndarray, lives: np.ndarray) ->
 
     Verified: over 25,000 recorded frames (random play, seed 1, 6,000 frames; greedy look-ahead
     play, seeds 5, 7 and 11, 8,000, 6,000 and 5,000 frames) the gauge rose by 1 or 2 only, with
-    byte 53 at 128, always
-    in runs of a few frames (a run checked on screen had a depot under the jet), and every other
-    rise (by 5 to 149) came on a frame after which byte 53 was 254. The gauge's needle on screen moves with byte 55 (at the
-    F mark at 255, at the 1/2 mark near 120). Shooting a depot (80 points) does not move the
-    gauge, but a step can hold both when the jet refuels over a depot and then shoots it (2 steps of
-    6,250 in those recordings).
+    byte 53 at 128, always in runs of a few frames (a run checked on screen had a depot under the
+    jet), and every other rise (by 5 to 149) came on a frame after which byte 53 was 254. The
+    gauge's needle on screen moves with byte 55 (at the F mark at 255, at the 1/2 mark near 120).
+    Shooting a depot (80 points) does not move the gauge, but a step can hold both when the jet
+    refuels over a depot and then shoots it (2 steps of 6,250 in those recordings).
     """
     fuel = ram[:, :, RIVERRAID_FUEL].astype(np.int16)
     in_play = ram[:, 1:, RIVERRAID_JET_STATE] != RIVERRAID_WAITING
