@@ -1,0 +1,64 @@
+"""PPO's speed on Road Runner through the study's Atari adapter, measured in one run: training agent
+steps/s, the rollout's (policy inference + env) steps/s, the learner's share of the time, the env alone
+with random actions (the ceiling), and the ratio to CleanRL's ``ppo_atari_envpool.py``.
+
+    python -m benchmarks.bench_ppo [--updates 8] [--threads 2] [--env-steps 2048]
+
+CleanRL's settings (`runtime.learn.ppo.PPOConfig`'s defaults: 8 envs x 128 steps, 4 epochs x 4
+minibatches, Nature CNN); the training figures exclude making and resetting the envs. The load average
+is printed before and after: the machines are shared, and a busy neighbour slows a 2-thread run a lot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+import torch
+
+from kprlang.ir import Event, Reward, RewardTerm
+from kprlang.vocab import ROADRUNNER
+from runtime.envs import ADAPTERS
+from runtime.learn.ppo import PPOConfig, train_ppo
+
+CLEANRL_SPS = 374.0
+"""CleanRL's ``ppo_atari_envpool.py`` on these 2-core machines (agent steps/s, the brief's reference)."""
+SCORE = Reward(terms=(RewardTerm(coef=1.0, event=Event(name="score", args={})),))
+"""Road Runner's main task: the game's score."""
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--updates", type=int, default=8, help="PPO updates of 1024 agent steps")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--env-steps", type=int, default=2048, help="agent steps of the env-alone measurement")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    adapter = ADAPTERS["roadrunner"]({p.name: p.default for p in ROADRUNNER.params})
+    print(f"load average before: {os.getloadavg()}; torch threads {args.threads}")
+
+    config = PPOConfig(total_steps=args.updates * PPOConfig().batch_size)
+    env = adapter.make(SCORE, config.num_envs, np.random.default_rng(0))
+    env.reset()
+    rng = np.random.default_rng(1)
+    t0 = time.perf_counter()
+    for _ in range(args.env_steps // config.num_envs):
+        env.step(rng.integers(adapter.n_actions, size=config.num_envs))
+    env_sps = args.env_steps / (time.perf_counter() - t0)
+
+    _, info = train_ppo(lambda n, g: adapter.make(SCORE, n, g), config)
+    loop = info["rollout_seconds"] + info["learn_seconds"]
+    sps = info["global_step"] / loop
+    print(f"env alone, random actions:   {env_sps:8.1f} agent steps/s ({args.env_steps} steps, {config.num_envs} envs)")
+    print(f"rollout (inference + env):   {info['global_step'] / info['rollout_seconds']:8.1f} agent steps/s")
+    print(f"PPO training:                {sps:8.1f} agent steps/s ({info['updates']} updates, "
+          f"{info['global_step']} steps in {loop:.1f} s; {info['seconds']:.1f} s with env setup)")
+    print(f"learner's share of the time: {info['learn_seconds'] / loop:8.1%}")
+    print(f"against CleanRL's {CLEANRL_SPS:.0f} steps/s: {sps / CLEANRL_SPS:.2f}x (env alone: {env_sps / CLEANRL_SPS:.2f}x)")
+    print(f"load average after: {os.getloadavg()}")
+
+
+if __name__ == "__main__":
+    main()
