@@ -345,7 +345,9 @@ class _Checker:
             if a.name is None:
                 if not (sig.positional and i == 0):
                     names = ", ".join(f"{x.name}=" for x in sig.args) or "no arguments"
-                    self.report("E106", f"'{name}' takes named arguments", a.span, f"{name} takes {names}")
+                    what, hint = ("named arguments", f"{name} takes {names}") if sig.args else \
+                        ("no arguments", f"write `{name}` alone")
+                    self.report("E106", f"'{name}' takes {what}", a.span, hint)
                     ok = False
                     continue
                 spec, key, key_span = sig.args[0], sig.args[0].name, a.span

@@ -54,8 +54,8 @@ LEARNERS: dict[str, Learner] = {
             name="ppo",
             options=(Param(name="frames", type="int", min=1, max=10**12, doc="emulator frames (the paper: 10M)"),
                      *_LEARNER_OPTIONS),
-            envs=(),
-            doc="PPO (Schulman et al. 2017), the paper's Atari learner: not implemented yet",
+            envs=("roadrunner", "riverraid", "spaceinvaders"),
+            doc="PPO (Schulman et al. 2017) as CleanRL's ppo_atari, the paper's Atari learner, runtime/learn/ppo.py",
         ),
     )
 }

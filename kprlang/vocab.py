@@ -113,7 +113,8 @@ GOALGRID = EnvVocab(
 )
 
 # ---------------------------------------------------------------------------------------------------
-# Atari (appendix B) through ale-py. Scores from the games' manuals, as listed in DESIGN.md.
+# Atari (appendix B) through ale-py (`runtime.envs.atari`). Scores from the games' manuals, as listed in
+# DESIGN.md; the RAM events are documented with their measurements in `runtime.envs.atari_events`.
 
 _ATARI_FULL_ACTIONS = (
     "NOOP", "FIRE", "UP", "RIGHT", "LEFT", "DOWN", "UPRIGHT", "UPLEFT", "DOWNRIGHT", "DOWNLEFT",
@@ -122,47 +123,72 @@ _ATARI_FULL_ACTIONS = (
 )  # fmt: skip
 
 _ATARI_PARAMS = (
-    Param(name="frame_skip", type="int", default=4, min=1, max=16),
-    Param(name="frame_stack", type="int", default=4, min=1, max=16),
-    Param(name="screen_size", type="int", default=84, min=32, max=210),
-    Param(name="repeat_action_probability", type="float", default=0.25, min=0.0, max=1.0),
-    Param(name="max_episode_frames", type="int", default=108_000, min=1),
+    Param(name="frame_skip", type="int", default=4, min=1, max=16,
+          doc="emulator frames per agent step (the paper's 10M frames are 2.5M agent steps at 4)"),
+    Param(name="frame_stack", type="int", default=4, min=1, max=16, doc="frames stacked in an observation"),
+    Param(name="screen_size", type="int", default=84, min=32, max=210, doc="side of the grey observation"),
+    Param(name="repeat_action_probability", type="float", default=0.25, min=0.0, max=1.0,
+          doc="sticky actions (Machado et al., 2018): 0.25 is the -v5 protocol; CleanRL's NoFrameskip-v4 is 0"),
+    Param(name="max_episode_frames", type="int", default=108_000, min=1,
+          doc="emulator frames after which a game is truncated (108,000: 30 minutes)"),
+    Param(name="noop_max", type="int", default=30, min=1, max=1000, doc="random NOOP frames at a reset: 1..noop_max"),
+)
+
+_ATARI_EVENTS = (
+    EventSig(name="score", kind="value", doc="the game's score change on this step"),
+    EventSig(name="points", args=(EventArg(name="n", values=(), type="int"),), kind="value", positional=True,
+             doc="how many of the step's frames scored exactly n (each emulator frame's score change is "
+                 "matched, so two hits in one step pay both; two in one frame sum and match neither)"),
+    EventSig(name="life_lost", doc="the player lost a life on this step"),
 )
 
 
-def _atari(name: str, game: str, actions: tuple[str, ...], points: tuple[int, ...], eps: float) -> EnvVocab:
+def _atari(name: str, game: str, actions: tuple[str, ...], points: tuple[int, ...], eps: float,
+           events: tuple[EventSig, ...] = (), doc: str = "", points_doc: str = "") -> EnvVocab:
+    score, by_points, life = _ATARI_EVENTS
+    by_points = by_points.model_copy(update={"args": (EventArg(name="n", values=points, type="int"),),
+                                             "doc": f"{by_points.doc}; {points_doc}"})
     return EnvVocab(
         name=name,
         gym_id=f"ALE/{game}-v5",
         action_meanings=actions,
-        events=(
-            EventSig(name="score", kind="value", doc="the game's score change on this step"),
-            EventSig(
-                name="points",
-                args=(EventArg(name="n", values=points, type="int"),),
-                positional=True,
-                doc="the score rose by exactly n on this step (n identifies what was hit)",
-            ),
-            EventSig(name="life_lost", doc="the player lost a life on this step"),
-        ),
+        events=(score, by_points, life, *events),
         params=_ATARI_PARAMS,
         default_learner="ppo",
         eps=eps,
         eps_sweep=tuple(sorted({eps / 2, eps, 2 * eps, 5 * eps})),
         attacks=("fgsm", "pgd", "jitter", "square"),
         paper_episodes=70,
-        doc=f"Atari {game} through ale-py, 4 stacked 84x84 grey frames",
+        doc=f"Atari {game} through ale-py, 4 stacked 84x84 grey frames{doc}",
     )
 
 
-ROADRUNNER = _atari("roadrunner", "RoadRunner", _ATARI_FULL_ACTIONS, (100,), 0.002)
-RIVERRAID = _atari("riverraid", "Riverraid", _ATARI_FULL_ACTIONS, (30, 60, 80, 100, 500), 0.01)
+ROADRUNNER = _atari(
+    "roadrunner", "RoadRunner", _ATARI_FULL_ACTIONS, (100,), 0.002,
+    events=(EventSig(name="seed_eaten", kind="value",
+                     doc="bird-seed piles the Road Runner ate on this step (RAM byte 50, reloaded on every pile; "
+                         "the score cannot tell them apart: see points)"),),
+    points_doc="Road Runner pays every score 100 a frame from a debt counter (RAM byte 54: a streak's j-th seed "
+               "pile owes 100 j up to 1000, a coyote hit 1000), so each scoring frame is 100 and points(n) "
+               "identifies nothing: use seed_eaten",
+)
+RIVERRAID = _atari(
+    "riverraid", "Riverraid", _ATARI_FULL_ACTIONS, (30, 60, 80, 100, 500), 0.01,
+    events=(EventSig(name="refuel",
+                     doc="the jet's fuel gauge (RAM byte 55) rose on this step while it flies: it is over a fuel "
+                         "depot (which scores nothing; points(80) is for shooting one); the refill after a crash "
+                         "is not a refuel"),),
+    points_doc="measured over 25,000 frames: tanker 30, helicopter 60, depot 80 and bridge 500 seen, never two "
+               "in one frame; one step held two scoring frames, which the step's sum would have misread",
+)
 SPACEINVADERS = _atari(
     "spaceinvaders",
     "SpaceInvaders",
     ("NOOP", "FIRE", "RIGHT", "LEFT", "RIGHTFIRE", "LEFTFIRE"),
     (5, 10, 15, 20, 25, 30, 200),
     0.002,
+    points_doc="rows 5..30 from the bottom, the mothership 200; measured over 32,000 frames: never two in a "
+               "frame or a step",
 )
 
 # ---------------------------------------------------------------------------------------------------

@@ -5,6 +5,10 @@ barely trained policies and attacks of a few steps: `SMOKE_ATTACKS`); ``cpu`` is
 machine: tables 1/2 (every method benign and under every attack at the study's eps, every target) and
 figure 4; ``full`` is ``cpu`` at 3 seeds plus the file's eps sweep; ``paper`` (3 seeds) uses the paper's evaluation episode
 counts and the sweep. Every number lives here, once.
+
+The presets come in families (`FAMILIES`, chosen by the env adapter's ``budget_family``): the gridworld's
+(`BUDGETS`) and Atari's (`ATARI_BUDGETS`), whose policies are PPO on frames. Atari budgets count agent
+steps: at frame skip 4 the paper's "10M frames" per policy are 2.5M agent steps (``paper``).
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from runtime.attacks import AttackSettings
 from runtime.fusion.train import FusionConfig
 from runtime.fusion.vae import VAEConfig
 from runtime.learn.dqn import DQNConfig
+from runtime.learn.ppo import PPOConfig
 
 
 @dataclass(frozen=True)
@@ -29,6 +34,8 @@ class Budget:
     """Main-policy episodes whose states train the VAE and the fusion models (eq. 7)."""
     vae: VAEConfig
     fusion: FusionConfig
+    ppo: PPOConfig = PPOConfig()
+    """Preset for every PPO policy; a task's `train(ppo, frames=...)` options override it."""
     latent_dim: int = 16
     ensemble_size: int = 5
     train_workers: int = 2
@@ -47,6 +54,9 @@ class Budget:
     mlp_hidden: tuple[int, ...] = (64, 64)
     """The MLP fusion baseline's hidden widths."""
     vae_hidden: int = 256
+    max_episode_frames: int | None = None
+    """Atari: a cap on every episode's emulator frames (training, fusion data, evaluation) below the
+    file's ``max_episode_frames``; None: the file's."""
 
 
 SMOKE_ATTACKS = AttackSettings(pgd_steps=2, jitter_steps=2, square_queries=10)
@@ -88,3 +98,53 @@ BUDGETS: dict[str, Budget] = {  # keyed as kprlang.registry.BUDGETS (a test hold
         eps_sweep=True,
     ),
 }
+
+_ATARI_CPU = Budget(
+    name="cpu",
+    dqn=DQNConfig.cpu(),
+    ppo=PPOConfig.cpu(total_steps=100_000),
+    eval_episodes=10,
+    fusion_episodes=8,
+    vae=VAEConfig(max_epochs=60, min_epochs=10, patience=5, batch_size=128),
+    fusion=FusionConfig(epochs=20, batch_size=256),
+    latent_dim=32,
+    max_episode_frames=8_000,
+)
+"""Road Runner end to end in about 90 minutes on 2 cores: 100k agent steps (400k frames) per policy,
+episodes capped at 8,000 frames (2,000 agent steps), 10 evaluation episodes per cell."""
+
+ATARI_BUDGETS: dict[str, Budget] = {
+    "smoke": Budget(
+        name="smoke",
+        dqn=DQNConfig.smoke(),
+        ppo=PPOConfig.cpu(total_steps=1_024, checkpoint_every=1),
+        eval_episodes=2,
+        fusion_episodes=2,
+        vae=VAEConfig(max_epochs=1, batch_size=64),
+        fusion=FusionConfig(epochs=2, batch_size=64),
+        latent_dim=32,
+        ensemble_size=2,
+        attacks=SMOKE_ATTACKS,
+        max_episode_frames=4 * 32,
+    ),
+    "cpu": _ATARI_CPU,
+    "full": dataclasses.replace(_ATARI_CPU, name="full", seeds=3, eps_sweep=True),
+    "paper": Budget(
+        name="paper",
+        dqn=DQNConfig.cpu(),
+        ppo=PPOConfig(total_steps=2_500_000),
+        eval_episodes=None,
+        fusion_episodes=100,
+        vae=VAEConfig(max_epochs=100, min_epochs=10, patience=10, batch_size=128),
+        fusion=FusionConfig(epochs=40, batch_size=256),
+        latent_dim=32,
+        seeds=3,
+        eps_sweep=True,
+    ),
+}
+"""Atari (PPO policies): ``smoke`` is one PPO update (1,024 agent steps) per policy, a 2-member ensemble
+and 32-step episodes, so CI runs all three games; ``paper`` is 10M frames (2.5M agent steps) per
+policy and the paper's 70 evaluation episodes: GPU work (see the README for its estimated cost)."""
+
+FAMILIES: dict[str, dict[str, Budget]] = {"gridworld": BUDGETS, "atari": ATARI_BUDGETS}
+"""Every family holds every name of `kprlang.registry.BUDGETS` (a test holds them in step)."""

@@ -110,7 +110,8 @@ def _table(results: Results, target: str | None, attack: str) -> str:
     cols = [_benign(results)] + [{label(c, results): c for c in attacked if c.eps == e} for e in eps_values]
     head = ["method", "benign"] + [f"{attack_name(attack)} eps={e:g}" for e in eps_values]
     text = _cell_text(results)
-    return _grid(results, head, cols, lambda c: f"{text(c)} · {100 * c.success_rate:.0f}%")
+    return _grid(results, head, cols,
+                 lambda c: text(c) if c.success_rate is None else f"{text(c)} · {100 * c.success_rate:.0f}%")
 
 
 def _paper_table(results: Results, target: str, attacks: tuple[str, ...], eps: float) -> str:
@@ -170,8 +171,9 @@ def _markdown(results: Results, program: ir.Program) -> str:
         "Each cell: " + (f"the {score}'s mean over the {len(results.seeds)} seeds [95% percentile bootstrap interval"
                          " over seeds]" if len(results.seeds) > 1 else
                          "mean return (standard error over episodes) · normalised return") +
-        "; a sampled level's cell is the mean over its draws (in each seed), with the range of the draws' means."
-        " The per-attack tables add the success rate.",
+        "; a sampled level's cell is the mean over its draws (in each seed), with the range of the draws' means." +
+        (" The per-attack tables add the success rate." if results.summary and results.summary[0].success_rate is not None
+         else ""),
     ]
     for target in exp.targets:
         what = registry.TARGETS[target]
@@ -212,11 +214,13 @@ def _learning_curve(name: str, curve: Path) -> bytes:
     import matplotlib.pyplot as plt
 
     metrics = read_metrics(curve)
+    loss = next((k for k in ("losses/td_loss", "losses/value_loss") if k in metrics), None)  # DQN's, PPO's
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
-    for ax, key in zip(axes, ("charts/episodic_return", "losses/td_loss")):
-        ax.plot(metrics.get("global_step", []), metrics.get(key, []))
-        ax.set_xlabel("environment steps")
-        ax.set_title(key)
+    for ax, key in zip(axes, ("charts/episodic_return", loss)):
+        if key is not None and key in metrics:
+            ax.plot(metrics["global_step"], metrics[key], marker="." if len(metrics[key]) < 3 else None)
+        ax.set_xlabel("agent steps (all envs)")
+        ax.set_title(key or "no loss logged")
     fig.suptitle(name)
     return _png(fig)
 

@@ -22,7 +22,8 @@ class Row(BaseModel):
     episodes: int
     mean_return: float
     stderr: float
-    success_rate: float
+    success_rate: float | None
+    """None where the env's episodes have no success (Atari)."""
     normalized_return: float
     """``(R - R_random) / (R_main_benign - R_random)``."""
     flip_rate: float
@@ -55,7 +56,7 @@ class Summary(BaseModel):
     draw_means: tuple[float, ...] = ()
     """A sampled level's per-draw score, averaged over seeds: the spread due to which formulas were drawn."""
     mean_return: float
-    success_rate: float
+    success_rate: float | None
 
 
 class Aggregate(BaseModel):

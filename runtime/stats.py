@@ -93,7 +93,8 @@ def summarise(rows: Sequence[Row], eps: float, attacks: Sequence[str],
         summary.append(Summary(method=method, level=level, attack=attack, eps=e, target=target, seeds=len(seeds),
                                draws=len(draws), score=score, mean=float(np.mean(seed_scores)), ci_low=lo, ci_high=hi,
                                draw_means=draw_means, mean_return=float(np.mean([r.mean_return for r in every])),
-                               success_rate=float(np.mean([r.success_rate for r in every]))))
+                               success_rate=None if every[0].success_rate is None else
+                               float(np.mean([r.success_rate for r in every]))))
     aggregates: list[Aggregate] = []
     groups = dict.fromkeys((m, lv) for (m, lv, *_rest) in cells)
     for target in targets:

@@ -41,6 +41,10 @@ class EnvAdapter(ABC):
     """Which state VAE suits its observations (`runtime.fusion.vae`)."""
     entry_point: ClassVar[str]
     """The single-episode gymnasium env registered under the vocabulary's gym id (``module:Class``)."""
+    budget_family: ClassVar[str] = "gridworld"
+    """Which presets of `runtime.budgets.FAMILIES` size its studies."""
+    has_success: ClassVar[bool] = True
+    """Whether an episode can end in success (`success`); the report gives no success rate otherwise."""
 
     def __init__(self, params: dict[str, Any]) -> None:
         self.params = dict(params)

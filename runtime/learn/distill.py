@@ -13,6 +13,12 @@ from torch.nn import functional as F
 from runtime.policies import build_network
 
 
+TEMPERATURE: dict[str, float] = {"dqn": 0.01, "ppo": 1.0}
+"""The softening that suits each learner's outputs: a DQN teacher's logits are Q-values, sharpened
+with Rusu et al.'s tau = 0.01; a PPO teacher's logits are its policy's log-probabilities, so tau = 1
+makes the student match the teacher's own action distribution."""
+
+
 @dataclass(frozen=True)
 class DistillConfig:
     temperature: float = 0.01

@@ -31,7 +31,7 @@ from torch import Tensor
 from runtime.attacks import make_attack
 from runtime.bind import RulePolicy
 from runtime.envs import to_unit_float
-from runtime.fusion.vae import MLPVAE, VAE, fit_vae
+from runtime.fusion.vae import MLPVAE, VAE, ConvVAE, fit_vae
 from runtime.logs import Progress
 from runtime.methods import aux_distributions
 from runtime.policies import freeze, load_into, save_checkpoint
@@ -123,11 +123,18 @@ def collect(plan: StudyPlan, policies: Policies) -> FusionData:
 
 def fit_state_encoder(plan: StudyPlan, data: FusionData) -> StateEncoder:
     b = plan.budget
-    spec = {"arch": "mlp_vae", "in_shape": list(data.obs.shape[1:]), "latent_dim": b.latent_dim,
-            "hidden": b.vae_hidden, "seed": plan.seed_of("vae"), "embedding": EMBEDDING}
+    in_shape = list(data.obs.shape[1:])
+    if plan.adapter.state_encoder == "conv":  # appendix E's image VAE
+        spec = {"arch": "conv_vae", "in_shape": in_shape, "latent_dim": b.latent_dim, "seed": plan.seed_of("vae"),
+                "embedding": EMBEDDING}
+        vae: VAE = ConvVAE(in_shape, b.latent_dim, seed=spec["seed"])
+    else:
+        spec = {"arch": "mlp_vae", "in_shape": in_shape, "latent_dim": b.latent_dim,
+                "hidden": b.vae_hidden, "seed": plan.seed_of("vae"), "embedding": EMBEDDING}
+        vae = MLPVAE(in_shape, b.latent_dim, hidden=spec["hidden"], seed=spec["seed"])
+    vae = vae.to(plan.device)
     config = dataclasses.replace(b.vae, seed=plan.seed_of("vae-fit"))
     artifact = plan.store.artifact("fusion", "vae", [data.key, spec, config])
-    vae = MLPVAE(spec["in_shape"], spec["latent_dim"], hidden=spec["hidden"], seed=spec["seed"]).to(plan.device)
 
     def build() -> dict:
         with Progress(b.vae.max_epochs, "fitting state VAE (early stopping)", plan.progress) as progress:

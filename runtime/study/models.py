@@ -16,11 +16,11 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from kprlang import registry
+from kprlang import ir, registry
 from runtime.fusion.kpr import KPRNet, fusion_loss
 from runtime.fusion.mlp import MLPFusion
 from runtime.fusion.train import FusionConfig, fit_fusion
-from runtime.learn.distill import DistillConfig, distill
+from runtime.learn.distill import TEMPERATURE, DistillConfig, distill
 from runtime.logs import Progress
 from runtime.evaluate import Decider
 from runtime.methods import EnsembleMethod, KPRMethod, MLPFusionMethod, PolicyMethod
@@ -123,10 +123,12 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
                                   policies.adversarial.key))
     if "distillation" in exp.methods:
         teacher = policies.main
+        main_policy = plan.program.main.policy
+        learner = main_policy.learner if isinstance(main_policy, ir.TrainSource) else plan.adapter.default_learner
         # A rule-based teacher is distilled into the network a trained main policy would have.
-        spec = teacher.spec or b.dqn.network_spec(tuple(data.obs.shape[1:]), n_actions)
-        config = DistillConfig(epochs=b.fusion.epochs, batch_size=b.fusion.batch_size, lr=b.fusion.lr,
-                               seed=plan.seed_of("distillation"))
+        spec = teacher.spec or {"dqn": b.dqn, "ppo": b.ppo}[learner].network_spec(tuple(data.obs.shape[1:]), n_actions)
+        config = DistillConfig(temperature=TEMPERATURE[learner], epochs=b.fusion.epochs, batch_size=b.fusion.batch_size,
+                               lr=b.fusion.lr, seed=plan.seed_of("distillation"))
         artifact = plan.store.artifact("fusion", "distillation", [data.key, spec, config])
         student = build_network(spec).to(device)
 

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from kprlang import ir, registry
-from runtime.budgets import BUDGETS, Budget
+from runtime.budgets import FAMILIES, Budget
 from runtime.envs import ADAPTERS, EnvAdapter, to_unit_float
 from runtime.store import ArtifactStore, derive_seed
 
@@ -110,23 +110,30 @@ def describe_machine() -> dict[str, str]:
             "platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__}
 
 
-def _adapter(program: ir.Program) -> EnvAdapter:
-    """The adapter of the program's env, checked against the gymnasium registry: the id in the file is
-    the one that runs (`kprc check` already refuses another, E116)."""
+def _adapter(program: ir.Program, budget: str | Budget) -> tuple[EnvAdapter, Budget]:
+    """The adapter of the program's env, checked against the gymnasium registry (the id in the file is
+    the one that runs: `kprc check` already refuses another, E116), with the budget's episode cap; and the
+    budget (a name: the preset of the adapter's family)."""
     env = program.env
     at = f"{program.path}:{env.span.line}:{env.span.col}"
     if env.name not in ADAPTERS:
         runnable = ", ".join(registry.runnable_envs())
         raise RunError(f"{at}: env {env.name}: `kprc run` trains and evaluates {runnable} so far; the "
                        f"{env.name} adapter is not built yet (`kprc check` and `kprc graph` cover it)")
-    adapter = ADAPTERS[env.name](env.params)
+    cls = ADAPTERS[env.name]
+    b = budget if isinstance(budget, Budget) else FAMILIES[cls.budget_family][budget]
+    cap = b.max_episode_frames
+    params = dict(env.params)
+    if cap is not None and "max_episode_frames" in params:
+        params["max_episode_frames"] = min(int(params["max_episode_frames"]), cap)
+    adapter = cls(params)
     if env.gym_id != adapter.gym_id:
         raise RunError(f"{at}: env {env.name} runs {adapter.gym_id!r}, not {env.gym_id!r}")
     spec = gymnasium.spec(adapter.gym_id)
     if spec.entry_point != adapter.entry_point:
         raise RunError(f"{at}: {adapter.gym_id!r} is registered to {spec.entry_point!r}, not to this runtime's "
                        f"{adapter.entry_point!r}")
-    return adapter
+    return adapter, b
 
 
 def study_seeds(exp: ir.Experiment, budget: Budget, seed: int | None, seeds: tuple[int, ...] | None) -> tuple[int, ...]:
@@ -152,13 +159,12 @@ def study_seeds(exp: ir.Experiment, budget: Budget, seed: int | None, seeds: tup
 def make_plan(program: ir.Program, out: str | Path | None, budget: str | Budget | None, seed: int | None,
               device: str, episodes: int | None, progress: bool, seeds: tuple[int, ...] | None = None) -> StudyPlan:
     exp = program.experiment
-    b = budget if isinstance(budget, Budget) else BUDGETS[budget or exp.budget]
+    adapter, b = _adapter(program, budget or exp.budget)
     if seed is not None and not 0 <= seed <= MAX_SEED:
         raise RunError(f"--seed must be in [0, {MAX_SEED}], got {seed}")
     chosen = study_seeds(exp, b, seed, seeds)
     if episodes is not None and not 1 <= episodes <= MAX_EPISODES:
         raise RunError(f"--episodes must be in [1, {MAX_EPISODES}], got {episodes}")
-    adapter = _adapter(program)
     levels = tuple(d for name in exp.levels for d in program.rule_sets[name].drawn())
     if not levels:
         raise RunError(f"{program.path}: no rule set to evaluate: declare `rules NAME {{ ... }}`")

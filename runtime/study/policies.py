@@ -18,6 +18,7 @@ from runtime.bind import BindError, BoundPolicy, bind
 from runtime.envs import EnvAdapter
 from runtime.learn.adversarial import AdversarialConfig, UnionAdversary
 from runtime.learn.dqn import DQNConfig, train_dqn
+from runtime.learn.ppo import PPOConfig, train_ppo
 from runtime.logs import MetricRows, Progress
 from runtime.parallel import run_parallel
 from runtime.policies import read_checkpoint, save_checkpoint
@@ -27,12 +28,13 @@ from runtime.study.plan import RunError, StudyPlan
 
 @dataclass(frozen=True)
 class TrainJob:
-    """One policy to train: everything `train_dqn` needs, and where its checkpoint and curve go."""
+    """One policy to train: everything its learner (`TRAINERS`) needs, and where its checkpoint, curve
+    and (PPO) resume file go."""
 
     task: str
     """The policy's name (the task, ``-seed<k>`` for an ensemble member, ``-adversarial``)."""
     reward: ir.Reward
-    config: DQNConfig
+    config: DQNConfig | PPOConfig
     adapter: EnvAdapter
     artifact: Artifact
     adversarial: AdversarialConfig | None = None
@@ -40,6 +42,11 @@ class TrainJob:
     @property
     def curve_path(self):
         return self.artifact.path.parent.parent / "logs" / f"{self.artifact.path.stem}.csv"
+
+    @property
+    def resume_path(self):
+        """Where a learner that checkpoints (PPO) keeps its resume file until the policy is written."""
+        return self.artifact.path.with_suffix(".resume")
 
 
 @dataclass(frozen=True)
@@ -55,12 +62,20 @@ class Policies:
     """Every policy trained by this study, by job name (for the training summary and curves)."""
 
 
-def dqn_config(base: DQNConfig, options: dict, seed: int, with_seed_option: bool = True) -> DQNConfig:
-    """The budget's DQN preset with a task's `train(dqn, ...)` options applied; ``seed`` unless the
-    options name one (and ``with_seed_option``)."""
-    rename = {"steps": "total_steps"}
-    overrides = {rename.get(k, k): v for k, v in options.items() if with_seed_option or k != "seed"}
+def learner_config(plan: StudyPlan, learner: str, options: dict, seed: int, with_seed_option: bool = True
+                   ) -> DQNConfig | PPOConfig:
+    """The budget's preset of ``learner`` with a task's `train(learner, ...)` options applied (``steps``
+    are DQN's env steps; ``frames`` are PPO's emulator frames, ``frames // frame_skip`` agent steps);
+    ``seed`` unless the options name one (and ``with_seed_option``)."""
+    overrides = {k: v for k, v in options.items() if with_seed_option or k != "seed"}
+    if "steps" in overrides:
+        overrides["total_steps"] = overrides.pop("steps")
+    if "frames" in overrides:
+        overrides["total_steps"] = int(overrides.pop("frames")) // int(plan.adapter.params.get("frame_skip", 1))
     overrides.setdefault("seed", seed)
+    base = {"dqn": plan.budget.dqn, "ppo": plan.budget.ppo}[learner]
+    if learner == "ppo" and len(plan.adapter.observation_space.shape) != 3:
+        base = dataclasses.replace(base, arch="mlp")
     return dataclasses.replace(base, **overrides)
 
 
@@ -75,8 +90,8 @@ def train_job(plan: StudyPlan, task: ir.Task, member: int = 0, adversarial: floa
         adv = AdversarialConfig(eps=adversarial, seed=plan.seed_of("adversary", name),
                                 settings=plan.budget.attacks)
     copy = member > 0 or adversarial is not None  # a copy never takes the file's `seed = N`
-    config = dqn_config(plan.budget.dqn, task.policy.options, plan.seed_of("policy", task.name, member),
-                        with_seed_option=not copy)
+    config = learner_config(plan, task.policy.learner, task.policy.options, plan.seed_of("policy", task.name, member),
+                            with_seed_option=not copy)
     artifact = plan.store.artifact("policies", name, {
         "env": plan.adapter.cache_key(), "reward": str(task.reward), "learner": task.policy.learner,
         "config": config, "adversarial": adv})
@@ -85,11 +100,16 @@ def train_job(plan: StudyPlan, task: ir.Task, member: int = 0, adversarial: floa
 
 
 def _train(job: TrainJob) -> None:
-    """Worker: train one DQN policy; write its training curve, then its checkpoint (atomically)."""
+    """Worker: train one policy; write its training curve, then its checkpoint (atomically). PPO resumes
+    from its resume file where a killed run left one, and deletes it once the policy is written."""
     adversary = UnionAdversary(job.adversarial) if job.adversarial is not None else None
     curve = MetricRows()
-    net, info = train_dqn(lambda n, rng: job.adapter.make(job.reward, n, rng), job.config, log=curve,
-                          adversary=adversary)
+    make_env = lambda n, rng: job.adapter.make(job.reward, n, rng)  # noqa: E731
+    if isinstance(job.config, PPOConfig):
+        job.resume_path.parent.mkdir(parents=True, exist_ok=True)
+        net, info = train_ppo(make_env, job.config, log=curve, adversary=adversary, checkpoint=job.resume_path)
+    else:
+        net, info = train_dqn(make_env, job.config, log=curve, adversary=adversary)
     meta = {"task": job.task, "reward": str(job.reward), "config": dataclasses.asdict(job.config),
             "train_return": info["train_return"], "seconds": info["seconds"], "updates": info["updates"]}
     if adversary is not None:
@@ -97,6 +117,7 @@ def _train(job: TrainJob) -> None:
                                "clean_weight": job.adversarial.clean_weight, "minibatches": adversary.counts}
     curve.write(job.curve_path)
     save_checkpoint(job.artifact.path, net, info["spec"], meta)
+    job.resume_path.unlink(missing_ok=True)
 
 
 def train_policies(plan: StudyPlan) -> Policies:

@@ -1,0 +1,39 @@
+"""`kprc run knowledge/{roadrunner,riverraid,spaceinvaders}.kpr --budget smoke` end to end: PPO policies
+through the Atari adapter, the image VAE, every method under every attack and target, the report."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from kprlang.cli import main as kprc
+
+ROOT = Path(__file__).parent.parent
+
+
+@pytest.mark.parametrize("game", ["roadrunner", "riverraid", "spaceinvaders"])
+def test_atari_smoke_study(game, tmp_path):
+    out = tmp_path / "run"
+    assert kprc(["run", str(ROOT / "knowledge" / f"{game}.kpr"), "--budget", "smoke", "--out", str(out),
+                 "--no-progress"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    rows = results["rows"]
+    assert {r["method"] for r in rows} == {"main", "ensemble", "distillation", "adversarial", "mlp_fusion", "kpr",
+                                           "kpr_no_state"}
+    attacked = {(r["attack"], r["target"]) for r in rows if r["attack"] != "none"}
+    assert attacked == {(a, t) for a in ("fgsm", "pgd", "jitter", "square") for t in ("main", "self")}
+    assert all(r["success_rate"] is None for r in rows)  # Atari episodes have no success, only returns
+    assert all(r["budget"] == "smoke" and r["episodes"] == 2 for r in rows)
+    training = results["training"]
+    assert {"recon", "mean_image", "active_units"} <= training["vae"].keys()  # the image VAE's quality figures
+    policies = {p for p in (out / "policies").iterdir() if p.suffix == ".pt"}
+    assert not list((out / "policies").glob("*.resume"))  # PPO's resume files are gone once a policy is written
+    n_aux = {"roadrunner": 2, "riverraid": 6, "spaceinvaders": 6}[game]
+    assert len(policies) == n_aux + 3  # the aux tasks, main, the second ensemble seed, adversarial
+    curves = sorted((out / "figures").glob("learning_curve_*.png"))
+    assert len(curves) == len(policies)
+    report = (out / "report.md").read_text()
+    assert "success rate" not in report and "· 0%" not in report
+    assert "## Table: every attack at eps" in report and "target = self" in report
