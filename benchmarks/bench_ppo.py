@@ -2,11 +2,13 @@
 steps/s, the rollout's (policy inference + env) steps/s, the learner's share of the time, the env alone
 with random actions (the ceiling), and the ratio to CleanRL's ``ppo_atari_envpool.py``.
 
-    python -m benchmarks.bench_ppo [--updates 8] [--threads 2] [--env-steps 2048]
+    python -m benchmarks.bench_ppo [--updates 8] [--threads 1] [--env-steps 2048]
 
 CleanRL's settings (`runtime.learn.ppo.PPOConfig`'s defaults: 8 envs x 128 steps, 4 epochs x 4
-minibatches, Nature CNN); the training figures exclude making and resetting the envs. The load average
-is printed before and after: the machines are shared, and a busy neighbour slows a 2-thread run a lot.
+minibatches, Nature CNN); the training figures exclude making and resetting the envs. One torch thread
+by default, as the study trains (one thread per worker process). The load average is printed before
+and after: the machines are shared, and beside a busy neighbour a 2-thread run is several times slower
+(measured: the env's frame resize alone went from 0.7 ms to 35 ms a step).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ SCORE = Reward(terms=(RewardTerm(coef=1.0, event=Event(name="score", args={})),)
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--updates", type=int, default=8, help="PPO updates of 1024 agent steps")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--env-steps", type=int, default=2048, help="agent steps of the env-alone measurement")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)

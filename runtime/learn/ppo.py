@@ -128,8 +128,9 @@ class PPOConfig:
 
     @classmethod
     def cpu(cls, **overrides: Any) -> PPOConfig:
-        """CleanRL's Atari settings at 1M agent steps (4M frames, 976 updates): about 35 minutes at
-        the ~490 steps/s measured on a 2-core machine (benchmarks/bench_ppo.py)."""
+        """CleanRL's Atari settings at 1M agent steps (4M frames, 976 updates): about an hour at the
+        ~270 agent steps/s benchmarks/bench_ppo.py measured on Road Runner with one torch thread on a
+        busy 2-core machine (the learner is ~70% of it)."""
         return replace(cls(total_steps=1_000_000), **overrides)
 
     @classmethod
@@ -294,7 +295,7 @@ def train_ppo(
         agent = ActorCritic(actor)
         agent.orthogonal_init()
     agent.to(device, memory_format=torch.channels_last if agent.channels_last else torch.contiguous_format)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=config.lr, eps=config.adam_eps)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=config.lr, eps=config.adam_eps, fused=True)
 
     n, steps, batch, minibatch = config.num_envs, config.num_steps, config.batch_size, config.minibatch_size
     obs_buf = np.zeros((steps, n, *space.shape), space.dtype)
