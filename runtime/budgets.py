@@ -105,13 +105,14 @@ _ATARI_CPU = Budget(
     ppo=PPOConfig.cpu(total_steps=100_000),
     eval_episodes=10,
     fusion_episodes=8,
-    vae=VAEConfig(max_epochs=60, min_epochs=10, patience=5, batch_size=128),
+    vae=VAEConfig(max_epochs=20, min_epochs=8, patience=4, batch_size=128, max_states=3_000),
     fusion=FusionConfig(epochs=20, batch_size=256),
     latent_dim=32,
     max_episode_frames=8_000,
 )
-"""Road Runner end to end in about 90 minutes on 2 cores: 100k agent steps (400k frames) per policy,
-episodes capped at 8,000 frames (2,000 agent steps), 10 evaluation episodes per cell."""
+"""Road Runner end to end in about 90 minutes on 2 cores: 100k agent steps (400k frames, 97 updates) per
+PPO policy, episodes capped at 8,000 frames (2,000 agent steps), 8 fusion-data episodes, the image VAE
+fitted on 3,000 of their states, 10 evaluation episodes per cell."""
 
 ATARI_BUDGETS: dict[str, Budget] = {
     "smoke": Budget(
@@ -135,7 +136,7 @@ ATARI_BUDGETS: dict[str, Budget] = {
         ppo=PPOConfig(total_steps=2_500_000),
         eval_episodes=None,
         fusion_episodes=100,
-        vae=VAEConfig(max_epochs=100, min_epochs=10, patience=10, batch_size=128),
+        vae=VAEConfig(max_epochs=100, min_epochs=10, patience=10, batch_size=128, max_states=20_000),
         fusion=FusionConfig(epochs=40, batch_size=256),
         latent_dim=32,
         seeds=3,

@@ -149,9 +149,17 @@ class VAEConfig:
     batch_size: int = 128
     lr: float = 1e-3
     beta: float = 1.0
+    max_states: int | None = None
+    """Fit on a seeded subsample of at most this many states (None: all). The image VAE costs about 0.5
+    GFLOP per state and epoch (forward and backward), so Atari budgets fit it on a subsample; every
+    state is still embedded."""
     seed: int = 0
     """Seeds the split, the shuffling and the reparameterisation noise when `fit_vae` gets no generator."""
 
+
+CHUNK = 1024
+"""States per forward pass where a whole set is encoded (memory: the image VAE's first feature map alone
+is 225 KB a state)."""
 
 ACTIVE_UNIT_VARIANCE = 0.01
 """A latent unit is active when its posterior mean varies across states by more than this (Burda et
@@ -209,6 +217,8 @@ def fit_vae(
     if generator is None:
         generator = torch.Generator().manual_seed(config.seed)
     order = torch.randperm(n, generator=generator, device=generator.device).to(observations.device)
+    if config.max_states is not None and n > config.max_states:
+        order, n = order[:config.max_states], config.max_states
     n_val = int(n * config.val_fraction) if n * config.val_fraction >= 1 else 0
     val, train = observations[order[:n_val]], observations[order[n_val:]]
     if n_val == 0:
@@ -224,8 +234,8 @@ def fit_vae(
             loss.backward()
             optimizer.step()
         vae.eval()
-        with torch.no_grad():
-            val_loss = vae.loss(val, config.beta).item()  # eval mode: decodes the posterior mean, no noise
+        with torch.no_grad():  # eval mode: decodes the posterior mean, no noise
+            val_loss = sum(vae.loss(chunk, config.beta).item() * len(chunk) for chunk in val.split(CHUNK)) / len(val)
         epochs = epoch + 1
         if progress is not None:
             progress(epoch, val_loss)
@@ -237,7 +247,7 @@ def fit_vae(
                 break
     vae.load_state_dict(best_state)
     with torch.no_grad():
-        mu = vae.encode(train)[0]
+        mu = torch.cat([vae.encode(chunk)[0] for chunk in train.split(CHUNK)])
         vae.z_loc.copy_(mu.mean(dim=0))
         std = mu.std(dim=0).nan_to_num(1.0) if len(mu) > 1 else torch.ones_like(mu[0])
         # Only active units are scaled: dividing an inactive unit by its tiny spread would hand the state node

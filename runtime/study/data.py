@@ -31,7 +31,7 @@ from torch import Tensor
 from runtime.attacks import make_attack
 from runtime.bind import RulePolicy
 from runtime.envs import to_unit_float
-from runtime.fusion.vae import MLPVAE, VAE, ConvVAE, fit_vae
+from runtime.fusion.vae import CHUNK, MLPVAE, VAE, ConvVAE, fit_vae
 from runtime.logs import Progress
 from runtime.methods import aux_distributions
 from runtime.policies import freeze, load_into, save_checkpoint
@@ -106,10 +106,11 @@ def collect(plan: StudyPlan, policies: Policies) -> FusionData:
                 actions = torch.where(explore, random, actions)
             obs, *_ = env.step(actions.numpy())
         x = torch.cat(states)
-        targets = main(x).argmax(dim=1)  # eq. 7's label: the greedy action on the clean observation
+        targets = torch.cat([main(c).argmax(dim=1) for c in x.split(CHUNK)])  # eq. 7's label: the clean greedy action
     x, targets = x.to(plan.device), targets.to(plan.device)
     with torch.no_grad():
-        aux_probs = aux_distributions([policies.aux[n].net.to(plan.device) for n in plan.aux_names], x)
+        aux = [policies.aux[n].net.to(plan.device) for n in plan.aux_names]
+        aux_probs = torch.cat([aux_distributions(aux, c) for c in x.split(CHUNK)])
     info = {"mode": mode, "episodes": plan.budget.fusion_episodes, "states": len(x),
             "distinct_states": len(torch.unique(x.flatten(1), dim=0))}
     how = _HOW[mode] + (f" of radius {eps:g}" if mode == "noise" else "")
@@ -151,7 +152,7 @@ def fit_state_encoder(plan: StudyPlan, data: FusionData) -> StateEncoder:
                     info["recon"], info["mean_image"], info["active_units"])
     freeze(vae)
     with torch.no_grad():
-        z = vae.embed(data.obs)
+        z = torch.cat([vae.embed(c) for c in data.obs.split(CHUNK)])
     return StateEncoder(vae=vae, z=z, key=artifact.path.name, info=info)
 
 
