@@ -102,17 +102,18 @@ BUDGETS: dict[str, Budget] = {  # keyed as kprlang.registry.BUDGETS (a test hold
 _ATARI_CPU = Budget(
     name="cpu",
     dqn=DQNConfig.cpu(),
-    ppo=PPOConfig.cpu(total_steps=100_000),
-    eval_episodes=10,
+    ppo=PPOConfig.cpu(total_steps=61_440),
+    eval_episodes=8,
     fusion_episodes=8,
     vae=VAEConfig(max_epochs=20, min_epochs=8, patience=4, batch_size=128, max_states=3_000),
     fusion=FusionConfig(epochs=20, batch_size=256),
     latent_dim=32,
-    max_episode_frames=8_000,
+    max_episode_frames=6_000,
 )
-"""Road Runner end to end in about 90 minutes on 2 cores: 100k agent steps (400k frames, 97 updates) per
-PPO policy, episodes capped at 8,000 frames (2,000 agent steps), 8 fusion-data episodes, the image VAE
-fitted on 3,000 of their states, 10 evaluation episodes per cell."""
+"""Road Runner end to end in about 90 minutes on 2 cores: 61,440 agent steps (245,760 frames, 60 PPO
+updates) per policy, episodes capped at 6,000 frames (1,500 agent steps), 8 fusion-data episodes, the
+image VAE fitted on 3,000 of their states, 8 evaluation episodes per cell. Measured on the 2-core Xeon:
+one plain PPO policy about 6 minutes beside another worker, the adversarial one about 6x that."""
 
 ATARI_BUDGETS: dict[str, Budget] = {
     "smoke": Budget(

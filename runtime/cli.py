@@ -1,4 +1,4 @@
-"""`kprc run`, registered with `kprlang.cli` through the ``kprlang.commands`` entry point group, so the
+"""`kprc run` and `kprc table`, registered with `kprlang.cli` through the ``kprlang.commands`` entry point group, so the
 compiler package never imports the runtime. Importing this module imports no torch: the study is
 imported when the command runs."""
 
@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from kprlang.compiler import compile_file
 from kprlang.diagnostics import render_text
@@ -34,6 +35,36 @@ def cmd_run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("kprc run: interrupted; rerun the same command to resume from the cached artifacts", file=sys.stderr)
         return 130
+    return 0
+
+
+def cmd_table(args: argparse.Namespace) -> int:
+    """The paper's table 1 layout over finished runs (one per game), from their results.json."""
+    from pydantic import ValidationError
+
+    from runtime.report import RETENTION_NOTE, table1
+    from runtime.results import Results
+
+    runs = []
+    for folder in args.runs:
+        path = Path(folder) / "results.json"
+        try:
+            runs.append(Results.model_validate_json(path.read_text(encoding="utf-8")))
+        except OSError as e:
+            print(f"kprc table: {path}: cannot read it ({e.strerror}); is {folder} a finished run?", file=sys.stderr)
+            return 2
+        except ValidationError as e:
+            print(f"kprc table: {path}: not a results file of this version ({e.error_count()} errors)", file=sys.stderr)
+            return 2
+    budgets = ", ".join(f"{r.env} {r.budget} (seeds {','.join(map(str, r.seeds))}, {r.episodes} episodes)" for r in runs)
+    text = "\n".join([f"# Table 1: {len(runs)} studies", "", budgets + ".", "", RETENTION_NOTE, "",
+                      *(part for target in args.targets for part in
+                        (f"## target = {target}", "", table1(runs, target), "")), ])
+    if args.out:
+        from kprlang.files import write_text_atomic
+        write_text_atomic(Path(args.out), text)
+    else:
+        print(text)
     return 0
 
 
@@ -66,3 +97,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     u.add_argument("--episodes", type=int, default=None, help="evaluation episodes per condition (override)")
     u.add_argument("--no-progress", action="store_true", help="no progress output on the console")
     u.set_defaults(func=cmd_run)
+
+    t = sub.add_parser("table", help="the paper's table 1 over finished runs (one per game)",
+                       description="Render the paper's table 1 layout (methods x games, benign and every attack at "
+                       "each study's eps, raw returns with retention) from the results.json of finished runs.")
+    t.add_argument("runs", metavar="RUN_DIR", nargs="+")
+    t.add_argument("--target", dest="targets", action="append", choices=("main", "self"), default=None,
+                   help="attack target (repeatable; default: main and self)")
+    t.add_argument("--out", metavar="FILE", default=None, help="write the markdown here (default: stdout)")
+    t.set_defaults(func=lambda a: cmd_table(argparse.Namespace(**{**vars(a), "targets": a.targets or ["main", "self"]})))

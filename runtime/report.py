@@ -8,7 +8,11 @@ Every file is written atomically; the figures are matplotlib (Agg) PNGs:
 * ``return_vs_eps_<attack>_<target>.png``: normalised return of every method against eps (the raw
   return where normalisation is undefined);
 * ``flip_rate_<target>.png``: the fraction of decisions each attack changed, per method, at the study's eps;
-* ``learning_curve_<policy>.png``: each trained policy's episodic return and TD loss against env steps.
+* ``learning_curve_<policy>.png``: each trained policy's episodic return and loss (DQN's TD loss, PPO's
+  value loss) against env steps (Atari: emulator frames).
+
+`table1` renders the paper's table 1 layout (raw returns with retention) for one study or, through
+``kprc table RUN_DIR...``, for several (one per game).
 """
 
 from __future__ import annotations
@@ -152,6 +156,63 @@ def _levels_table(results: Results, program: ir.Program) -> str:
     return "\n".join(lines)
 
 
+RETENTION_NOTE = ("Each cell: the mean return over seeds and episodes (its standard error over episodes with one "
+                  "seed, over seeds with several) · retention, the attacked mean over the same method's benign "
+                  "mean (meaningful while returns stay positive, as Atari scores do). Every attack at the study's "
+                  "eps; best mean per game and column in bold.")
+
+
+def table1(runs: list[Results], target: str = "main") -> str:
+    """The paper's table 1 layout over one or more studies (one per game): a line per (method, game),
+    benign then each attack at the study's eps, cells ``mean (stderr) · retention`` (`RETENTION_NOTE`)."""
+    attacks = list(dict.fromkeys(a for r in runs for a in (c.attack for c in r.summary) if a != "none"))
+    lines = ["| method | game | benign | " + " | ".join(attack_name(a) for a in attacks) + " |",
+             "|" + "---|" * (3 + len(attacks))]
+    for results in runs:
+        eps = {c.eps for c in results.summary if c.attack != "none" and c.target == target}
+        study_eps = min(eps) if len(eps) == 1 else _study_eps(results)
+        cells: dict[str, dict[str, tuple[float, float]]] = {}
+        for key in ["none", *attacks]:
+            for m in _methods(results):
+                rows = [r for r in results.rows if label(r, results) == m and r.attack == key
+                        and (key == "none" or (r.target == target and r.eps == study_eps))]
+                if rows:
+                    cells.setdefault(m, {})[key] = _mean_and_error(rows)
+        best = {k: max((v[k][0] for v in cells.values() if k in v), default=None) for k in ["none", *attacks]}
+        for i, (m, by_attack) in enumerate(cells.items()):
+            benign = by_attack.get("none", (float("nan"), 0.0))[0]
+            out = [m, results.env if i == 0 else ""]
+            for k in ["none", *attacks]:
+                if k not in by_attack:
+                    out.append("")
+                    continue
+                mean, err = by_attack[k]
+                text = f"{mean:.1f} ({err:.1f})"
+                if k != "none":
+                    text += f" · {100 * mean / benign:.0f}%" if benign > 0 else " · n/a"
+                out.append(f"**{text}**" if mean == best[k] else text)
+            lines.append("| " + " | ".join(out) + " |")
+    return "\n".join(lines)
+
+
+def _study_eps(results: Results) -> float:
+    """The eps the study was run at: the one most cells were evaluated at (the sweep adds the others)."""
+    counts: dict[float, int] = {}
+    for r in results.rows:
+        if r.attack != "none":
+            counts[r.eps] = counts.get(r.eps, 0) + 1
+    return max(counts, key=lambda e: (counts[e], -e))
+
+
+def _mean_and_error(rows: list[Row]) -> tuple[float, float]:
+    """Rows of one cell over seeds and draws -> (mean return, its standard error: over episodes with one
+    seed and draw, else over the rows)."""
+    means = [r.mean_return for r in rows]
+    if len(rows) == 1:
+        return means[0], rows[0].stderr
+    return float(np.mean(means)), float(np.std(means, ddof=1) / math.sqrt(len(means)))
+
+
 def _markdown(results: Results, program: ir.Program) -> str:
     exp = program.experiment
     seeds = ", ".join(map(str, results.seeds))
@@ -180,6 +241,9 @@ def _markdown(results: Results, program: ir.Program) -> str:
         parts += ["", f"## Table: every attack at eps = {exp.eps:g}, target = {target}", "",
                   f"Over {results.episodes} episodes per cell; {what}.", "",
                   _paper_table(results, target, exp.attacks, exp.eps)]
+    for target in exp.targets:
+        parts += ["", f"## Raw returns with retention, target = {target}", "", RETENTION_NOTE, "",
+                  table1([results], target)]
     for target in exp.targets:
         parts += ["", f"## Aggregate: interquartile mean over the attacks at eps = {exp.eps:g}, target = {target}", "",
                   f"The IQM of the {score} over every (seed, attack), with a stratified bootstrap 95% interval "
@@ -210,16 +274,18 @@ def _figure_names(results: Results, program: ir.Program) -> list[str]:
     return names + ["learning_curve_<policy>.png"]
 
 
-def _learning_curve(name: str, curve: Path) -> bytes:
+def _learning_curve(name: str, curve: Path, frame_skip: int = 1) -> bytes:
+    """Episodic return and the loss against training steps (emulator frames where ``frame_skip`` > 1)."""
     import matplotlib.pyplot as plt
 
     metrics = read_metrics(curve)
+    steps = [frame_skip * x for x in metrics.get("global_step", [])]
     loss = next((k for k in ("losses/td_loss", "losses/value_loss") if k in metrics), None)  # DQN's, PPO's
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
     for ax, key in zip(axes, ("charts/episodic_return", loss)):
         if key is not None and key in metrics:
-            ax.plot(metrics["global_step"], metrics[key], marker="." if len(metrics[key]) < 3 else None)
-        ax.set_xlabel("agent steps (all envs)")
+            ax.plot(steps, metrics[key], marker="." if len(metrics[key]) < 3 else None)
+        ax.set_xlabel("emulator frames (all envs)" if frame_skip > 1 else "agent steps (all envs)")
         ax.set_title(key or "no loss logged")
     fig.suptitle(name)
     return _png(fig)
@@ -343,5 +409,6 @@ def write_report(results: Results, program: ir.Program, run_dir: Path, curves: d
     for name, data in _figures(results, program).items():
         write_bytes_atomic(run_dir / "figures" / name, data)
     for name, curve in curves.items():
-        write_bytes_atomic(run_dir / "figures" / f"learning_curve_{name}.png", _learning_curve(name, curve))
+        write_bytes_atomic(run_dir / "figures" / f"learning_curve_{name}.png",
+                           _learning_curve(name, curve, int(program.env.params.get("frame_skip", 1))))
     write_text_atomic(run_dir / "report.md", _markdown(results, program))

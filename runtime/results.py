@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict
+import math
+from typing import Annotated
+
+from pydantic import BaseModel, BeforeValidator, ConfigDict
+
+MaybeNan = Annotated[float, BeforeValidator(lambda v: math.nan if v is None else v)]
+"""A float that JSON writes as null when it is NaN (an undefined normalised return) and reads back as NaN."""
 
 
 class Row(BaseModel):
@@ -24,8 +30,8 @@ class Row(BaseModel):
     stderr: float
     success_rate: float | None
     """None where the env's episodes have no success (Atari)."""
-    normalized_return: float
-    """``(R - R_random) / (R_main_benign - R_random)``."""
+    normalized_return: MaybeNan
+    """``(R - R_random) / (R_main_benign - R_random)``; NaN where the main policy is not above random."""
     flip_rate: float
     """Fraction of decisions the attack changed (0 benign)."""
     seed: int
