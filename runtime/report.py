@@ -175,7 +175,8 @@ def table1(runs: list[Results], target: str = "main") -> str:
         for key in ["none", *attacks]:
             for m in _methods(results):
                 rows = [r for r in results.rows if label(r, results) == m and r.attack == key
-                        and (key == "none" or (r.target == target and r.eps == study_eps))]
+                        and (key == "none" or (r.eps == study_eps and (r.target == target or (
+                            r.method == "main" and r.target == "main"))))]  # on main, target self is main
                 if rows:
                     cells.setdefault(m, {})[key] = _mean_and_error(rows)
         best = {k: max((v[k][0] for v in cells.values() if k in v), default=None) for k in ["none", *attacks]}
@@ -206,7 +207,7 @@ def _study_eps(results: Results) -> float:
 
 def _mean_and_error(rows: list[Row]) -> tuple[float, float]:
     """Rows of one cell over seeds and draws -> (mean return, its standard error: over episodes with one
-    seed and draw, else over the rows)."""
+    seed and draw, else over the rows, seeds and draws alike)."""
     means = [r.mean_return for r in rows]
     if len(rows) == 1:
         return means[0], rows[0].stderr

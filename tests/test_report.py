@@ -1,0 +1,59 @@
+"""The paper's table 1 layout (`runtime.report.table1`, `kprc table`): raw returns with retention, per game."""
+
+from __future__ import annotations
+
+import json
+
+from kprlang.cli import main as kprc
+from runtime.report import table1
+from runtime.results import Results, Row
+from runtime.stats import summarise
+
+
+def _row(method: str, attack: str, mean: float, target: str | None = None, level: str | None = None) -> Row:
+    return Row(method=method, level=level, attack=attack, eps=0.0 if attack == "none" else 0.01, target=target,
+               episodes=2, mean_return=mean, stderr=1.5, success_rate=None, normalized_return=float("nan"),
+               flip_rate=0.0, seed=0, budget="smoke")
+
+
+def _results(env: str, rows: list[Row]) -> Results:
+    summary, aggregates = summarise(rows, 0.01, ["fgsm"], ["main", "self"])
+    return Results(program=f"{env}.kpr", env=env, budget="smoke", seed=0, seeds=(0,), device="cpu", episodes=2,
+                   ensemble_size=5, random_return=0.0, rows=tuple(rows), summary=summary, aggregates=aggregates,
+                   timings={}, training={}, machine={})
+
+
+RIVER = _results("riverraid", [
+    _row("main", "none", 800.0), _row("main", "fgsm", 200.0, "main"),
+    _row("kpr", "none", 1000.0, level="paper"), _row("kpr", "fgsm", 750.0, "main", "paper"),
+    _row("kpr", "fgsm", 100.0, "self", "paper"),
+])
+SPACE = _results("spaceinvaders", [_row("main", "none", 0.0), _row("main", "fgsm", 0.0, "main")])
+
+
+def test_table1_gives_raw_returns_with_retention_per_game():
+    text = table1([RIVER, SPACE], "main")
+    lines = text.splitlines()
+    assert lines[0] == "| method | game | benign | FGSM |"
+    assert "| main policy | riverraid | 800.0 (1.5) | 200.0 (1.5) · 25% |" in lines
+    assert "| KPR (paper) |  | **1000.0 (1.5)** | **750.0 (1.5) · 75%** |" in lines  # best per game, in bold
+    assert "| main policy | spaceinvaders | **0.0 (1.5)** | **0.0 (1.5) · n/a** |" in lines  # no retention of 0
+
+
+def test_table1_target_self_reads_the_main_policys_own_attack():
+    lines = table1([RIVER], "self").splitlines()
+    assert "| main policy | riverraid | 800.0 (1.5) | **200.0 (1.5) · 25%** |" in lines
+    assert "| KPR (paper) |  | **1000.0 (1.5)** | 100.0 (1.5) · 10% |" in lines
+
+
+def test_kprc_table_reads_run_directories(tmp_path, capsys):
+    for r in (RIVER, SPACE):
+        (tmp_path / r.env).mkdir()
+        (tmp_path / r.env / "results.json").write_text(r.model_dump_json())
+    assert json.loads((tmp_path / "spaceinvaders" / "results.json").read_text())["rows"][0]["normalized_return"] is None
+    out = tmp_path / "table1.md"
+    assert kprc(["table", str(tmp_path / "riverraid"), str(tmp_path / "spaceinvaders"), "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "## target = main" in text and "## target = self" in text and "spaceinvaders smoke" in text
+    assert kprc(["table", str(tmp_path / "nowhere")]) == 2
+    assert "nowhere/results.json: cannot read it" in capsys.readouterr().err
