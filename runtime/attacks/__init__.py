@@ -1,5 +1,6 @@
 """Observation attacks (paper appendix D) in plain torch: untargeted, L-inf bounded, pixels kept in
-[0, 1], the label the victim's own clean action, every random draw from the attack's own generator.
+[0, 1], the label the victim's own clean action, every random draw from the attack's own generator, on
+that generator's device (a CUDA generator draws on the GPU; the observations may live anywhere).
 
 Every attack is called as ``attack(model, obs) -> obs_adv`` with ``model`` mapping ``(B, ...)``
 observations to ``(B, |A|)`` logits. `make_attack` builds one by the name a .kpr file uses.

@@ -54,7 +54,7 @@ class PGD:
                 labels = model(x0).argmax(dim=1)
         x = x0.clone()
         if self.random_start:
-            noise = torch.rand(x0.shape, generator=self.generator, dtype=x0.dtype).to(x0.device)
+            noise = torch.rand(x0.shape, generator=self.generator, dtype=x0.dtype, device=self.generator.device).to(x0.device)
             x = (x0 + (2 * noise - 1) * self.eps).clamp_(0.0, 1.0)
         for _ in range(self.steps):
             x.requires_grad_(True)

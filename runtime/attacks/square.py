@@ -54,7 +54,7 @@ class Square:
         return self.p_init / 2**halvings
 
     def _signs(self, shape: tuple[int, ...], device) -> Tensor:
-        return (torch.randint(0, 2, shape, generator=self.generator) * 2 - 1).to(device)
+        return (torch.randint(0, 2, shape, generator=self.generator, device=self.generator.device) * 2 - 1).to(device)
 
     @torch.no_grad()
     def __call__(self, model: Callable[[Tensor], Tensor], obs: Tensor, labels: Tensor | None = None) -> Tensor:
@@ -71,8 +71,8 @@ class Square:
             if not active.any():
                 break
             side = max(1, min(h, w, round(math.sqrt(self.p_at(i) * h * w))))
-            r = int(torch.randint(0, h - side + 1, (1,), generator=self.generator))
-            col = int(torch.randint(0, w - side + 1, (1,), generator=self.generator))
+            r = int(torch.randint(0, h - side + 1, (1,), generator=self.generator, device=self.generator.device))
+            col = int(torch.randint(0, w - side + 1, (1,), generator=self.generator, device=self.generator.device))
             signs = self._signs((b, c, 1, 1), x0.device).to(x0.dtype)  # drawn for the whole batch: the
             if bool(active.all()):                                    # stream does not depend on who is left
                 # Every sample still standing (the common case against a robust victim): the same

@@ -42,17 +42,17 @@ class AdversarialConfig:
 class UnionAdversary:
     """Perturbs a minibatch with an attack drawn uniformly from ``config.attacks``.
 
-    One `torch.Generator` (seeded by ``config.seed``) draws both the attack and the attacks' own random
-    numbers, so a training run is a pure function of its seeds.
+    One `torch.Generator` (seeded by ``config.seed``, on ``device``) draws both the attack and the attacks'
+    own random numbers, so a training run is a pure function of its seeds.
     """
 
-    def __init__(self, config: AdversarialConfig) -> None:
+    def __init__(self, config: AdversarialConfig, device: str | torch.device = "cpu") -> None:
         if not config.attacks:
             raise ValueError("adversarial training needs at least one attack")
         if not 0.0 <= config.clean_weight <= 1.0:
             raise ValueError(f"clean_weight must be in [0, 1], got {config.clean_weight!r}")
         self.config = config
-        self.generator = torch.Generator().manual_seed(config.seed)
+        self.generator = torch.Generator(device=device).manual_seed(config.seed)
         self.attacks = [make_attack(name, config.eps, self.generator, config.settings) for name in config.attacks]
         self.counts = dict.fromkeys(config.attacks, 0)
         """How many minibatches each attack perturbed."""
@@ -63,6 +63,6 @@ class UnionAdversary:
 
     def __call__(self, model: nn.Module, obs: Tensor) -> Tensor:
         """``obs`` ``(B, ...)`` in [0, 1] -> perturbed ``(B, ...)``, detached, within the eps ball."""
-        i = int(torch.randint(len(self.attacks), (1,), generator=self.generator))
+        i = int(torch.randint(len(self.attacks), (1,), generator=self.generator, device=self.generator.device))
         self.counts[self.config.attacks[i]] += 1
         return self.attacks[i](model, obs)

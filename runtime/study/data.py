@@ -172,7 +172,8 @@ def attacked_states(plan: StudyPlan, policies: Policies, data: FusionData, encod
     observations; their labels are the clean states' (``data.targets``)."""
     spec = attack_spec(plan, policies)
     main = policies.main.net.to(plan.device)
-    attack = make_attack(spec["attack"], spec["eps"], torch.Generator().manual_seed(spec["seed"]), plan.budget.attacks)
+    attack = make_attack(spec["attack"], spec["eps"], torch.Generator(device=plan.device).manual_seed(spec["seed"]),
+                         plan.budget.attacks)
     adv = attack(main, data.obs)
     with torch.no_grad():
         aux_probs = aux_distributions([policies.aux[n].net.to(plan.device) for n in plan.aux_names], adv)

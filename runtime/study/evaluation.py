@@ -61,7 +61,7 @@ def _evaluate(cell: EvalCell) -> dict:
     perturb = None
     if cell.attack != "none":
         victim = ctx.main if cell.target == "main" else decider.logits
-        attacker = make_attack(cell.attack, cell.eps, torch.Generator().manual_seed(
+        attacker = make_attack(cell.attack, cell.eps, torch.Generator(device=ctx.device).manual_seed(
             derive_seed(ctx.seed, cell.attack, cell.eps)), ctx.attacks)
         perturb = lambda x: attacker(victim, x)  # noqa: E731
     env = ctx.adapter.make(ctx.reward, ctx.n_eval, ctx.eval_seed, autoreset=False)

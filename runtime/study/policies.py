@@ -38,6 +38,8 @@ class TrainJob:
     adapter: EnvAdapter
     artifact: Artifact
     adversarial: AdversarialConfig | None = None
+    device: str = "cpu"
+    """Where the learner runs (the study's ``--device``; the checkpoint is written from the CPU)."""
 
     @property
     def curve_path(self):
@@ -96,20 +98,21 @@ def train_job(plan: StudyPlan, task: ir.Task, member: int = 0, adversarial: floa
         "env": plan.adapter.cache_key(), "reward": str(task.reward), "learner": task.policy.learner,
         "config": config, "adversarial": adv})
     return TrainJob(task=name, reward=task.reward, config=config, adapter=plan.adapter, artifact=artifact,
-                    adversarial=adv)
+                    adversarial=adv, device=plan.device)
 
 
 def _train(job: TrainJob) -> None:
     """Worker: train one policy; write its training curve, then its checkpoint (atomically). PPO resumes
     from its resume file where a killed run left one, and deletes it once the policy is written."""
-    adversary = UnionAdversary(job.adversarial) if job.adversarial is not None else None
+    adversary = UnionAdversary(job.adversarial, job.device) if job.adversarial is not None else None
     curve = MetricRows()
     make_env = lambda n, rng: job.adapter.make(job.reward, n, rng)  # noqa: E731
     if isinstance(job.config, PPOConfig):
         job.resume_path.parent.mkdir(parents=True, exist_ok=True)
-        net, info = train_ppo(make_env, job.config, log=curve, adversary=adversary, checkpoint=job.resume_path)
+        net, info = train_ppo(make_env, job.config, job.device, log=curve, adversary=adversary,
+                              checkpoint=job.resume_path)
     else:
-        net, info = train_dqn(make_env, job.config, log=curve, adversary=adversary)
+        net, info = train_dqn(make_env, job.config, job.device, log=curve, adversary=adversary)
     meta = {"task": job.task, "reward": str(job.reward), "config": dataclasses.asdict(job.config),
             "train_return": info["train_return"], "seconds": info["seconds"], "updates": info["updates"]}
     if adversary is not None:
