@@ -8,8 +8,11 @@ worker, not once per job, and read there with `worker_context`.
 
 from __future__ import annotations
 
+import os
 import pickle
 import sys
+import threading
+import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, Callable, Sequence, TypeVar
 
@@ -27,9 +30,21 @@ def worker_context() -> Any:
     return _CONTEXT[0]
 
 
-def _init(context: bytes | Any, import_paths: Sequence[str]) -> None:
+def _exit_with(parent: int) -> None:
+    """Exit this worker once its parent is gone: a study killed by a signal its pool cannot see
+    (SIGKILL, ``pkill``) must not leave workers training on (measured: they kept writing into the run
+    directory of the next run)."""
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(1)
+
+
+def _init(context: bytes | Any, import_paths: Sequence[str], worker: bool = False) -> None:
     """Set up a worker: one torch thread, ``import_paths`` on ``sys.path`` (for `rule(...)` policies),
-    then the context (unpickled only after the paths are there)."""
+    then the context (unpickled only after the paths are there); a worker process also watches its
+    parent (`_exit_with`)."""
+    if worker:
+        threading.Thread(target=_exit_with, args=(os.getppid(),), daemon=True).start()
     torch.set_num_threads(1)
     for folder in import_paths:
         if folder not in sys.path:
@@ -52,7 +67,7 @@ def run_parallel(fn: Callable[[J], R], jobs: Sequence[J], workers: int, on_done:
         return
     spawn = torch.multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=spawn, initializer=_init,
-                             initargs=(pickle.dumps(context), list(import_paths))) as pool:
+                             initargs=(pickle.dumps(context), list(import_paths), True)) as pool:
         futures = {pool.submit(fn, job): job for job in jobs}
         for future in as_completed(futures):
             on_done(futures[future], future.result())

@@ -1,0 +1,50 @@
+"""`runtime.parallel`: worker processes do not outlive a study killed by a signal its pool cannot see."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+SCRIPT = """
+import sys, time, os
+from runtime.parallel import run_parallel
+
+def job(path):
+    open(path, "w").write(str(os.getpid()))
+    time.sleep(120)
+
+if __name__ == "__main__":
+    folder = sys.argv[1]
+    run_parallel(job, [f"{folder}/a", f"{folder}/b"], 2, lambda j, r: None)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with open(f"/proc/{pid}/stat") as f:  # a zombie waiting for its reaper has exited too
+        return f.read().split()[2] != "Z"
+
+
+def test_workers_exit_when_the_parent_is_killed(tmp_path: Path):
+    script = tmp_path / "study.py"
+    script.write_text(SCRIPT)
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parent.parent)}
+    parent = subprocess.Popen([sys.executable, str(script), str(tmp_path)], env=env)
+    deadline = time.time() + 60
+    while time.time() < deadline and not ((tmp_path / "a").exists() and (tmp_path / "b").exists()):
+        time.sleep(0.2)
+    workers = [int((tmp_path / n).read_text()) for n in "ab"]
+    assert all(_alive(w) for w in workers)
+    os.kill(parent.pid, signal.SIGKILL)  # the parent alone: its workers are not signalled
+    parent.wait()
+    deadline = time.time() + 15
+    while time.time() < deadline and any(_alive(w) for w in workers):
+        time.sleep(0.2)
+    assert not any(_alive(w) for w in workers)
