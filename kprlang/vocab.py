@@ -144,10 +144,11 @@ _ATARI_EVENTS = (
 
 
 def _atari(name: str, game: str, actions: tuple[str, ...], points: tuple[int, ...], eps: float,
-           events: tuple[EventSig, ...] = (), doc: str = "", points_doc: str = "") -> EnvVocab:
+           events: tuple[EventSig, ...] = (), doc: str = "", points_doc: str = "", lives_doc: str = "") -> EnvVocab:
     score, by_points, life = _ATARI_EVENTS
     by_points = by_points.model_copy(update={"args": (EventArg(name="n", values=points, type="int"),),
                                              "doc": f"{by_points.doc}; {points_doc}"})
+    life = life.model_copy(update={"doc": f"{life.doc}; {lives_doc}"})
     return EnvVocab(
         name=name,
         gym_id=f"ALE/{game}-v5",
@@ -171,6 +172,8 @@ ROADRUNNER = _atari(
     points_doc="Road Runner pays every score 100 a frame from a debt counter (RAM byte 54: a streak's j-th seed "
                "pile owes 100 j up to 1000, a coyote hit 1000), so each scoring frame is 100 and points(n) "
                "identifies nothing: use seed_eaten",
+    lives_doc="a life is lost to a truck on the road, to the coyote catching the bird, and on level 2 to rock "
+              "columns scrolling in (observed over 40,000 frames), not only to cars",
 )
 RIVERRAID = _atari(
     "riverraid", "Riverraid", _ATARI_FULL_ACTIONS, (30, 60, 80, 100, 500), 0.01,
@@ -180,6 +183,8 @@ RIVERRAID = _atari(
                          "is not a refuel"),),
     points_doc="measured over 25,000 frames: tanker 30, helicopter 60, depot 80 and bridge 500 seen, never two "
                "in one frame; one step held two scoring frames, which the step's sum would have misread",
+    lives_doc="a life is lost by crashing into the riverbank, a bridge or an enemy craft, or by running out of "
+              "fuel; ale-py reports it about 80 frames after the crash",
 )
 SPACEINVADERS = _atari(
     "spaceinvaders",
@@ -189,6 +194,7 @@ SPACEINVADERS = _atari(
     0.002,
     points_doc="rows 5..30 from the bottom, the mothership 200; measured over 32,000 frames: never two in a "
                "frame or a step",
+    lives_doc="a life is lost to an alien's shot (and the game ends if the invaders land)",
 )
 
 # ---------------------------------------------------------------------------------------------------
