@@ -1,14 +1,16 @@
 """Per-decision cost of a KPR decision against the auxiliary policies' forward passes alone.
 
-The gridworld study's own setting: the "high" knowledge level of `knowledge/goalgrid.kpr` (17 auxiliary
-policies, 12 formulas), each policy the network `train_dqn` builds at the cpu budget, a 16-d state
-latent from an `MLPVAE`. A KPR decision is: the 17 aux forwards, their softmax, the VAE embedding,
-`KPRNet` and the eq. 8 vote. Both paths run in the same process, one thread, inference mode,
-interleaved; each figure is the median over repeats of the mean time of a few calls, divided by the
-batch size. Target: KPR / aux <= 1.25 (fusion adds at most 25%). Weights are untrained: the cost
-does not depend on them.
+A study's own setting (``--env``, default goalgrid): the last knowledge level of `knowledge/<env>.kpr`
+(goalgrid "high": 17 auxiliary policies, 12 formulas; the Atari files' "paper" level), each policy the
+network its learner builds (goalgrid: the cpu budget's DQN MLP; Atari: PPO's Nature CNN on 4x84x84
+frames), the state latent from the VAE the study fits (`MLPVAE`, 16-d; Atari: appendix E's `ConvVAE`,
+32-d). A KPR decision is: the aux forwards, their softmax, the VAE embedding, `KPRNet` and the eq. 8 vote;
+``kpr no state`` is the same without the VAE (the ablation). All paths run in the same process, one
+thread, inference mode, interleaved; each figure is the median over repeats of the mean time of a few
+calls, divided by the batch size. Target: KPR / aux <= 1.25 (fusion adds at most 25%). Weights are
+untrained: the cost does not depend on them.
 
-Run from the repository root: ``python -m benchmarks.bench_fusion [--repeats N]``.
+Run from the repository root: ``python -m benchmarks.bench_fusion [--env roadrunner] [--repeats N]``.
 """
 
 from __future__ import annotations
@@ -24,13 +26,14 @@ from torch import Tensor
 
 from kprlang import compile_file
 from runtime.fusion.kpr import KPRNet
-from runtime.fusion.vae import MLPVAE
+from runtime.envs import ADAPTERS
+from runtime.fusion.vae import ConvVAE, MLPVAE
 from runtime.fusion.vote import vote
 from runtime.learn.dqn import DQNConfig
+from runtime.learn.ppo import PPOConfig
 from runtime.policies import build_network
 
-KPR_FILE = Path(__file__).parent.parent / "knowledge" / "goalgrid.kpr"
-LATENT = 16
+KNOWLEDGE = Path(__file__).parent.parent / "knowledge"
 TARGET_RATIO = 1.25
 
 
@@ -44,21 +47,29 @@ def time_ms(fn: Callable[[], object], inner: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--env", default="goalgrid", choices=("goalgrid", "roadrunner", "riverraid", "spaceinvaders"))
+    parser.add_argument("--batches", default="1,1024", help="comma-separated batch sizes")
     args = parser.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
 
-    program = compile_file(KPR_FILE).program
-    high = program.rule_sets["high"]
-    size = program.env.params["size"]
-    obs_shape = (13, size, size)
-    spec = DQNConfig.cpu().network_spec(obs_shape, program.env.n_actions)
-    policies = [build_network(spec).eval() for _ in high.tasks]
-    vae = MLPVAE(obs_shape, latent_dim=LATENT).eval()
-    graphs = [f.graph for f in high.formulas]
-    net = KPRNet(program.env.n_actions, [program.main.name, *high.tasks], graphs, latent_dim=LATENT).eval()
+    program = compile_file(KNOWLEDGE / f"{args.env}.kpr").program
+    level = program.rule_sets[program.experiment.levels[-1]]
+    adapter = ADAPTERS[args.env](program.env.params)
+    obs_shape = adapter.observation_space.shape
+    conv = adapter.state_encoder == "conv"
+    config = PPOConfig() if adapter.default_learner == "ppo" else DQNConfig.cpu()
+    spec = config.network_spec(obs_shape, program.env.n_actions)
+    policies = [build_network(spec).eval() for _ in level.tasks]
+    latent = 32 if conv else 16  # the latent of the study's budgets (runtime.budgets)
+    vae = (ConvVAE(obs_shape, latent) if conv else MLPVAE(obs_shape, latent_dim=latent)).eval()
+    graphs = [f.graph for f in level.formulas]
+    net = KPRNet(program.env.n_actions, [program.main.name, *level.tasks], graphs, latent_dim=latent).eval()
+    no_state = KPRNet(program.env.n_actions, [program.main.name, *level.tasks], graphs, latent_dim=None,
+                      use_state_node=False).eval()
     sizes = sorted(g.number_of_nodes() for g in graphs)
-    print(f"{len(policies)} aux policies {spec}; {len(graphs)} formulas of {sizes[0]}-{sizes[-1]} nodes; latent {LATENT}")
+    print(f"{args.env} level {level.name}: {len(policies)} aux policies {spec}; {len(graphs)} formulas of "
+          f"{sizes[0]}-{sizes[-1]} nodes; {type(vae).__name__} latent {latent}")
 
     def aux_forward(obs: Tensor) -> list[Tensor]:
         return [policy(obs) for policy in policies]
@@ -67,15 +78,20 @@ def main() -> None:
         probs = torch.stack(aux_forward(obs), dim=1).softmax(dim=-1)
         return vote(net(probs, vae.embed(obs)).softmax(dim=-1))[1]
 
+    def kpr_no_state(obs: Tensor) -> Tensor:
+        probs = torch.stack(aux_forward(obs), dim=1).softmax(dim=-1)
+        return vote(no_state(probs, None).softmax(dim=-1))[1]
+
     with torch.inference_mode():
-        for batch in (1, 1024):
-            obs = (torch.rand(batch, *obs_shape) < 0.1).float()
+        for batch in (int(b) for b in args.batches.split(",")):
+            obs = torch.rand(batch, *obs_shape) if conv else (torch.rand(batch, *obs_shape) < 0.1).float()
             probs = torch.stack(aux_forward(obs), dim=1).softmax(dim=-1)
             z = vae.embed(obs)
             logits = net(probs, z)
             paths: dict[str, Callable[[], object]] = {
                 "aux": lambda: aux_forward(obs),
                 "kpr": lambda: kpr_decision(obs),
+                "kpr no state": lambda: kpr_no_state(obs),
                 "  vae embed": lambda: vae.embed(obs),
                 "  KPRNet": lambda: net(probs, z),
                 "  vote": lambda: vote(logits.softmax(dim=-1)),
@@ -88,12 +104,13 @@ def main() -> None:
                 for name, fn in paths.items():
                     samples[name].append(time_ms(fn, inner))
             per = {name: statistics.median(ts) / batch for name, ts in samples.items()}
-            ratio = per["kpr"] / per["aux"]
-            verdict = "meets" if ratio <= TARGET_RATIO else "misses"
             print(f"batch {batch}: ms per decision")
             for name, ms in per.items():
                 print(f"  {name:<12} {ms:.5f}")
-            print(f"  ratio kpr/aux = {ratio:.2f} ({verdict} the target <= {TARGET_RATIO})")
+            for name in ("kpr", "kpr no state"):
+                ratio = per[name] / per["aux"]
+                verdict = "meets" if ratio <= TARGET_RATIO else "misses"
+                print(f"  ratio {name}/aux = {ratio:.2f} ({verdict} the target <= {TARGET_RATIO})")
 
 
 if __name__ == "__main__":
