@@ -68,11 +68,11 @@ def _data(tmp_path: Path, mode: str):
 def test_every_mode_labels_its_clean_states_with_the_main_policys_argmax(tmp_path, mode):
     data, policies = _data(tmp_path, mode)
     with torch.no_grad():
-        assert torch.equal(data.targets, policies.main.net(data.obs).argmax(dim=1))
-        aux = torch.stack([torch.softmax(policies.aux[n].net(data.obs), -1) for n in ("T2", "T6", "T3")], dim=1)
+        assert torch.equal(data.targets, policies.main.net(data.unit()).argmax(dim=1))
+        aux = torch.stack([torch.softmax(policies.aux[n].net(data.unit()), -1) for n in ("T2", "T6", "T3")], dim=1)
     assert torch.equal(data.aux_probs, aux)
-    # the stored states are the env's clean observations: one-hot planes, no noise in them
-    assert set(data.obs.unique().tolist()) <= {0.0, 1.0}
+    # the stored states are the env's clean observations, stored as the env stores them: uint8 one-hot planes
+    assert data.obs.dtype == torch.uint8 and set(data.obs.unique().tolist()) <= {0, 1}
     assert data.info["mode"] == mode and data.info["states"] == len(data.obs)
 
 

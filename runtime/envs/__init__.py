@@ -4,7 +4,7 @@ this registers their gymnasium ids (ale-py registers the Atari ones itself on im
 import gymnasium
 
 from runtime.envs.atari import ATARI_ADAPTERS, AtariAdapter, AtariBatch
-from runtime.envs.base import EnvAdapter, to_unit_float
+from runtime.envs.base import EnvAdapter, storage_high, to_unit_float, unit_float
 from runtime.envs.goalgrid import MAIN_REWARD, GoalGridAdapter, GoalGridBatch, GoalGridEnv
 
 ADAPTERS: dict[str, type[EnvAdapter]] = {a.vocab.name: a for a in (GoalGridAdapter, *ATARI_ADAPTERS)}
@@ -15,4 +15,4 @@ for _adapter in ADAPTERS.values():
         gymnasium.register(id=_adapter.vocab.gym_id, entry_point=_adapter.entry_point)
 
 __all__ = ["ADAPTERS", "MAIN_REWARD", "AtariAdapter", "AtariBatch", "EnvAdapter", "GoalGridAdapter", "GoalGridBatch",
-           "GoalGridEnv", "to_unit_float"]
+           "GoalGridEnv", "storage_high", "to_unit_float", "unit_float"]

@@ -25,12 +25,20 @@ def to_unit_float(obs: np.ndarray, space: spaces.Box, device: str | torch.device
     """A batch of stored observations ``(B, *shape)`` as float32 in [0, 1] on ``device``: integer
     observations (uint8 frames, {0, 1} planes) are divided by the space's upper bound, exactly once,
     here at the network boundary; float observations pass as they are."""
-    x = torch.from_numpy(np.ascontiguousarray(obs)).to(device)
-    if np.issubdtype(space.dtype, np.integer):
-        high = float(np.max(space.high))
-        x = x.to(torch.float32)
-        return x if high == 1.0 else x / high
-    return x.to(torch.float32)
+    return unit_float(torch.from_numpy(np.ascontiguousarray(obs)).to(device), storage_high(space))
+
+
+def storage_high(space: spaces.Box) -> float | None:
+    """What stored integer observations of ``space`` are divided by (None: float observations)."""
+    return float(np.max(space.high)) if np.issubdtype(space.dtype, np.integer) else None
+
+
+def unit_float(x: torch.Tensor, high: float | None) -> torch.Tensor:
+    """Stored observations already in torch -> float32 in [0, 1], as `to_unit_float` computes them."""
+    if high is None:
+        return x.to(torch.float32)
+    x = x.to(torch.float32)
+    return x if high == 1.0 else x / high
 
 
 class EnvAdapter(ABC):

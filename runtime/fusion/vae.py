@@ -197,6 +197,7 @@ def fit_vae(
     config: VAEConfig,
     generator: torch.Generator | None = None,
     progress: Callable[[int, float], None] | None = None,
+    unit: Callable[[Tensor], Tensor] | None = None,
 ) -> dict[str, float]:
     """Train ``vae`` on ``observations`` ``(n, *in_shape)`` (float in ``[0, 1]``) with Adam on `VAE.loss`
     until the held-out loss stops improving (``config.patience`` epochs, after at least ``min_epochs``,
@@ -207,20 +208,24 @@ def fit_vae(
     ``generator`` (a CPU generator; built from ``config.seed`` when None) drives the split, the
     shuffling and the reparameterisation noise, so the global RNG is not used. ``progress`` is called
     after every epoch with ``(epoch, held-out loss)``. The VAE's previous train/eval mode is restored.
+    ``unit`` turns stored observations (e.g. uint8 frames) into that float input; it is applied to the
+    held-out and training states once they are chosen (``config.max_states`` of them at most).
     Returns ``{"loss": best held-out loss, "epochs": epochs run, **vae_quality(held-out states)}``.
     """
     n = observations.shape[0]
     if n == 0:
         raise ValueError("fit_vae needs at least one observation")
-    if not observations.is_floating_point():
-        raise ValueError(f"fit_vae needs float observations in [0, 1], got dtype {observations.dtype}")
+    if unit is None and not observations.is_floating_point():
+        raise ValueError(f"fit_vae needs float observations in [0, 1] (or `unit`), got dtype {observations.dtype}")
     if generator is None:
         generator = torch.Generator().manual_seed(config.seed)
     order = torch.randperm(n, generator=generator, device=generator.device).to(observations.device)
     if config.max_states is not None and n > config.max_states:
         order, n = order[:config.max_states], config.max_states
     n_val = int(n * config.val_fraction) if n * config.val_fraction >= 1 else 0
-    val, train = observations[order[:n_val]], observations[order[n_val:]]
+    val, train = observations[order[:n_val]], observations[order[n_val:n]]
+    if unit is not None:
+        val, train = unit(val), unit(train)
     if n_val == 0:
         val = train  # too few states to hold any out: stop on the training loss
     optimizer = torch.optim.Adam(vae.parameters(), lr=config.lr)

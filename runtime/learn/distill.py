@@ -4,7 +4,7 @@ trained to match the main policy's softened outputs on the states the main polic
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from torch import Tensor, nn
@@ -30,33 +30,39 @@ class DistillConfig:
     seed: int = 0
 
 
-def distill(teacher: nn.Module, spec: dict[str, Any], obs: Tensor, config: DistillConfig) -> tuple[nn.Module, dict]:
+def distill(teacher: nn.Module, spec: dict[str, Any], obs: Tensor, config: DistillConfig,
+            unit: Callable[[Tensor], Tensor] = lambda x: x, chunk: int = 1024) -> tuple[nn.Module, dict]:
     """Train a fresh ``build_network(spec)`` on ``obs`` ``(N, *in_shape)`` with the KL divergence
 
     .. math:: \\mathrm{KL}\\big(\\mathrm{softmax}(q_T(s)/\\tau) \\,\\Vert\\, \\mathrm{softmax}(q_S(s))\\big),
 
-    Adam, mini-batches shuffled by ``config.seed``. Returns the student (eval mode) and its final
-    loss and argmax agreement with the teacher on ``obs``.
+    Adam, mini-batches shuffled by ``config.seed``. ``obs`` may be stored observations (uint8 frames)
+    that ``unit`` turns into the networks' float input, a mini-batch (or ``chunk`` states) at a time.
+    Returns the student (eval mode) and its final loss and argmax agreement with the teacher on ``obs``.
     """
     generator = torch.Generator().manual_seed(config.seed)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
         student = build_network(spec).to(obs.device)
+
+    def over_chunks(net: nn.Module) -> Tensor:
+        return torch.cat([net(unit(obs[i:i + chunk])) for i in range(0, len(obs), chunk)])
+
     with torch.no_grad():
-        teacher_logits = teacher(obs)
+        teacher_logits = over_chunks(teacher)
         target = F.softmax(teacher_logits / config.temperature, dim=1)
     optimizer = torch.optim.Adam(student.parameters(), lr=config.lr)
     n = obs.shape[0]
     for _ in range(config.epochs):
         for idx in torch.randperm(n, generator=generator).split(config.batch_size):
             idx = idx.to(obs.device)
-            loss = F.kl_div(F.log_softmax(student(obs[idx]), dim=1), target[idx], reduction="batchmean")
+            loss = F.kl_div(F.log_softmax(student(unit(obs[idx])), dim=1), target[idx], reduction="batchmean")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
     student.eval()
     with torch.no_grad():
-        out = student(obs)
+        out = over_chunks(student)
         loss = F.kl_div(F.log_softmax(out, dim=1), target, reduction="batchmean").item()
         agree = (out.argmax(dim=1) == teacher_logits.argmax(dim=1)).float().mean().item()
     return student, {"loss": loss, "accuracy": agree}

@@ -24,13 +24,14 @@ from __future__ import annotations
 import dataclasses
 import logging
 from dataclasses import dataclass
+from typing import Iterator
 
 import torch
 from torch import Tensor
 
 from runtime.attacks import make_attack
 from runtime.bind import RulePolicy
-from runtime.envs import to_unit_float
+from runtime.envs import storage_high, to_unit_float, unit_float
 from runtime.fusion.vae import CHUNK, MLPVAE, VAE, ConvVAE, fit_vae
 from runtime.logs import Progress
 from runtime.methods import aux_distributions
@@ -59,7 +60,10 @@ main policy has no gradient, and is attacked by ``square`` instead."""
 @dataclass(frozen=True)
 class FusionData:
     obs: Tensor
-    """``(N, *obs_shape)`` float in [0, 1], on the study's device."""
+    """``(N, *obs_shape)`` as the env stores them (uint8 frames or planes: 4x smaller than float, 113 KB
+    against 28 KB an Atari state), on the study's device; `unit` gives the networks' float input."""
+    high: float | None
+    """What `unit` divides stored integer observations by (`runtime.envs.storage_high`)."""
     targets: Tensor
     """``(N,)`` the main policy's argmax (eq. 7's label)."""
     aux_probs: Tensor
@@ -68,6 +72,16 @@ class FusionData:
     """What the data are a function of (part of every fusion model's key)."""
     info: dict
     """How they were collected (the run log and the results' ``training["fusion_data"]``)."""
+
+    def unit(self, x: Tensor | None = None) -> Tensor:
+        """Stored observations (default: all of them) as float32 in [0, 1], exactly as the evaluation
+        feeds them (`runtime.envs.unit_float`)."""
+        return unit_float(self.obs if x is None else x, self.high)
+
+    def chunks(self) -> Iterator[Tensor]:
+        """`unit` of consecutive slices of `CHUNK` states (whole-set passes that fit in memory)."""
+        for start in range(0, len(self.obs), CHUNK):
+            yield self.unit(self.obs[start:start + CHUNK])
 
 
 @dataclass(frozen=True)
@@ -89,12 +103,13 @@ def collect(plan: StudyPlan, policies: Policies) -> FusionData:
     env = plan.adapter.make(plan.program.main.reward, plan.budget.fusion_episodes,
                             plan.seed_of("fusion-data"), autoreset=False)
     generator = torch.Generator().manual_seed(plan.seed_of("fusion-data", mode))
+    high = storage_high(env.single_observation_space)
     obs, _ = env.reset()
     states = []
     with torch.no_grad():
         while not env.done.all():
             x = to_unit_float(obs, env.single_observation_space)
-            states.append(x[torch.from_numpy(~env.done)])
+            states.append(torch.from_numpy(obs[~env.done]))  # stored as the env stores them
             if mode == "noise":
                 noise = torch.rand(x.shape, generator=generator, dtype=x.dtype)
                 actions = main((x + (2 * noise - 1) * eps).clamp(0.0, 1.0)).argmax(dim=1)
@@ -105,12 +120,14 @@ def collect(plan: StudyPlan, policies: Policies) -> FusionData:
                 random = torch.randint(plan.adapter.n_actions, (len(x),), generator=generator)
                 actions = torch.where(explore, random, actions)
             obs, *_ = env.step(actions.numpy())
-        x = torch.cat(states)
-        targets = torch.cat([main(c).argmax(dim=1) for c in x.split(CHUNK)])  # eq. 7's label: the clean greedy action
-    x, targets = x.to(plan.device), targets.to(plan.device)
+        stored = torch.cat(states).to(plan.device)
+    data = FusionData(obs=stored, high=high, targets=torch.empty(0), aux_probs=torch.empty(0), key=[], info={})
     with torch.no_grad():
+        main = main.to(plan.device)
         aux = [policies.aux[n].net.to(plan.device) for n in plan.aux_names]
-        aux_probs = torch.cat([aux_distributions(aux, c) for c in x.split(CHUNK)])
+        targets = torch.cat([main(c).argmax(dim=1) for c in data.chunks()])  # eq. 7's label: the clean greedy action
+        aux_probs = torch.cat([aux_distributions(aux, c) for c in data.chunks()])
+    x = stored
     info = {"mode": mode, "episodes": plan.budget.fusion_episodes, "states": len(x),
             "distinct_states": len(torch.unique(x.flatten(1), dim=0))}
     how = _HOW[mode] + (f" of radius {eps:g}" if mode == "noise" else "")
@@ -119,7 +136,7 @@ def collect(plan: StudyPlan, policies: Policies) -> FusionData:
     key = [policies.main.key, plan.budget.fusion_episodes, plan.seed, plan.adapter.cache_key(), plan.device]
     if mode != "greedy":  # greedy data keep the key they had before the modes existed
         key.append({"fusion_data": mode, **({"epsilon": EPSILON} if mode == "epsilon" else {"eps": eps})})
-    return FusionData(obs=x, targets=targets, aux_probs=aux_probs, key=key, info=info)
+    return dataclasses.replace(data, targets=targets, aux_probs=aux_probs, key=key, info=info)
 
 
 def fit_state_encoder(plan: StudyPlan, data: FusionData) -> StateEncoder:
@@ -139,7 +156,8 @@ def fit_state_encoder(plan: StudyPlan, data: FusionData) -> StateEncoder:
 
     def build() -> dict:
         with Progress(b.vae.max_epochs, "fitting state VAE (early stopping)", plan.progress) as progress:
-            return fit_vae(vae, data.obs, config, progress=lambda epoch, loss: progress.update(f"held-out loss {loss:.2f}"))
+            return fit_vae(vae, data.obs, config, unit=data.unit,
+                           progress=lambda epoch, loss: progress.update(f"held-out loss {loss:.2f}"))
 
     info = plan.store.get_or_create(artifact, build, lambda path, meta: save_checkpoint(path, vae, spec, meta),
                                     lambda path: load_into(path, vae, spec))
@@ -152,7 +170,7 @@ def fit_state_encoder(plan: StudyPlan, data: FusionData) -> StateEncoder:
                     info["recon"], info["mean_image"], info["active_units"])
     freeze(vae)
     with torch.no_grad():
-        z = torch.cat([vae.embed(c) for c in data.obs.split(CHUNK)])
+        z = torch.cat([vae.embed(c) for c in data.chunks()])
     return StateEncoder(vae=vae, z=z, key=artifact.path.name, info=info)
 
 
@@ -174,7 +192,7 @@ def attacked_states(plan: StudyPlan, policies: Policies, data: FusionData, encod
     main = policies.main.net.to(plan.device)
     attack = make_attack(spec["attack"], spec["eps"], torch.Generator(device=plan.device).manual_seed(spec["seed"]),
                          plan.budget.attacks)
-    adv = attack(main, data.obs)
+    adv = attack(main, data.unit())
     with torch.no_grad():
         aux_probs = aux_distributions([policies.aux[n].net.to(plan.device) for n in plan.aux_names], adv)
         z = encoder.vae.embed(adv)

@@ -133,7 +133,7 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
         student = build_network(spec).to(device)
 
         def build_student() -> dict:
-            trained, info = distill(teacher.net, spec, data.obs, config)
+            trained, info = distill(teacher.net, spec, data.obs, config, unit=data.unit)
             student.load_state_dict(trained.state_dict())
             return info
 
