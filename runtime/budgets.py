@@ -136,7 +136,7 @@ ATARI_BUDGETS: dict[str, Budget] = {
         dqn=DQNConfig.cpu(),
         ppo=PPOConfig(total_steps=2_500_000),
         eval_episodes=None,
-        fusion_episodes=100,
+        fusion_episodes=10,
         vae=VAEConfig(max_epochs=100, min_epochs=10, patience=10, batch_size=128, max_states=20_000),
         fusion=FusionConfig(epochs=40, batch_size=256),
         latent_dim=32,
@@ -146,7 +146,8 @@ ATARI_BUDGETS: dict[str, Budget] = {
 }
 """Atari (PPO policies): ``smoke`` is one PPO update (1,024 agent steps) per policy, a 2-member ensemble
 and 32-step episodes, so CI runs all three games; ``paper`` is 10M frames (2.5M agent steps) per
-policy and the paper's 70 evaluation episodes: GPU work (see the README for its estimated cost)."""
+policy and the paper's 70 evaluation episodes: GPU work (see the README for its estimated cost). Its
+fusion data are 10 full-length main-policy episodes: at most 270,000 states, 7.6 GB as uint8 frames."""
 
 FAMILIES: dict[str, dict[str, Budget]] = {"gridworld": BUDGETS, "atari": ATARI_BUDGETS}
 """Every family holds every name of `kprlang.registry.BUDGETS` (a test holds them in step)."""
