@@ -171,3 +171,26 @@ def test_river_raid_refuel_task_reads_the_fuel_gauge():
         refuels.append(float(reward[0]))
     assert set(refuels) <= {0.0, 1.0}
     assert sum(refuels) >= 5
+
+
+def test_ppo_frames_option_counts_emulator_frames_and_budgets_cap_episodes(tmp_path):
+    """`train(ppo, frames = N)` trains N / frame_skip agent steps (the paper's 10M frames are 2.5M steps);
+    a budget's episode cap lowers the file's max_episode_frames (and so is part of every artifact key)."""
+    from kprlang.compiler import compile_text
+    from runtime.budgets import ATARI_BUDGETS
+    from runtime.study.plan import make_plan
+    from runtime.study.policies import train_job
+
+    text = (ROOT / "knowledge" / "roadrunner.kpr").read_text().replace("policy = train(ppo)",
+                                                                      "policy = train(ppo, frames = 40000)")
+    program = compile_text(text, str(tmp_path / "roadrunner.kpr")).program
+    plan = make_plan(program, tmp_path / "run", "smoke", None, "cpu", None, False)
+    assert plan.budget is ATARI_BUDGETS["smoke"]
+    assert plan.adapter.params["max_episode_frames"] == ATARI_BUDGETS["smoke"].max_episode_frames
+    job = train_job(plan, program.main)
+    assert job.config.total_steps == 10_000 and job.config.arch == "nature_cnn"
+    aux = train_job(plan, program.tasks["T1"])
+    assert aux.config.total_steps == ATARI_BUDGETS["smoke"].ppo.total_steps
+    paper = ATARI_BUDGETS["paper"]
+    assert paper.ppo.total_steps * int(program.env.params["frame_skip"]) == 10_000_000
+    assert paper.max_episode_frames is None

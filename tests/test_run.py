@@ -217,11 +217,13 @@ def test_a_rule_based_main_policy_is_distilled_and_attacked_by_square(tmp_path):
 def test_the_runtime_implements_every_name_the_registry_declares():
     from kprlang import registry
     from runtime.attacks import ATTACKS
-    from runtime.budgets import BUDGETS
+    from runtime.budgets import FAMILIES
     from runtime.envs import ADAPTERS
 
     assert set(ATTACKS) == set(registry.ATTACKS)
-    assert set(BUDGETS) == set(registry.BUDGETS) and all(b.name == k for k, b in BUDGETS.items())
+    for budgets in FAMILIES.values():
+        assert set(budgets) == set(registry.BUDGETS) and all(b.name == k for k, b in budgets.items())
+    assert {a.budget_family for a in ADAPTERS.values()} <= set(FAMILIES)
     assert set(ADAPTERS) == set(registry.runnable_envs())
     assert all(a.vocab is registry.ENVIRONMENTS[name] for name, a in ADAPTERS.items())
     from runtime.study.data import _HOW
