@@ -9,7 +9,8 @@ Every file is written atomically; the figures are matplotlib (Agg) PNGs:
   return where normalisation is undefined);
 * ``flip_rate_<target>.png``: the fraction of decisions each attack changed, per method, at the study's eps;
 * ``learning_curve_<policy>.png``: each trained policy's episodic return and loss (DQN's TD loss, PPO's
-  value loss) against env steps (Atari: emulator frames).
+  value loss) against env steps (Atari: emulator frames); ``learning_curves.png``: every policy's
+  return, one panel per task.
 
 `table1` renders the paper's table 1 layout (raw returns with retention) for one study or, through
 ``kprc table RUN_DIR...``, for several (one per game).
@@ -272,7 +273,7 @@ def _figure_names(results: Results, program: ir.Program) -> list[str]:
     names = ["fig4_bc.png", "fig4_de.png"]
     names += [f"return_vs_eps_{a}_{t}.png" for a in exp.attacks for t in exp.targets]
     names += [f"flip_rate_{t}.png" for t in exp.targets]
-    return names + ["learning_curve_<policy>.png"]
+    return names + ["learning_curve_<policy>.png", "learning_curves.png"]
 
 
 def _learning_curve(name: str, curve: Path, frame_skip: int = 1) -> bytes:
@@ -289,6 +290,30 @@ def _learning_curve(name: str, curve: Path, frame_skip: int = 1) -> bytes:
         ax.set_xlabel("emulator frames (all envs)" if frame_skip > 1 else "agent steps (all envs)")
         ax.set_title(key or "no loss logged")
     fig.suptitle(name)
+    return _png(fig)
+
+
+def _learning_curves(curves: dict[str, Path], frame_skip: int = 1) -> bytes:
+    """Every trained policy's episodic return against training frames (agent steps when ``frame_skip`` is
+    1), one panel per task: the main task's seeds and its adversarial copy share a panel."""
+    import matplotlib.pyplot as plt
+
+    panels: dict[str, list[str]] = {}
+    for name in sorted(curves):
+        panels.setdefault(name.split("-")[0], []).append(name)
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
+    for ax, (task, names) in zip(axes[0], panels.items()):
+        for name in names:
+            metrics = read_metrics(curves[name])
+            if "charts/episodic_return" not in metrics:
+                continue
+            pts = [(frame_skip * x, y) for x, y in zip(metrics["global_step"], metrics["charts/episodic_return"])
+                   if not math.isnan(y)]
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], label=name, lw=1)
+        ax.set_title(task)
+        ax.set_xlabel("emulator frames" if frame_skip > 1 else "agent steps")
+        ax.legend(fontsize=6)
+    axes[0][0].set_ylabel("episodic return (training)")
     return _png(fig)
 
 
@@ -409,7 +434,9 @@ def write_report(results: Results, program: ir.Program, run_dir: Path, curves: d
     write_text_atomic(run_dir / "results.csv", _csv(results))
     for name, data in _figures(results, program).items():
         write_bytes_atomic(run_dir / "figures" / name, data)
+    frame_skip = int(program.env.params.get("frame_skip", 1))
     for name, curve in curves.items():
-        write_bytes_atomic(run_dir / "figures" / f"learning_curve_{name}.png",
-                           _learning_curve(name, curve, int(program.env.params.get("frame_skip", 1))))
+        write_bytes_atomic(run_dir / "figures" / f"learning_curve_{name}.png", _learning_curve(name, curve, frame_skip))
+    if curves:
+        write_bytes_atomic(run_dir / "figures" / "learning_curves.png", _learning_curves(curves, frame_skip))
     write_text_atomic(run_dir / "report.md", _markdown(results, program))
