@@ -53,7 +53,7 @@ def test_observations_actions_and_scores(name):
     assert (obs[:, 0] == obs[:, 3]).all()  # a new game's stack is its first frame four times
     x = to_unit_float(obs, env.single_observation_space)
     assert x.dtype == torch.float32 and 0.0 <= float(x.min()) and float(x.max()) <= 1.0
-    assert torch.equal(x * 255, torch.from_numpy(obs).float())  # scaled once, by 1/255, nothing else
+    assert torch.equal(x, torch.from_numpy(obs).float() / 255)  # scaled once, divided by 255, nothing else
     rng = np.random.default_rng(0)
     scores = []
     for _ in range(300):

@@ -80,8 +80,12 @@ class FusionData:
 
     def chunks(self) -> Iterator[Tensor]:
         """`unit` of consecutive slices of `CHUNK` states (whole-set passes that fit in memory)."""
-        for start in range(0, len(self.obs), CHUNK):
-            yield self.unit(self.obs[start:start + CHUNK])
+        return _chunks(self.obs, self.high)
+
+
+def _chunks(stored: Tensor, high: float | None) -> Iterator[Tensor]:
+    for start in range(0, len(stored), CHUNK):
+        yield unit_float(stored[start:start + CHUNK], high)
 
 
 @dataclass(frozen=True)
@@ -121,22 +125,20 @@ def collect(plan: StudyPlan, policies: Policies) -> FusionData:
                 actions = torch.where(explore, random, actions)
             obs, *_ = env.step(actions.numpy())
         stored = torch.cat(states).to(plan.device)
-    data = FusionData(obs=stored, high=high, targets=torch.empty(0), aux_probs=torch.empty(0), key=[], info={})
     with torch.no_grad():
         main = main.to(plan.device)
         aux = [policies.aux[n].net.to(plan.device) for n in plan.aux_names]
-        targets = torch.cat([main(c).argmax(dim=1) for c in data.chunks()])  # eq. 7's label: the clean greedy action
-        aux_probs = torch.cat([aux_distributions(aux, c) for c in data.chunks()])
-    x = stored
-    info = {"mode": mode, "episodes": plan.budget.fusion_episodes, "states": len(x),
-            "distinct_states": len(torch.unique(x.flatten(1), dim=0))}
+        targets = torch.cat([main(c).argmax(dim=1) for c in _chunks(stored, high)])  # eq. 7's label: clean greedy
+        aux_probs = torch.cat([aux_distributions(aux, c) for c in _chunks(stored, high)])
+    info = {"mode": mode, "episodes": plan.budget.fusion_episodes, "states": len(stored),
+            "distinct_states": len(torch.unique(stored.flatten(1), dim=0))}
     how = _HOW[mode] + (f" of radius {eps:g}" if mode == "noise" else "")
-    log.info("fusion data (%s): %d states (%d distinct) of %d main-policy episodes", how, len(x),
+    log.info("fusion data (%s): %d states (%d distinct) of %d main-policy episodes", how, len(stored),
              info["distinct_states"], plan.budget.fusion_episodes)
     key = [policies.main.key, plan.budget.fusion_episodes, plan.seed, plan.adapter.cache_key(), plan.device]
     if mode != "greedy":  # greedy data keep the key they had before the modes existed
         key.append({"fusion_data": mode, **({"epsilon": EPSILON} if mode == "epsilon" else {"eps": eps})})
-    return dataclasses.replace(data, targets=targets, aux_probs=aux_probs, key=key, info=info)
+    return FusionData(obs=stored, high=high, targets=targets, aux_probs=aux_probs, key=key, info=info)
 
 
 def fit_state_encoder(plan: StudyPlan, data: FusionData) -> StateEncoder:

@@ -135,7 +135,8 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
     for cell in cells:
         r, m = stats[cell.artifact.path], methods[cell.method]
         rows.append(Row(method=m.method, level=m.level, draw=m.draw, attack=cell.attack, eps=cell.eps, target=cell.target,
-                        episodes=plan.n_eval, mean_return=r["mean"], stderr=r["stderr"], success_rate=r["success"] if plan.adapter.has_success else None,
+                        episodes=plan.n_eval, mean_return=r["mean"], stderr=r["stderr"],
+                        success_rate=r["success"] if plan.adapter.has_success else None,
                         normalized_return=(r["mean"] - random_stats.mean) / span if span > 0 else float("nan"),
                         flip_rate=r["flip_rate"], seed=plan.seed, budget=plan.budget.name))
     return rows, random_stats.mean

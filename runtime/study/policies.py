@@ -28,8 +28,8 @@ from runtime.study.plan import RunError, StudyPlan
 
 @dataclass(frozen=True)
 class TrainJob:
-    """One policy to train: everything its learner (`TRAINERS`) needs, and where its checkpoint, curve
-    and (PPO) resume file go."""
+    """One policy to train: everything its learner (DQN or PPO, by the config's type) needs, and where
+    its checkpoint, curve and (PPO) resume file go."""
 
     task: str
     """The policy's name (the task, ``-seed<k>`` for an ensemble member, ``-adversarial``)."""
