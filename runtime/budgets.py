@@ -103,7 +103,7 @@ _ATARI_CPU = Budget(
     name="cpu",
     dqn=DQNConfig.cpu(),
     ppo=PPOConfig.cpu(total_steps=61_440),
-    eval_episodes=8,
+    eval_episodes=4,
     fusion_episodes=8,
     vae=VAEConfig(max_epochs=20, min_epochs=8, patience=4, batch_size=128, max_states=3_000),
     fusion=FusionConfig(epochs=20, batch_size=256),
@@ -112,8 +112,10 @@ _ATARI_CPU = Budget(
 )
 """Road Runner end to end in about 90 minutes on 2 cores: 61,440 agent steps (245,760 frames, 60 PPO
 updates) per policy, episodes capped at 6,000 frames (1,500 agent steps), 8 fusion-data episodes, the
-image VAE fitted on 3,000 of their states, 8 evaluation episodes per cell. Measured on the 2-core Xeon:
-one plain PPO policy about 6 minutes beside another worker, the adversarial one about 6x that."""
+image VAE fitted on 3,000 of their states, 4 evaluation episodes per cell. Measured on the 2-core Xeon:
+the 8 policies in 30 min (a plain PPO policy 4-6 min beside another worker, the adversarial one 25 min),
+the fusion stage 4.5 min; with 8 evaluation episodes the 59 cells would have taken over an hour (the
+ensemble's attacked cells 1-4 min each), so the preset evaluates 4."""
 
 ATARI_BUDGETS: dict[str, Budget] = {
     "smoke": Budget(
