@@ -58,6 +58,10 @@ class Budget:
     """Atari: a cap on every episode's emulator frames (training, fusion data, evaluation) below the
     file's ``max_episode_frames``; None: the file's."""
 
+    def preset(self, learner: str) -> DQNConfig | PPOConfig:
+        """The preset of a `kprlang.registry.LEARNERS` name."""
+        return {"dqn": self.dqn, "ppo": self.ppo}[learner]
+
 
 SMOKE_ATTACKS = AttackSettings(pgd_steps=2, jitter_steps=2, square_queries=10)
 """The smoke budget's attacks: every attack runs (evaluation and adversarial training), with a fifth of

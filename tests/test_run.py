@@ -223,6 +223,9 @@ def test_the_runtime_implements_every_name_the_registry_declares():
     assert set(ATTACKS) == set(registry.ATTACKS)
     for budgets in FAMILIES.values():
         assert set(budgets) == set(registry.BUDGETS) and all(b.name == k for k, b in budgets.items())
+        assert all(b.preset(learner) is not None for b in budgets.values() for learner in registry.LEARNERS)
+    from runtime.learn.distill import TEMPERATURE
+    assert set(TEMPERATURE) == set(registry.LEARNERS)
     assert {a.budget_family for a in ADAPTERS.values()} <= set(FAMILIES)
     assert set(ADAPTERS) == set(registry.runnable_envs())
     assert all(a.vocab is registry.ENVIRONMENTS[name] for name, a in ADAPTERS.items())

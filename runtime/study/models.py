@@ -126,7 +126,7 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
         main_policy = plan.program.main.policy
         learner = main_policy.learner if isinstance(main_policy, ir.TrainSource) else plan.adapter.default_learner
         # A rule-based teacher is distilled into the network a trained main policy would have.
-        spec = teacher.spec or {"dqn": b.dqn, "ppo": b.ppo}[learner].network_spec(tuple(data.obs.shape[1:]), n_actions)
+        spec = teacher.spec or b.preset(learner).network_spec(tuple(data.obs.shape[1:]), n_actions)
         config = DistillConfig(temperature=TEMPERATURE[learner], epochs=b.fusion.epochs, batch_size=b.fusion.batch_size,
                                lr=b.fusion.lr, seed=plan.seed_of("distillation"))
         artifact = plan.store.artifact("fusion", "distillation", [data.key, spec, config])

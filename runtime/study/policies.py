@@ -75,7 +75,7 @@ def learner_config(plan: StudyPlan, learner: str, options: dict, seed: int, with
     if "frames" in overrides:
         overrides["total_steps"] = int(overrides.pop("frames")) // int(plan.adapter.params.get("frame_skip", 1))
     overrides.setdefault("seed", seed)
-    base = {"dqn": plan.budget.dqn, "ppo": plan.budget.ppo}[learner]
+    base = plan.budget.preset(learner)
     if learner == "ppo" and len(plan.adapter.observation_space.shape) != 3:
         base = dataclasses.replace(base, arch="mlp")
     return dataclasses.replace(base, **overrides)
