@@ -58,7 +58,7 @@ def cmd_table(args: argparse.Namespace) -> int:
             return 2
     budgets = ", ".join(f"{r.env} {r.budget} (seeds {','.join(map(str, r.seeds))}, {r.episodes} episodes)" for r in runs)
     text = "\n".join([f"# Table 1: {len(runs)} studies", "", budgets + ".", "", RETENTION_NOTE, "",
-                      *(part for target in args.targets for part in
+                      *(part for target in args.targets or ("main", "self") for part in
                         (f"## target = {target}", "", table1(runs, target), "")), ])
     if args.out:
         from kprlang.files import write_text_atomic
@@ -105,4 +105,4 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--target", dest="targets", action="append", choices=("main", "self"), default=None,
                    help="attack target (repeatable; default: main and self)")
     t.add_argument("--out", metavar="FILE", default=None, help="write the markdown here (default: stdout)")
-    t.set_defaults(func=lambda a: cmd_table(argparse.Namespace(**{**vars(a), "targets": a.targets or ["main", "self"]})))
+    t.set_defaults(func=cmd_table)

@@ -170,8 +170,7 @@ def table1(runs: list[Results], target: str = "main") -> str:
     lines = ["| method | game | benign | " + " | ".join(attack_name(a) for a in attacks) + " |",
              "|" + "---|" * (3 + len(attacks))]
     for results in runs:
-        eps = {c.eps for c in results.summary if c.attack != "none" and c.target == target}
-        study_eps = min(eps) if len(eps) == 1 else _study_eps(results)
+        study_eps = _study_eps(results)
         cells: dict[str, dict[str, tuple[float, float]]] = {}
         for key in ["none", *attacks]:
             for m in _methods(results):

@@ -84,6 +84,11 @@ def area_resize(frames: np.ndarray, rows: torch.Tensor, cols: torch.Tensor) -> n
     return out.round_().to(torch.uint8).numpy()
 
 
+def max_steps(max_episode_frames: int, frame_skip: int) -> int:
+    """The agent steps after which a game of at most ``max_episode_frames`` frames is truncated."""
+    return max(1, max_episode_frames // frame_skip)
+
+
 @dataclass(frozen=True)
 class StepEvents:
     """What the emulator reported during one agent step of ``n`` envs (K = frame skip): the inputs of
@@ -176,7 +181,7 @@ class AtariBatch(VectorEnv):
         n = num_envs
         self.game, self.num_envs, self.autoreset = game, n, autoreset
         self.frame_skip, self.noop_max, self.sticky = frame_skip, noop_max, float(repeat_action_probability)
-        self.max_steps = max(1, max_episode_frames // frame_skip)
+        self.max_steps = max_steps(max_episode_frames, frame_skip)
         """Agent steps after which a game is truncated."""
         self.reward: CompiledReward = compile_reward(reward, game.event_values)
         self._reads_ram = bool(self.reward.events & game.ram_events.keys())
@@ -342,7 +347,7 @@ class AtariAdapter(EnvAdapter):
 
     @property
     def max_episode_steps(self) -> int:
-        return max(1, int(self.params["max_episode_frames"]) // int(self.params["frame_skip"]))
+        return max_steps(int(self.params["max_episode_frames"]), int(self.params["frame_skip"]))
 
     def make(self, reward: Reward, num_envs: int, seed: int | np.random.Generator, autoreset: bool = True) -> AtariBatch:
         p = self.params
