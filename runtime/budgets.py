@@ -54,6 +54,13 @@ class Budget:
     mlp_hidden: tuple[int, ...] = (64, 64)
     """The MLP fusion baseline's hidden widths."""
     vae_hidden: int = 256
+    select_main: bool = False
+    """The main policy is the ensemble seed with the best final training return (the mean of its last 100
+    training episodes) instead of the first seed, and the adversarial copy trains with that seed, after
+    the ensemble; only where the main task is `train(...)` and the study has the ensemble. The report
+    says which seed it chose. For budgets too small for every PPO seed to find the game's reward (at the
+    Atari ``cpu`` budget 2 of 5 Road Runner seeds never scored), so that a dud main policy does not make
+    every method it teaches a dud: selection on training figures, never on evaluation."""
     max_episode_frames: int | None = None
     """Atari: a cap on every episode's emulator frames (training, fusion data, evaluation) below the
     file's ``max_episode_frames``; None: the file's."""
@@ -113,6 +120,7 @@ _ATARI_CPU = Budget(
     fusion=FusionConfig(epochs=20, batch_size=256),
     latent_dim=32,
     max_episode_frames=6_000,
+    select_main=True,
 )
 """Road Runner end to end in about 90 minutes on 2 cores: 61,440 agent steps (245,760 frames, 60 PPO
 updates) per policy, episodes capped at 6,000 frames (1,500 agent steps), 8 fusion-data episodes, the
@@ -134,6 +142,7 @@ ATARI_BUDGETS: dict[str, Budget] = {
         ensemble_size=2,
         attacks=SMOKE_ATTACKS,
         max_episode_frames=4 * 32,
+        select_main=True,
     ),
     "cpu": _ATARI_CPU,
     "full": dataclasses.replace(_ATARI_CPU, name="full", seeds=3, eps_sweep=True),

@@ -225,6 +225,7 @@ def _markdown(results: Results, program: ir.Program) -> str:
         f"device `{results.device}`, {results.episodes} evaluation episodes per cell (the same seeded episodes "
         f"for every method); fusion data `{results.fusion_data}` ({registry.FUSION_DATA[results.fusion_data]}).",
         f"Random policy: mean return {results.random_return:.2f}.",
+        *(f"Main policy: {note}." for note in results.main_policy),
         "Machine: " + ", ".join(f"{k} {v}" for k, v in results.machine.items()) + ".",
         "",
         ("Normalised return: `(R - R_random) / (R_main_benign - R_random)`, per seed." if _normalised(results) else

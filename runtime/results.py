@@ -106,6 +106,9 @@ class Results(BaseModel):
     """Wall seconds per stage of this invocation (cached stages take ~0)."""
     training: dict[str, dict]
     """Per trained policy and fusion model: what it reached in training (return, accuracy, seconds)."""
+    main_policy: tuple[str, ...] = ()
+    """Where the budget selects the main policy among the main task's seeds (``select_main``): which
+    one, and why, per study seed."""
     machine: dict[str, str]
     """Where the numbers were computed (`runtime.study.plan.describe_machine`): trained weights, and so
     every row, are bit-reproducible on one machine but may differ in the last bits between CPUs whose

@@ -4,6 +4,7 @@ through the Atari adapter, the image VAE, every method under every attack and ta
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -32,8 +33,18 @@ def test_atari_smoke_study(game, tmp_path):
     assert not list((out / "policies").glob("*.resume"))  # PPO's resume files are gone once a policy is written
     n_aux = {"roadrunner": 2, "riverraid": 6, "spaceinvaders": 6}[game]
     assert len(policies) == n_aux + 3  # the aux tasks, main, the second ensemble seed, adversarial
+    # the smoke budget selects the main policy among the main task's seeds, as `cpu` does, and says so
+    (note,) = results["main_policy"]
+    chosen = note.split(",")[0]
+    assert chosen in {"TM", "TM-seed1"} and "TM-seed1 " in note
+    adversarial = {n for n in training if n.endswith("-adversarial")}
+    assert adversarial == {f"{chosen}-adversarial"}  # the adversarial copy trains with the chosen seed
+    returns = {n: training[n]["train_return"] for n in ("TM", "TM-seed1")}
+    finite = [r for r in returns.values() if math.isfinite(r)]  # NaN: no training episode finished
+    assert returns[chosen] == max(finite) if finite else chosen == "TM"
     curves = sorted((out / "figures").glob("learning_curve_*.png"))
     assert len(curves) == len(policies)
     report = (out / "report.md").read_text()
     assert "success rate" not in report and "· 0%" not in report
+    assert f"Main policy: {chosen}, the best final training return" in report
     assert "## Table: every attack at eps" in report and "target = self" in report

@@ -54,12 +54,15 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
                      program.path, plan.budget.name, ", ".join(map(str, plan.seeds)), plan.device, plan.n_eval)
             for note in plan.notes():
                 log.warning(note)
-            rows, random_returns, training, curves = [], [], {}, {}
+            rows, random_returns, training, curves, mains = [], [], {}, {}, []
             for s in plan.seeds:
                 replicate = plan.at(s)
                 tag = "" if len(plan.seeds) == 1 else f" (seed {s})"
                 with stages.stage("policies" + tag):
                     policies = train_policies(replicate)
+                if policies.main_note:
+                    mains.append(policies.main_note + tag)
+                    log.info("main policy: %s", policies.main_note)
                 with stages.stage("fusion" + tag):
                     data = collect(replicate, policies)
                     encoder = fit_state_encoder(replicate, data)
@@ -81,6 +84,7 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
                               ensemble_size=plan.budget.ensemble_size,
                               random_return=sum(random_returns) / len(random_returns), rows=tuple(rows),
                               summary=summary, aggregates=aggregates, timings=stages.timings, training=training,
+                              main_policy=tuple(mains),
                               machine=describe_machine())
             with stages.stage("report"):
                 write_report(results, program, plan.run_dir, curves)

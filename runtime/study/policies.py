@@ -11,6 +11,7 @@ the main task's learner options when it is trained (else the env's default learn
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 from kprlang import ir
@@ -62,6 +63,8 @@ class Policies:
     adversarial: BoundPolicy | None
     trained: dict[str, BoundPolicy]
     """Every policy trained by this study, by job name (for the training summary and curves)."""
+    main_note: str | None = None
+    """Which seed the main policy is and why, where the budget selects it (``select_main``)."""
 
 
 def learner_config(plan: StudyPlan, learner: str, options: dict, seed: int, with_seed_option: bool = True
@@ -123,7 +126,24 @@ def _train(job: TrainJob) -> None:
     job.resume_path.unlink(missing_ok=True)
 
 
+def _train_missing(plan: StudyPlan, jobs: list[TrainJob]) -> None:
+    """Train the jobs whose checkpoints are missing or damaged, in parallel processes."""
+    todo = [j for j in jobs if plan.store.load(j.artifact, read_checkpoint) is None]
+    todo.sort(key=lambda j: j.adversarial is None)  # the longest (~5x a plain policy) first: no idle worker at the end
+    with Progress(len(todo), "training policies", plan.progress) as progress:
+        run_parallel(_train, todo, plan.budget.train_workers, lambda job, _: progress.update(job.task),
+                     import_paths=plan.import_paths)
+
+
+def _train_return(policy: BoundPolicy) -> float:
+    value = float((policy.meta or {}).get("train_return", float("nan")))
+    return value if math.isfinite(value) else -math.inf
+
+
 def train_policies(plan: StudyPlan) -> Policies:
+    """Train what is missing and bind every policy. With the budget's ``select_main`` (and a trained main
+    task and the ensemble), the main policy is the ensemble seed of best final training return, and the
+    adversarial copy trains after the ensemble, with that seed."""
     exp, program = plan.exp, plan.program
     main_task = program.main
     tasks = [main_task, *(program.tasks[n] for n in plan.aux_names)]
@@ -132,27 +152,48 @@ def train_policies(plan: StudyPlan) -> Policies:
         update={"policy": ir.TrainSource(learner=program.env.default_learner)})
     member_jobs = [train_job(plan, trained_main, member) for member in range(1, plan.budget.ensemble_size)] \
         if "ensemble" in exp.methods else []
-    adversarial_job = train_job(plan, trained_main, adversarial=exp.eps) if "adversarial" in exp.methods else None
-    every = [*jobs.values(), *member_jobs, *([adversarial_job] if adversarial_job else [])]
+    select = plan.budget.select_main and main_task.name in jobs and bool(member_jobs)
+    wants_adversarial = "adversarial" in exp.methods
+    adversarial_job = train_job(plan, trained_main, adversarial=exp.eps) if wants_adversarial and not select else None
     probe = plan.probe()
     try:  # checkpoints and rules first: a bad one is reported before any training
         given = {t.name: bind(program, t, None, probe) for t in tasks if t.name not in jobs}
     except BindError as e:
         raise RunError(str(e)) from None
 
-    todo = [j for j in every if plan.store.load(j.artifact, read_checkpoint) is None]  # missing or damaged
-    todo.sort(key=lambda j: j.adversarial is None)  # the longest (~10x a plain policy) first: no idle worker at the end
-    with Progress(len(todo), "training policies", plan.progress) as progress:
-        run_parallel(_train, todo, plan.budget.train_workers, lambda job, _: progress.update(job.task),
-                     import_paths=plan.import_paths)
-
+    aux_jobs = [j for name, j in jobs.items() if name != main_task.name]
+    if select:  # the seeds first, then the auxiliary policies beside the adversarial copy of the chosen seed
+        _train_missing(plan, [jobs[main_task.name], *member_jobs])
+    else:
+        _train_missing(plan, [*jobs.values(), *member_jobs, *([adversarial_job] if adversarial_job else [])])
+    bound = dict(given)
     try:
-        bound = {**given, **{t.name: bind(program, t, jobs[t.name], probe) for t in tasks if t.name in jobs}}
-        members = tuple(bind(program, trained_main, j, probe) for j in member_jobs)
+        if main_task.name in jobs:
+            bound[main_task.name] = bind(program, main_task, jobs[main_task.name], probe)
+        seeds = [bound[main_task.name], *(bind(program, trained_main, j, probe) for j in member_jobs)]
+        chosen, note = 0, None
+        if select:
+            chosen, note = _select_main(plan, [jobs[main_task.name], *member_jobs], seeds)
+            if wants_adversarial:
+                adversarial_job = train_job(plan, trained_main, chosen, adversarial=exp.eps)
+            _train_missing(plan, [*aux_jobs, *([adversarial_job] if adversarial_job else [])])
+        bound.update({j.task: bind(program, program.tasks[j.task], j, probe) for j in aux_jobs})
         adversarial = bind(program, trained_main, adversarial_job, probe) if adversarial_job else None
     except BindError as e:
         raise RunError(str(e)) from None
-    by_job = {**{j.task: bound[j.task] for j in jobs.values()}, **{j.task: m for j, m in zip(member_jobs, members)},
+    by_job = {**{j.task: bound[j.task] for j in jobs.values()}, **{j.task: m for j, m in zip(member_jobs, seeds[1:])},
               **({adversarial_job.task: adversarial} if adversarial_job else {})}
-    return Policies(main=bound[main_task.name], aux={n: bound[n] for n in plan.aux_names}, members=members,
-                    adversarial=adversarial, trained=by_job)
+    return Policies(main=seeds[chosen], aux={n: bound[n] for n in plan.aux_names},
+                    members=tuple(p for i, p in enumerate(seeds) if i != chosen),
+                    adversarial=adversarial, trained=by_job, main_note=note)
+
+
+def _select_main(plan: StudyPlan, jobs: list[TrainJob], seeds: list[BoundPolicy]) -> tuple[int, str]:
+    """The index of the main task's seed of best final training return (the first of equals), and the
+    report's sentence saying so."""
+    returns = [_train_return(p) for p in seeds]
+    chosen = max(range(len(seeds)), key=lambda i: (returns[i], -i))
+    listed = ", ".join(f"{j.task} {p.meta['train_return']:.4g}" for j, p in zip(jobs, seeds))
+    return chosen, (f"{jobs[chosen].task}, the best final training return (mean of the last 100 training episodes) of "
+                    f"the main task's {len(seeds)} seeds: {listed}; budget `{plan.budget.name}` selects the main policy "
+                    "so, and the adversarial copy trains with its seed")
