@@ -137,12 +137,25 @@ def test_resume_is_exact(tmp_path):
         train_ppo(MAKE, config, log=crash_at_half, log_rows=8, checkpoint=path)
     assert path.exists() and len(rows) == 4
     assert "charts/episodic_return" in rows[-1] and "losses/explained_variance" in rows[-1]
-    resumed, resumed_info = train_ppo(MAKE, config, checkpoint=path)
+    full: list[tuple[int, dict]] = []
+    train_ppo(MAKE, config, log=lambda step, m: full.append((step, m)), log_rows=8)
+    resumed_rows: list[tuple[int, dict]] = []
+    resumed, resumed_info = train_ppo(MAKE, config, checkpoint=path, log=lambda step, m: resumed_rows.append((step, m)),
+                                      log_rows=8)
     assert resumed_info["resumed_from"] == 4
+    # the resumed curve is whole: the rows before the kill, then the rest, as an uninterrupted run's
+    assert [step for step, _ in resumed_rows] == [step for step, _ in full] == [k * config.batch_size for k in range(1, 9)]
+    without_speed = lambda rows: [{k: v for k, v in m.items() if k != "charts/SPS"} for _, m in rows]  # noqa: E731
+    assert np.array_equal(as_array(without_speed(resumed_rows)), as_array(without_speed(full)), equal_nan=True)
     assert all(torch.equal(x, y) for x, y in zip(_params(straight), _params(resumed)))
     assert resumed_info["episodes"] == info["episodes"] and resumed_info["train_return"] == info["train_return"]
     with pytest.raises(ValueError, match="another PPO config"):
         train_ppo(MAKE, PPOConfig.smoke(**{**config.__dict__, "lr": 1e-3}), checkpoint=path)
+
+
+def as_array(rows: list[dict]) -> np.ndarray:
+    """Metric rows as a (rows, names) array, names in the first row's order."""
+    return np.array([[row[k] for k in rows[0]] for row in rows], dtype=np.float64)
 
 
 class Recording:
@@ -171,3 +184,26 @@ def test_adversarial_ppo_stays_in_the_eps_ball():
     assert 0.0 < adversary.max_delta <= eps + 1e-6
     assert sum(adversary.adversary.counts.values()) == adversary.calls
     assert not all(torch.equal(x, y) for x, y in zip(_params(adv_net), _params(clean_net)))
+
+
+def test_adversarial_resume_keeps_the_attack_counts(tmp_path):
+    """An adversarial run killed after its checkpoint and resumed reports the attack counts of the whole
+    run, and ends with the uninterrupted run's weights."""
+    torch.set_num_threads(1)
+    config = PPOConfig.smoke(**{**GRID.__dict__, "checkpoint_every": 2})
+    adversary = lambda: UnionAdversary(AdversarialConfig(eps=0.1, settings=AttackSettings(2, 2, 10)))  # noqa: E731
+    straight_adversary = adversary()
+    straight, _ = train_ppo(MAKE, config, adversary=straight_adversary)
+    path = tmp_path / "ppo.resume"
+
+    def crash_at_half(step: int, metrics: dict) -> None:
+        if step == 4 * config.batch_size:
+            raise Interrupted
+
+    with pytest.raises(Interrupted):
+        train_ppo(MAKE, config, log=crash_at_half, log_rows=8, checkpoint=path, adversary=adversary())
+    resumed_adversary = adversary()
+    resumed, _ = train_ppo(MAKE, config, checkpoint=path, adversary=resumed_adversary)
+    assert resumed_adversary.counts == straight_adversary.counts
+    assert sum(straight_adversary.counts.values()) == config.num_updates * config.num_minibatches
+    assert all(torch.equal(x, y) for x, y in zip(_params(straight), _params(resumed)))

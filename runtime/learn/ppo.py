@@ -66,7 +66,7 @@ from runtime.envs import to_unit_float
 from runtime.learn.dqn import Adversary, Log, MakeEnv
 from runtime.policies import build_network
 
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2
 """Version of `train_ppo`'s resume file."""
 
 
@@ -267,19 +267,22 @@ def train_ppo(
     file is written atomically (readable with ``torch.load(weights_only=True)``): the agent and the
     optimizer, the update index, the generators' states (and the adversary's ``generator``, if it
     has one), the loop's state between rollouts (current observations, episode accumulators,
-    finished episodes) and the env's ``get_state()`` where the env has one. If the file exists, the
+    finished episodes), the rows logged so far, the adversary's attack counts, the wall time so far
+    and the env's ``get_state()`` where the env has one. If the file exists, the
     run resumes from it (a ValueError if it was written for another config) and ends exactly as an
     uninterrupted run would; an env without ``get_state``/``set_state`` restarts its episodes from a
     reset instead, and the resumed run is then not identical.
 
     ``log`` receives about ``log_rows`` rows of training metrics (CleanRL's names, see the module
-    docstring; losses of the update's last minibatch); it reads, never changes, the run.
+    docstring; losses of the update's last minibatch); it reads, never changes, the run. A resumed run
+    first hands ``log`` the rows logged before the resume file was written, so its curve is whole.
 
     Returns the actor (eval mode, on ``device``) and an info dict: ``spec`` (the actor's spec for
     `runtime.policies.save_checkpoint`), ``episodes`` (training episodes finished, at game over),
     ``train_return`` (mean unclipped return of the last 100 of them), ``updates`` (PPO updates),
     ``gradient_steps``, ``global_step`` (agent steps), ``resumed_from`` (the update a resume file
-    started at, else 0), ``seconds`` (wall time of this call), ``rollout_seconds`` and
+    started at, else 0), ``seconds`` (wall time of training, the calls before a resume included),
+    ``rollout_seconds`` and
     ``learn_seconds`` (its acting and learning parts).
     """
     start_time = time.perf_counter()
@@ -310,10 +313,14 @@ def train_ppo(
     episode_return, episode_length = np.zeros(n, np.float64), np.zeros(n, np.int64)
     finished_returns: list[float] = []
     finished_lengths: list[int] = []
-    first_update = 0
+    first_update, seconds_before = 0, 0.0
+    history: list[list] = []  # every [global_step, metrics] row logged so far, resumed runs' included
     path = Path(checkpoint) if checkpoint is not None else None
     if path is not None and path.exists():
         state = torch.load(path, weights_only=True, map_location="cpu")
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"resume file {path} has format {state.get('format')}, this version reads {CHECKPOINT_FORMAT}: "
+                             "delete it to train from the start")
         if state["config"] != dataclasses.asdict(config):
             raise ValueError(f"resume file {path} was written for another PPO config: {state['config']!r}")
         agent.load_state_dict(state["agent"])
@@ -327,7 +334,13 @@ def train_ppo(
             loop = _decode(state["loop"])
             obs, episode_return, episode_length = loop["obs"], loop["episode_return"], loop["episode_length"]
         finished_returns, finished_lengths = list(state["loop"]["finished_returns"]), list(state["loop"]["finished_lengths"])
-        first_update = state["update"]
+        first_update, seconds_before = state["update"], state["seconds"]
+        history = state["log"]
+        if adversary is not None and state["adversary_counts"] is not None:
+            adversary.counts.update(state["adversary_counts"])
+        if log is not None:  # the rows written before the kill, so the curve is whole
+            for global_step, metrics in history:
+                log(global_step, metrics)
 
     def save(update: int) -> None:
         generator = getattr(adversary, "generator", None)
@@ -339,6 +352,8 @@ def train_ppo(
             "loop": _encode({"obs": obs, "episode_return": episode_return, "episode_length": episode_length,
                              "finished_returns": finished_returns, "finished_lengths": finished_lengths}),
             "env": _encode(env.get_state()) if hasattr(env, "get_state") else None,
+            "log": history, "seconds": seconds_before + time.perf_counter() - start_time,
+            "adversary_counts": dict(adversary.counts) if hasattr(adversary, "counts") else None,
         }
         buf = io.BytesIO()
         torch.save(payload, buf)
@@ -426,14 +441,12 @@ def train_ppo(
                 break
         learn_seconds += time.perf_counter() - t1
 
-        if path is not None and ((update + 1) % config.checkpoint_every == 0 or update + 1 == iterations):
-            save(update + 1)
         if log is not None and ((update + 1) % log_every == 0 or update + 1 == iterations):
             now, global_step = time.perf_counter(), (update + 1) * batch
             y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
             var_y = np.var(y_true)
             recent_returns, recent_lengths = finished_returns[logged_episodes:], finished_lengths[logged_episodes:]
-            log(global_step, {
+            metrics = {
                 "charts/episodic_return": float(np.mean(recent_returns)) if recent_returns else float("nan"),
                 "charts/episodic_length": float(np.mean(recent_lengths)) if recent_lengths else float("nan"),
                 "charts/episodes": float(len(finished_returns)),
@@ -446,8 +459,13 @@ def train_ppo(
                 "losses/clipfrac": float(np.mean(clipfracs)),
                 "losses/explained_variance": float("nan") if var_y == 0 else float(1 - np.var(y_true - y_pred) / var_y),
                 "charts/SPS": (global_step - logged_at[1]) / max(now - logged_at[0], 1e-9),
-            })
+            }
+            history.append([global_step, metrics])
             logged_episodes, logged_at = len(finished_returns), (now, global_step)
+        if path is not None and ((update + 1) % config.checkpoint_every == 0 or update + 1 == iterations):
+            save(update + 1)  # after the update's row joined the history, before anyone reads it
+        if history and history[-1][0] == (update + 1) * batch and log is not None:
+            log(*history[-1])
 
     actor.to(memory_format=torch.contiguous_format).eval()
     info = {
@@ -458,7 +476,7 @@ def train_ppo(
         "gradient_steps": gradient_steps,
         "global_step": iterations * batch,
         "resumed_from": first_update,
-        "seconds": time.perf_counter() - start_time,
+        "seconds": seconds_before + time.perf_counter() - start_time,
         "rollout_seconds": rollout_seconds,
         "learn_seconds": learn_seconds,
     }
