@@ -404,6 +404,13 @@ class _Checker:
                 (ast.Setting(span=a.span, key=a.name, value=a.value) for a in named),
                 registry.LEARNERS[learner].options, f"an option of {learner}",
             )
+            if options.get("init") == "bc" and self.vocab is not None and not self.vocab.experts:
+                at = next(a for a in named if a.name.value == "init")
+                self.report("E118", f"init = bc clones a scripted expert, and env {self.vocab.name} has none", at.span,
+                            "train it from scratch (drop `init`), or give its policy as checkpoint(...) or rule(...)")
+            if "demos" in options and options.get("init") != "bc":
+                at = next(a for a in named if a.name.value == "demos")
+                self.report("E107", "'demos' counts expert episodes for init = bc", at.span, "add `init = bc` or drop it")
             if not has_reward:
                 self.report("E110", f"task '{task.name.value}' is trained but declares no reward", call.span,
                             "add `reward = ...` or give a checkpoint or rule policy")

@@ -65,6 +65,7 @@ RULES: dict[str, Rule] = {
         Rule(code="E115", name="learner-not-available", summary="a learner that is not implemented for the environment"),
         Rule(code="E116", name="wrong-environment-id", summary="the gymnasium id is not the one the environment runs"),
         Rule(code="E117", name="bad-sample", summary="a sampled rule set is malformed or cannot be drawn as asked"),
+        Rule(code="E118", name="no-expert", summary="`init = bc` clones a scripted expert the environment does not have"),
         Rule(code="W201", name="formula-without-main", summary="a formula does not mention the main task"),
         Rule(code="W202", name="tautology", summary="a formula holds whatever the tasks do"),
         Rule(code="W203", name="duplicate-formula", summary="a formula is equivalent to another in its rule set"),

@@ -66,6 +66,8 @@ class EnvVocab(_Frozen):
     attacks: tuple[str, ...]
     paper_episodes: int
     doc: str = ""
+    experts: bool = False
+    """Whether the runtime has a scripted expert for every task reward (what `train(dqn, init = bc)` clones)."""
 
     @property
     def n_actions(self) -> int:
@@ -200,7 +202,9 @@ SPACEINVADERS = _atari(
 # ---------------------------------------------------------------------------------------------------
 # Robot Food Court (appendix C), re-created in Python.
 
-FOODCOURT_PLACES = ("stall", "table", "tray_return")
+FOODCOURT_PLACES = ("stall", "table", "tray_return", "other_stall", "other_table")
+"""``stall`` and ``table`` are the instructed stall x and table x; ``other_stall`` and ``other_table`` any
+other one (figure 3's failure, food taken from or brought to the wrong table, is ``other_table``)."""
 FOODCOURT_ITEMS = ("food", "tray")
 
 FOODCOURT = EnvVocab(
@@ -212,26 +216,33 @@ FOODCOURT = EnvVocab(
             name="arrive",
             args=(EventArg(name="place", values=FOODCOURT_PLACES),),
             positional=True,
-            doc="the robot arrives at the instructed place (stall x, table x) or the tray return",
+            doc="the first time in the episode the robot stands facing the place (`stall`, `table`: the "
+                "instructed one; `other_stall`, `other_table`: any other)",
         ),
         EventSig(
             name="pickup",
             args=(EventArg(name="item", values=FOODCOURT_ITEMS), EventArg(name="place", values=FOODCOURT_PLACES)),
-            doc="the robot picks up an item at a place",
+            doc="the first time in the episode the robot picks up the item at the place it faces (food at "
+                "any stall; food or a used tray on a table)",
         ),
         EventSig(
             name="putdown",
             args=(EventArg(name="item", values=FOODCOURT_ITEMS), EventArg(name="place", values=FOODCOURT_PLACES)),
-            doc="the robot puts down an item at a place",
+            doc="the first time in the episode the robot puts the item it holds down at the place it faces",
         ),
-        EventSig(name="invalid", doc="a pick-up or put-down on something that does not afford it"),
-        EventSig(name="complete", doc="the whole delivery and tray return is done; the episode ends"),
+        EventSig(name="invalid", doc="every pick-up or put-down on something that does not afford it (empty "
+                                     "hands, full hands, the floor, a customer eating)"),
+        EventSig(name="complete", doc="the four stages done in order (food from stall x delivered to table x, "
+                                      "eaten, its tray at the tray return); the episode ends"),
     ),
     params=(
         Param(name="max_steps", type="int", default=1000, min=1, max=100_000),
-        Param(name="image_size", type="int", default=64, min=16, max=256, doc="side of the RGB observation"),
-        Param(name="stalls", type="int", default=3, min=1, max=9),
-        Param(name="tables", type="int", default=4, min=1, max=16),
+        Param(name="image_size", type="int", default=128, min=64, max=256,
+              doc="side of the RGB observation (the paper: 128)"),
+        Param(name="stalls", type="int", default=3, min=1, max=4),
+        Param(name="tables", type="int", default=4, min=1, max=6),
+        Param(name="eat_steps", type="int", default=10, min=1, max=200,
+              doc="steps a served customer eats before the used tray can be taken"),
     ),
     default_learner="dqn",
     eps=0.002,
@@ -239,4 +250,5 @@ FOODCOURT = EnvVocab(
     attacks=("fgsm", "pgd", "square"),
     paper_episodes=50,
     doc="a serving robot: food from stall x to table x, then the used tray to the tray return",
+    experts=True,
 )
