@@ -34,29 +34,40 @@ def test_same_seed_same_weights():
     assert not all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), c.state_dict().values()))
 
 
-def test_replay_buffer_add_writes_the_rows_of_the_ring():
-    """`ReplayBuffer.add` (slices, split at the wrap) leaves the buffer as writing row (pos + i) % size
-    for every transition i would, also for batches longer than the buffer; integer data, exact."""
+def test_replay_buffer_stores_each_frame_once_and_pairs_it_with_its_true_successor():
+    """Every sampled transition is one that was added: its s' is the next step's observation of the same
+    env, or the final observation of a truncated episode; the ring holds one copy of each frame and
+    forgets the oldest rows (with their final observations) once full."""
     import numpy as np
     from gymnasium import spaces
 
     from runtime.learn.dqn import ReplayBuffer
 
     rng = np.random.default_rng(0)
-    space = spaces.Box(0, 1, (2, 3), np.uint8)
-    for size in (5, 7, 16):
-        buffer = ReplayBuffer.allocate(size, space)
-        obs, actions, pos, full = np.zeros((size, 2, 3), np.uint8), np.zeros(size, np.int64), 0, False
-        next_obs = obs.copy()
-        for _ in range(40):
-            n = int(rng.integers(1, 2 * size + 1))
-            o, a = rng.integers(0, 2, (n, 2, 3)).astype(np.uint8), rng.integers(0, 4, n)
-            for i in range(n):  # the reference: one row at a time, the later write winning
-                obs[(pos + i) % size], next_obs[(pos + i) % size], actions[(pos + i) % size] = o[i], 1 - o[i], a[i]
-            full |= pos + n >= size
-            pos = (pos + n) % size
-            buffer.add(o, 1 - o, a, a.astype(np.float32), (a % 2).astype(np.float32))
-            assert np.array_equal(buffer.obs, obs) and np.array_equal(buffer.next_obs, next_obs)
-            assert np.array_equal(buffer.actions, actions) and np.array_equal(buffer.rewards, actions.astype(np.float32))
-            assert np.array_equal(buffer.terminated, (actions % 2).astype(np.float32))
-            assert (buffer.pos, buffer.full) == (pos, full)
+    n, rows = 3, 5
+    space = spaces.Box(-np.inf, np.inf, (1,), np.float32)  # each observation is its own id: 10 * step + env
+    buffer = ReplayBuffer.allocate(rows * n, n, space)
+    assert buffer.obs.shape == (rows, n, 1) and not hasattr(buffer, "next_obs")
+    truth: dict[float, tuple[float, float, bool]] = {}  # obs id -> (action, true next id, terminated)
+    ids = np.arange(n, dtype=np.float32)
+    for step in range(40):
+        terminated, truncated = rng.random(n) < 0.2, rng.random(n) < 0.2
+        final = -(10 * step + np.arange(n, dtype=np.float32)) - 1  # distinct ids for final observations
+        nxt = 10 * (step + 1) + np.arange(n, dtype=np.float32)
+        actions = rng.integers(0, 4, n)
+        buffer.add(ids[:, None], actions, actions.astype(np.float32), terminated, truncated, final[:, None])
+        for j in range(n):
+            ended = terminated[j] or truncated[j]
+            truth[float(ids[j])] = (float(actions[j]), float(final[j] if ended else nxt[j]), bool(terminated[j]))
+        ids = nxt
+        assert len(buffer) == (min(step + 1, rows) - 1) * n
+        assert len(buffer.finals) <= rows * n
+        if len(buffer) == 0:
+            continue
+        obs, next_obs, a, r, term = buffer.sample(64, rng, "cpu")
+        for o, o2, ai, ti in zip(obs[:, 0].tolist(), next_obs[:, 0].tolist(), a.tolist(), term.tolist()):
+            action, true_next, was_terminated = truth[o]
+            assert o >= 10 * (step + 1 - rows)  # only the last `rows` steps survive
+            assert ai == action and ti == float(was_terminated)
+            if not was_terminated:  # a terminated transition's s' is never read
+                assert o2 == true_next

@@ -102,57 +102,71 @@ class DQNConfig:
 
 @dataclass
 class ReplayBuffer:
-    """Preallocated ring buffer of transitions, observations in their space's dtype (so storage is
-    exact): obs, next_obs (N, *obs_shape); actions (N,); rewards, terminated (N,)."""
+    """A ring of ``rows`` vector steps of ``n`` envs, each observation stored once, in its space's dtype
+    (uint8 frames stay uint8, so storage is exact): obs (rows, n, *obs_shape); actions (rows, n);
+    rewards, terminated, truncated (rows, n).
+
+    The next observation of transition (k, j) is the next row's obs[k + 1, j] (same-step autoreset
+    writes each env's next state there) unless env j's episode ended at step k: a terminated
+    transition needs none (its target does not bootstrap), a truncated one keeps its last observation
+    (``info["final_obs"]``) in `finals`, keyed by (k, j) and dropped when row k is overwritten. So a
+    DQN on 3x128x128 frames holds one copy of each frame, not two; the newest row waits one step until
+    its successor is written before it is sampled."""
 
     space: spaces.Box
     obs: np.ndarray
-    next_obs: np.ndarray
     actions: np.ndarray
     rewards: np.ndarray
     terminated: np.ndarray
+    truncated: np.ndarray
+    finals: dict[tuple[int, int], np.ndarray]
     pos: int = 0
-    full: bool = False
+    """The row the next `add` writes."""
+    written: int = 0
+    """Rows written so far (capped at the ring's size)."""
 
     @classmethod
-    def allocate(cls, size: int, space: spaces.Box) -> ReplayBuffer:
-        return cls(
-            space=space,
-            obs=np.zeros((size, *space.shape), space.dtype),
-            next_obs=np.zeros((size, *space.shape), space.dtype),
-            actions=np.zeros(size, np.int64),
-            rewards=np.zeros(size, np.float32),
-            terminated=np.zeros(size, np.float32),
-        )
+    def allocate(cls, size: int, num_envs: int, space: spaces.Box) -> ReplayBuffer:
+        """Room for ``size`` transitions: ``max(2, size // num_envs)`` rows of ``num_envs``."""
+        rows = max(2, size // num_envs)
+        return cls(space=space, obs=np.zeros((rows, num_envs, *space.shape), space.dtype),
+                   actions=np.zeros((rows, num_envs), np.int64), rewards=np.zeros((rows, num_envs), np.float32),
+                   terminated=np.zeros((rows, num_envs), bool), truncated=np.zeros((rows, num_envs), bool), finals={})
 
-    def add(self, obs: np.ndarray, next_obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, terminated: np.ndarray) -> None:
-        """Append a batch of n transitions (obs (n, C, H, W), ...), overwriting the oldest.
+    def add(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, terminated: np.ndarray,
+            truncated: np.ndarray, final_obs: np.ndarray) -> None:
+        """One vector step: obs (n, *obs_shape) the states acted in, actions, rewards, terminated,
+        truncated (n,), final_obs (n, *obs_shape) the true next states (read for truncated envs only)."""
+        k, n = self.pos, self.obs.shape[1]
+        for j in range(n):
+            self.finals.pop((k, j), None)
+        self.obs[k], self.actions[k], self.rewards[k] = obs, actions, rewards
+        self.terminated[k], self.truncated[k] = terminated, truncated
+        for j in np.flatnonzero(truncated & ~terminated):
+            self.finals[(k, int(j))] = final_obs[j].copy()
+        self.pos = (k + 1) % len(self.obs)
+        self.written = min(self.written + 1, len(self.obs))
 
-        Written as at most two slices (the batch, split where it wraps around the ring): the same
-        rows as fancy indexing, several times faster for a 256 x 637-byte batch."""
-        n, size = len(actions), len(self.actions)
-        if n > size:  # only the last `size` transitions survive, as with fancy indexing
-            obs, next_obs, actions, rewards, terminated = (a[n - size:] for a in (obs, next_obs, actions, rewards, terminated))
-            self.pos, n = (self.pos + n - size) % size, size
-        first = min(n, size - self.pos)
-        for start, stop, rows in ((self.pos, self.pos + first, slice(0, first)), (0, n - first, slice(first, n))):
-            if stop > start:
-                self.obs[start:stop], self.next_obs[start:stop] = obs[rows], next_obs[rows]
-                self.actions[start:stop], self.rewards[start:stop] = actions[rows], rewards[rows]
-                self.terminated[start:stop] = terminated[rows]
-        self.full |= self.pos + n >= size
-        self.pos = (self.pos + n) % size
+    def __len__(self) -> int:
+        """Transitions that can be sampled (every written row but the newest)."""
+        return max(self.written - 1, 0) * self.obs.shape[1]
 
     def sample(self, batch_size: int, rng: np.random.Generator, device: str) -> tuple[torch.Tensor, ...]:
-        """A uniform minibatch: obs, next_obs (B, *obs_shape) float32 in [0, 1]; actions (B,) int64;
-        rewards, terminated (B,) float32."""
-        idx = rng.integers(len(self.actions) if self.full else self.pos, size=batch_size)
+        """A uniform minibatch over `len(self)` transitions: obs, next_obs (B, *obs_shape) float32 in
+        [0, 1]; actions (B,) int64; rewards, terminated (B,) float32."""
+        rows, n = len(self.obs), self.obs.shape[1]
+        flat = rng.integers(len(self), size=batch_size)
+        k = (self.pos - self.written + flat // n) % rows  # the oldest sampleable row first
+        j = flat % n
+        next_obs = self.obs[(k + 1) % rows, j]
+        for i in np.flatnonzero(self.truncated[k, j] & ~self.terminated[k, j]):
+            next_obs[i] = self.finals[(int(k[i]), int(j[i]))]
         return (
-            to_unit_float(self.obs[idx], self.space, device),
-            to_unit_float(self.next_obs[idx], self.space, device),
-            torch.from_numpy(self.actions[idx]).to(device),
-            torch.from_numpy(self.rewards[idx]).to(device),
-            torch.from_numpy(self.terminated[idx]).to(device),
+            to_unit_float(self.obs[k, j], self.space, device),
+            to_unit_float(next_obs, self.space, device),
+            torch.from_numpy(self.actions[k, j]).to(device),
+            torch.from_numpy(self.rewards[k, j]).to(device),
+            torch.from_numpy(self.terminated[k, j].astype(np.float32)).to(device),
         )
 
 
@@ -212,7 +226,7 @@ def train_dqn(
     target_network.load_state_dict(q_network.state_dict())
     optimizer = torch.optim.Adam(q_network.parameters(), lr=config.lr, fused=True)
     td_loss = F.smooth_l1_loss if config.loss == "huber" else F.mse_loss
-    rb = ReplayBuffer.allocate(config.buffer_size, space)
+    rb = ReplayBuffer.allocate(config.buffer_size, config.num_envs, space)
 
     obs, _ = env.reset()
     episode_return = np.zeros(config.num_envs, np.float32)
@@ -236,10 +250,10 @@ def train_dqn(
         finished_returns.extend(episode_return[ended].tolist())
         episode_return[ended] = 0.0
         # info["final_obs"] is the true s' of an episode that just ended (next_obs is the next one's s0).
-        rb.add(obs, info["final_obs"], actions, rewards, terminated)
+        rb.add(obs, actions, rewards, terminated, truncated, info["final_obs"])
         obs = next_obs
 
-        if step >= config.learning_starts and iteration % config.train_frequency == 0:
+        if step >= config.learning_starts and len(rb) > 0 and iteration % config.train_frequency == 0:
             for _ in range(config.gradient_steps):
                 b_obs, b_next_obs, b_actions, b_rewards, b_terminated = rb.sample(config.batch_size, replay_rng, device)
                 with torch.no_grad():
