@@ -64,9 +64,10 @@ class DQNConfig:
     end_e: float = 0.05
     exploration_fraction: float = 0.3
     """fraction of ``total_steps`` over which epsilon decays from ``start_e`` to ``end_e``"""
-    arch: Literal["mlp", "grid_cnn"] = "mlp"
-    """the Q-network (`runtime.policies.build_network`): an MLP on the flattened planes, or 3x3
-    convolutions (``channels``) over them followed by the ``hidden`` layers"""
+    arch: Literal["mlp", "grid_cnn", "nature_cnn"] = "mlp"
+    """the Q-network (`runtime.policies.build_network`): an MLP on the flattened planes, 3x3
+    convolutions (``channels``) over them followed by the ``hidden`` layers, or the Nature CNN for
+    image observations (convs 32-64-64, linear 512; ``hidden`` unused)"""
     channels: tuple[int, ...] = (16, 16)
     """grid_cnn only"""
     hidden: tuple[int, ...] = (128, 128)
@@ -196,8 +197,13 @@ def train_dqn(
     log: Log | None = None,
     adversary: Adversary | None = None,
     log_rows: int = 100,
+    init: nn.Module | None = None,
+    extra_loss: Callable[[nn.Module, nn.Module], torch.Tensor] | None = None,
 ) -> tuple[nn.Module, dict[str, Any]]:
-    """Train a Q-network on the episodes of ``make_env``.
+    """Train a Q-network on the episodes of ``make_env``; with ``init`` (a network of this config's
+    spec, e.g. `runtime.learn.bc.pretrain`'s), start from a copy of its weights instead of a fresh
+    initialisation (the refinement of a cloned policy); ``extra_loss(q_network, target_network)`` is
+    added to every gradient step's loss (`runtime.learn.bc.DemonstrationLoss`: DQfD's fine-tuning).
 
     With an ``adversary`` (adversarial training), every minibatch's TD loss is
     ``w * TD(Q(s, a), y) + (1 - w) * TD(Q(adversary(Q, s), a), y)`` with ``w = adversary.clean_weight``
@@ -222,6 +228,8 @@ def train_dqn(
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
         q_network = build_network(spec).to(device)
+    if init is not None:
+        q_network.load_state_dict(init.state_dict())
     target_network = build_network(spec).to(device)
     target_network.load_state_dict(q_network.state_dict())
     optimizer = torch.optim.Adam(q_network.parameters(), lr=config.lr, fused=True)
@@ -267,8 +275,9 @@ def train_dqn(
                     q_adv = q_network(b_adv).gather(1, b_actions[:, None]).squeeze(1)
                     w = adversary.clean_weight
                     loss = w * loss + (1.0 - w) * td_loss(q_adv, td_target)
+                total = loss if extra_loss is None else loss + extra_loss(q_network, target_network)
                 optimizer.zero_grad()
-                loss.backward()
+                total.backward()
                 nn.utils.clip_grad_norm_(q_network.parameters(), config.max_grad_norm)
                 optimizer.step()
                 updates += 1
