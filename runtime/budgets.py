@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from runtime.attacks import AttackSettings
 from runtime.fusion.train import FusionConfig
 from runtime.fusion.vae import VAEConfig
+from runtime.learn.bc import BCConfig
 from runtime.learn.dqn import DQNConfig
 from runtime.learn.ppo import PPOConfig
 
@@ -36,6 +37,8 @@ class Budget:
     fusion: FusionConfig
     ppo: PPOConfig = PPOConfig()
     """Preset for every PPO policy; a task's `train(ppo, frames=...)` options override it."""
+    bc: BCConfig = BCConfig()
+    """Demonstrations and pre-training of `train(dqn, init = bc)` (`demos = N` overrides the episodes)."""
     latent_dim: int = 16
     ensemble_size: int = 5
     train_workers: int = 2
@@ -64,6 +67,9 @@ class Budget:
     max_episode_frames: int | None = None
     """Atari: a cap on every episode's emulator frames (training, fusion data, evaluation) below the
     file's ``max_episode_frames``; None: the file's."""
+    max_episode_steps: int | None = None
+    """Envs with a ``max_steps`` setting (the food court): a cap on every episode's steps below the
+    file's; None: the file's."""
 
     def preset(self, learner: str) -> DQNConfig | PPOConfig:
         """The preset of a `kprlang.registry.LEARNERS` name."""
@@ -164,5 +170,50 @@ and 32-step episodes, so CI runs all three games; ``paper`` is 10M frames (2.5M 
 policy and the paper's 70 evaluation episodes: GPU work (see the README for its estimated cost). Its
 fusion data are 10 full-length main-policy episodes: at most 270,000 states, 7.6 GB as uint8 frames."""
 
-FAMILIES: dict[str, dict[str, Budget]] = {"gridworld": BUDGETS, "atari": ATARI_BUDGETS}
+def _foodcourt_dqn(**overrides) -> DQNConfig:
+    """The refinement DQN of a cloned food court policy: the Nature CNN on the 3x128x128 frames,
+    exploration from 0.1 (the cloned policy already solves the task; the paper's recipe), one
+    gradient step of 32 per 4 env steps as in Mnih et al. (2015)."""
+    base = DQNConfig(total_steps=20_000, num_envs=8, lr=1e-4, gamma=0.99, buffer_size=20_000, batch_size=32,
+                     learning_starts=1_000, train_frequency=1, gradient_steps=2, target_update_interval=500,
+                     start_e=0.1, end_e=0.01, exploration_fraction=0.5, arch="nature_cnn", loss="huber")
+    return dataclasses.replace(base, **overrides)
+
+
+_FOODCOURT_CPU = Budget(
+    name="cpu",
+    dqn=_foodcourt_dqn(),
+    bc=BCConfig(episodes=48, updates=2_000),
+    eval_episodes=None,
+    fusion_episodes=16,
+    vae=VAEConfig(max_epochs=20, min_epochs=8, patience=4, batch_size=128, max_states=3_000),
+    fusion=FusionConfig(epochs=20, batch_size=256),
+    latent_dim=32,
+)
+"""Table 2 on 2 cores: every policy cloned from 48 expert episodes (2,000 pre-training steps), then
+20,000 env steps of DQN refinement; 16 fusion-data episodes; the paper's 50 evaluation episodes."""
+
+FOODCOURT_BUDGETS: dict[str, Budget] = {
+    "smoke": Budget(
+        name="smoke",
+        dqn=_foodcourt_dqn(total_steps=256, buffer_size=512, learning_starts=128, gradient_steps=1),
+        bc=BCConfig(episodes=2, num_envs=2, updates=10, batch_size=16),
+        eval_episodes=2,
+        fusion_episodes=2,
+        vae=VAEConfig(max_epochs=1, batch_size=64),
+        fusion=FusionConfig(epochs=2, batch_size=64),
+        latent_dim=32,
+        ensemble_size=2,
+        attacks=SMOKE_ATTACKS,
+        max_episode_steps=64,
+    ),
+    "cpu": _FOODCOURT_CPU,
+    "full": dataclasses.replace(_FOODCOURT_CPU, name="full", seeds=3, eps_sweep=True),
+    "paper": dataclasses.replace(_FOODCOURT_CPU, name="paper", dqn=_foodcourt_dqn(total_steps=200_000, buffer_size=100_000),
+                                 bc=BCConfig(episodes=200, updates=10_000), fusion_episodes=50, seeds=3, eps_sweep=True),
+}
+"""The food court (DQN policies cloned from the scripted experts, `runtime.learn.bc`): ``smoke`` clones 2
+expert episodes and refines for 256 steps, episodes capped at 64 steps, so CI runs the whole table."""
+
+FAMILIES: dict[str, dict[str, Budget]] = {"gridworld": BUDGETS, "atari": ATARI_BUDGETS, "foodcourt": FOODCOURT_BUDGETS}
 """Every family holds every name of `kprlang.registry.BUDGETS` (a test holds them in step)."""

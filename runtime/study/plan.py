@@ -126,6 +126,8 @@ def _adapter(program: ir.Program, budget: str | Budget) -> tuple[EnvAdapter, Bud
     params = dict(env.params)
     if cap is not None and "max_episode_frames" in params:
         params["max_episode_frames"] = min(int(params["max_episode_frames"]), cap)
+    if b.max_episode_steps is not None and "max_steps" in params:
+        params["max_steps"] = min(int(params["max_steps"]), b.max_episode_steps)
     adapter = cls(params)
     if env.gym_id != adapter.gym_id:
         raise RunError(f"{at}: env {env.name} runs {adapter.gym_id!r}, not {env.gym_id!r}")

@@ -14,10 +14,13 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from kprlang import ir
 from runtime.bind import BindError, BoundPolicy, bind
 from runtime.envs import EnvAdapter
 from runtime.learn.adversarial import AdversarialConfig, UnionAdversary
+from runtime.learn.bc import BCConfig, DemonstrationLoss, pretrain, record_demonstrations
 from runtime.learn.dqn import DQNConfig, train_dqn
 from runtime.learn.ppo import PPOConfig, train_ppo
 from runtime.logs import MetricRows, Progress
@@ -41,6 +44,8 @@ class TrainJob:
     adversarial: AdversarialConfig | None = None
     device: str = "cpu"
     """Where the learner runs (the study's ``--device``; the checkpoint is written from the CPU)."""
+    bc: BCConfig | None = None
+    """``train(dqn, init = bc)``: clone the env's expert first (`runtime.learn.bc`), then refine."""
 
     @property
     def curve_path(self):
@@ -71,8 +76,9 @@ def learner_config(plan: StudyPlan, learner: str, options: dict, seed: int, with
                    ) -> DQNConfig | PPOConfig:
     """The budget's preset of ``learner`` with a task's `train(learner, ...)` options applied (``steps``
     are DQN's env steps; ``frames`` are PPO's emulator frames, ``frames // frame_skip`` agent steps);
-    ``seed`` unless the options name one (and ``with_seed_option``)."""
-    overrides = {k: v for k, v in options.items() if with_seed_option or k != "seed"}
+    ``seed`` unless the options name one (and ``with_seed_option``). ``init`` and ``demos`` are the
+    cloning's (`bc_config`)."""
+    overrides = {k: v for k, v in options.items() if (with_seed_option or k != "seed") and k not in ("init", "demos")}
     if "steps" in overrides:
         overrides["total_steps"] = overrides.pop("steps")
     if "frames" in overrides:
@@ -82,6 +88,13 @@ def learner_config(plan: StudyPlan, learner: str, options: dict, seed: int, with
     if learner == "ppo" and len(plan.adapter.observation_space.shape) != 3:
         base = dataclasses.replace(base, arch="mlp")
     return dataclasses.replace(base, **overrides)
+
+
+def bc_config(plan: StudyPlan, options: dict) -> BCConfig | None:
+    """The budget's cloning preset where the options say ``init = bc`` (``demos`` episodes), else None."""
+    if options.get("init") != "bc":
+        return None
+    return dataclasses.replace(plan.budget.bc, episodes=int(options.get("demos", plan.budget.bc.episodes)))
 
 
 def train_job(plan: StudyPlan, task: ir.Task, member: int = 0, adversarial: float | None = None) -> TrainJob:
@@ -97,11 +110,14 @@ def train_job(plan: StudyPlan, task: ir.Task, member: int = 0, adversarial: floa
     copy = member > 0 or adversarial is not None  # a copy never takes the file's `seed = N`
     config = learner_config(plan, task.policy.learner, task.policy.options, plan.seed_of("policy", task.name, member),
                             with_seed_option=not copy)
-    artifact = plan.store.artifact("policies", name, {
-        "env": plan.adapter.cache_key(), "reward": str(task.reward), "learner": task.policy.learner,
-        "config": config, "adversarial": adv})
+    bc = bc_config(plan, task.policy.options)
+    key = {"env": plan.adapter.cache_key(), "reward": str(task.reward), "learner": task.policy.learner,
+           "config": config, "adversarial": adv}
+    if bc is not None:
+        key["bc"] = bc
+    artifact = plan.store.artifact("policies", name, key)
     return TrainJob(task=name, reward=task.reward, config=config, adapter=plan.adapter, artifact=artifact,
-                    adversarial=adv, device=plan.device)
+                    adversarial=adv, device=plan.device, bc=bc)
 
 
 def _train(job: TrainJob) -> None:
@@ -115,9 +131,22 @@ def _train(job: TrainJob) -> None:
         net, info = train_ppo(make_env, job.config, job.device, log=curve, adversary=adversary,
                               checkpoint=job.resume_path)
     else:
-        net, info = train_dqn(make_env, job.config, job.device, log=curve, adversary=adversary)
+        init, cloned, demo_loss = None, None, None
+        if job.bc is not None:  # the expert's demonstrations (their own seed), DQfD's pre-training, then its fine-tuning
+            demos = record_demonstrations(make_env, job.bc, np.random.default_rng([job.config.seed, 1]))
+            spec = job.config.network_spec(job.adapter.observation_space.shape, job.adapter.n_actions)
+            init, cloned = pretrain(spec, demos, job.bc, job.config.gamma, job.config.seed, job.device)
+            cloned |= {"demos": demos.episodes, "demo_steps": len(demos), "expert_success": demos.successes / demos.episodes,
+                       "expert_length": demos.mean_length}
+            demo_loss = DemonstrationLoss(demos, job.bc, job.config.gamma, job.config.seed, job.device)
+        net, info = train_dqn(make_env, job.config, job.device, log=curve, adversary=adversary, init=init,
+                              extra_loss=demo_loss)
+        if cloned is not None:
+            info["seconds"] += cloned["seconds"]
     meta = {"task": job.task, "reward": str(job.reward), "config": dataclasses.asdict(job.config),
             "train_return": info["train_return"], "seconds": info["seconds"], "updates": info["updates"]}
+    if job.bc is not None:
+        meta["bc"] = {"config": dataclasses.asdict(job.bc), **cloned}
     if adversary is not None:
         meta["adversarial"] = {"eps": job.adversarial.eps, "attacks": list(job.adversarial.attacks),
                                "clean_weight": job.adversarial.clean_weight, "minibatches": adversary.counts}
