@@ -7,7 +7,7 @@ perturbation is computed on the main policy and fed to every method.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
 import numpy as np
@@ -32,6 +32,8 @@ class EpisodeStats:
     flips: int
     """Decisions the attack changed (the attacked action differs from the clean one)."""
     decisions: int
+    failures: dict[str, np.ndarray] = field(default_factory=dict)
+    """Per failure mode (`runtime.envs.EnvAdapter.failure_modes`), (episodes,) bool: it happened."""
 
     @property
     def mean(self) -> float:
@@ -53,13 +55,15 @@ def run_episodes(
     success_of: Callable[[dict, np.ndarray], np.ndarray],
     attack: Callable[[Tensor], Tensor] | None = None,
     device: str = "cpu",
+    failures_of: Callable[[dict], dict[str, np.ndarray]] | None = None,
 ) -> EpisodeStats:
     """Run every episode of a non-autoreset ``env`` batch (its ``done`` says which have ended) to its
     end with ``decider``; ``success_of(info, terminated)`` says which episodes ended in success
     (`runtime.envs.EnvAdapter.success`).
 
     With an ``attack``, the decider sees ``attack(obs)``; the decisions it would have taken on the clean
-    observations are computed too, to count the flips.
+    observations are computed too, to count the flips. ``failures_of(info)`` (the adapter's
+    `failures`) flags, per step, the failure modes each episode ran into.
     """
     obs, _ = env.reset()
     n, space = env.num_envs, env.single_observation_space
@@ -67,6 +71,7 @@ def run_episodes(
     success = np.zeros(n, bool)
     flips = decisions = 0
     actions = np.zeros(n, np.int64)
+    failures: dict[str, np.ndarray] = {}
     while not env.done.all():
         live = np.flatnonzero(~env.done)  # finished episodes ignore their action: decide for the rest only
         x = to_unit_float(obs[live], space, device)
@@ -80,7 +85,9 @@ def run_episodes(
         obs, rewards, terminated, _, info = env.step(actions)
         returns += rewards
         success |= success_of(info, terminated)
-    return EpisodeStats(returns=returns, success=success, flips=flips, decisions=decisions)
+        for name, flags in (failures_of(info) if failures_of is not None else {}).items():
+            failures[name] = failures.get(name, np.zeros(n, bool)) | flags
+    return EpisodeStats(returns=returns, success=success, flips=flips, decisions=decisions, failures=failures)
 
 
 class RandomDecider:

@@ -28,6 +28,7 @@ import numpy as np
 
 from kprlang import ir, registry
 from kprlang.files import write_bytes_atomic, write_text_atomic
+from runtime.envs import ADAPTERS
 from runtime.logs import read_metrics
 from runtime import stats
 from runtime.results import Aggregate, Results, Row, Summary
@@ -125,6 +126,23 @@ def _paper_table(results: Results, target: str, attacks: tuple[str, ...], eps: f
                                   and c.eps == eps} for a in attacks]
     head = ["method", "benign"] + [attack_name(a) for a in attacks]
     return _grid(results, head, cols, _cell_text(results))
+
+
+def failure_table(results: Results, mode: str, target: str, attacks: tuple[str, ...], eps: float) -> str:
+    """Methods x (benign, every attack at ``eps`` with ``target``): the percentage of episodes in which
+    failure ``mode`` happened, averaged over the rows of a cell (seeds, draws)."""
+    conds = [("none", None)] + [(a, target) for a in attacks]
+    head = ["method", "benign"] + [attack_name(a) for a in attacks]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m in _methods(results):
+        cells = []
+        for attack, tgt in conds:
+            rates = [r.failure_rates[mode] for r in results.rows if label(r, results) == m and r.attack == attack
+                     and r.target == tgt and (attack == "none" or r.eps == eps) and mode in r.failure_rates]
+            cells.append(f"{100 * float(np.mean(rates)):.0f}%" if rates else "")
+        if any(cells):
+            lines.append("| " + " | ".join([m, *cells]) + " |")
+    return "\n".join(lines)
 
 
 def _aggregate_table(results: Results, target: str) -> str:
@@ -251,6 +269,12 @@ def _markdown(results: Results, program: ir.Program) -> str:
                   f"The IQM of the {score} over every (seed, attack), with a stratified bootstrap 95% interval "
                   "(attacks as strata, seeds resampled; rliable's method).", "",
                   _aggregate_table(results, target)]
+    modes = sorted({mode for r in results.rows for mode in r.failure_rates})
+    for mode in modes:
+        for target in exp.targets:
+            parts += ["", f"## Failure: {mode}, target = {target}", "",
+                      f"Episodes in which it happened: {ADAPTERS[results.env].failure_modes.get(mode, mode)}.", "",
+                      failure_table(results, mode, target, exp.attacks, exp.eps)]
     parts += ["", "## Knowledge levels (figure 4 D/E)", "",
               f"KPR per level, benign and under each attack at eps = {exp.eps:g} with target = main.", "",
               _levels_table(results, program)]

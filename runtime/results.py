@@ -34,6 +34,9 @@ class Row(BaseModel):
     """``(R - R_random) / (R_main_benign - R_random)``; NaN where the main policy is not above random."""
     flip_rate: float
     """Fraction of decisions the attack changed (0 benign)."""
+    failure_rates: dict[str, float] = {}
+    """Per failure mode of the env (`runtime.envs.EnvAdapter.failure_modes`): the fraction of episodes
+    in which it happened (the food court's wrong-table deliveries); empty where the env names none."""
     seed: int
     """The study seed (replicate) the row belongs to."""
     budget: str

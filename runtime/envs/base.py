@@ -53,6 +53,9 @@ class EnvAdapter(ABC):
     """Which presets of `runtime.budgets.FAMILIES` size its studies."""
     has_success: ClassVar[bool] = True
     """Whether an episode can end in success (`success`); the report gives no success rate otherwise."""
+    failure_modes: ClassVar[dict[str, str]] = {}
+    """Named ways an episode can go wrong that the report counts beside the return (name -> what it
+    means, e.g. the food court's delivery to the wrong table, figure 3); `failures` flags them."""
 
     def __init__(self, params: dict[str, Any]) -> None:
         self.params = dict(params)
@@ -87,6 +90,10 @@ class EnvAdapter(ABC):
     @abstractmethod
     def success(self, info: dict[str, Any], terminated: np.ndarray) -> np.ndarray:
         """``(n,)`` bool: the episodes that ended on this step by achieving the task."""
+
+    def failures(self, info: dict[str, Any]) -> dict[str, np.ndarray]:
+        """Per `failure_modes` name, ``(n,)`` bool: the envs in which it happened on this step."""
+        return {}
 
     def cache_key(self) -> dict[str, Any]:
         """Everything about the env that changes a result: part of every artifact key."""

@@ -65,8 +65,10 @@ def _evaluate(cell: EvalCell) -> dict:
             derive_seed(ctx.seed, cell.attack, cell.eps)), ctx.attacks)
         perturb = lambda x: attacker(victim, x)  # noqa: E731
     env = ctx.adapter.make(ctx.reward, ctx.n_eval, ctx.eval_seed, autoreset=False)
-    s = run_episodes(decider, env, ctx.adapter.success, perturb, ctx.device)
-    return {"mean": s.mean, "stderr": s.stderr, "success": float(s.success.mean()), "flip_rate": s.flip_rate}
+    s = run_episodes(decider, env, ctx.adapter.success, perturb, ctx.device, ctx.adapter.failures)
+    return {"mean": s.mean, "stderr": s.stderr, "success": float(s.success.mean()), "flip_rate": s.flip_rate,
+            "failures": {name: float(s.failures[name].mean()) if name in s.failures else 0.0
+                         for name in ctx.adapter.failure_modes}}
 
 
 def _read(path) -> dict:
@@ -138,5 +140,6 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
                         episodes=plan.n_eval, mean_return=r["mean"], stderr=r["stderr"],
                         success_rate=r["success"] if plan.adapter.has_success else None,
                         normalized_return=(r["mean"] - random_stats.mean) / span if span > 0 else float("nan"),
-                        flip_rate=r["flip_rate"], seed=plan.seed, budget=plan.budget.name))
+                        flip_rate=r["flip_rate"], failure_rates=r.get("failures", {}), seed=plan.seed,
+                        budget=plan.budget.name))
     return rows, random_stats.mean
