@@ -5,14 +5,15 @@ import gymnasium
 
 from runtime.envs.atari import ATARI_ADAPTERS, AtariAdapter, AtariBatch
 from runtime.envs.base import EnvAdapter, storage_high, to_unit_float, unit_float
+from runtime.envs.foodcourt import FoodCourtAdapter, FoodCourtBatch, FoodCourtEnv
 from runtime.envs.goalgrid import MAIN_REWARD, GoalGridAdapter, GoalGridBatch, GoalGridEnv
 
-ADAPTERS: dict[str, type[EnvAdapter]] = {a.vocab.name: a for a in (GoalGridAdapter, *ATARI_ADAPTERS)}
+ADAPTERS: dict[str, type[EnvAdapter]] = {a.vocab.name: a for a in (GoalGridAdapter, *ATARI_ADAPTERS, FoodCourtAdapter)}
 """One adapter per runnable vocabulary of `kprlang.registry.ENVIRONMENTS`."""
 
 for _adapter in ADAPTERS.values():
     if _adapter.vocab.gym_id not in gymnasium.registry:
         gymnasium.register(id=_adapter.vocab.gym_id, entry_point=_adapter.entry_point)
 
-__all__ = ["ADAPTERS", "MAIN_REWARD", "AtariAdapter", "AtariBatch", "EnvAdapter", "GoalGridAdapter", "GoalGridBatch",
-           "GoalGridEnv", "storage_high", "to_unit_float", "unit_float"]
+__all__ = ["ADAPTERS", "MAIN_REWARD", "AtariAdapter", "AtariBatch", "EnvAdapter", "FoodCourtAdapter", "FoodCourtBatch",
+           "FoodCourtEnv", "GoalGridAdapter", "GoalGridBatch", "GoalGridEnv", "storage_high", "to_unit_float", "unit_float"]
