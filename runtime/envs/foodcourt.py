@@ -669,13 +669,16 @@ class FoodCourtBatch(VectorEnv):
         truncated = live & ~terminated & (self.t >= self.max_steps)
         info: dict[str, Any] = {"success": terminated.copy(), "events": report}
         ended = terminated | truncated
+        obs = self._obs()
         if self.autoreset:
-            info["final_obs"] = self._obs()
+            info["final_obs"] = obs.copy()
             if ended.any():
-                self._start(np.flatnonzero(ended))
+                restart = np.flatnonzero(ended)
+                self._start(restart)
+                obs[restart] = self._obs(restart)
         else:
             self.done |= ended
-        return self._obs(), reward, terminated, truncated, info
+        return obs, reward, terminated, truncated, info
 
     def _task_done(self) -> np.ndarray:
         """``(n,)`` bool: every goal row of `goal` has a fired event (`task_goal`)."""
@@ -683,25 +686,26 @@ class FoodCourtBatch(VectorEnv):
             return np.zeros(self.num_envs, bool)
         return (self.seen[:, None, :] & self.goal[None]).any(axis=2).all(axis=1)
 
-    def _obs(self) -> np.ndarray:
-        """``(n, 3, S, S)`` uint8: the background with every stall, table, the robot and the header
-        digits painted over it (`_Art`)."""
+    def _obs(self, idx: np.ndarray | None = None) -> np.ndarray:
+        """``(len(idx), 3, S, S)`` uint8 of the envs ``idx`` (all by default): the background with every
+        stall, table, the header digits and the robot painted over it (`_Art`). The places and digits
+        sit at the same cells in every env: they are written by slicing, only the robot by fancy indexing."""
         art, lay = self._art, self.layout
-        n, c, km = self.num_envs, art.c, lay.stalls + lay.tables
+        sel = slice(None) if idx is None else idx
+        tops, table = self.tops[sel], self.table[sel]
+        n, c, km = len(tops), art.c, lay.stalls + lay.tables
         places = np.arange(km)
-        eating = (self.eat_timer > 0)[:, None] & (places[None] == (lay.stalls + self.table)[:, None])
-        ids = np.concatenate([
-            (places * art.codes + self.tops[:, :km]) * 2 + eating,
-            (art.robot + self.heading * art.codes + self.hands)[:, None],
-            art.digits + np.stack([self.stall, self.table], axis=1),
-        ], axis=1)
-        rows = np.concatenate([np.broadcast_to(lay.place_cells[:km, 0], (n, km)), self.pos[:, :1],
-                               np.broadcast_to([HEADER_STALL_CELL[0], HEADER_TABLE_CELL[0]], (n, 2))], axis=1)
-        cols = np.concatenate([np.broadcast_to(lay.place_cells[:km, 1], (n, km)), self.pos[:, 1:],
-                               np.broadcast_to([HEADER_STALL_CELL[1], HEADER_TABLE_CELL[1]], (n, 2))], axis=1)
+        eating = (self.eat_timer[sel] > 0)[:, None] & (places[None] == (lay.stalls + table)[:, None])
+        fixed = np.concatenate([(places * art.codes + tops[:, :km]) * 2 + eating,
+                                art.digits + np.stack([self.stall[sel], table], axis=1)], axis=1)
+        cells = [*map(tuple, lay.place_cells[:km]), HEADER_STALL_CELL, HEADER_TABLE_CELL]
         obs = np.empty((n, 3, self.image_size, self.image_size), np.uint8)
         obs[:] = art.background
-        obs.reshape(n, 3, GRID, c, GRID, c)[np.arange(n)[:, None], :, rows, :, cols, :] = art.bank[ids]
+        for j, (r, col) in enumerate(cells):
+            obs[:, :, r * c:(r + 1) * c, col * c:(col + 1) * c] = art.bank[fixed[:, j]]
+        pos = self.pos[sel]
+        robot = art.robot + self.heading[sel] * art.codes + self.hands[sel]
+        obs.reshape(n, 3, GRID, c, GRID, c)[np.arange(n), :, pos[:, 0], :, pos[:, 1], :] = art.bank[robot]
         return obs
 
     def get_state(self) -> dict[str, Any]:
