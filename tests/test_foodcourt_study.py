@@ -1,0 +1,37 @@
+"""`kprc run knowledge/foodcourt.kpr --budget smoke` end to end: every policy cloned from the scripted
+expert and refined with DQN, the image VAE on 3x128x128 frames, every method under every attack and
+target, the wrong-table failure counted, the report."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+
+from kprlang.cli import main as kprc
+
+ROOT = Path(__file__).parent.parent
+
+
+def test_foodcourt_smoke_study(tmp_path):
+    out = tmp_path / "run"
+    assert kprc(["run", str(ROOT / "knowledge" / "foodcourt.kpr"), "--budget", "smoke", "--out", str(out),
+                 "--no-progress"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    rows = results["rows"]
+    assert {r["method"] for r in rows} == {"main", "ensemble", "distillation", "adversarial", "mlp_fusion", "kpr",
+                                           "kpr_no_state"}
+    attacked = {(r["attack"], r["target"]) for r in rows if r["attack"] != "none"}
+    assert attacked == {(a, t) for a in ("fgsm", "pgd", "square") for t in ("main", "self")}
+    assert all(r["success_rate"] is not None and r["episodes"] == 2 for r in rows)
+    assert all(set(r["failure_rates"]) == {"wrong_table"} for r in rows)
+    assert all(0.0 <= r["failure_rates"]["wrong_table"] <= 1.0 for r in rows)
+    policies = sorted(p for p in (out / "policies").iterdir() if p.suffix == ".pt")
+    assert len(policies) == 12 + 3  # the aux tasks, main, the second ensemble seed, adversarial
+    for path in policies:  # every policy was cloned from its expert before DQN refined it
+        meta = torch.load(path, weights_only=False, map_location="cpu")["meta"]
+        assert meta["bc"]["expert_success"] == 1.0 and meta["bc"]["demos"] == 2, path.name
+        assert 0.0 <= meta["bc"]["accuracy"] <= 1.0
+    report = (out / "report.md").read_text()
+    assert "## Failure: wrong_table, target = main" in report and "## Table: every attack at eps" in report
