@@ -64,12 +64,10 @@ class Budget:
     says which seed it chose. For budgets too small for every PPO seed to find the game's reward (at the
     Atari ``cpu`` budget 2 of 5 Road Runner seeds never scored), so that a dud main policy does not make
     every method it teaches a dud: selection on training figures, never on evaluation."""
-    max_episode_frames: int | None = None
-    """Atari: a cap on every episode's emulator frames (training, fusion data, evaluation) below the
-    file's ``max_episode_frames``; None: the file's."""
-    max_episode_steps: int | None = None
-    """Envs with a ``max_steps`` setting (the food court): a cap on every episode's steps below the
-    file's; None: the file's."""
+    env_caps: dict[str, int] = dataclasses.field(default_factory=dict)
+    """Caps on the env's settings: a setting of the env named here is lowered to its cap (so it is in
+    every artifact's key). Atari's ``max_episode_frames`` (every episode's emulator frames: training,
+    fusion data, evaluation), the food court's ``max_steps`` and ``image_size``."""
 
     def preset(self, learner: str) -> DQNConfig | PPOConfig:
         """The preset of a `kprlang.registry.LEARNERS` name."""
@@ -125,7 +123,7 @@ _ATARI_CPU = Budget(
     vae=VAEConfig(max_epochs=20, min_epochs=8, patience=4, batch_size=128, max_states=3_000),
     fusion=FusionConfig(epochs=20, batch_size=256),
     latent_dim=32,
-    max_episode_frames=6_000,
+    env_caps={"max_episode_frames": 6_000},
     select_main=True,
 )
 """Road Runner end to end in about 90 minutes on 2 cores: 61,440 agent steps (245,760 frames, 60 PPO
@@ -147,7 +145,7 @@ ATARI_BUDGETS: dict[str, Budget] = {
         latent_dim=32,
         ensemble_size=2,
         attacks=SMOKE_ATTACKS,
-        max_episode_frames=4 * 32,
+        env_caps={"max_episode_frames": 4 * 32},
         select_main=True,
     ),
     "cpu": _ATARI_CPU,
@@ -205,7 +203,7 @@ FOODCOURT_BUDGETS: dict[str, Budget] = {
         latent_dim=32,
         ensemble_size=2,
         attacks=SMOKE_ATTACKS,
-        max_episode_steps=64,
+        env_caps={"max_steps": 64, "image_size": 64},
     ),
     "cpu": _FOODCOURT_CPU,
     "full": dataclasses.replace(_FOODCOURT_CPU, name="full", seeds=3, eps_sweep=True),
@@ -213,7 +211,9 @@ FOODCOURT_BUDGETS: dict[str, Budget] = {
                                  bc=BCConfig(episodes=200, updates=10_000), fusion_episodes=50, seeds=3, eps_sweep=True),
 }
 """The food court (DQN policies cloned from the scripted experts, `runtime.learn.bc`): ``smoke`` clones 2
-expert episodes and refines for 256 steps, episodes capped at 64 steps, so CI runs the whole table."""
+expert episodes and refines for 256 steps, on 64 px frames and episodes capped at 64 steps, so CI runs
+the whole table (at 128 px its evaluation alone took 5 min on a loaded 2-core machine: 12 auxiliary
+Nature CNNs per KPR decision)."""
 
 FAMILIES: dict[str, dict[str, Budget]] = {"gridworld": BUDGETS, "atari": ATARI_BUDGETS, "foodcourt": FOODCOURT_BUDGETS}
 """Every family holds every name of `kprlang.registry.BUDGETS` (a test holds them in step)."""

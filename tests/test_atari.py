@@ -186,11 +186,11 @@ def test_ppo_frames_option_counts_emulator_frames_and_budgets_cap_episodes(tmp_p
     program = compile_text(text, str(tmp_path / "roadrunner.kpr")).program
     plan = make_plan(program, tmp_path / "run", "smoke", None, "cpu", None, False)
     assert plan.budget is ATARI_BUDGETS["smoke"]
-    assert plan.adapter.params["max_episode_frames"] == ATARI_BUDGETS["smoke"].max_episode_frames
+    assert plan.adapter.params["max_episode_frames"] == ATARI_BUDGETS["smoke"].env_caps["max_episode_frames"]
     job = train_job(plan, program.main)
     assert job.config.total_steps == 10_000 and job.config.arch == "nature_cnn"
     aux = train_job(plan, program.tasks["T1"])
     assert aux.config.total_steps == ATARI_BUDGETS["smoke"].ppo.total_steps
     paper = ATARI_BUDGETS["paper"]
     assert paper.ppo.total_steps * int(program.env.params["frame_skip"]) == 10_000_000
-    assert paper.max_episode_frames is None
+    assert "max_episode_frames" not in paper.env_caps

@@ -122,12 +122,8 @@ def _adapter(program: ir.Program, budget: str | Budget) -> tuple[EnvAdapter, Bud
                        f"{env.name} adapter is not built yet (`kprc check` and `kprc graph` cover it)")
     cls = ADAPTERS[env.name]
     b = budget if isinstance(budget, Budget) else FAMILIES[cls.budget_family][budget]
-    cap = b.max_episode_frames
     params = dict(env.params)
-    if cap is not None and "max_episode_frames" in params:
-        params["max_episode_frames"] = min(int(params["max_episode_frames"]), cap)
-    if b.max_episode_steps is not None and "max_steps" in params:
-        params["max_steps"] = min(int(params["max_steps"]), b.max_episode_steps)
+    params.update({name: min(int(params[name]), cap) for name, cap in b.env_caps.items() if name in params})
     adapter = cls(params)
     if env.gym_id != adapter.gym_id:
         raise RunError(f"{at}: env {env.name} runs {adapter.gym_id!r}, not {env.gym_id!r}")
