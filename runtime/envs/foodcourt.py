@@ -228,14 +228,9 @@ _BASIS = StepEvents(np.eye(N_EVENTS, dtype=bool))
 def term_masks(reward: Reward) -> list[tuple[float, str, np.ndarray]]:
     """Each event term of ``reward`` as ``(coef, event name, (N_EVENTS,) bool: the concrete events it
     matches)``; a ValueError for an event this env does not report."""
-    out = []
-    for term in reward.event_terms:
-        assert term.event is not None
-        if term.event.name not in EVENT_VALUES:
-            raise ValueError(f"the food court reports no event {term.event.name!r} (it reports "
-                             f"{', '.join(EVENT_VALUES)})")
-        out.append((term.coef, term.event.name, EVENT_VALUES[term.event.name](_BASIS, **term.event.args) > 0))
-    return out
+    compiled = compile_reward(reward, EVENT_VALUES)  # checks every event name
+    return [(coef, term.event.name, value(_BASIS, **args) > 0)
+            for (coef, value, args), term in zip(compiled.terms, reward.event_terms)]
 
 
 def task_goal(reward: Reward) -> np.ndarray:
@@ -495,13 +490,9 @@ def _art(stalls: int, tables: int, image_size: int) -> _Art:
 
 
 class FoodCourtBatch(VectorEnv):
-    """``num_envs`` food-court episodes stepped together, a gymnasium `VectorEnv` (module docstring).
-
-    ``autoreset=True`` (training): gymnasium's same-step autoreset, an episode that ends restarts at
-    once; the observation returned for it is the new episode's first, and ``info["final_obs"]`` holds
-    the last observation of the one that ended. ``autoreset=False`` (evaluation): an ended episode
-    stays done; later steps ignore its action, pay it 0 reward and report it neither terminated nor
-    truncated again (see `done`).
+    """``num_envs`` food-court episodes stepped together (module docstring), a gymnasium `VectorEnv` with
+    the study's conventions (`runtime.envs.base`; `GoalGridBatch` spells them out): same-step autoreset
+    with ``info["final_obs"]``, or with ``autoreset=False`` ended episodes that stay `done`.
 
     `step` returns ``info`` with ``"success"`` (n,) bool (terminated: the task done), ``"events"`` (the
     step's `StepEvents`) and, with autoreset, ``"final_obs"`` (n, 3, S, S).
