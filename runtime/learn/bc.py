@@ -11,7 +11,7 @@ Pre-training fits the Q-network on them with DQfD's loss (its eqs. 2-5, without 
 
     J_E   = mean( max_a [ Q(s, a) + l(a_E, a) ] - Q(s, a_E) ),   l(a_E, a) = margin * [a != a_E]
     y     = r + gamma * (1 - terminated) * max_a' Q_target(s', a')
-    J_DQ  = mean( (Q(s, a_E) - y)^2 )
+    J_DQ  = mean( (Q(s, a) - y)^2 )            a: the action executed in s (a_E without noise)
     loss  = J_DQ + margin_weight * J_E
 
 The large-margin term makes the expert's action the greedy one by at least ``margin``; the TD term
@@ -48,6 +48,10 @@ class BCConfig:
     """expert episodes recorded (`train(dqn, init = bc, demos = N)` overrides it)"""
     num_envs: int = 16
     """expert episodes run together while recording"""
+    noise: float = 0.0
+    """probability that a recorded step executes a uniformly random action instead of the expert's
+    (DART, Laskey et al. 2017): the state is still labelled with the expert's action, so the clone
+    also learns how the expert recovers from states off its own path"""
     updates: int = 3_000
     """gradient steps of pre-training"""
     batch_size: int = 64
@@ -63,12 +67,15 @@ class BCConfig:
 @dataclass(frozen=True)
 class Demonstrations:
     """Expert transitions: obs (N + F, *obs_shape) in the space's dtype, each state once (the first N
-    are the states acted in, the last F the final states of truncated episodes); actions (N,) int64,
-    rewards (N,) float32, terminated (N,) bool, next_index (N,) int64 (the row of s' in ``obs``)."""
+    are the states acted in, the last F the final states of the episodes); actions (N,) int64 the
+    expert's action in each state, taken (N,) int64 the action executed (the expert's, or a random one
+    with probability ``noise``), rewards (N,) float32, terminated (N,) bool, next_index (N,) int64 (the
+    row of s' in ``obs``)."""
 
     space: spaces.Box
     obs: np.ndarray
     actions: np.ndarray
+    taken: np.ndarray
     rewards: np.ndarray
     terminated: np.ndarray
     next_index: np.ndarray
@@ -88,10 +95,11 @@ def record_demonstrations(make_env: MakeEnv, config: BCConfig, rng: np.random.Ge
     space = env.single_observation_space
     obs, _ = env.reset()
     n = config.num_envs
-    running: list[list[tuple[np.ndarray, int, float]]] = [[] for _ in range(n)]
+    running: list[list[tuple[np.ndarray, int, int, float]]] = [[] for _ in range(n)]
     states: list[np.ndarray] = []
     finals: list[np.ndarray] = []
     actions: list[int] = []
+    taken: list[int] = []
     rewards: list[float] = []
     terminated_flags: list[bool] = []
     next_index: list[int] = []
@@ -99,16 +107,21 @@ def record_demonstrations(make_env: MakeEnv, config: BCConfig, rng: np.random.Ge
     successes = episodes = 0
     while episodes < config.episodes:
         expert = np.asarray(env.expert_actions(), np.int64)
-        next_obs, reward, terminated, truncated, info = env.step(expert)
+        executed = expert
+        if config.noise > 0:
+            random = rng.integers(int(env.single_action_space.n), size=n)
+            executed = np.where(rng.random(n) < config.noise, random, expert)
+        next_obs, reward, terminated, truncated, info = env.step(executed)
         for j in range(n):
-            running[j].append((obs[j].copy(), int(expert[j]), float(reward[j])))
+            running[j].append((obs[j].copy(), int(expert[j]), int(executed[j]), float(reward[j])))
             if not (terminated[j] or truncated[j]) or episodes >= config.episodes:
                 continue
             episode, running[j] = running[j], []
             first = len(states)
-            states += [s for s, _, _ in episode]
-            actions += [a for _, a, _ in episode]
-            rewards += [r for _, _, r in episode]
+            states += [s for s, _, _, _ in episode]
+            actions += [a for _, a, _, _ in episode]
+            taken += [a for _, _, a, _ in episode]
+            rewards += [r for _, _, _, r in episode]
             terminated_flags += [False] * (len(episode) - 1) + [bool(terminated[j])]
             next_index += list(range(first + 1, first + len(episode)))
             next_index.append(-1 - len(finals))  # resolved below: the episode's final observation
@@ -121,7 +134,7 @@ def record_demonstrations(make_env: MakeEnv, config: BCConfig, rng: np.random.Ge
     index = np.array(next_index, np.int64)
     index = np.where(index < 0, len(states) + (-1 - index), index)
     return Demonstrations(space=space, obs=stored, actions=np.array(actions, np.int64),
-                          rewards=np.array(rewards, np.float32), terminated=np.array(terminated_flags, bool),
+                          taken=np.array(taken, np.int64), rewards=np.array(rewards, np.float32), terminated=np.array(terminated_flags, bool),
                           next_index=index, episodes=episodes, successes=successes,
                           mean_length=float(np.mean(lengths)))
 
@@ -144,6 +157,7 @@ class DemonstrationLoss:
         self.demos, self.config, self.gamma, self.device = demos, config, gamma, device
         self.rng = np.random.default_rng([seed, 2])
         self.actions = torch.from_numpy(demos.actions).to(device)
+        self.taken = torch.from_numpy(demos.taken).to(device)
         self.rewards = torch.from_numpy(demos.rewards).to(device)
         self.terminated = torch.from_numpy(demos.terminated.astype(np.float32)).to(device)
         self.last_margin = float("nan")
@@ -157,7 +171,7 @@ class DemonstrationLoss:
         with torch.no_grad():
             next_q = target_network(self.unit(self.demos.next_index[idx])).max(dim=1).values
             y = self.rewards[idx] + self.gamma * (1.0 - self.terminated[idx]) * next_q
-        j_dq = F.mse_loss(q.gather(1, self.actions[idx][:, None]).squeeze(1), y)
+        j_dq = F.mse_loss(q.gather(1, self.taken[idx][:, None]).squeeze(1), y)
         j_e = margin_loss(q, self.actions[idx], self.config.margin)
         self.last_margin = float(j_e.detach())
         return j_dq + self.config.margin_weight * j_e
