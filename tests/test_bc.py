@@ -90,3 +90,19 @@ def test_a_cloned_network_acts_as_its_expert_and_keeps_it_while_refined():
     refined, _ = train_dqn(MAKE, dqn, init=net, extra_loss=DemonstrationLoss(demos, config, dqn.gamma, seed=0))
     assert not all(torch.equal(a, b) for a, b in zip(refined.state_dict().values(), net.state_dict().values()))
     assert success(PolicyMethod("refined", refined)) >= 0.6
+
+
+def test_dart_noise_executes_random_actions_and_keeps_the_expert_labels():
+    """With noise p the executed action is random on about p * 3/4 of the steps (a random action
+    equals the expert's a quarter of the time), the successor follows the executed action, and every
+    label is the expert's (noise 0: they coincide)."""
+    demos = record_demonstrations(MAKE, BCConfig(episodes=200, num_envs=16, noise=0.5), np.random.default_rng(2))
+    differ = float(np.mean(demos.taken != demos.actions))
+    assert 0.25 < differ < 0.5
+    inner = np.flatnonzero(demos.next_index == np.arange(len(demos)) + 1)
+    for i in inner[:200]:
+        here = np.argwhere(demos.obs[i, 0])[0]
+        there = np.argwhere(demos.obs[demos.next_index[i], 0])[0]
+        assert np.array_equal(there, np.clip(here + MOVES[demos.taken[i]], 0, 6))
+    clean = record_demonstrations(MAKE, BCConfig(episodes=8, num_envs=4), np.random.default_rng(2))
+    assert np.array_equal(clean.taken, clean.actions)
