@@ -195,7 +195,11 @@ def test_every_attack_and_target_runs_end_to_end(tmp_path):
         # a level below the last is evaluated for figure 4 (target = main) alone: no row under target = self
         assert len(rows) == len({(r.method, r.level) for r in results.rows if r.target == target})
         assert ("| KPR (one) |" in table) == (target == "main")
-        assert all(line.count("**") >= 2 for line in rows[:1])  # the main policy ties every method benign here
+        # the best mean of each column is bold, and only the best (cells: "mean (stderr) · normalised")
+        columns = list(zip(*[[c.strip() for c in line.strip("|").split("|")[1:]] for line in rows]))
+        for column in columns:
+            means = [float(c.strip("*").split(" ")[0]) for c in column if c]
+            assert {float(c.strip("*").split(" ")[0]) for c in column if c.startswith("**")} == {max(means)}
         assert "| adversarial training |" in table
 
 
