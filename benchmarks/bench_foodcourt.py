@@ -1,5 +1,5 @@
 """The food court's main policy as the study trains it, measured in one run: the scripted expert's,
-the clone's (DQfD pre-training on the expert's demonstrations), the DQN-refined policy's and a random
+the clone's (cross-entropy on the expert's demonstrations and DAgger rounds), the DQN-refined policy's and a random
 policy's completion rate and mean return over the same seeded episodes, and the wall time of each
 stage (one torch thread, as a study worker trains).
 
@@ -16,13 +16,12 @@ import argparse
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from kprlang.compiler import compile_file
 from runtime.budgets import FAMILIES
 from runtime.evaluate import RandomDecider, run_episodes
-from runtime.learn.bc import DemonstrationLoss, pretrain, record_demonstrations
+from runtime.learn.bc import DemonstrationLoss, pretrain
 from runtime.learn.dqn import train_dqn
 from runtime.methods import PolicyMethod
 from runtime.study.plan import make_plan
@@ -60,17 +59,15 @@ def main() -> None:
         return float(stats.success.mean()), stats.mean
 
     t0 = time.perf_counter()
-    demos = record_demonstrations(make_env, bc, np.random.default_rng([config.seed, 1]))
-    t1 = time.perf_counter()
     spec = config.network_spec(adapter.observation_space.shape, adapter.n_actions)
-    clone, info = pretrain(spec, demos, bc, config.gamma, config.seed)
+    clone, demos, info = pretrain(spec, make_env, bc, config.seed)
+    t1 = time.perf_counter()
+    refined, _ = train_dqn(make_env, config, init=clone, extra_loss=DemonstrationLoss(demos, bc, config.seed))
     t2 = time.perf_counter()
-    refined, _ = train_dqn(make_env, config, init=clone,
-                           extra_loss=DemonstrationLoss(demos, bc, config.gamma, config.seed))
-    t3 = time.perf_counter()
-    print(f"budget {args.budget}: {bc.episodes} expert episodes ({len(demos)} steps, {t1 - t0:.0f} s), "
-          f"pre-training {bc.updates} steps ({t2 - t1:.0f} s, accuracy on the demonstrations {info['accuracy']:.3f}), "
-          f"DQN refinement {config.total_steps} env steps ({t3 - t2:.0f} s)")
+    print(f"budget {args.budget}: {bc.episodes} expert episodes ({info['demo_steps']} steps) and {bc.dagger_rounds} DAgger "
+          f"rounds ({demos.dagger_states} states; clone completed {info['clone_success']} of their episodes), "
+          f"{info['updates']} cloning steps ({t1 - t0:.0f} s, accuracy on every labelled state {info['accuracy']:.3f}), "
+          f"DQN refinement {config.total_steps} env steps ({t2 - t1:.0f} s)")
     print(f"{'policy':<10} completion  mean return   (over {args.episodes} seeded episodes, max {adapter.max_episode_steps} steps)")
     for name, decider_of in (("expert", Expert), ("clone", lambda env: PolicyMethod("clone", clone)),
                              ("refined", lambda env: PolicyMethod("refined", refined)),

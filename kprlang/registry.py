@@ -47,8 +47,8 @@ LEARNERS: dict[str, Learner] = {
             name="dqn",
             options=(Param(name="steps", type="int", min=1, max=10**12, doc="environment steps (all parallel envs together)"),
                      Param(name="init", type="choice", values=("scratch", "bc"),
-                           doc="`bc`: first clone the env's scripted expert (DQfD's pre-training on its "
-                               "demonstrations), then refine with DQN (the paper's food court recipe)"),
+                           doc="`bc`: first clone the env's scripted expert (cross-entropy on its "
+                               "demonstrations, then DAgger rounds), then refine with DQN (the paper's food court recipe)"),
                      Param(name="demos", type="int", min=1, max=10**6,
                            doc="expert episodes cloned with init = bc (default: the budget's)"),
                      *_LEARNER_OPTIONS),

@@ -180,22 +180,25 @@ def _foodcourt_dqn(**overrides) -> DQNConfig:
 
 _FOODCOURT_CPU = Budget(
     name="cpu",
-    dqn=_foodcourt_dqn(),
-    bc=BCConfig(episodes=48, updates=2_000),
+    dqn=_foodcourt_dqn(total_steps=4_000),
+    bc=BCConfig(episodes=96, updates=2_500, dagger_rounds=2, dagger_episodes=16, dagger_updates=1_000),
     eval_episodes=None,
     fusion_episodes=16,
     vae=VAEConfig(max_epochs=20, min_epochs=8, patience=4, batch_size=128, max_states=3_000),
     fusion=FusionConfig(epochs=20, batch_size=256),
     latent_dim=32,
+    env_caps={"max_steps": 200, "image_size": 64},
 )
-"""Table 2 on 2 cores: every policy cloned from 48 expert episodes (2,000 pre-training steps), then
-20,000 env steps of DQN refinement; 16 fusion-data episodes; the paper's 50 evaluation episodes."""
+"""Table 2 on 2 cores: every policy cloned from 96 expert episodes (2,500 steps) and two DAgger rounds
+of 16 episodes (1,000 steps each), then 4,000 env steps of DQN refinement; 16 fusion-data episodes; the
+paper's 50 evaluation episodes; 64 px frames and episodes capped at 200 steps (the expert needs 29 on
+average; at 128 px a policy took about 35 minutes)."""
 
 FOODCOURT_BUDGETS: dict[str, Budget] = {
     "smoke": Budget(
         name="smoke",
         dqn=_foodcourt_dqn(total_steps=256, buffer_size=512, learning_starts=128, gradient_steps=1),
-        bc=BCConfig(episodes=2, num_envs=2, updates=10, batch_size=16),
+        bc=BCConfig(episodes=2, num_envs=2, updates=10, dagger_rounds=1, dagger_episodes=2, dagger_updates=5, batch_size=16),
         eval_episodes=2,
         fusion_episodes=2,
         vae=VAEConfig(max_epochs=1, batch_size=64),
@@ -208,7 +211,8 @@ FOODCOURT_BUDGETS: dict[str, Budget] = {
     "cpu": _FOODCOURT_CPU,
     "full": dataclasses.replace(_FOODCOURT_CPU, name="full", seeds=3, eps_sweep=True),
     "paper": dataclasses.replace(_FOODCOURT_CPU, name="paper", dqn=_foodcourt_dqn(total_steps=200_000, buffer_size=100_000),
-                                 bc=BCConfig(episodes=200, updates=10_000), fusion_episodes=50, seeds=3, eps_sweep=True),
+                                 bc=BCConfig(episodes=200, updates=10_000, dagger_rounds=4, dagger_episodes=32, dagger_updates=2_000),
+                                 fusion_episodes=50, seeds=3, eps_sweep=True, env_caps={}),
 }
 """The food court (DQN policies cloned from the scripted experts, `runtime.learn.bc`): ``smoke`` clones 2
 expert episodes and refines for 256 steps, on 64 px frames and episodes capped at 64 steps, so CI runs

@@ -1,5 +1,5 @@
-"""Behaviour cloning (`runtime.learn.bc`): DQfD's margin loss by hand, demonstrations that pair every
-state with its true successor, and a cloned Q-network that acts as its expert."""
+"""Behaviour cloning (`runtime.learn.bc`): J_BC by hand, demonstrations labelled by the expert whoever
+acts, DAgger's rounds, and a cloned Q-network that acts as its expert and keeps it while refined."""
 
 from __future__ import annotations
 
@@ -10,7 +10,10 @@ import torch
 
 from runtime.envs.goalgrid import MAIN_REWARD, GoalGridBatch
 from runtime.evaluate import RandomDecider, run_episodes
-from runtime.learn.bc import BCConfig, DemonstrationLoss, margin_loss, pretrain, record_demonstrations
+from gymnasium import spaces
+from torch import nn
+
+from runtime.learn.bc import BCConfig, Demonstrations, DemonstrationLoss, greedy_actor, pretrain, record_demonstrations
 from runtime.learn.dqn import DQNConfig, train_dqn
 from runtime.methods import PolicyMethod
 
@@ -44,41 +47,50 @@ def MAKE(n, rng):  # noqa: N802
     return ExpertGrid(n, MAIN_REWARD, seed=rng)
 
 
-def test_margin_loss_by_hand():
-    q = torch.tensor([[1.0, 2.0, 0.0], [1.0, 2.0, 0.0]])
-    # expert 0: max(1 + 0, 2 + .8, 0 + .8) - 1 = 1.8; expert 1: max(1.8, 2, .8) - 2 = 0
-    assert math.isclose(float(margin_loss(q, torch.tensor([0, 1]), 0.8)), (1.8 + 0.0) / 2, rel_tol=1e-6)
-    assert float(margin_loss(torch.tensor([[3.0, 2.0]]), torch.tensor([0]), 0.8)) == 0.0  # leads by 1 > 0.8
+def test_demonstration_loss_is_weighted_cross_entropy_by_hand():
+    """Float observations pass to the network as they are, so with an identity network the states are
+    the logits: J_BC of [1, 2, 0] and [3, 2, 0], both labelled 0, times the weight."""
+    space = spaces.Box(-10, 10, (3,), np.float32)
+    obs = np.array([[1.0, 2.0, 0.0], [3.0, 2.0, 0.0]], np.float32)
+    demos = Demonstrations(space=space, obs=obs, actions=np.array([0, 0]), taken=np.array([0, 0]),
+                           episodes=1, successes=1, mean_length=2.0)
+    loss = DemonstrationLoss(demos, BCConfig(batch_size=4_000), seed=0, weight=2.5)
+    lse = [math.log(math.exp(1) + math.exp(2) + 1), math.log(math.exp(3) + math.exp(2) + 1)]
+    per_state = [lse[0] - 1.0, lse[1] - 3.0]
+    # 4,000 uniform draws of the two rows: the mean lies within 5 standard errors of the midpoint
+    spread = abs(per_state[0] - per_state[1]) / 2
+    assert abs(float(loss(nn.Identity())) / 2.5 - sum(per_state) / 2) <= 5 * spread / math.sqrt(4_000)
+    assert loss.accuracy(nn.Identity()) == 0.5  # the greedy actions are 1 and 0
 
 
-def test_demonstrations_pair_each_state_with_its_successor():
+def test_demonstrations_are_labelled_by_the_expert_whoever_acts():
     config = BCConfig(episodes=12, num_envs=4)
     demos = record_demonstrations(MAKE, config, np.random.default_rng(0))
     assert demos.episodes == 12 and demos.successes >= 10  # the greedy expert reaches the star
-    n = len(demos)
-    assert demos.obs.shape[0] > n and demos.obs.dtype == np.uint8  # states once, plus final observations
-    ends = np.flatnonzero(demos.next_index >= n)
-    assert len(ends) == demos.episodes  # each episode's last transition points at its final observation
-    inner = np.setdiff1d(np.arange(n), ends)
-    assert np.array_equal(demos.next_index[inner], inner + 1)
-    # the agent plane moves by exactly one expert action between a state and its successor (or stays at a wall)
-    for i in inner[:50]:
-        here = np.argwhere(demos.obs[i, 0])[0]
-        there = np.argwhere(demos.obs[demos.next_index[i], 0])[0]
-        assert np.array_equal(there, np.clip(here + MOVES[demos.actions[i]], 0, 6))
-    assert demos.terminated[ends].sum() >= demos.successes and not demos.terminated[inner].any()
+    assert demos.obs.dtype == np.uint8 and len(demos.obs) == len(demos) == round(12 * demos.mean_length)
+    assert np.array_equal(demos.taken, demos.actions)
+    # the clone of a network that always moves up: it executes 0, the labels stay the expert's
+    visited = record_demonstrations(MAKE, config, np.random.default_rng(0), actor=lambda obs: np.zeros(len(obs)),
+                                    episodes=4)
+    assert visited.episodes == 4 and (visited.taken == 0).all() and len(set(visited.actions)) > 1
+    joined = demos.joined(visited)
+    assert len(joined) == len(demos) + len(visited) and joined.dagger_states == len(visited)
+    assert joined.episodes == demos.episodes  # the expert's own episodes only
 
 
 def test_a_cloned_network_acts_as_its_expert_and_keeps_it_while_refined():
-    """Cloned from 1,000 expert episodes, the greedy Q-network reaches the star far more often than a
-    random policy on unseen layouts (measured: 75% against 20%); DQN refinement with the demonstration
-    loss beside TD (DQfD's fine-tuning) keeps it (measured 73% after 4,096 steps; plain DQN 53%)."""
+    """Cloned from 1,000 expert episodes and one DAgger round, the greedy Q-network reaches the star far
+    more often than a random policy on unseen layouts (measured: 90% against 20%); DQN refinement with
+J_BC beside TD keeps most of it (measured 82% after 4,096 steps)."""
     torch.set_num_threads(1)
-    config = BCConfig(episodes=1_000, num_envs=64, updates=2_000, batch_size=128, lr=1e-3)
-    demos = record_demonstrations(MAKE, config, np.random.default_rng(1))
+    config = BCConfig(episodes=1_000, num_envs=64, updates=1_500, dagger_rounds=1, dagger_episodes=64,
+                      dagger_updates=500, batch_size=128)
     dqn = DQNConfig.smoke(total_steps=4_096, num_envs=16, learning_starts=512, start_e=0.05, end_e=0.01)
-    net, info = pretrain(dqn.network_spec((13, 7, 7), 4), demos, config, dqn.gamma, seed=0)
-    assert info["accuracy"] >= 0.9  # the expert's actions on the demonstrated states are fitted
+    spec = dqn.network_spec((13, 7, 7), 4)
+    net, demos, info = pretrain(spec, MAKE, config, seed=0)
+    assert info["accuracy"] >= 0.9  # the expert's actions on the labelled states are fitted
+    assert info["updates"] == 2_000 and len(info["clone_success"]) == 1 and demos.dagger_states > 0
+    assert len(demos) == info["demo_steps"] + demos.dagger_states
 
     def success(decider) -> float:
         env = ExpertGrid(500, MAIN_REWARD, seed=5, autoreset=False)
@@ -86,23 +98,22 @@ def test_a_cloned_network_acts_as_its_expert_and_keeps_it_while_refined():
         return float(run_episodes(decider, env, lambda info, terminated: terminated & (info["event_reward"] > 0)).success.mean())
 
     cloned, random = success(PolicyMethod("bc", net)), success(RandomDecider(4, 0))
-    assert cloned >= 0.6 and random <= 0.35
-    refined, _ = train_dqn(MAKE, dqn, init=net, extra_loss=DemonstrationLoss(demos, config, dqn.gamma, seed=0))
+    assert cloned >= 0.75 and random <= 0.35
+    refined, _ = train_dqn(MAKE, dqn, init=net, extra_loss=DemonstrationLoss(demos, config, seed=0))
     assert not all(torch.equal(a, b) for a, b in zip(refined.state_dict().values(), net.state_dict().values()))
-    assert success(PolicyMethod("refined", refined)) >= 0.6
+    assert success(PolicyMethod("refined", refined)) >= 0.7
+    actor = greedy_actor(refined, spaces.Box(0, 1, (13, 7, 7), np.uint8))
+    obs = demos.obs[:64]
+    with torch.no_grad():
+        assert np.array_equal(actor(obs), refined(torch.from_numpy(obs).float()).argmax(1).numpy())
 
 
 def test_dart_noise_executes_random_actions_and_keeps_the_expert_labels():
     """With noise p the executed action is random on about p * 3/4 of the steps (a random action
-    equals the expert's a quarter of the time), the successor follows the executed action, and every
-    label is the expert's (noise 0: they coincide)."""
+    equals the expert's a quarter of the time) and every label is the expert's (noise 0: they
+    coincide)."""
     demos = record_demonstrations(MAKE, BCConfig(episodes=200, num_envs=16, noise=0.5), np.random.default_rng(2))
     differ = float(np.mean(demos.taken != demos.actions))
     assert 0.25 < differ < 0.5
-    inner = np.flatnonzero(demos.next_index == np.arange(len(demos)) + 1)
-    for i in inner[:200]:
-        here = np.argwhere(demos.obs[i, 0])[0]
-        there = np.argwhere(demos.obs[demos.next_index[i], 0])[0]
-        assert np.array_equal(there, np.clip(here + MOVES[demos.taken[i]], 0, 6))
     clean = record_demonstrations(MAKE, BCConfig(episodes=8, num_envs=4), np.random.default_rng(2))
     assert np.array_equal(clean.taken, clean.actions)

@@ -1,31 +1,39 @@
-"""Behaviour cloning of a scripted expert, as the pre-training phase of DQfD (Hester et al., 2018): the
-paper's food court recipe clones expert demonstrations, then refines the policy with DQN (section 4.2).
+"""Behaviour cloning of a scripted expert, the first half of the paper's food court recipe (section
+4.2: the policies are cloned from demonstrations, then refined with DQN).
 
 One file, top to bottom: the config, the demonstrations, the pre-training loop.
 
-Demonstrations are ``episodes`` expert episodes of the task's own env (``env.expert_actions()`` gives
-the expert's action for every env's current state), stored as transitions ``(s, a_E, r, s',
-terminated)`` with each observation once, in its own dtype (uint8 frames stay uint8).
+Demonstrations are expert episodes of the task's own env (``env.expert_actions()`` gives the expert's
+action for every env's current state), stored as transitions ``(s, a_E, a, r, s', terminated)`` with
+each observation once, in its own dtype (uint8 frames stay uint8); ``a_E`` is the expert's label, ``a``
+the action executed (the expert's, a random one with DART's ``noise``, or the clone's own in a DAgger
+round).
 
-Pre-training fits the Q-network on them with DQfD's loss (its eqs. 2-5, without the n-step term)::
+Pre-training fits the Q-network's outputs, read as logits, to the expert's labels::
 
-    J_E   = mean( max_a [ Q(s, a) + l(a_E, a) ] - Q(s, a_E) ),   l(a_E, a) = margin * [a != a_E]
-    y     = r + gamma * (1 - terminated) * max_a' Q_target(s', a')
-    J_DQ  = mean( (Q(s, a) - y)^2 )            a: the action executed in s (a_E without noise)
-    loss  = J_DQ + margin_weight * J_E
+    J_BC = mean_b( -log softmax(Q(s_b))[a_E,b] )                  (cross-entropy)
 
-The large-margin term makes the expert's action the greedy one by at least ``margin``; the TD term
-gives the Q-values the scale of the task's returns, so DQN's refinement (`runtime.learn.dqn.train_dqn`
-with ``init``) starts from a greedy policy that already solves the task instead of logits of arbitrary
-scale. ``Q_target`` is copied from ``Q`` every ``target_update_interval`` steps. The refinement keeps
-the same loss on demonstration minibatches beside its TD loss (`DemonstrationLoss`, DQfD's
-fine-tuning): measured on the gridworld (tests/test_bc.py), plain DQN refinement took a clone from 75%
-to 53% success in 4,096 steps, with the demonstration loss it stayed at 73% (82% after 16,384).
+then runs ``dagger_rounds`` rounds of DAgger (Ross et al., 2011): the clone acts greedily for
+``dagger_episodes`` episodes, the expert labels every state it visited, those states join the data
+and ``dagger_updates`` more steps fit the union. Cloning alone meets only the expert's own states, so a
+clone that errs once is off its data for the rest of the episode (measured on the food court at 64 px:
+100% of the demonstrated labels fitted, 62% of the episodes completed); DAgger's states are where the
+clone goes.
+
+The refinement (`runtime.learn.dqn.train_dqn` with ``init``) keeps ``demo_weight * J_BC`` on fresh
+minibatches of the demonstrations beside DQN's TD loss (`DemonstrationLoss`, DQfD's supervised term
+during fine-tuning, Hester et al. 2018), so the refined policy does not drift from the expert where
+its own experience says nothing. DQfD's large-margin loss and TD term on the demonstrations were
+this module's first pre-training loss; they fitted 66.6% of the food court's expert labels at 128 px
+(the TD term pulls the Q-values of actions one wasted step apart to within ~0.5 of each other, under
+the margin of 0.8) and the clone completed no episode.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,142 +50,124 @@ from runtime.policies import build_network
 
 @dataclass(frozen=True)
 class BCConfig:
-    """Every hyper-parameter of the demonstrations and the pre-training."""
+    """Every hyper-parameter of the demonstrations, the pre-training and the supervised term of the
+    refinement."""
 
     episodes: int = 64
     """expert episodes recorded (`train(dqn, init = bc, demos = N)` overrides it)"""
     num_envs: int = 16
-    """expert episodes run together while recording"""
+    """episodes run together while recording"""
     noise: float = 0.0
-    """probability that a recorded step executes a uniformly random action instead of the expert's
-    (DART, Laskey et al. 2017): the state is still labelled with the expert's action, so the clone
-    also learns how the expert recovers from states off its own path"""
+    """probability that a recorded expert step executes a uniformly random action instead of the
+    expert's (DART, Laskey et al. 2017): the state is still labelled with the expert's action"""
     updates: int = 3_000
-    """gradient steps of pre-training"""
+    """gradient steps of pre-training on the expert's episodes"""
+    dagger_rounds: int = 0
+    """DAgger rounds after them (module docstring)"""
+    dagger_episodes: int = 16
+    """episodes the clone plays in each round"""
+    dagger_updates: int = 1_000
+    """gradient steps on the union after each round"""
     batch_size: int = 64
-    lr: float = 2.5e-4
-    margin: float = 0.8
-    """DQfD's expert margin l(a_E, a) for a != a_E"""
-    margin_weight: float = 1.0
-    """lambda_2 of DQfD: the weight of J_E beside the TD loss"""
-    target_update_interval: int = 250
+    lr: float = 1e-3
+    demo_weight: float = 10.0
+    """weight of J_BC beside DQN's TD loss in the refinement: measured on the food court at 64 px (a
+    clone completing 89% of 100 seeded episodes, 8,000 refinement steps), weight 1 left 20-39%, 3 left
+    52%, 10 kept 89%"""
     max_grad_norm: float = 10.0
 
 
 @dataclass(frozen=True)
 class Demonstrations:
-    """Expert transitions: obs (N + F, *obs_shape) in the space's dtype, each state once (the first N
-    are the states acted in, the last F the final states of the episodes); actions (N,) int64 the
-    expert's action in each state, taken (N,) int64 the action executed (the expert's, or a random one
-    with probability ``noise``), rewards (N,) float32, terminated (N,) bool, next_index (N,) int64 (the
-    row of s' in ``obs``)."""
+    """Labelled states: obs (N, *obs_shape) in the space's dtype, actions (N,) int64 the expert's action
+    in each state, taken (N,) int64 the action executed there. ``episodes`` and ``successes`` count the
+    expert's own episodes (``info["success"]``), ``mean_length`` their mean length; ``dagger_states``
+    of the N states were visited by the clone (DAgger) rather than the expert."""
 
     space: spaces.Box
     obs: np.ndarray
     actions: np.ndarray
     taken: np.ndarray
-    rewards: np.ndarray
-    terminated: np.ndarray
-    next_index: np.ndarray
     episodes: int
     successes: int
-    """Recorded episodes that ended with the task done (``info["success"]``)."""
     mean_length: float
+    dagger_states: int = 0
 
     def __len__(self) -> int:
         return len(self.actions)
 
+    def joined(self, visited: Demonstrations) -> Demonstrations:
+        """These demonstrations and a DAgger round's ``visited`` states, labelled by the same expert."""
+        return dataclasses.replace(self, obs=np.concatenate([self.obs, visited.obs]),
+                                   actions=np.concatenate([self.actions, visited.actions]),
+                                   taken=np.concatenate([self.taken, visited.taken]),
+                                   dagger_states=self.dagger_states + len(visited))
 
-def record_demonstrations(make_env: MakeEnv, config: BCConfig, rng: np.random.Generator) -> Demonstrations:
-    """Run the expert of ``make_env``'s task (its env's ``expert_actions()``) until ``config.episodes``
-    episodes have ended (terminated or truncated by the env's step limit); whole episodes only."""
+
+Actor = Callable[[np.ndarray], np.ndarray]
+"""A batch of observations (n, *obs_shape) -> the actions (n,) to execute."""
+
+
+def record_demonstrations(make_env: MakeEnv, config: BCConfig, rng: np.random.Generator,
+                          actor: Actor | None = None, episodes: int | None = None) -> Demonstrations:
+    """Run ``episodes`` (default ``config.episodes``) whole episodes of ``make_env``'s task, labelling
+    every state with its env's expert action (``expert_actions()``). The executed action is the
+    expert's (with DART's ``config.noise``), or ``actor``'s where one is given (a DAgger round)."""
     env = make_env(config.num_envs, rng)
-    space = env.single_observation_space
+    target = config.episodes if episodes is None else episodes
     obs, _ = env.reset()
     n = config.num_envs
-    running: list[list[tuple[np.ndarray, int, int, float]]] = [[] for _ in range(n)]
-    states: list[np.ndarray] = []
-    finals: list[np.ndarray] = []
-    actions: list[int] = []
-    taken: list[int] = []
-    rewards: list[float] = []
-    terminated_flags: list[bool] = []
-    next_index: list[int] = []
+    running: list[list[tuple[np.ndarray, int, int]]] = [[] for _ in range(n)]
+    kept: list[tuple[np.ndarray, int, int]] = []
     lengths: list[int] = []
-    successes = episodes = 0
-    while episodes < config.episodes:
+    successes = done = 0
+    while done < target:
         expert = np.asarray(env.expert_actions(), np.int64)
-        executed = expert
-        if config.noise > 0:
+        if actor is not None:
+            executed = np.asarray(actor(obs), np.int64)
+        elif config.noise > 0:
             random = rng.integers(int(env.single_action_space.n), size=n)
             executed = np.where(rng.random(n) < config.noise, random, expert)
-        next_obs, reward, terminated, truncated, info = env.step(executed)
+        else:
+            executed = expert
+        next_obs, _, terminated, truncated, info = env.step(executed)
         for j in range(n):
-            running[j].append((obs[j].copy(), int(expert[j]), int(executed[j]), float(reward[j])))
-            if not (terminated[j] or truncated[j]) or episodes >= config.episodes:
-                continue
-            episode, running[j] = running[j], []
-            first = len(states)
-            states += [s for s, _, _, _ in episode]
-            actions += [a for _, a, _, _ in episode]
-            taken += [a for _, _, a, _ in episode]
-            rewards += [r for _, _, _, r in episode]
-            terminated_flags += [False] * (len(episode) - 1) + [bool(terminated[j])]
-            next_index += list(range(first + 1, first + len(episode)))
-            next_index.append(-1 - len(finals))  # resolved below: the episode's final observation
-            finals.append(np.asarray(info["final_obs"][j]).copy())
-            lengths.append(len(episode))
-            successes += bool(info["success"][j])
-            episodes += 1
+            running[j].append((obs[j].copy(), int(expert[j]), int(executed[j])))
+            if (terminated[j] or truncated[j]) and done < target:
+                kept += running[j]
+                lengths.append(len(running[j]))
+                successes += bool(info["success"][j])
+                done += 1
+            if terminated[j] or truncated[j]:
+                running[j] = []
         obs = next_obs
-    stored = np.stack(states + finals)
-    index = np.array(next_index, np.int64)
-    index = np.where(index < 0, len(states) + (-1 - index), index)
-    return Demonstrations(space=space, obs=stored, actions=np.array(actions, np.int64),
-                          taken=np.array(taken, np.int64), rewards=np.array(rewards, np.float32), terminated=np.array(terminated_flags, bool),
-                          next_index=index, episodes=episodes, successes=successes,
-                          mean_length=float(np.mean(lengths)))
-
-
-def margin_loss(q: torch.Tensor, expert: torch.Tensor, margin: float) -> torch.Tensor:
-    """DQfD's J_E: ``mean_b( max_a [Q(s_b, a) + margin * [a != a_E,b]] - Q(s_b, a_E,b) )`` for Q-values
-    ``q`` (B, |A|) and expert actions (B,); 0 exactly when every expert action leads by ``margin``."""
-    penalty = torch.full_like(q, margin).scatter(1, expert[:, None], 0.0)
-    return ((q + penalty).max(dim=1).values - q.gather(1, expert[:, None]).squeeze(1)).mean()
+    return Demonstrations(space=env.single_observation_space, obs=np.stack([s for s, _, _ in kept]),
+                          actions=np.array([a for _, a, _ in kept], np.int64),
+                          taken=np.array([a for _, _, a in kept], np.int64), episodes=done,
+                          successes=successes, mean_length=float(np.mean(lengths)))
 
 
 class DemonstrationLoss:
-    """DQfD's supervised loss on a fresh minibatch of the demonstrations at each call:
-    ``J_DQ + margin_weight * J_E`` (module docstring) for ``(q_network, target_network)``. Pre-training
-    minimises it alone; the refinement adds it to DQN's TD loss on the agent's own replay (DQfD's
-    fine-tuning, with the demonstrations sampled apart instead of prioritised inside one buffer), so
-    the refined policy does not drift from the expert where its own experience says nothing."""
+    """J_BC (module docstring) on a fresh minibatch of the demonstrations at each call, times
+    ``weight``, for ``(q_network, target_network)`` (the target is unused: the signature of
+    `runtime.learn.dqn.train_dqn`'s ``extra_loss``)."""
 
-    def __init__(self, demos: Demonstrations, config: BCConfig, gamma: float, seed: int, device: str = "cpu") -> None:
-        self.demos, self.config, self.gamma, self.device = demos, config, gamma, device
+    def __init__(self, demos: Demonstrations, config: BCConfig, seed: int, device: str = "cpu",
+                 weight: float | None = None) -> None:
+        self.demos, self.config, self.device = demos, config, device
+        self.weight = config.demo_weight if weight is None else weight
         self.rng = np.random.default_rng([seed, 2])
         self.actions = torch.from_numpy(demos.actions).to(device)
-        self.taken = torch.from_numpy(demos.taken).to(device)
-        self.rewards = torch.from_numpy(demos.rewards).to(device)
-        self.terminated = torch.from_numpy(demos.terminated.astype(np.float32)).to(device)
-        self.last_margin = float("nan")
 
     def unit(self, rows: np.ndarray) -> torch.Tensor:
         return to_unit_float(self.demos.obs[rows], self.demos.space, self.device)
 
-    def __call__(self, q_network: nn.Module, target_network: nn.Module) -> torch.Tensor:
+    def __call__(self, q_network: nn.Module, target_network: nn.Module | None = None) -> torch.Tensor:
         idx = self.rng.integers(len(self.demos), size=self.config.batch_size)
-        q = q_network(self.unit(idx))
-        with torch.no_grad():
-            next_q = target_network(self.unit(self.demos.next_index[idx])).max(dim=1).values
-            y = self.rewards[idx] + self.gamma * (1.0 - self.terminated[idx]) * next_q
-        j_dq = F.mse_loss(q.gather(1, self.taken[idx][:, None]).squeeze(1), y)
-        j_e = margin_loss(q, self.actions[idx], self.config.margin)
-        self.last_margin = float(j_e.detach())
-        return j_dq + self.config.margin_weight * j_e
+        return self.weight * F.cross_entropy(q_network(self.unit(idx)), self.actions[idx])
 
     def accuracy(self, q_network: nn.Module) -> float:
-        """The greedy action's agreement with the expert over every demonstrated state."""
+        """The greedy action's agreement with the expert over every labelled state."""
         n = len(self.demos)
         with torch.no_grad():
             agree = sum(int((q_network(self.unit(np.arange(i, min(i + 256, n)))).argmax(dim=1)
@@ -185,32 +175,61 @@ class DemonstrationLoss:
         return agree / n
 
 
-def pretrain(spec: dict[str, Any], demos: Demonstrations, config: BCConfig, gamma: float, seed: int,
-             device: str = "cpu", log: Log | None = None, log_rows: int = 20) -> tuple[nn.Module, dict[str, Any]]:
-    """Fit a fresh Q-network of ``spec`` to ``demos`` with DQfD's pre-training loss (module docstring).
-    Returns the network (eval mode) and an info dict: ``accuracy`` (`DemonstrationLoss.accuracy`),
-    ``loss``, ``margin_loss``, ``updates``, ``seconds``."""
+def greedy_actor(q_network: nn.Module, space: spaces.Box, device: str = "cpu") -> Actor:
+    """The greedy policy of ``q_network`` on raw observations of ``space``."""
+    def act(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return q_network(to_unit_float(obs, space, device)).argmax(dim=1).cpu().numpy()
+    return act
+
+
+def pretrain(spec: dict[str, Any], make_env: MakeEnv, config: BCConfig, seed: int, device: str = "cpu",
+             log: Log | None = None) -> tuple[nn.Module, Demonstrations, dict[str, Any]]:
+    """Record the expert's demonstrations of ``make_env``'s task (their own generator, from ``seed``),
+    fit a fresh Q-network of ``spec`` to them with J_BC, then run the DAgger rounds (module docstring).
+    ``log`` receives a row per fitting phase (``bc/loss``, ``bc/accuracy``, ``bc/states``).
+
+    Returns the network (eval mode), every labelled state (for the refinement's `DemonstrationLoss`)
+    and an info dict: ``accuracy`` (on every labelled state), ``clone_success`` (the fraction of each
+    DAgger round's episodes that the clone completed, one per round), ``demos``, ``demo_steps``,
+    ``expert_success``, ``expert_length``, ``updates``, ``seconds``."""
     start = time.perf_counter()
+    rng = np.random.default_rng([seed, 1])
+    demos = record_demonstrations(make_env, config, rng)
+    expert = {"demos": demos.episodes, "demo_steps": len(demos), "expert_success": demos.successes / demos.episodes,
+              "expert_length": demos.mean_length}
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         q_network = build_network(spec).to(device)
-    target = build_network(spec).to(device)
-    target.load_state_dict(q_network.state_dict())
     optimizer = torch.optim.Adam(q_network.parameters(), lr=config.lr)
-    objective = DemonstrationLoss(demos, config, gamma, seed, device)
-    log_every = max(1, config.updates // log_rows)
-    loss = torch.tensor(float("nan"))
-    for update in range(config.updates):
-        loss = objective(q_network, target)
-        optimizer.zero_grad()
-        loss.backward()
-        nn.utils.clip_grad_norm_(q_network.parameters(), config.max_grad_norm)
-        optimizer.step()
-        if (update + 1) % config.target_update_interval == 0:
-            target.load_state_dict(q_network.state_dict())
-        if log is not None and ((update + 1) % log_every == 0 or update + 1 == config.updates):
-            log(update + 1, {"bc/loss": float(loss.detach()), "bc/margin_loss": objective.last_margin})
-    q_network.eval()
-    return q_network, {"accuracy": objective.accuracy(q_network), "loss": float(loss.detach()),
-                       "margin_loss": objective.last_margin, "updates": config.updates,
-                       "seconds": time.perf_counter() - start}
+    clone_success: list[float] = []
+    updates = 0
+
+    def fit(steps: int) -> float:
+        nonlocal updates
+        objective = DemonstrationLoss(demos, config, seed + updates, device, weight=1.0)
+        q_network.train()
+        loss = torch.tensor(float("nan"))
+        for _ in range(steps):
+            loss = objective(q_network)
+            optimizer.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(q_network.parameters(), config.max_grad_norm)
+            optimizer.step()
+        updates += steps
+        q_network.eval()
+        if log is not None:
+            log(updates, {"bc/loss": float(loss.detach()), "bc/accuracy": objective.accuracy(q_network),
+                          "bc/states": float(len(demos))})
+        return float(loss.detach())
+
+    loss = fit(config.updates)
+    for _ in range(config.dagger_rounds):
+        visited = record_demonstrations(make_env, config, rng, greedy_actor(q_network, demos.space, device),
+                                        config.dagger_episodes)
+        clone_success.append(visited.successes / visited.episodes)
+        demos = demos.joined(visited)
+        loss = fit(config.dagger_updates)
+    accuracy = DemonstrationLoss(demos, config, seed, device).accuracy(q_network)
+    return q_network, demos, {"accuracy": accuracy, "loss": loss, "clone_success": clone_success,
+                              "updates": updates, "seconds": time.perf_counter() - start, **expert}

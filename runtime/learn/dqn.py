@@ -203,7 +203,7 @@ def train_dqn(
     """Train a Q-network on the episodes of ``make_env``; with ``init`` (a network of this config's
     spec, e.g. `runtime.learn.bc.pretrain`'s), start from a copy of its weights instead of a fresh
     initialisation (the refinement of a cloned policy); ``extra_loss(q_network, target_network)`` is
-    added to every gradient step's loss (`runtime.learn.bc.DemonstrationLoss`: DQfD's fine-tuning).
+    added to every gradient step's loss (`runtime.learn.bc.DemonstrationLoss`: DQfD's supervised term in fine-tuning).
 
     With an ``adversary`` (adversarial training), every minibatch's TD loss is
     ``w * TD(Q(s, a), y) + (1 - w) * TD(Q(adversary(Q, s), a), y)`` with ``w = adversary.clean_weight``

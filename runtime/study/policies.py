@@ -14,13 +14,12 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-import numpy as np
 
 from kprlang import ir
 from runtime.bind import BindError, BoundPolicy, bind
 from runtime.envs import EnvAdapter
 from runtime.learn.adversarial import AdversarialConfig, UnionAdversary
-from runtime.learn.bc import BCConfig, DemonstrationLoss, pretrain, record_demonstrations
+from runtime.learn.bc import BCConfig, DemonstrationLoss, pretrain
 from runtime.learn.dqn import DQNConfig, train_dqn
 from runtime.learn.ppo import PPOConfig, train_ppo
 from runtime.logs import MetricRows, Progress
@@ -132,13 +131,10 @@ def _train(job: TrainJob) -> None:
                               checkpoint=job.resume_path)
     else:
         init, cloned, demo_loss = None, None, None
-        if job.bc is not None:  # the expert's demonstrations (their own seed), DQfD's pre-training, then its fine-tuning
-            demos = record_demonstrations(make_env, job.bc, np.random.default_rng([job.config.seed, 1]))
+        if job.bc is not None:  # cloned from the expert (DAgger rounds included), refined with J_BC kept
             spec = job.config.network_spec(job.adapter.observation_space.shape, job.adapter.n_actions)
-            init, cloned = pretrain(spec, demos, job.bc, job.config.gamma, job.config.seed, job.device)
-            cloned |= {"demos": demos.episodes, "demo_steps": len(demos), "expert_success": demos.successes / demos.episodes,
-                       "expert_length": demos.mean_length}
-            demo_loss = DemonstrationLoss(demos, job.bc, job.config.gamma, job.config.seed, job.device)
+            init, demos, cloned = pretrain(spec, make_env, job.bc, job.config.seed, job.device)
+            demo_loss = DemonstrationLoss(demos, job.bc, job.config.seed, job.device)
         net, info = train_dqn(make_env, job.config, job.device, log=curve, adversary=adversary, init=init,
                               extra_loss=demo_loss)
         if cloned is not None:
