@@ -3,8 +3,9 @@ error, builds the `kprlang.ir.Program`.
 
 What is checked (codes in `kprlang.diagnostics.RULES`): declarations present and unique; environment,
 its settings and the events rewards use, against `kprlang.registry` (no environment is imported); policy
-sources (a `rule(...)` is never imported, a checkpoint never loaded: only its path is looked at);
-formulas: names resolve, and the logic lints, on truth tables (`kprlang.logic`).
+sources (a `rule(...)` or `module(...)` is never imported, a checkpoint never loaded: only its path is
+looked at, and its `arch` against `registry.NETWORK_ARCHS`); formulas: names resolve, and the logic
+lints, on truth tables (`kprlang.logic`).
 """
 
 from __future__ import annotations
@@ -416,29 +417,59 @@ class _Checker:
                             "add `reward = ...` or give a checkpoint or rule policy")
                 return None
             return ir.TrainSource(learner=learner, options=options)
-        if func in ("checkpoint", "rule"):
+        if func == "checkpoint":
+            return self._checkpoint(call, positional, named)
+        if func in ("rule", "module"):
+            example = 'rule("mypkg.rules:policy")' if func == "rule" else 'module("mypkg.nets:make")'
             if len(call.args) != 1 or named or positional[0].value.kind != "string":
-                example = 'checkpoint("policies/t1.pt")' if func == "checkpoint" else 'rule("mypkg.rules:policy")'
                 self.report("E108", f"{func} takes one quoted string", call.span, f"as in {example}")
                 return None
             arg = positional[0].value
             text = str(arg.value)
-            if func == "checkpoint":
-                path = self.path.parent / text  # an absolute `text` stays as it is
-                if not path.is_file():
-                    self.report("E109", f"checkpoint '{text}' does not exist", arg.span,
-                                f"looked for {path}; paths are relative to the .kpr file")
-                    return None
-                return ir.CheckpointSource(path=path.resolve())
             if not _RULE_REF.match(text):
-                self.report("E108", f"'{text}' is not a rule reference", arg.span,
-                            'write "package.module:function"')
+                what = "rule reference" if func == "rule" else "module factory reference"
+                self.report("E108", f"'{text}' is not a {what}", arg.span, 'write "package.module:function"')
                 return None
             module, function = text.split(":")
-            return ir.RuleSource(module=module, function=function)
+            if func == "rule":
+                return ir.RuleSource(module=module, function=function)
+            return ir.ModuleSource(module=module, function=function)
         self.report("E108", f"unknown policy source '{func}'", call.func.span,
-                    'a policy is train(learner, ...), checkpoint("path") or rule("module:function")')
+                    'a policy is train(learner, ...), checkpoint("path"), rule("module:function") or '
+                    'module("module:function")')
         return None
+
+    def _checkpoint(self, call: ast.Call, positional: list[ast.Arg], named: list[ast.Arg]) -> ir.CheckpointSource | None:
+        """``checkpoint("path")`` or ``checkpoint("path", arch = NAME)``: E108 for a malformed call, E107
+        for an unknown or repeated option, E119 for an unknown architecture, E120 for ``arch`` on a
+        Stable-Baselines3 ``.zip`` (known by its suffix: the file is never opened), E109 for a missing
+        file. Each is reported; the source is built only when there is none."""
+        if len(positional) != 1 or positional[0].value.kind != "string" or call.args[0] is not positional[0]:
+            self.report("E108", "checkpoint takes one quoted path, then named options", call.span,
+                        'as in checkpoint("policies/t1.pt") or checkpoint("agent.pt", arch = nature_cnn)')
+            return None
+        arg = positional[0].value
+        text = str(arg.value)
+        reported = len(self.diags)
+        options = self._settings((ast.Setting(span=a.span, key=a.name, value=a.value) for a in named),
+                                 registry.CHECKPOINT_OPTIONS, "an option of checkpoint")
+        arch = options.get("arch")
+        if arch is not None:
+            at = next(a for a in named if a.name.value == "arch").value
+            if arch not in registry.NETWORK_ARCHS:
+                self.report("E119", f"unknown network architecture '{arch}'", at.span,
+                            _did_you_mean(arch, registry.NETWORK_ARCHS, "architectures"))
+            elif text.lower().endswith(registry.CHECKPOINT_ZIP_SUFFIX):
+                self.report("E120", f"'{text}' is a Stable-Baselines3 model, which carries its own architecture",
+                            at.span, "drop `arch`: the zip's policy is rebuilt from its own data")
+        path = self.path.parent / text  # an absolute `text` stays as it is
+        if not path.is_file():
+            self.report("E109", f"checkpoint '{text}' does not exist", arg.span,
+                        f"looked for {path}; paths are relative to the .kpr file")
+            return None
+        if len(self.diags) > reported:
+            return None
+        return ir.CheckpointSource(path=path.resolve(), arch=arch)
 
     # ---- rule sets and formulas --------------------------------------------------------------
 

@@ -81,10 +81,15 @@ class TrainSource(_Frozen):
 
 
 class CheckpointSource(_Frozen):
-    """``checkpoint("path")``: a state dict plus network spec; ``path`` is resolved against the .kpr file."""
+    """``checkpoint("path")`` or ``checkpoint("path", arch = NAME)``; ``path`` is resolved against the .kpr
+    file. The runtime reads the format from the file's content (`runtime.ecosystem`): our own checkpoint
+    (a state dict plus network spec), a Stable-Baselines3 ``.zip`` (DQN or PPO), or a bare state dict
+    (``torch.save(model.state_dict())``, CleanRL's) whose architecture ``arch`` names."""
 
     kind: Literal["checkpoint"] = "checkpoint"
     path: Path
+    arch: str | None = None
+    """A `kprlang.registry.NETWORK_ARCHS` key, for a bare state dict; None: the file carries its architecture."""
 
 
 class RuleSource(_Frozen):
@@ -95,7 +100,17 @@ class RuleSource(_Frozen):
     function: str
 
 
-PolicySource = Annotated[Union[TrainSource, CheckpointSource, RuleSource], Field(discriminator="kind")]
+class ModuleSource(_Frozen):
+    """``module("module:function")``: a user-built torch ``nn.Module`` that the factory ``function`` returns
+    (imported and called at run time only, never by `kprc check`). Unlike a rule it is differentiable:
+    attacks take gradients through it."""
+
+    kind: Literal["module"] = "module"
+    module: str
+    function: str
+
+
+PolicySource = Annotated[Union[TrainSource, CheckpointSource, RuleSource, ModuleSource], Field(discriminator="kind")]
 
 
 class Task(_Frozen):

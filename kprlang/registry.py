@@ -3,7 +3,8 @@
 Everything a `.kpr` file may name outside its own declarations lives here, as plain torch-free data:
 the environments (their vocabularies, `kprlang.vocab`), the learners (and the environments each is
 implemented for), the methods a study compares (their labels and the inputs they read), the attacks,
-the attack targets and the budgets. The checker validates a file against these tables, the runtime
+the attack targets, the budgets, and the network architectures a checkpoint's bare state dict may be
+read as. The checker validates a file against these tables, the runtime
 looks its implementations up by the same keys (and a test holds the two in step), and the report
 takes its labels from here.
 """
@@ -161,6 +162,54 @@ BUDGETS: dict[str, str] = {
     "full": "cpu at 3 seeds (confidence intervals across them) plus the eps sweep",
     "paper": "the paper's evaluation episode counts, with the eps sweep, at 3 seeds",
 }
+
+
+class NetworkArch(_Frozen):
+    """A policy network architecture that ``checkpoint("file.pt", arch = NAME)`` names for a bare state
+    dict (a file written by ``torch.save(model.state_dict())``, such as CleanRL's)."""
+
+    name: str
+    doc: str
+    layouts: tuple[str, ...]
+    """The state-dict layouts the runtime reads for it (`runtime.ecosystem`), told apart by their key names."""
+
+
+NETWORK_ARCHS: dict[str, NetworkArch] = {
+    a.name: a
+    for a in (
+        NetworkArch(
+            name="nature_cnn",
+            doc="the Nature DQN network (Mnih et al. 2015): conv 32 8x8 stride 4, conv 64 4x4 stride 2, conv 64 3x3 "
+                "stride 1, Linear 512, a ReLU after each, then Linear to the logits; channel-first images of at "
+                "least 36 px",
+            layouts=("CleanRL dqn_atari: network.0, .2, .4 (convs), .7 (512), .9 (Q-values); frames / 255 inside",
+                     "CleanRL ppo_atari: network.0, .2, .4, .7, then actor (logits); critic ignored; frames / 255 inside",
+                     "kprc's own nature_cnn: 0.0, 0.2, 0.4, 1, 3; unit-float input"),
+        ),
+        NetworkArch(
+            name="mlp",
+            doc="flatten, then Linear + ReLU per hidden layer, then Linear to the logits (widths read from the file)",
+            layouts=("CleanRL dqn: network.0, .2, .4 (Q-values; from .1 after a leading Flatten); raw observations",
+                     "kprc's own mlp: 1, 3, 5, ...; unit-float input"),
+        ),
+        NetworkArch(
+            name="tanh_mlp",
+            doc="flatten, then Linear + Tanh per hidden layer, then Linear to the logits (widths read from the file)",
+            layouts=("CleanRL ppo: actor.0, .2, .4 (logits); critic ignored; raw observations",),
+        ),
+    )
+}
+"""What ``checkpoint(..., arch = NAME)`` may name; `runtime.ecosystem.ARCH_LAYOUTS` reads each (a test
+holds the two in step). Our own checkpoints and Stable-Baselines3 zips carry their architecture."""
+
+CHECKPOINT_OPTIONS: tuple[Param, ...] = (
+    Param(name="arch", type="str", doc="the architecture of a bare state dict: a `NETWORK_ARCHS` name"),
+)
+"""The named arguments of ``checkpoint("path", ...)``."""
+
+CHECKPOINT_ZIP_SUFFIX = ".zip"
+"""How `kprc check` knows a Stable-Baselines3 model (it never opens the file): such a file carries its own
+architecture, so ``arch`` on it is an error (E120). At run time the format is read from the content."""
 
 
 SAMPLE_PARAMS: tuple[Param, ...] = (
