@@ -2,11 +2,17 @@
 
 * ``train(learner, ...)``: the checkpoint its training job wrote (`runtime.study.policies`, keyed by
   everything the weights depend on: env, reward, learner, hyper-parameters, seed);
-* ``checkpoint("path")``: load it with ``torch.load(weights_only=True)`` and check it fits the env;
+* ``checkpoint("path")`` / ``checkpoint("path", arch = NAME)``: the file read by its content
+  (`runtime.ecosystem.load_policy_file`): our checkpoint, a Stable-Baselines3 zip, or a bare state dict
+  of the named architecture (CleanRL's), loaded without running pickled code and checked to fit the env;
 * ``rule("module:function")``: import the callable (the .kpr file's folder is on the import path) and
   check its output on real observations. It receives a float32 numpy batch ``(B, *obs_shape)`` and
   returns action probabilities ``(B, |A|)``; it is not differentiable, so attacks treat it as a
-  constant.
+  constant;
+* ``module("module:function")``: import the factory as a rule is imported and call it, with
+  ``(obs_shape, n_actions)`` when it takes two positional arguments, else with none
+  (`runtime.ecosystem.make_module`); the ``nn.Module`` it returns maps ``(B, *obs_shape)`` float32 in
+  [0, 1] to ``(B, |A|)`` logits, and attacks differentiate through it.
 
 Every failure is a `BindError` that names the task and its position in the .kpr file.
 """
@@ -22,9 +28,11 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import torch
+from gymnasium import spaces
 from torch import nn
 
 from kprlang import ir
+from runtime.ecosystem import ModuleError, load_policy_file, make_module, module_digest
 from runtime.policies import CheckpointError, freeze, load_checkpoint
 from runtime.store import stable_hash
 
@@ -46,11 +54,12 @@ class BoundPolicy:
     net: nn.Module
     """``(B, *obs_shape)`` float in [0, 1] -> ``(B, |A|)`` logits (Q-values for DQN policies)."""
     source: str
-    """``train``, ``checkpoint`` or ``rule``."""
+    """``train``, ``checkpoint``, ``rule`` or ``module``."""
     key: str
     """What the policy's outputs depend on (a cache key for anything computed from them)."""
     spec: dict | None = None
-    """The network spec (`runtime.policies.build_network`); None for a rule."""
+    """The network spec (`runtime.policies.build_network`); None for a rule, a module, and a checkpoint
+    in another library's format (a distilled student of it takes the env's default network)."""
     meta: dict | None = None
     """What the checkpoint says of its training (train return, seconds), if anything."""
     curve: Path | None = None
@@ -99,43 +108,82 @@ class RulePolicy(nn.Module):
 # ---- binding --------------------------------------------------------------------------------------
 
 
-def bind(program: ir.Program, task: ir.Task, job: TrainJob | None, probe: np.ndarray) -> BoundPolicy:
+def _import(program: ir.Program, src: ir.RuleSource | ir.ModuleSource, at: str) -> Callable:
+    """The callable ``src`` names, imported with the .kpr file's folder on the import path."""
+    what = "rule" if isinstance(src, ir.RuleSource) else "module factory"
+    folder = str(program.path.resolve().parent)
+    if folder not in sys.path:
+        sys.path.append(folder)
+    try:
+        module = importlib.import_module(src.module)
+    except ImportError as e:
+        raise BindError(f"{at}: cannot import {what} module '{src.module}': {e}") from None
+    except KeyboardInterrupt:
+        raise
+    except BaseException as e:  # the module's own code failed while importing
+        raise BindError(f"{at}: importing {what} module '{src.module}' failed: {e!r}") from None
+    fn = getattr(module, src.function, None)
+    if fn is None:
+        raise BindError(f"{at}: module '{src.module}' has no function '{src.function}'")
+    if not callable(fn):
+        raise BindError(f"{at}: '{src.module}:{src.function}' is not callable")
+    return fn
+
+
+def observation_space(program: ir.Program, probe: np.ndarray) -> spaces.Box:
+    """The env's observation space at the probe's shape: its adapter's dtype and bounds (what the
+    runtime's unit floats are made of), the shape of ``probe`` ``(B, *obs_shape)`` (a budget may cap an
+    env setting, such as the food court's image size, that the shape depends on)."""
+    from runtime.envs import ADAPTERS
+
+    if program.env.name not in ADAPTERS:
+        raise BindError(f"{where(program, program.env.span)}: env {program.env.name} has no runtime adapter")
+    space = ADAPTERS[program.env.name](dict(program.env.params)).observation_space
+    shape = tuple(probe.shape[1:])
+    if tuple(space.shape) == shape:
+        return space
+    return spaces.Box(float(np.min(space.low)), float(np.max(space.high)), shape=shape, dtype=space.dtype)
+
+
+def bind(program: ir.Program, task: ir.Task, job: TrainJob | None, probe: np.ndarray,
+         space: spaces.Box | None = None) -> BoundPolicy:
     """The resolved policy of ``task`` (its training ``job`` must have run), checked on ``probe``
-    observations ``(B, *obs_shape)``."""
+    observations ``(B, *obs_shape)`` float32 in [0, 1]. ``space``: the env's observation space, for a
+    checkpoint in another library's format (default: `observation_space`)."""
     src = task.policy
     at = f"{where(program, task.span)}: task {task.name}"
     n_actions = program.env.n_actions
     if isinstance(src, ir.RuleSource):
-        folder = str(program.path.resolve().parent)
-        if folder not in sys.path:
-            sys.path.append(folder)
-        try:
-            module = importlib.import_module(src.module)
-        except ImportError as e:
-            raise BindError(f"{at}: cannot import rule module '{src.module}': {e}") from None
-        except KeyboardInterrupt:
-            raise
-        except BaseException as e:  # the module's own code failed while importing
-            raise BindError(f"{at}: importing rule module '{src.module}' failed: {e!r}") from None
-        fn = getattr(module, src.function, None)
-        if fn is None:
-            raise BindError(f"{at}: module '{src.module}' has no function '{src.function}'")
-        if not callable(fn):
-            raise BindError(f"{at}: '{src.module}:{src.function}' is not callable")
+        fn = _import(program, src, at)
         net = RulePolicy(fn, n_actions, f"{at}: rule '{src.module}:{src.function}'")
         try:
             net.probabilities(probe.copy())
         except RuleError as e:
             raise BindError(str(e)) from None
         return BoundPolicy(task.name, net, "rule", stable_hash(["rule", src.module, src.function]))
-    path = src.path if isinstance(src, ir.CheckpointSource) else job.artifact.path
+    if isinstance(src, ir.ModuleSource):
+        ref = f"{src.module}:{src.function}"
+        fn = _import(program, src, at)
+        try:
+            net = make_module(fn, ref, tuple(probe.shape[1:]), n_actions, probe)
+        except ModuleError as e:
+            raise BindError(f"{at}: {e}") from None
+        return BoundPolicy(task.name, net, "module", stable_hash(["module", module_digest(ref, net)]))
+    if isinstance(src, ir.CheckpointSource):
+        path = src.path
+        try:
+            loaded = load_policy_file(path, space or observation_space(program, probe), n_actions, src.arch)
+        except CheckpointError as e:
+            raise BindError(f"{at}: {e} (env {program.env.name})") from None
+        freeze(loaded.net)
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()
+        key = stable_hash(["checkpoint", digest] if src.arch is None else ["checkpoint", digest, src.arch])
+        return BoundPolicy(task.name, loaded.net, "checkpoint", key, loaded.spec, loaded.meta)
+    path = job.artifact.path
     try:
         net, spec, meta = load_checkpoint(path, in_shape=list(probe.shape[1:]), n_actions=n_actions)
     except CheckpointError as e:
         raise BindError(f"{at}: {e} (env {program.env.name})") from None
     freeze(net)
-    if isinstance(src, ir.CheckpointSource):
-        key = stable_hash(["checkpoint", hashlib.sha256(path.read_bytes()).hexdigest()])
-        return BoundPolicy(task.name, net, "checkpoint", key, spec, meta)
     curve = job.curve_path if job.curve_path.is_file() else None
     return BoundPolicy(task.name, net, "train", path.stem, spec, meta, curve)

@@ -100,16 +100,19 @@ MAX_INFLATION = 2.0
 stores tensors uncompressed, so more means a crafted archive (a zip bomb)."""
 
 
-def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The checkpoint's ``{"spec", "state_dict", "meta"}``, read with ``weights_only=True`` (never
-    unpickling code) after its archive's unpacked size is bounded; a `CheckpointError` naming the file
-    when it is missing, unreadable, inflated or not of that shape."""
+def read_torch_file(path: str | os.PathLike[str], member: bytes | None = None) -> Any:
+    """What a `torch.save` archive holds, read with ``weights_only=True`` (never unpickling code) after
+    its unpacked size is bounded (`MAX_INFLATION`); ``member``: the archive's bytes, when it is itself a
+    member of another archive (a Stable-Baselines3 zip's ``policy.pth``), ``path`` then only names it.
+    A `CheckpointError` naming the file when it is missing, not a torch.save archive, inflated, holds
+    pickled code, or cannot be read."""
     path = Path(path)
-    if not path.is_file():
+    if member is None and not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
-    size = path.stat().st_size
+    source: Path | io.BytesIO = path if member is None else io.BytesIO(member)
+    size = path.stat().st_size if member is None else len(member)
     try:
-        with zipfile.ZipFile(path) as archive:
+        with zipfile.ZipFile(source) as archive:
             unpacked = sum(info.file_size for info in archive.infolist())
     except (zipfile.BadZipFile, OSError) as e:
         raise CheckpointError(f"checkpoint {path} cannot be read: not a torch.save archive ({e}); save it again "
@@ -117,20 +120,46 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     if unpacked > MAX_INFLATION * size + 2**20:
         raise CheckpointError(f"checkpoint {path} unpacks to {unpacked} bytes from {size}: refused (a torch.save "
                               "archive stores its tensors uncompressed)")
+    if member is not None:
+        source.seek(0)
     try:
-        payload = torch.load(path, weights_only=True, map_location="cpu")
+        return torch.load(source, weights_only=True, map_location="cpu")
     except pickle.UnpicklingError:
         raise CheckpointError(f"checkpoint {path} holds more than tensors and plain data, so it cannot be loaded "
                               "safely: kprc loads checkpoints with weights_only=True only and never runs their "
                               "pickled code; save the state dict and spec alone") from None
     except Exception as e:
         raise CheckpointError(f"checkpoint {path} cannot be read (truncated or damaged?): {e}") from None
-    if not isinstance(payload, dict) or not {"spec", "state_dict"} <= payload.keys() \
-            or not isinstance(payload["spec"], dict) or not isinstance(payload["state_dict"], dict):
-        raise CheckpointError(f"checkpoint {path} is not a {{'spec', 'state_dict', 'meta'}} dict")
-    for name, value in payload["state_dict"].items():
-        if isinstance(value, torch.Tensor) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+
+
+def check_tensors(path: str | os.PathLike[str], state: dict[str, Any]) -> None:
+    """A `CheckpointError` naming the file and the tensor when a tensor is a view larger than its storage
+    (a broadcast, stride-0 tensor: a 2 KB file can hold a 10^10-element one, which any computation on it
+    would allocate) or a floating-point weight is NaN or infinite."""
+    for name, value in state.items():
+        if not isinstance(value, torch.Tensor):
+            continue
+        if value.numel() * value.element_size() > value.untyped_storage().nbytes():
+            raise CheckpointError(f"checkpoint {path}: tensor {name!r} of shape {list(value.shape)} is a view larger "
+                                  "than its storage (a broadcast tensor): refused")
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
             raise CheckpointError(f"checkpoint {path} has non-finite weights in {name!r}")
+
+
+def is_checkpoint_payload(payload: Any) -> bool:
+    """Whether a loaded torch file is our checkpoint format: ``{"spec": dict, "state_dict": dict, ...}``."""
+    return isinstance(payload, dict) and {"spec", "state_dict"} <= payload.keys() \
+        and isinstance(payload["spec"], dict) and isinstance(payload["state_dict"], dict)
+
+
+def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The checkpoint's ``{"spec", "state_dict", "meta"}``, read with `read_torch_file` (bounded,
+    ``weights_only=True``); a `CheckpointError` naming the file when it is missing, unreadable, inflated
+    or not of that shape."""
+    payload = read_torch_file(path)
+    if not is_checkpoint_payload(payload):
+        raise CheckpointError(f"checkpoint {Path(path)} is not a {{'spec', 'state_dict', 'meta'}} dict")
+    check_tensors(path, payload["state_dict"])
     return payload
 
 
@@ -165,7 +194,12 @@ def load_checkpoint(path: str | os.PathLike[str], in_shape: list[int] | None = N
     Raises `CheckpointError` naming the file when it is missing, cannot be read with
     ``weights_only=True``, lacks the spec or state dict, or its weights do not fit its spec.
     """
-    payload = read_checkpoint(path)
+    return network_from_payload(path, read_checkpoint(path), in_shape, n_actions)
+
+
+def network_from_payload(path: str | os.PathLike[str], payload: dict[str, Any], in_shape: list[int] | None = None,
+                         n_actions: int | None = None) -> tuple[nn.Module, dict[str, Any], dict[str, Any] | None]:
+    """`load_checkpoint` of a checkpoint already read (`read_checkpoint`); ``path`` names it in errors."""
     spec, state = payload["spec"], payload["state_dict"]
     if in_shape is not None and (list(spec.get("in_shape") or []) != list(in_shape) or spec.get("n_actions") != n_actions):
         raise CheckpointError(f"checkpoint {path} takes observations {spec.get('in_shape')} and gives "
