@@ -7,11 +7,12 @@ must take SB3's own decisions, ``model.predict(obs, deterministic=True)``, on 1,
 
 Logit tolerance: the rebuilt network runs the same float32 operations on the same weights in the same
 order as SB3, so on a plain observation the logits are bitwise equal (measured: 0.0). Two things may
-move the last bits: an image SB3 made channel-first is permuted as a strided view rather than copied
-(measured 3e-8 on logits of order 1), and where SB3 does not normalise images the raw pixels are
-rebuilt as ``(x / 255) * 255``, one rounding per pixel (measured 2e-6 on logits of order 100).
-``rtol = 1e-5`` (80 float32 ulps) with ``atol = 1e-5`` covers both with a margin and still fails on
-any real difference (a missed / 255, a wrong activation or a transposed image move logits by 1e-2 or more).
+move the last bits: an image SB3 made channel-first is permuted as a strided view where SB3 transposes
+a numpy array, which may pick another conv kernel (measured 0 with one thread, 3e-8 with two), and
+where SB3 does not normalise images the raw pixels are rebuilt as ``(x / 255) * 255``, one rounding per
+pixel, through a CNN fed values up to 255 (measured 1.9e-6 on logits up to 1.7). ``rtol = atol = 1e-5``
+covers both with a margin and still fails on any real difference (a missed / 255, a wrong activation
+or a transposed image move logits by 1e-2 or more: `test_cnn_policies_see_images_as_sb3_does`).
 """
 
 from __future__ import annotations
