@@ -1,6 +1,7 @@
 """`kprc run knowledge/foodcourt.kpr --budget smoke` end to end: every policy cloned from the scripted
-expert and refined with DQN, the image VAE on 3x128x128 frames, every method under every attack and
-target, the wrong-table failure counted, the report."""
+expert (with a DAgger round) and refined with DQN, the image VAE on the frames (64 px: the smoke
+budget caps them), every method under every attack and target, the wrong-table failure counted, the
+report."""
 
 from __future__ import annotations
 
@@ -29,9 +30,10 @@ def test_foodcourt_smoke_study(tmp_path):
     assert all(0.0 <= r["failure_rates"]["wrong_table"] <= 1.0 for r in rows)
     policies = sorted(p for p in (out / "policies").iterdir() if p.suffix == ".pt")
     assert len(policies) == 12 + 3  # the aux tasks, main, the second ensemble seed, adversarial
-    for path in policies:  # every policy was cloned from its expert before DQN refined it
+    for path in policies:  # every policy was cloned from its expert (and a DAgger round) before DQN refined it
         meta = torch.load(path, weights_only=False, map_location="cpu")["meta"]
         assert meta["bc"]["expert_success"] == 1.0 and meta["bc"]["demos"] == 2, path.name
-        assert 0.0 <= meta["bc"]["accuracy"] <= 1.0
+        assert 0.0 <= meta["bc"]["accuracy"] <= 1.0 and len(meta["bc"]["clone_success"]) == 1
+        assert meta["bc"]["updates"] == 10 + 5
     report = (out / "report.md").read_text()
     assert "## Failure: wrong_table, target = main" in report and "## Table: every attack at eps" in report
