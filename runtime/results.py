@@ -83,6 +83,22 @@ class Aggregate(BaseModel):
     ci_high: float
 
 
+class RunSource(BaseModel):
+    """What a run was made from beyond `Results`' budget name, seeds and device: enough for
+    `runtime.api.load_policy` to rebuild the study's methods from the run directory's artifacts."""
+
+    model_config = ConfigDict(frozen=True)
+
+    program: str
+    """The .kpr file, as an absolute path (`Results.program` is the path as given on the command line)."""
+    sha256: str | None
+    """The file's bytes' SHA-256 when the run started (None where the program has no file): says, when an
+    artifact's key misses, that the file has changed since."""
+    budget_key: str
+    """`runtime.store.stable_hash` of the `Budget` the run used: says whether the preset named ``budget``
+    is still the one it ran with (a run may also be given a `Budget` object of its own)."""
+
+
 class Results(BaseModel):
     model_config = ConfigDict(frozen=True)
 
@@ -112,6 +128,8 @@ class Results(BaseModel):
     main_policy: tuple[str, ...] = ()
     """Where the budget selects the main policy among the main task's seeds (``select_main``): which
     one, and why, per study seed."""
+    source: RunSource | None = None
+    """What the run was made from (None in a results.json written before it was recorded)."""
     machine: dict[str, str]
     """Where the numbers were computed (`runtime.study.plan.describe_machine`): trained weights, and so
     every row, are bit-reproducible on one machine but may differ in the last bits between CPUs whose

@@ -12,6 +12,9 @@ a resumed run recomputes only what changed or was not finished. The run director
     RUN/fusion/<model>-<key>.pt               VAE, KPR, MLP fusion and distilled networks
     RUN/eval/cell-<key>.json                  one evaluated (method, condition)
     RUN/results.json, results.csv, report.md, figures/
+
+results.json also records what the run was made from (`runtime.results.RunSource`: the .kpr file's
+absolute path and digest, the budget's hash), so `runtime.api.load_policy` can rebuild its methods.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from runtime.stats import summarise
 from runtime.study.data import collect, fit_state_encoder
 from runtime.study.evaluation import evaluate
 from runtime.study.models import build_methods
-from runtime.study.plan import RunError, describe_machine, make_plan
+from runtime.study.plan import RunError, describe_machine, make_plan, run_source
 from runtime.study.policies import train_policies
 
 
@@ -45,6 +48,7 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
     processes of one thread each.
     """
     plan = make_plan(program, out, budget, seed, device, episodes, progress, seeds)
+    source = run_source(plan)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     stages = Stages()
@@ -84,7 +88,7 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
                               ensemble_size=plan.budget.ensemble_size,
                               random_return=sum(random_returns) / len(random_returns), rows=tuple(rows),
                               summary=summary, aggregates=aggregates, timings=stages.timings, training=training,
-                              main_policy=tuple(mains),
+                              main_policy=tuple(mains), source=source,
                               machine=describe_machine())
             with stages.stage("report"):
                 write_report(results, program, plan.run_dir, curves)

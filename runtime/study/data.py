@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 from dataclasses import dataclass
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import torch
 from torch import Tensor
@@ -32,10 +32,11 @@ from torch import Tensor
 from runtime.attacks import make_attack
 from runtime.bind import RulePolicy
 from runtime.envs import storage_high, to_unit_float, unit_float
-from runtime.fusion.vae import CHUNK, MLPVAE, VAE, ConvVAE, fit_vae
+from runtime.fusion.vae import CHUNK, MLPVAE, VAE, ConvVAE, VAEConfig, fit_vae
 from runtime.logs import Progress
 from runtime.methods import aux_distributions
 from runtime.policies import freeze, load_into, save_checkpoint
+from runtime.store import Artifact
 from runtime.study.plan import StudyPlan
 from runtime.study.policies import Policies
 
@@ -135,15 +136,36 @@ def collect(plan: StudyPlan, policies: Policies) -> FusionData:
     how = _HOW[mode] + (f" of radius {eps:g}" if mode == "noise" else "")
     log.info("fusion data (%s): %d states (%d distinct) of %d main-policy episodes", how, len(stored),
              info["distinct_states"], plan.budget.fusion_episodes)
+    return FusionData(obs=stored, high=high, targets=targets, aux_probs=aux_probs, key=fusion_data_key(plan, policies),
+                      info=info)
+
+
+def fusion_data_key(plan: StudyPlan, policies: Policies) -> list:
+    """What the fusion data `collect` gathers are a function of: part of the VAE's and every fusion
+    model's key, known without collecting them."""
+    mode, eps = plan.exp.fusion_data, plan.exp.eps
     key = [policies.main.key, plan.budget.fusion_episodes, plan.seed, plan.adapter.cache_key(), plan.device]
     if mode != "greedy":  # greedy data keep the key they had before the modes existed
         key.append({"fusion_data": mode, **({"epsilon": EPSILON} if mode == "epsilon" else {"eps": eps})})
-    return FusionData(obs=stored, high=high, targets=targets, aux_probs=aux_probs, key=key, info=info)
+    return key
 
 
-def fit_state_encoder(plan: StudyPlan, data: FusionData) -> StateEncoder:
+@dataclass(frozen=True)
+class EncoderJob:
+    """The state VAE before it is fitted or loaded: the network (freshly initialised), its spec (the
+    checkpoint's), its training config and its artifact."""
+
+    vae: VAE
+    spec: dict
+    config: VAEConfig
+    artifact: Artifact
+
+
+def state_encoder_model(plan: StudyPlan, data_key: list, in_shape: Sequence[int], device: str) -> EncoderJob:
+    """The replicate's state VAE on ``device``, keyed by the fusion data's key (`fusion_data_key`) as
+    `fit_state_encoder` keys it; ``in_shape``: one stored observation's shape."""
     b = plan.budget
-    in_shape = list(data.obs.shape[1:])
+    in_shape = list(in_shape)
     if plan.adapter.state_encoder == "conv":  # appendix E's image VAE
         spec = {"arch": "conv_vae", "in_shape": in_shape, "latent_dim": b.latent_dim, "seed": plan.seed_of("vae"),
                 "embedding": EMBEDDING}
@@ -152,9 +174,15 @@ def fit_state_encoder(plan: StudyPlan, data: FusionData) -> StateEncoder:
         spec = {"arch": "mlp_vae", "in_shape": in_shape, "latent_dim": b.latent_dim,
                 "hidden": b.vae_hidden, "seed": plan.seed_of("vae"), "embedding": EMBEDDING}
         vae = MLPVAE(in_shape, b.latent_dim, hidden=spec["hidden"], seed=spec["seed"])
-    vae = vae.to(plan.device)
     config = dataclasses.replace(b.vae, seed=plan.seed_of("vae-fit"))
-    artifact = plan.store.artifact("fusion", "vae", [data.key, spec, config])
+    return EncoderJob(vae=vae.to(device), spec=spec, config=config,
+                      artifact=plan.store.artifact("fusion", "vae", [data_key, spec, config]))
+
+
+def fit_state_encoder(plan: StudyPlan, data: FusionData) -> StateEncoder:
+    b = plan.budget
+    job = state_encoder_model(plan, data.key, data.obs.shape[1:], plan.device)
+    vae, spec, config, artifact = job.vae, job.spec, job.config, job.artifact
 
     def build() -> dict:
         with Progress(b.vae.max_epochs, "fitting state VAE (early stopping)", plan.progress) as progress:
@@ -204,5 +232,5 @@ def attacked_states(plan: StudyPlan, policies: Policies, data: FusionData, encod
     return aux_probs, z
 
 
-__all__ = ["AT_ATTACK", "EPSILON", "FusionData", "StateEncoder", "attack_spec", "attacked_states", "collect",
-           "fit_state_encoder"]
+__all__ = ["AT_ATTACK", "EPSILON", "EncoderJob", "FusionData", "StateEncoder", "attack_spec", "attacked_states",
+           "collect", "fit_state_encoder", "fusion_data_key", "state_encoder_model"]

@@ -93,14 +93,50 @@ def _fit(job: FitJob) -> tuple[dict, dict]:
     return {k: v.cpu() for k, v in model.state_dict().items()}, {"loss": result.loss, "accuracy": result.accuracy}
 
 
-def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder: StateEncoder
-                  ) -> tuple[list[MethodSpec], dict[str, dict]]:
-    """The methods the file asks for, in report order, and what each fitted model reached in training."""
-    b, exp, device, seed = plan.budget, plan.exp, plan.device, plan.seed
+@dataclass(frozen=True)
+class DistillJob:
+    """The distilled student of the main policy: its network (built, not yet trained nor loaded), spec,
+    config and artifact."""
+
+    student: nn.Module
+    spec: dict[str, Any]
+    config: DistillConfig
+    artifact: Artifact
+
+
+@dataclass(frozen=True)
+class MethodAssembly:
+    """The methods the file asks for, in report order, built but not fitted: every fusion model and the
+    distilled student are freshly initialised networks, each with the artifact its weights belong in.
+    `build_methods` loads or fits them (the study); `runtime.api.load_policy` loads them or fails."""
+
+    methods: list[MethodSpec]
+    fits: list[FitJob]
+    """The fusion models (MLP fusion, KPR per level, the no-state ablation, ``kpr_at``), in method order."""
+    distillation: DistillJob | None
+
+    def fit_of(self, method: MethodSpec) -> FitJob | None:
+        """The fusion model ``method``'s decisions read; None for a policy, the ensemble, the student."""
+        return next((job for job in self.fits if job.artifact.path.stem == method.key), None)
+
+
+def assemble_methods(plan: StudyPlan, policies: Policies, data_key: list, obs_shape: tuple[int, ...], vae: nn.Module,
+                     vae_key: str, device: str) -> MethodAssembly:
+    """Every compared method of the file, its networks on ``device``, keyed as the study keys them.
+
+    Args:
+        plan: the replicate's plan (its seed, budget, levels; its ``device`` is part of the keys).
+        policies: the bound policies (`train_policies`).
+        data_key: the fusion data's key (`runtime.study.data.fusion_data_key`).
+        obs_shape: one stored observation's shape (the fusion data's ``obs.shape[1:]``).
+        vae: the state encoder (`runtime.study.data.state_encoder_model`), read by KPR's state node.
+        vae_key: its artifact's file name (part of the KPR models' keys).
+        device: where the deciders compute.
+    """
+    b, exp = plan.budget, plan.exp
     n_actions, aux_names = plan.adapter.n_actions, list(plan.aux_names)
     aux = {n: p.net.to(device) for n, p in policies.aux.items()}
     main_net = policies.main.net.to(device)
-    training: dict[str, dict] = {"fusion_data": data.info, "vae": encoder.info}
     fits: list[FitJob] = []
 
     def fit_job(name: str, make: Callable[..., nn.Module], spec: dict[str, Any], tasks: list[str], use_z: bool,
@@ -108,7 +144,7 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
         config = dataclasses.replace(b.fusion, seed=plan.seed_of(name, "fit"))
         job = FitJob(name=name, model=make(**spec), spec=spec, aux_index=[aux_names.index(t) for t in tasks],
                      use_z=use_z, loss=loss, config=config,
-                     artifact=plan.store.artifact("fusion", name, [data.key, spec, config, *inputs]),
+                     artifact=plan.store.artifact("fusion", name, [data_key, spec, config, *inputs]),
                      attacked=attacked)
         fits.append(job)
         return job
@@ -121,26 +157,18 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
     if "adversarial" in exp.methods:
         methods.append(MethodSpec("adversarial", None, PolicyMethod("adversarial", policies.adversarial.net.to(device)),
                                   policies.adversarial.key))
+    distillation = None
     if "distillation" in exp.methods:
-        teacher = policies.main
         main_policy = plan.program.main.policy
         learner = main_policy.learner if isinstance(main_policy, ir.TrainSource) else plan.adapter.default_learner
         # A rule-based teacher is distilled into the network a trained main policy would have.
-        spec = teacher.spec or b.preset(learner).network_spec(tuple(data.obs.shape[1:]), n_actions)
+        spec = policies.main.spec or b.preset(learner).network_spec(tuple(obs_shape), n_actions)
         config = DistillConfig(temperature=TEMPERATURE[learner], epochs=b.fusion.epochs, batch_size=b.fusion.batch_size,
                                lr=b.fusion.lr, seed=plan.seed_of("distillation"))
-        artifact = plan.store.artifact("fusion", "distillation", [data.key, spec, config])
-        student = build_network(spec).to(device)
-
-        def build_student() -> dict:
-            trained, info = distill(teacher.net, spec, data.obs, config, unit=data.unit)
-            student.load_state_dict(trained.state_dict())
-            return info
-
-        training["distillation"] = plan.store.get_or_create(
-            artifact, build_student, lambda path, meta: save_checkpoint(path, student, spec, meta),
-            lambda path: load_into(path, student, spec))
-        methods.append(MethodSpec("distillation", None, PolicyMethod("distillation", freeze(student)), artifact.path.stem))
+        artifact = plan.store.artifact("fusion", "distillation", [data_key, spec, config])
+        distillation = DistillJob(student=build_network(spec).to(device), spec=spec, config=config, artifact=artifact)
+        methods.append(MethodSpec("distillation", None, PolicyMethod("distillation", distillation.student),
+                                  artifact.path.stem))
     last = plan.levels[-1]
     if "mlp_fusion" in exp.methods:
         spec = {"n_aux": len(last.tasks), "n_actions": n_actions, "hidden": list(b.mlp_hidden),
@@ -164,11 +192,35 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
                 "heads": b.kpr_heads,
                 # kpr_at starts from KPR's initialisation: its attacked training states are all that differs
                 "seed": plan.seed_of(f"kpr-{rs.ident}" if attacked else name)}
-        job = fit_job(name, lambda formulas, **kw: KPRNet(graphs=graphs, **kw), spec, tasks, use_state, fusion_loss,
-                      [[policies.aux[t].key for t in tasks], encoder.key if use_state else None,
-                       *([attack_spec(plan, policies)] if attacked else [])], attacked)
-        decider = KPRMethod(name, [aux[t] for t in tasks], job.model, encoder.vae if use_state else None)
+        job = fit_job(name, lambda formulas, **kw: KPRNet(graphs=graphs, **kw), spec, tasks, use_state,
+                      fusion_loss, [[policies.aux[t].key for t in tasks], vae_key if use_state else None,
+                                    *([attack_spec(plan, policies)] if attacked else [])], attacked)
+        decider = KPRMethod(name, [aux[t] for t in tasks], job.model, vae if use_state else None)
         methods.append(MethodSpec(method, rs.name, decider, job.artifact.path.stem, draw=rs.draw))
+    return MethodAssembly(methods=methods, fits=fits, distillation=distillation)
+
+
+def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder: StateEncoder
+                  ) -> tuple[list[MethodSpec], dict[str, dict]]:
+    """The methods the file asks for, in report order (`assemble_methods`), every fitted model loaded
+    where stored and fitted where not, and what each fitted model reached in training."""
+    b, device = plan.budget, plan.device
+    built = assemble_methods(plan, policies, data.key, tuple(data.obs.shape[1:]), encoder.vae, encoder.key, device)
+    fits = built.fits
+    training: dict[str, dict] = {"fusion_data": data.info, "vae": encoder.info}
+    if built.distillation is not None:
+        student = built.distillation
+
+        def build_student() -> dict:
+            trained, info = distill(policies.main.net, student.spec, data.obs, student.config, unit=data.unit)
+            student.student.load_state_dict(trained.state_dict())
+            return info
+
+        training["distillation"] = plan.store.get_or_create(
+            student.artifact, build_student,
+            lambda path, meta: save_checkpoint(path, student.student, student.spec, meta),
+            lambda path: load_into(path, student.student, student.spec))
+        freeze(student.student)
 
     for job in fits:  # reused where stored; what is missing is fitted below
         info = plan.store.load(job.artifact, lambda path, job=job: load_into(path, job.model, job.spec))
@@ -188,4 +240,4 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
         run_parallel(_fit, todo, b.train_workers if device == "cpu" else 1, fitted, context)
     for job in fits:
         freeze(job.model.to(device))
-    return methods, training
+    return built.methods, training

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import logging
 import os
 import platform
@@ -16,7 +17,8 @@ import torch
 from kprlang import ir, registry
 from runtime.budgets import FAMILIES, Budget
 from runtime.envs import ADAPTERS, EnvAdapter, to_unit_float
-from runtime.store import ArtifactStore, derive_seed
+from runtime.results import RunSource
+from runtime.store import ArtifactStore, derive_seed, stable_hash
 
 log = logging.getLogger("kprc.study")
 
@@ -84,6 +86,16 @@ class StudyPlan:
         """8 real observations ``(8, *obs_shape)`` float32 in [0, 1], to check policies on."""
         env = self.adapter.make(self.program.main.reward, 8, self.seed_of("probe"), autoreset=False)
         return to_unit_float(env.reset()[0], env.single_observation_space).numpy()
+
+
+def run_source(plan: StudyPlan) -> RunSource:
+    """The record of what the run is made from (`Results.source`), taken when it starts."""
+    path = plan.program.path
+    try:
+        digest: str | None = hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:  # a program compiled from text under a name that is no file
+        digest = None
+    return RunSource(program=str(path.resolve()), sha256=digest, budget_key=stable_hash(plan.budget))
 
 
 def resolve_device(name: str) -> str:

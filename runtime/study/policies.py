@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-
+from typing import Callable
 
 from kprlang import ir
 from runtime.bind import BindError, BoundPolicy, bind
@@ -165,10 +165,14 @@ def _train_return(policy: BoundPolicy) -> float:
     return value if math.isfinite(value) else -math.inf
 
 
-def train_policies(plan: StudyPlan) -> Policies:
+def train_policies(plan: StudyPlan, ensure: Callable[[StudyPlan, list[TrainJob]], None] = _train_missing) -> Policies:
     """Train what is missing and bind every policy. With the budget's ``select_main`` (and a trained main
     task and the ensemble), the main policy is the ensemble seed of best final training return, and the
-    adversarial copy trains after the ensemble, with that seed."""
+    adversarial copy trains after the ensemble, with that seed.
+
+    ``ensure(plan, jobs)`` makes the jobs' checkpoints exist before they are bound: the study trains
+    what is missing (`_train_missing`); `runtime.api.load_policy` passes one that never trains and
+    raises where a checkpoint is missing or unreadable."""
     exp, program = plan.exp, plan.program
     main_task = program.main
     tasks = [main_task, *(program.tasks[n] for n in plan.aux_names)]
@@ -188,9 +192,9 @@ def train_policies(plan: StudyPlan) -> Policies:
 
     aux_jobs = [j for name, j in jobs.items() if name != main_task.name]
     if select:  # the seeds first, then the auxiliary policies beside the adversarial copy of the chosen seed
-        _train_missing(plan, [jobs[main_task.name], *member_jobs])
+        ensure(plan, [jobs[main_task.name], *member_jobs])
     else:
-        _train_missing(plan, [*jobs.values(), *member_jobs, *([adversarial_job] if adversarial_job else [])])
+        ensure(plan, [*jobs.values(), *member_jobs, *([adversarial_job] if adversarial_job else [])])
     bound = dict(given)
     try:
         if main_task.name in jobs:
@@ -201,7 +205,7 @@ def train_policies(plan: StudyPlan) -> Policies:
             chosen, note = _select_main(plan, [jobs[main_task.name], *member_jobs], seeds)
             if wants_adversarial:
                 adversarial_job = train_job(plan, trained_main, chosen, adversarial=exp.eps)
-            _train_missing(plan, [*aux_jobs, *([adversarial_job] if adversarial_job else [])])
+            ensure(plan, [*aux_jobs, *([adversarial_job] if adversarial_job else [])])
         bound.update({j.task: bind(program, program.tasks[j.task], j, probe) for j in aux_jobs})
         adversarial = bind(program, trained_main, adversarial_job, probe) if adversarial_job else None
     except BindError as e:
