@@ -121,10 +121,31 @@ class TaskDecl(Node):
 
 
 @_node
+class EventParam(Node):
+    """An argument of a declared event: ``zone = [center, left]`` (``values``) or ``n: int`` (``type``)."""
+
+    name: Name
+    type: Union[Name, None]
+    values: Union[ListValue, None]
+
+
+@_node
+class EventDecl(Node):
+    """``event NAME(params): kind "doc"`` in an `env` block: an event the environment reports."""
+
+    name: Name
+    params: tuple[EventParam, ...]
+    kind: Union[Name, None]
+    doc: Union[str, None]
+
+
+@_node
 class EnvDecl(Node):
     name: Name
     gym_id: Union[Value, None]
     settings: tuple[Setting, ...]
+    events: tuple[EventDecl, ...] = ()
+    """The `event` lines of an environment the file declares itself (empty for a known one)."""
 
 
 @_node

@@ -98,6 +98,8 @@ class _Checker:
         self.runnable = registry.runnable_envs()
         self.suggested: dict[tuple[str, str, int], str] = {}
         self.by_name: dict[str, dict[str, ir.Formula]] = {}
+        self.broken_events: set[str] = set()
+        """Events a declared env declares with an error: their uses are not reported as unknown."""
         """A rule set's formulas by name, built once (subsets of it look them up)."""
         """What the per-formula logic lints may still spend (bit operations)."""
 
@@ -168,17 +170,36 @@ class _Checker:
     # ---- env ---------------------------------------------------------------------------------
 
     def _env(self, decl: ast.EnvDecl) -> ir.EnvSpec | None:
-        v = registry.ENVIRONMENTS.get(decl.name.value)
+        """A built-in environment, one the file declares (`_declared_env`), or one an installed package
+        gives through its `kprlang.environments` entry point (E121 when that fails)."""
+        if _declares(decl):
+            return self._declared_env(decl)
+        name = decl.name.value
+        v = registry.ENVIRONMENTS.get(name)
+        source = "builtin"
         if v is None:
-            self.report("E104", f"unknown environment '{decl.name.value}'", decl.name.span,
-                        _did_you_mean(decl.name.value, registry.ENVIRONMENTS, "known environments"))
-            return None
+            try:
+                v = registry.entry_point_vocab(name)
+            except registry.EntryPointError as e:
+                self.report("E121", str(e), decl.name.span,
+                            f"a {registry.ENTRY_POINT_GROUP} entry point gives a kprlang.vocab.EnvVocab named "
+                            "after it (or a function of no argument returning one)")
+                return None
+            if v is None:
+                self.report("E104", f"unknown environment '{name}'", decl.name.span,
+                            _did_you_mean(name, (*registry.ENVIRONMENTS, *registry.entry_point_names()),
+                                          "known environments"))
+                return None
+            source = "package"
         self.vocab = v
         gym_id = v.gym_id
         if decl.gym_id is not None:
             gym_id = str(decl.gym_id.value)
             if not gym_id.strip():
                 self.report("E107", "the environment id is empty", decl.gym_id.span, f'the default is "{v.gym_id}"')
+            elif not v.gym_id:
+                self.report("E116", f"env {v.name} is made by {v.entry}, not from a gymnasium id", decl.gym_id.span,
+                            "leave the id out")
             elif gym_id != v.gym_id:  # the id that runs is the vocabulary's: a different one would be decorative
                 self.report("E116", f"env {v.name} runs \"{v.gym_id}\", not \"{gym_id}\"", decl.gym_id.span,
                             f'write "{v.gym_id}" or leave the id out')
@@ -186,7 +207,179 @@ class _Checker:
         return ir.EnvSpec(
             name=v.name, gym_id=gym_id, params=params, n_actions=v.n_actions,
             action_meanings=v.action_meanings, default_learner=v.default_learner, span=decl.span,
+            source=source, vocab=None if source == "builtin" else v,
         )
+
+    # ---- an environment the file declares ------------------------------------------------------
+
+    def _declared_env(self, decl: ast.EnvDecl) -> ir.EnvSpec | None:
+        """The vocabulary an `env` block declares (`DECLARATION_SETTINGS`, ``actions``, `event` lines; any
+        other setting a constructor argument), checked: E121 for a malformed part, E122 for an event or
+        event argument declared twice, E101 for a setting given twice. The rewards are then checked
+        against it as against a built-in vocabulary."""
+        name = decl.name.value
+        reported = len(self.diags)
+        if name in registry.ENVIRONMENTS:
+            self.report("E121", f"env {name} is built in: its vocabulary cannot be declared again", decl.name.span,
+                        "give your environment another name, or drop its `event` lines and `actions`")
+            return None
+        given: dict[str, ast.Setting] = {}
+        for s in decl.settings:
+            key = s.key.value
+            if key in given:
+                self.report("E101", f"'{key}' is set twice", s.key.span, f"first set on line {given[key].span.line}")
+            else:
+                given[key] = s
+        meta = self._settings([s for k, s in given.items() if k in _DECLARATION_NAMES], DECLARATION_SETTINGS,
+                              f"a setting of env {name}")
+        actions = self._declared_actions(decl, given.get("actions"))
+        entry = meta.get("entry")
+        gym_id = str(decl.gym_id.value) if decl.gym_id is not None else ""
+        if entry is not None and not _RULE_REF.match(entry):
+            self.report("E121", f"'{entry}' is not a module:Class reference", given["entry"].value.span,
+                        'write "package.module:Class" (the module is found next to the .kpr file, or installed)')
+        if decl.gym_id is not None and not gym_id.strip():
+            self.report("E121", "the environment id is empty", decl.gym_id.span,
+                        'write its gymnasium id, as in "CartPole-v1", or give `entry = "module:Class"`')
+        elif entry is None and not gym_id:
+            self.report("E121", f"env {name} says neither its gymnasium id nor its class", decl.name.span,
+                        f'write `env {name} "Its-Id-v0" {{ ... }}` or set `entry = "module:Class"`')
+        elif entry is not None and gym_id:
+            self.report("E121", f"env {name} gives both a gymnasium id and an entry", decl.gym_id.span,
+                        "keep one: the id of a registered environment, or the module:Class to instantiate")
+        params = tuple(p for p in (self._constructor_param(s) for k, s in given.items()
+                                   if k not in _DECLARATION_NAMES and k != "actions") if p is not None)
+        events = self._declared_events(decl.events, name)
+        if len(self.diags) > reported or actions is None:
+            self.vocab = _partial_vocab(name, events, self.broken_events)
+            return None
+        eps = float(meta["eps"])
+        sweep = meta.get("eps_sweep") or tuple(sorted({min(1.0, e) for e in (eps / 2, eps, 2 * eps, 5 * eps)}))
+        v = vocab.EnvVocab(
+            name=name, gym_id=gym_id, action_meanings=actions, events=events, params=params,
+            default_learner=meta["learner"], eps=eps, eps_sweep=tuple(sweep),
+            attacks=tuple(meta.get("attacks") or registry.ATTACKS), paper_episodes=int(meta["episodes"]),
+            doc=f"declared in {self.file.path}", observation=meta["observation"], entry=entry,
+        )
+        self.vocab = v
+        return ir.EnvSpec(
+            name=name, gym_id=gym_id, params={p.name: p.default for p in params}, n_actions=v.n_actions,
+            action_meanings=actions, default_learner=v.default_learner, span=decl.span, source="file", vocab=v,
+        )
+
+    def _declared_actions(self, decl: ast.EnvDecl, s: ast.Setting | None) -> tuple[str, ...] | None:
+        """``actions = N`` (named ``ACTION_0`` ...) or ``actions = [left, right]``; None after E121."""
+        if s is None:
+            self.report("E121", f"env {decl.name.value} declares no actions", decl.name.span,
+                        "add `actions = 2` (a count) or `actions = [left, right]` (their meanings, in order)")
+            return None
+        value = s.value
+        if isinstance(value, ast.Value):
+            if value.kind != "number" or not float(value.value).is_integer() or not 1 <= value.value <= MAX_ACTIONS:
+                self.report("E121", f"'actions' takes a count from 1 to {MAX_ACTIONS} or a list of names, "
+                            f"not {value.value!r}", value.span, "as in `actions = 2` or `actions = [left, right]`")
+                return None
+            return tuple(f"ACTION_{i}" for i in range(int(value.value)))
+        names: list[str] = []
+        for item in value.items:
+            if item.kind != "name":
+                self.report("E121", f"an action is named, not {item.value!r}", item.span,
+                            "as in `actions = [left, right]`, or a count: `actions = 2`")
+                return None
+            if item.value in names:
+                self.report("E121", f"action '{item.value}' is listed twice", item.span)
+                return None
+            names.append(str(item.value))
+        if not names:
+            self.report("E121", "the action list is empty", value.span, "an environment has at least one action")
+            return None
+        return tuple(names)
+
+    def _constructor_param(self, s: ast.Setting) -> vocab.Param | None:
+        """A setting of a declared env that is not part of its vocabulary: an argument of its constructor
+        (``gymnasium.make(id, **params)`` or ``Class(**params)``), typed by its value."""
+        v = s.value
+        if isinstance(v, ast.ListValue):
+            self.report("E121", f"constructor argument '{s.key.value}' takes one value, not a list", v.span,
+                        "the settings of a declared env other than "
+                        + ", ".join(("actions", *(p.name for p in DECLARATION_SETTINGS)))
+                        + " are passed to its constructor")
+            return None
+        if v.kind == "number":
+            kind = "int" if isinstance(v.value, int) else "float"
+            return vocab.Param(name=s.key.value, type=kind, default=v.value, doc="a constructor argument")
+        if v.kind == "name" and v.value in ("true", "false"):
+            return vocab.Param(name=s.key.value, type="bool", default=v.value == "true", doc="a constructor argument")
+        return vocab.Param(name=s.key.value, type="str", default=str(v.value), doc="a constructor argument")
+
+    def _declared_events(self, decls: tuple[ast.EventDecl, ...], env: str) -> tuple[vocab.EventSig, ...]:
+        """The well-formed `event` lines as signatures; the names of the others go to ``broken_events``
+        (their uses are then not reported again, as unknown)."""
+        out: list[vocab.EventSig] = []
+        first: dict[str, ast.EventDecl] = {}
+        for d in decls:
+            name = d.name.value
+            if name in first:
+                self.report("E122", f"env {env} declares event '{name}' twice", d.name.span,
+                            f"first declared on line {first[name].span.line}")
+                continue
+            first[name] = d
+            reported = len(self.diags)
+            kind = "flag"
+            if d.kind is not None:
+                if d.kind.value not in ("flag", "value"):
+                    self.report("E121", f"'{d.kind.value}' is not an event kind", d.kind.span,
+                                "`flag` (the default: 1 on the step it happens) or `value` (a magnitude)")
+                kind = d.kind.value
+            args: list[vocab.EventArg] = []
+            seen: dict[str, ast.EventParam] = {}
+            for p in d.params:
+                pname = p.name.value
+                if pname in seen:
+                    self.report("E122", f"event '{name}' declares argument '{pname}' twice", p.name.span,
+                                f"first declared at column {seen[pname].span.col}")
+                    continue
+                seen[pname] = p
+                arg = self._event_arg(p, name)
+                if arg is not None:
+                    args.append(arg)
+            if len(self.diags) > reported:
+                self.broken_events.add(name)
+                continue
+            out.append(vocab.EventSig(name=name, args=tuple(args), kind=kind, positional=len(args) == 1,
+                                      doc=d.doc or ""))
+        return tuple(out)
+
+    def _event_arg(self, p: ast.EventParam, event: str) -> vocab.EventArg | None:
+        """``name: int`` / ``name: str`` (any value) or ``name = [v, ...]`` (whole numbers or names); None
+        after E121."""
+        pname = p.name.value
+        if p.type is not None:
+            if p.type.value not in ("int", "str"):
+                self.report("E121", f"'{p.type.value}' is not an event argument type", p.type.span,
+                            "`int` or `str`, or list the values it takes: " + f"`{pname} = [a, b]`")
+                return None
+            return vocab.EventArg(name=pname, values=(), type=p.type.value, any_value=True)
+        items = p.values.items if p.values is not None else ()
+        if not items:
+            self.report("E121", f"argument '{pname}' of event '{event}' lists no values", p.span,
+                        f"list them, or write `{pname}: str` (or `int`) for any value")
+            return None
+        numbers = [i for i in items if i.kind == "number"]
+        if numbers and len(numbers) < len(items):
+            self.report("E121", f"argument '{pname}' of event '{event}' mixes numbers and names", p.values.span,
+                        "an argument takes whole numbers or names, not both")
+            return None
+        bad = next((i for i in numbers if not float(i.value).is_integer()), None)
+        if bad is not None:
+            self.report("E121", f"argument '{pname}' of event '{event}' takes whole numbers, not {bad.value}", bad.span)
+            return None
+        values: list[vocab.Scalar] = [int(i.value) if numbers else str(i.value) for i in items]
+        for j, (item, value) in enumerate(zip(items, values)):
+            if value in values[:j]:
+                self.report("E121", f"argument '{pname}' of event '{event}' lists {value} twice", item.span)
+                return None
+        return vocab.EventArg(name=pname, values=tuple(values), type="int" if numbers else "str")
 
     # ---- typed settings (env params, experiment settings, learner options) --------------------
 
@@ -328,7 +521,7 @@ class _Checker:
                 terms.append(ir.RewardTerm(coef=t.coef, event=event))
         if ok and not any(t.event for t in terms):
             self.report("W207", "this reward has no event: every policy earns the same", r.span,
-                        "add an event term such as " + (f"`10 * {self.vocab.events[0].name}(...)`" if self.vocab else "one"))
+                        "add an event term such as " + (f"`10 * {self.vocab.events[0].name}(...)`" if self.vocab and self.vocab.events else "one"))
         return ir.Reward(terms=tuple(terms)) if ok else None
 
     def _event(self, call: ast.Call) -> ir.Event | None:
@@ -336,6 +529,8 @@ class _Checker:
             return None  # E003/E104 already reported; events cannot be checked
         name = call.func.value
         sig = self.vocab.event(name)
+        if sig is None and name in self.broken_events:
+            return None  # its declaration's error is reported
         if sig is None:
             self.report("E105", f"environment {self.vocab.name} has no event '{name}'", call.func.span,
                         _did_you_mean(name, [e.name for e in self.vocab.events], "its events"))
@@ -377,7 +572,7 @@ class _Checker:
                     ok = False
                     continue
                 value = str(v.value)
-            if value not in spec.values:
+            if value not in spec.values and not spec.any_value:
                 self.report("W206", f"{name}({key}={value}) can never fire in {self.vocab.name}", v.span,
                             f"{key} is one of " + ", ".join(map(str, spec.values)))
             args[key] = value
@@ -708,6 +903,42 @@ class _Checker:
             budget=values["budget"], seed=values["seed"], seeds=tuple(values["seeds"]),
             fusion_data=values["fusion_data"], levels=levels,
         )
+
+
+MAX_ACTIONS = 10_000
+"""The most actions a declared environment may have (`actions = N`)."""
+
+DECLARATION_SETTINGS: tuple[vocab.Param, ...] = (
+    vocab.Param(name="entry", type="str", doc="module:Class to instantiate (instead of a gymnasium id)"),
+    vocab.Param(name="observation", type="choice", values=("vector", "image", "grid"), default="vector",
+                doc="what an observation is: the runtime picks its network and budget family by it"),
+    vocab.Param(name="learner", type="choice", values=tuple(registry.LEARNERS), default="dqn",
+                doc="what `train(...)` without a learner name uses"),
+    vocab.Param(name="eps", type="float", default=0.01, min=0.0, max=1.0, doc="the attacks' default radius"),
+    vocab.Param(name="eps_sweep", type="float", min=0.0, max=1.0, is_list=True,
+                doc="the default sweep (default: eps/2, eps, 2 eps, 5 eps)"),
+    vocab.Param(name="attacks", type="choice", values=tuple(registry.ATTACKS), is_list=True,
+                doc="the default attacks (default: all)"),
+    vocab.Param(name="episodes", type="int", default=100, min=1, max=10**7,
+                doc="evaluation episodes of the `paper` budget"),
+)
+"""The settings of an `env` block that declares its environment, besides ``actions``; any other setting
+is an argument of the environment's constructor."""
+
+_DECLARATION_NAMES = frozenset(p.name for p in DECLARATION_SETTINGS)
+
+
+def _declares(decl: ast.EnvDecl) -> bool:
+    """Whether an `env` block declares its environment's vocabulary: it has `event` lines or ``actions``."""
+    return bool(decl.events) or any(s.key.value == "actions" for s in decl.settings)
+
+
+def _partial_vocab(name: str, events: tuple[vocab.EventSig, ...], broken: set[str]) -> vocab.EnvVocab:
+    """What a declaration with errors still says (its well-formed events), so that the rewards using them
+    are checked, and those using its broken ones (``broken``) are not reported again."""
+    return vocab.EnvVocab(name=name, gym_id="", action_meanings=(), events=events, params=(), default_learner="dqn",
+                          eps=0.01, eps_sweep=(), attacks=tuple(registry.ATTACKS), paper_episodes=1,
+                          doc=f"partially declared; broken events: {', '.join(sorted(broken)) or 'none'}")
 
 
 def _items(value: ast.Value | ast.ListValue) -> tuple[ast.Value, ...]:

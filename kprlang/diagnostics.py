@@ -70,6 +70,11 @@ RULES: dict[str, Rule] = {
              summary="`checkpoint(..., arch = NAME)` names no network architecture"),
         Rule(code="E120", name="architecture-of-zip",
              summary="`arch` given for a Stable-Baselines3 .zip, which carries its own architecture"),
+        Rule(code="E121", name="bad-env-declaration",
+             summary="an environment's declaration (an `env` block's, or a package's `kprlang.environments` "
+                     "entry point) is malformed"),
+        Rule(code="E122", name="duplicate-event",
+             summary="an `env` block declares an event, or an argument of one, twice"),
         Rule(code="W201", name="formula-without-main", summary="a formula does not mention the main task"),
         Rule(code="W202", name="tautology", summary="a formula holds whatever the tasks do"),
         Rule(code="W203", name="duplicate-formula", summary="a formula is equivalent to another in its rule set"),

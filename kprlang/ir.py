@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr
 
 from kprlang import ast, registry
 from kprlang.ast import Span
+from kprlang.vocab import EnvVocab
 
 if TYPE_CHECKING:
     import networkx as nx
@@ -193,6 +194,12 @@ class EnvSpec(_Frozen):
     action_meanings: tuple[str, ...]
     default_learner: str
     span: Span
+    source: Literal["builtin", "file", "package"] = "builtin"
+    """Where its vocabulary comes from: `kprlang.registry.ENVIRONMENTS`, the file's own `env` declaration,
+    or an installed package's `kprlang.environments` entry point."""
+    vocab: EnvVocab | None = None
+    """The vocabulary of an environment from outside the package (``source`` file or package); None for a
+    built-in one, which `kprlang.registry.ENVIRONMENTS` holds."""
 
 
 Budget = Literal[tuple(registry.BUDGETS)]  # type: ignore[valid-type]

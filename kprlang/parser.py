@@ -551,13 +551,41 @@ class _ToAst(Transformer):
         return self._task(ch, False)
 
     def env_decl(self, ch):
-        gym_id, settings = None, ()
+        gym_id, body = None, ()
         for c in ch[2:]:
             if isinstance(c, Token):
                 gym_id = ast.Value(span=self._tok(c), kind="string", value=_unquote(c))
             else:
-                settings = c
-        return ast.EnvDecl(span=_declared(self._s(ch)), name=self._name(ch[1]), gym_id=gym_id, settings=settings)
+                body = c
+        nodes = _nodes(body)
+        return ast.EnvDecl(span=_declared(self._s(ch)), name=self._name(ch[1]), gym_id=gym_id,
+                           settings=tuple(n for n in nodes if isinstance(n, ast.Setting)),
+                           events=tuple(n for n in nodes if isinstance(n, ast.EventDecl)))
+
+    def env_body(self, ch):
+        return tuple(ch)  # braces kept: the declaration's span ends at its '}'
+
+    def event_param_values(self, ch):
+        return ast.EventParam(span=self._s(ch), name=self._name(ch[0]), type=None, values=ch[1])
+
+    def event_param_type(self, ch):
+        names = _tokens(ch)
+        return ast.EventParam(span=self._s(ch), name=self._name(names[0]), type=self._name(names[1]), values=None)
+
+    def event_params(self, ch):
+        return tuple(_nodes(ch))
+
+    def event_sig(self, ch):
+        params: tuple = ()
+        kind, doc = None, None
+        for c in ch[2:]:
+            if isinstance(c, tuple):
+                params = c
+            elif isinstance(c, Token) and c.type == "NAME":
+                kind = self._name(c)
+            elif isinstance(c, Token) and c.type == "STRING":
+                doc = _unquote(c)
+        return ast.EventDecl(span=self._s(ch), name=self._name(ch[1]), params=params, kind=kind, doc=doc)
 
     def experiment_decl(self, ch):
         return ast.ExperimentDecl(span=_declared(self._s(ch)), settings=ch[1])

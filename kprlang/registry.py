@@ -11,6 +11,7 @@ takes its labels from here.
 
 from __future__ import annotations
 
+import importlib.metadata
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict
@@ -23,6 +24,52 @@ class _Frozen(BaseModel):
 
 
 ENVIRONMENTS: dict[str, EnvVocab] = {v.name: v for v in (GOALGRID, ROADRUNNER, RIVERRAID, SPACEINVADERS, FOODCOURT)}
+"""The built-in environments. Others come from a file's own `env` declaration or from an installed
+package's `ENTRY_POINT_GROUP` entry point (`entry_point_vocab`)."""
+
+ENTRY_POINT_GROUP = "kprlang.environments"
+"""The entry point group through which an installed package gives an environment's vocabulary: the entry's
+name is the env's name in a .kpr file, its object an `EnvVocab` (or a function of no argument returning
+one). `kprc check` imports the entry's module only (`importlib.metadata`), so that module must be cheap and
+torch-free: plain data, no import of the environment itself.
+
+In ``pyproject.toml``::
+
+    [project.entry-points."kprlang.environments"]
+    cartpole = "mypkg.kpr_vocab:CARTPOLE"
+"""
+
+
+class EntryPointError(Exception):
+    """An entry point of `ENTRY_POINT_GROUP` that does not give a valid vocabulary; the message names it."""
+
+
+def entry_point_names() -> tuple[str, ...]:
+    """The env names installed packages give through `ENTRY_POINT_GROUP` (none is imported)."""
+    return tuple(sorted({ep.name for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)}))
+
+
+def entry_point_vocab(name: str) -> EnvVocab | None:
+    """The vocabulary an installed package gives for env ``name``, None when none does; EntryPointError
+    when its entry point fails to import, gives something else than an `EnvVocab`, or one of another
+    name, or when two packages give the name."""
+    found = [ep for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP) if ep.name == name]
+    if not found:
+        return None
+    where = ", ".join(f"'{ep.name} = {ep.value}'" + (f" (package {ep.dist.name})" if ep.dist else "") for ep in found)
+    if len({ep.value for ep in found}) > 1:
+        raise EntryPointError(f"two entry points of group {ENTRY_POINT_GROUP} give env {name}: {where}")
+    try:
+        obj = found[0].load()
+        if callable(obj) and not isinstance(obj, EnvVocab):
+            obj = obj()
+    except Exception as e:  # noqa: BLE001 - a third party's module: whatever it raises is reported
+        raise EntryPointError(f"entry point {where} fails: {type(e).__name__}: {e}") from None
+    if not isinstance(obj, EnvVocab):
+        raise EntryPointError(f"entry point {where} gives a {type(obj).__name__}, not a kprlang.vocab.EnvVocab")
+    if obj.name != name:
+        raise EntryPointError(f"entry point {where} gives the vocabulary of env '{obj.name}', not '{name}'")
+    return obj
 
 
 class Learner(_Frozen):

@@ -39,6 +39,9 @@ class EventArg(_Frozen):
     """The values this environment can produce. A value outside them is legal (the adapter may grow)
     but the event can then never fire, which the checker reports."""
     type: Literal["str", "int"] = "str"
+    any_value: bool = False
+    """Whether any value of ``type`` may occur (``values`` then lists none): an event a file or a package
+    declares with ``n: int``; the checker reports no value of it as never firing."""
 
 
 class EventSig(_Frozen):
@@ -68,6 +71,13 @@ class EnvVocab(_Frozen):
     doc: str = ""
     experts: bool = False
     """Whether the runtime has a scripted expert for every task reward (what `train(dqn, init = bc)` clones)."""
+    observation: Literal["vector", "image", "grid"] | None = None
+    """What an observation is, for an environment from outside the package (a file's `env` declaration or
+    a `kprlang.environments` entry point): ``vector`` (a flat Box), ``image`` (channel-first frames),
+    ``grid``; the runtime picks its network and budget family by it. None for the built-in ones."""
+    entry: str | None = None
+    """``module:Class`` of an environment from outside the package, instantiated with the env's settings
+    (the module is imported from the .kpr file's folder, like `rule(...)`); None: ``gym_id`` is made."""
 
     @property
     def n_actions(self) -> int:
