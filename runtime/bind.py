@@ -136,6 +136,10 @@ def observation_space(program: ir.Program, probe: np.ndarray) -> spaces.Box:
     env setting, such as the food court's image size, that the shape depends on)."""
     from runtime.envs import ADAPTERS
 
+    if program.env.vocab is not None:  # a user env
+        from runtime.envs.user import UserEnvAdapter
+
+        return UserEnvAdapter.for_program(program).observation_space
     if program.env.name not in ADAPTERS:
         raise BindError(f"{where(program, program.env.span)}: env {program.env.name} has no runtime adapter")
     space = ADAPTERS[program.env.name](dict(program.env.params)).observation_space

@@ -7,8 +7,8 @@ figure 4; ``full`` is ``cpu`` at 3 seeds plus the file's eps sweep; ``paper`` (3
 counts and the sweep. Every number lives here, once.
 
 The presets come in families (`FAMILIES`, chosen by the env adapter's ``budget_family``): the gridworld's
-(`BUDGETS`) and Atari's (`ATARI_BUDGETS`), whose policies are PPO on frames. Atari budgets count agent
-steps: at frame skip 4 the paper's "10M frames" per policy are 2.5M agent steps (``paper``).
+(`BUDGETS`), user envs with vector observations' (`VECTOR_BUDGETS`) and Atari's (`ATARI_BUDGETS`), whose
+policies are PPO on frames. Atari budgets count agent steps: at frame skip 4 the paper's "10M frames" per policy are 2.5M agent steps (``paper``).
 """
 
 from __future__ import annotations
@@ -219,5 +219,46 @@ expert episodes and refines for 256 steps, on 64 px frames and episodes capped a
 the whole table (at 128 px its evaluation alone took 5 min on a loaded 2-core machine: 12 auxiliary
 Nature CNNs per KPR decision)."""
 
-FAMILIES: dict[str, dict[str, Budget]] = {"gridworld": BUDGETS, "atari": ATARI_BUDGETS, "foodcourt": FOODCOURT_BUDGETS}
+def _vector_dqn(**overrides) -> DQNConfig:
+    """DQN with an MLP on a user env's flat vector observations (`runtime.envs.user`), stepped one
+    instance at a time in Python: few parallel envs, the usual discount of control tasks."""
+    base = DQNConfig(total_steps=100_000, num_envs=8, lr=5e-4, gamma=0.99, buffer_size=50_000, batch_size=128,
+                     learning_starts=2_000, gradient_steps=1, target_update_interval=500, exploration_fraction=0.3,
+                     hidden=(128, 128))
+    return dataclasses.replace(base, **overrides)
+
+
+_VECTOR_CPU = Budget(
+    name="cpu",
+    dqn=_vector_dqn(),
+    eval_episodes=None,
+    fusion_episodes=100,
+    vae=VAEConfig(max_epochs=100, min_epochs=20, patience=10, batch_size=256),
+    fusion=FusionConfig(epochs=20, batch_size=256),
+)
+
+VECTOR_BUDGETS: dict[str, Budget] = {
+    "smoke": Budget(
+        name="smoke",
+        dqn=_vector_dqn(total_steps=1_024, buffer_size=2_048, batch_size=64, learning_starts=256, hidden=(64, 64)),
+        eval_episodes=4,
+        fusion_episodes=4,
+        vae=VAEConfig(max_epochs=1, batch_size=64),
+        fusion=FusionConfig(epochs=2, batch_size=64),
+        ensemble_size=2,
+        attacks=SMOKE_ATTACKS,
+        env_caps={"max_episode_steps": 64},
+    ),
+    "cpu": _VECTOR_CPU,
+    "full": dataclasses.replace(_VECTOR_CPU, name="full", seeds=3, eps_sweep=True),
+    "paper": dataclasses.replace(_VECTOR_CPU, name="paper", dqn=_vector_dqn(total_steps=500_000), seeds=3,
+                                 eps_sweep=True),
+}
+"""A user env with vector observations (`observation = vector`; `runtime.envs.user`): MLP DQN. ``smoke``
+trains 1,024 steps per policy on episodes capped at 64 steps (where the env has a ``max_episode_steps``
+setting), so CI runs the whole study; ``cpu`` is 100,000 steps per policy, untuned: a starting point
+for the user's own env, not a measured recipe."""
+
+FAMILIES: dict[str, dict[str, Budget]] = {"gridworld": BUDGETS, "atari": ATARI_BUDGETS, "foodcourt": FOODCOURT_BUDGETS,
+                                          "vector": VECTOR_BUDGETS}
 """Every family holds every name of `kprlang.registry.BUDGETS` (a test holds them in step)."""

@@ -14,6 +14,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from kprlang import compile_text, registry, vocab
@@ -169,3 +170,206 @@ def test_check_imports_no_torch_nor_the_runtime_for_a_declared_or_packaged_env(t
     r = subprocess.run([sys.executable, "-c", code, "declared.kpr", "packaged.kpr"], cwd=tmp_path,
                        capture_output=True, text=True, env={"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"})
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+# ---- the runtime: info["events"], the batch, check_env (runtime.envs.user) -------------------------
+
+ROOT = Path(__file__).resolve().parents[1]
+CARTPOLE = ROOT / "examples" / "cartpole" / "cartpole.kpr"
+
+LINE_ENV = """\
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+
+
+class Line(gymnasium.Env):
+    \"\"\"A walk on 0..4 from 2: action 1 right, 0 left; `at(pos)` every step, `edge` at 0 or 4 (the end).\"\"\"
+
+    def __init__(self, report="good", length=4):
+        self.report, self.length = report, length
+        self.observation_space = spaces.Box(0.0, float(length), shape=(1,), dtype=np.float32)
+        self.action_space = spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.pos = 2
+        return np.array([self.pos], np.float32), {}
+
+    def step(self, action):
+        self.pos += 1 if action == 1 else -1
+        end = self.pos in (0, self.length)
+        events = [{"name": "at", "args": {"pos": self.pos}}] + ([{"name": "edge", "value": 1}] if end else [])
+        info = {"events": events}
+        if self.report == "undeclared":
+            info = {"events": [{"name": "teleport"}]}
+        elif self.report == "none":
+            info = {}
+        return np.array([self.pos], np.float32), 0.0, end, False, info
+
+
+class Outside(Line):
+    \"\"\"Observations outside its own space: what check_env complains about.\"\"\"
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = super().reset(seed=seed)
+        return obs + 10.0, info
+"""
+
+LINE_KPR = """\
+env line {
+    entry = "line_env:%s"
+    actions = 2
+    report = "%s"
+    event at(pos = [0, 1, 2, 3, 4])
+    event edge
+}
+main TM "reach an edge" { reward = 10 * edge - 1 }
+task T1 "stay right" { reward = at(pos=3) + at(4) }
+rules high { r1: TM -> T1 }
+"""
+
+
+def _line_program(tmp_path: Path, cls: str = "Line", report: str = "good"):
+    (tmp_path / "line_env.py").write_text(LINE_ENV)
+    kpr = tmp_path / "line.kpr"
+    kpr.write_text(LINE_KPR % (cls, report))
+    from kprlang import compile_file
+
+    result = compile_file(kpr)
+    assert result.program is not None, result.diagnostics
+    return result.program
+
+
+def _sig_vocab() -> vocab.EnvVocab:
+    return compile_text(DECLARED, "t.kpr").program.env.vocab
+
+
+@pytest.mark.parametrize("info, words", [
+    ({}, "info has no 'events'"),
+    ({"events": {"coin": 1}}, "info['events'] is a dict, not a list"),
+    ({"events": [{"name": "teleport"}]}, "reports event 'teleport', which the declaration does not list"),
+    ({"events": [{"name": "coin"}]}, "event 'coin' lacks argument(s) color"),
+    ({"events": [{"name": "coin", "args": {"color": "gold", "size": 2}}]}, "reports argument(s) size, which it does not"),
+    ({"events": [{"name": "coin", "args": {"color": "bronze"}}]}, "argument 'color' is 'bronze', not one of the declared"),
+    ({"events": [{"name": "level", "args": {"n": "2"}}]}, "argument 'n' is '2', not an int"),
+    ({"events": [{"name": "score", "args": {"n": 1}}]}, "event 'score' is a value event and gives no 'value'"),
+    ({"events": [{"name": "alive", "value": 2.5}]}, "event 'alive' is a flag and has value 2.5"),
+    ({"events": [{"name": "alive", "when": 3}]}, "event 'alive' has key(s) when"),
+])
+def test_info_events_that_break_the_declaration_are_errors_naming_env_event_and_step(info, words):
+    from runtime.envs.user import EnvReportError, parse_events
+    from runtime.study import RunError
+
+    with pytest.raises(EnvReportError) as e:
+        parse_events(info, _sig_vocab(), "batch step 7, env 1, episode step 3")
+    assert isinstance(e.value, RunError)  # `kprc run` prints it, never a traceback
+    assert str(e.value).startswith("env mygame, batch step 7, env 1, episode step 3")
+    assert words in str(e.value)
+
+
+def test_info_events_read_as_the_rewards_say():
+    from runtime.envs.user import compile_user_reward, parse_events
+
+    v = _sig_vocab()
+    report = [parse_events({"events": [{"name": "coin", "args": {"color": "gold"}}, {"name": "alive", "value": True},
+                                       {"name": "score", "args": {"n": 7}, "value": 2.5},
+                                       {"name": "score", "args": {"n": 3}, "value": 4.0}]}, v, "s"),
+              parse_events({"events": []}, v, "s")]
+    main = compile_text(DECLARED, "t.kpr").program.main.reward  # 10 coin(gold) + score(7) + alive
+    assert compile_user_reward(main, v)(report).tolist() == [13.5, 0.0]
+
+
+def test_the_batch_computes_task_rewards_from_events_and_autoresets(tmp_path, monkeypatch):
+    from runtime.envs.user import UserEnvAdapter
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    program = _line_program(tmp_path)
+    adapter = UserEnvAdapter.for_program(program)
+    assert (adapter.observation_space.low.tolist(), adapter.observation_space.high.tolist()) == ([0.0], [1.0])
+    env = adapter.make(program.tasks["T1"].reward, 2, seed=0)
+    obs, _ = env.reset()
+    assert obs.tolist() == [[0.5], [0.5]]  # pos 2 of [0, 4], mapped into [0, 1]
+    obs, r, term, trunc, info = env.step(np.array([1, 0]))
+    assert r.tolist() == [1.0, 0.0] and obs.tolist() == [[0.75], [0.25]]
+    obs, r, term, trunc, info = env.step(np.array([1, 0]))  # env 0 at 4, env 1 at 0: both end
+    assert r.tolist() == [1.0, 0.0] and term.tolist() == [True, True]
+    assert info["final_obs"].tolist() == [[1.0], [0.0]] and obs.tolist() == [[0.5], [0.5]]  # restarted
+    main = adapter.make(program.main.reward, 1, seed=0, autoreset=False)
+    main.reset()
+    assert [main.step(np.array([0]))[1].tolist() for _ in range(3)] == [[-1.0], [9.0], [0.0]]  # done: 0 after
+    assert main.done.tolist() == [True]
+
+
+@pytest.mark.parametrize("report, words", [
+    ("undeclared", "env line, batch step 1, env 0, episode step 1: info['events'] reports event 'teleport'"),
+    ("none", "env line, batch step 1, env 0, episode step 1: info has no 'events'"),
+])
+def test_a_batch_step_whose_events_break_the_declaration_stops_with_the_step(tmp_path, monkeypatch, report, words):
+    from runtime.envs.user import EnvReportError, UserEnvAdapter
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    program = _line_program(tmp_path, report=report)
+    env = UserEnvAdapter.for_program(program).make(program.main.reward, 2, seed=0)
+    env.reset()
+    with pytest.raises(EnvReportError, match=words.replace("[", r"\[").replace("]", r"\]").replace("'", "'")):
+        env.step(np.array([0, 0]))
+
+
+def test_an_env_that_cannot_be_made_or_has_other_actions_is_a_run_error(tmp_path, monkeypatch):
+    from runtime.envs.user import EnvReportError, UserEnvAdapter
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    program = _line_program(tmp_path, cls="Nowhere")
+    with pytest.raises(EnvReportError, match="env line: cannot make line_env:Nowhere .*AttributeError"):
+        UserEnvAdapter.for_program(program).observation_space
+    program = _line_program(tmp_path)
+    wrong = program.env.vocab.model_copy(update={"action_meanings": ("a", "b", "c")})
+    with pytest.raises(EnvReportError, match="its action space is Discrete\\(2\\), the declaration says 3"):
+        UserEnvAdapter(dict(program.env.params), wrong, tmp_path).make_one()
+
+
+def test_check_env_complaints_become_run_log_notes_not_a_crash(tmp_path, monkeypatch):
+    from runtime.envs.user import UserEnvAdapter
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    good = UserEnvAdapter.for_program(_line_program(tmp_path)).notes()
+    assert not [n for n in good if "error" in n]
+    notes = UserEnvAdapter.for_program(_line_program(tmp_path, cls="Outside")).notes()
+    assert notes and all(n.startswith("env line: gymnasium check_env ") for n in notes)
+    assert any("not within the observation space" in n for n in notes), notes
+    assert not any("\x1b[" in n for n in notes)
+
+
+def test_cartpole_example_checks_without_torch():
+    code = ("import sys; from kprlang.cli import main; rc = main(['check', '--strict', sys.argv[1]]);"
+            "assert 'torch' not in sys.modules, 'torch imported';"
+            "assert not [m for m in sys.modules if m.split('.')[0] in ('runtime', 'gymnasium')], 'runtime imported';"
+            "sys.exit(rc)")
+    r = subprocess.run([sys.executable, "-c", code, str(CARTPOLE)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_cartpole_example_runs_end_to_end_at_smoke_budget(tmp_path):
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "kprlang.cli", "run", str(CARTPOLE), "--budget", "smoke", "--out", str(out),
+                        "--no-progress"], capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    report = (out / "report.md").read_text()
+    assert "Environment `cartpole`, budget `smoke`" in report and "| KPR (high) |" in report and "| PGD |" in report
+    log = (out / "run.log").read_text()
+    assert "env cartpole: gymnasium check_env warning: A Box observation space minimum value is -infinity" in log
+    import json
+
+    results = json.loads((out / "results.json").read_text())
+    assert results["env"] == "cartpole"
+    assert {row["method"] for row in results["rows"]} >= {"main", "kpr"}
+
+
+def test_every_observation_kind_has_a_budget_family_with_every_budget():
+    from runtime.budgets import FAMILIES
+    from runtime.envs.user import budget_family
+
+    for kind in ("vector", "image", "grid"):
+        v = _sig_vocab().model_copy(update={"observation": kind})
+        assert set(FAMILIES[budget_family(v)]) == set(registry.BUDGETS)

@@ -21,6 +21,12 @@ from kprlang.ir import Reward
 from kprlang.vocab import EnvVocab
 
 
+class RunError(Exception):
+    """A study that cannot run as asked; the message says why (and where in the .kpr file). Defined here,
+    below every adapter, so that an env's own errors (`runtime.envs.user.EnvReportError`) are RunErrors;
+    `runtime.study` exports it."""
+
+
 def to_unit_float(obs: np.ndarray, space: spaces.Box, device: str | torch.device = "cpu") -> torch.Tensor:
     """A batch of stored observations ``(B, *shape)`` as float32 in [0, 1] on ``device``: integer
     observations (uint8 frames, {0, 1} planes) are divided by the space's upper bound, exactly once,
@@ -94,6 +100,10 @@ class EnvAdapter(ABC):
     def failures(self, info: dict[str, Any]) -> dict[str, np.ndarray]:
         """Per `failure_modes` name, ``(n,)`` bool: the envs in which it happened on this step."""
         return {}
+
+    def notes(self) -> list[str]:
+        """What the run log should say about the env before the study starts (none for a built-in env)."""
+        return []
 
     def cache_key(self) -> dict[str, Any]:
         """Everything about the env that changes a result: part of every artifact key."""

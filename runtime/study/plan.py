@@ -17,6 +17,8 @@ import torch
 from kprlang import ir, registry
 from runtime.budgets import FAMILIES, Budget
 from runtime.envs import ADAPTERS, EnvAdapter, to_unit_float
+from runtime.envs.base import RunError
+from runtime.envs.user import UserEnvAdapter, budget_family
 from runtime.results import RunSource
 from runtime.store import ArtifactStore, derive_seed, stable_hash
 
@@ -30,8 +32,6 @@ MAX_SEEDS = 100
 """Study seeds a run may hold (each is a whole replicate: every policy, fusion model and cell)."""
 
 
-class RunError(Exception):
-    """A study that cannot run as asked; the message says why (and where in the .kpr file)."""
 
 
 @dataclass(frozen=True)
@@ -77,10 +77,11 @@ class StudyPlan:
     def notes(self) -> list[str]:
         """What the run does differently from what the file says, for the run log and the console."""
         exp = self.exp
+        notes = self.adapter.notes()  # a user env: what gymnasium's check_env says of it
         if exp.episodes is not None and self.n_eval != exp.episodes:
-            return [f"{self.n_eval} evaluation episodes per cell (budget {self.budget.name} or --episodes), "
-                    f"not the file's `episodes = {exp.episodes}`"]
-        return []
+            notes.append(f"{self.n_eval} evaluation episodes per cell (budget {self.budget.name} or --episodes), "
+                         f"not the file's `episodes = {exp.episodes}`")
+        return notes
 
     def probe(self) -> np.ndarray:
         """8 real observations ``(8, *obs_shape)`` float32 in [0, 1], to check policies on."""
@@ -128,6 +129,11 @@ def _adapter(program: ir.Program, budget: str | Budget) -> tuple[EnvAdapter, Bud
     budget (a name: the preset of the adapter's family)."""
     env = program.env
     at = f"{program.path}:{env.span.line}:{env.span.col}"
+    if env.vocab is not None:  # a user env, declared in the file or by a package (`runtime.envs.user`)
+        b = budget if isinstance(budget, Budget) else FAMILIES[budget_family(env.vocab)][budget]
+        params = dict(env.params)
+        params.update({name: min(int(params[name]), cap) for name, cap in b.env_caps.items() if name in params})
+        return UserEnvAdapter.for_program(program, params), b
     if env.name not in ADAPTERS:
         runnable = ", ".join(registry.runnable_envs())
         raise RunError(f"{at}: env {env.name}: `kprc run` trains and evaluates {runnable} so far; the "
@@ -178,7 +184,7 @@ def make_plan(program: ir.Program, out: str | Path | None, budget: str | Budget 
     levels = tuple(d for name in exp.levels for d in program.rule_sets[name].drawn())
     if not levels:
         raise RunError(f"{program.path}: no rule set to evaluate: declare `rules NAME {{ ... }}`")
-    n_eval = episodes or b.eval_episodes or exp.episodes or registry.ENVIRONMENTS[program.env.name].paper_episodes
+    n_eval = episodes or b.eval_episodes or exp.episodes or (program.env.vocab or registry.ENVIRONMENTS[program.env.name]).paper_episodes
     run_dir = Path(out) if out is not None else Path("runs") / f"{program.path.stem}-{b.name}"
     aux_names = tuple(t for t in program.tasks if any(t in rs.tasks for rs in levels))
     return StudyPlan(program=program, budget=b, seed=chosen[0], seeds=chosen, run_dir=run_dir, store=ArtifactStore(run_dir),

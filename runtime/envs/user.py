@@ -1,0 +1,380 @@
+"""A user's own gymnasium environment in the study: the generic adapter of an env whose vocabulary comes
+from outside the package (a .kpr file's `env` declaration, or a `kprlang.environments` entry point).
+
+Making it. ``entry = "module:Class"``: ``Class(**settings)``, the module imported from the .kpr file's
+folder (then the installed packages), as `rule(...)` modules are; otherwise ``gymnasium.make(id,
+**settings)``, the id registered by the user's package (imported first when the id is
+``"package.module:Id-v0"``, gymnasium's own convention). A ``max_episode_steps`` setting caps the episode
+(gymnasium's TimeLimit; a budget may lower it); without one an entry class's episodes are capped at
+`DEFAULT_MAX_STEPS`.
+
+The events convention. On every step the env's ``info["events"]`` lists what happened on the step, each
+occurrence a dict::
+
+    info["events"] = [{"name": "pole_upright"},                          # a flag event
+                      {"name": "cart_in", "args": {"zone": "center"}},     # with its arguments, all of them
+                      {"name": "speed", "args": {"n": 3}, "value": 0.7}]   # a value event: its magnitude
+
+An empty list when nothing happened (an event not listed is 0 on that step). ``args`` holds every
+argument the event declares (a reward term names a subset, and matches the occurrences that agree on
+it); ``value`` is a value event's magnitude (required there; a flag's is 1, and may be given as 1, 0,
+True or False). The reward of a task ``sum_i coef_i * event_i(args_i) + c`` on a step is then ``c`` plus,
+per term, its coefficient times the summed values of the occurrences it matches (`runtime.rewards`). The
+env's own reward is ignored. A report that breaks the convention (no ``info["events"]``, an undeclared
+event or argument, a missing argument, a value of the wrong type or outside the declared ones, a flag
+with a magnitude) stops the run with an `EnvReportError` naming the env, the event and the step.
+
+Observations. The study's networks, state encoder and attacks work on observations in [0, 1] (an
+attack's eps is in those units). An integer Box (image frames) is stored as it is and divided by its
+upper bound at the network (`runtime.envs.base.to_unit_float`); a float Box is mapped into [0, 1] here,
+per dimension: affinely where the env's bounds are finite, by the logistic function where they are not
+(`to_unit_box`).
+
+`check_env` runs gymnasium's checker on one instance once per run; what it says goes to the run log.
+"""
+
+from __future__ import annotations
+
+import importlib
+import re
+import sys
+import warnings
+from pathlib import Path
+from typing import Any, ClassVar, Mapping, Sequence
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils.env_checker import check_env
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+from kprlang import ir
+from kprlang.vocab import EnvVocab, EventSig
+from runtime.envs.base import EnvAdapter, RunError
+from runtime.rewards import CompiledReward, compile_reward
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+"""The colour codes gymnasium's logger wraps its warnings in."""
+
+DEFAULT_MAX_STEPS = 1000
+"""The episode cap of an entry class that sets none (no ``max_episode_steps`` setting, no spec)."""
+
+Occurrence = tuple[str, dict[str, Any], float]
+"""One event of one step, checked: its name, its arguments, its value."""
+
+
+def to_unit_box(obs: np.ndarray, space: spaces.Box) -> np.ndarray:
+    """A float observation of ``space`` in [0, 1] (float32): ``(x - low) / (high - low)`` where both
+    bounds are finite, ``1 / (1 + exp(-x))`` where they are not."""
+    low, high = space.low.astype(np.float64), space.high.astype(np.float64)
+    finite = np.isfinite(low) & np.isfinite(high) & (high > low)
+    x = np.asarray(obs, np.float64)
+    span = np.where(finite, high - low, 1.0)
+    affine = (x - np.where(finite, low, 0.0)) / span
+    logistic = 0.5 * (1.0 + np.tanh(0.5 * x))  # 1 / (1 + exp(-x)), without overflow
+    return np.clip(np.where(finite, affine, logistic), 0.0, 1.0).astype(np.float32)
+
+
+def unit_space(space: spaces.Box) -> spaces.Box:
+    """What the study stores of ``space``: itself for an integer Box, [0, 1] float32 for a float one."""
+    if np.issubdtype(space.dtype, np.integer):
+        return space
+    return spaces.Box(0.0, 1.0, shape=space.shape, dtype=np.float32)
+
+
+def budget_family(v: EnvVocab) -> str:
+    """The `runtime.budgets.FAMILIES` key that sizes a user env's studies, by its observation kind."""
+    return {"vector": "vector", "grid": "gridworld", "image": "foodcourt"}[v.observation or "vector"]
+
+
+class EnvReportError(RunError):
+    """A user env whose ``info["events"]`` breaks the convention (see the module docstring), or that
+    cannot be made; the message names the env, and the event and the step where one is at fault."""
+
+
+def parse_events(info: Mapping[str, Any], vocab: EnvVocab, where: str) -> list[Occurrence]:
+    """One env's ``info["events"]`` on one step, checked against ``vocab``; ``where`` says which step of
+    which env for the error (`EnvReportError`)."""
+    if "events" not in info:
+        raise EnvReportError(f"env {vocab.name}, {where}: info has no 'events' (keys: {', '.join(map(str, info)) or 'none'}); "
+                             "report each step's events as info['events'] = [{'name': ..., 'args': {...}}, ...], "
+                             "[] when none happened")
+    reported = info["events"]
+    if not isinstance(reported, (list, tuple)):
+        raise EnvReportError(f"env {vocab.name}, {where}: info['events'] is a {type(reported).__name__}, not a list "
+                             "of {'name': ..., 'args': {...}} dicts")
+    out: list[Occurrence] = []
+    for item in reported:
+        if not isinstance(item, Mapping) or not isinstance(item.get("name"), str):
+            raise EnvReportError(f"env {vocab.name}, {where}: info['events'] holds {item!r}, not a dict with a 'name'")
+        name = item["name"]
+        sig = vocab.event(name)
+        if sig is None:
+            raise EnvReportError(f"env {vocab.name}, {where}: info['events'] reports event '{name}', which the "
+                                 f"declaration does not list (it declares {', '.join(e.name for e in vocab.events)})")
+        unknown = set(item) - {"name", "args", "value"}
+        if unknown:
+            raise EnvReportError(f"env {vocab.name}, {where}: event '{name}' has key(s) {', '.join(sorted(unknown))}; "
+                                 "an occurrence holds 'name', 'args' and 'value' only")
+        out.append((name, _checked_args(item.get("args") or {}, sig, vocab, where), _checked_value(item, sig, vocab, where)))
+    return out
+
+
+def _checked_args(args: Any, sig: EventSig, vocab: EnvVocab, where: str) -> dict[str, Any]:
+    at = f"env {vocab.name}, {where}: event '{sig.name}'"
+    if not isinstance(args, Mapping):
+        raise EnvReportError(f"{at} has args {args!r}, not a dict")
+    declared = {a.name for a in sig.args}
+    extra = set(args) - declared
+    if extra:
+        raise EnvReportError(f"{at} reports argument(s) {', '.join(sorted(map(str, extra)))}, which it does not declare "
+                             f"(it declares {', '.join(sorted(declared)) or 'none'})")
+    missing = declared - set(args)
+    if missing:
+        raise EnvReportError(f"{at} lacks argument(s) {', '.join(sorted(missing))}: every occurrence gives all "
+                             "its declared arguments")
+    out: dict[str, Any] = {}
+    for spec in sig.args:
+        v = args[spec.name]
+        if isinstance(v, np.generic):
+            v = v.item()
+        ok = (isinstance(v, int) and not isinstance(v, bool)) if spec.type == "int" else isinstance(v, str)
+        if not ok:
+            raise EnvReportError(f"{at}: argument '{spec.name}' is {v!r}, not a{'n int' if spec.type == 'int' else ' str'}")
+        if not spec.any_value and v not in spec.values:
+            raise EnvReportError(f"{at}: argument '{spec.name}' is {v!r}, not one of the declared "
+                                 f"{', '.join(map(str, spec.values))}")
+        out[spec.name] = v
+    return out
+
+
+def _checked_value(item: Mapping[str, Any], sig: EventSig, vocab: EnvVocab, where: str) -> float:
+    at = f"env {vocab.name}, {where}: event '{sig.name}'"
+    if "value" not in item:
+        if sig.kind == "value":
+            raise EnvReportError(f"{at} is a value event and gives no 'value'")
+        return 1.0
+    v = item["value"]
+    if isinstance(v, np.generic):
+        v = v.item()
+    if not isinstance(v, (int, float)) or not np.isfinite(v):
+        raise EnvReportError(f"{at} has value {v!r}, not a finite number")
+    if sig.kind == "flag" and v not in (0, 1):
+        raise EnvReportError(f"{at} is a flag and has value {v!r}: a flag is 1 (or 0); declare it `event "
+                             f"{sig.name}: value` for a magnitude")
+    return float(v)
+
+
+def _reader(name: str):
+    """The reward reader of event ``name`` over a step's checked occurrences, one list per env."""
+    def value(report: Sequence[list[Occurrence]], **args: Any) -> np.ndarray:
+        return np.array([sum(v for n, a, v in occ if n == name and all(a.get(k) == x for k, x in args.items()))
+                         for occ in report], np.float32)
+    return value
+
+
+def compile_user_reward(reward: ir.Reward, vocab: EnvVocab) -> CompiledReward:
+    """``reward`` over the events of ``vocab``, read from checked occurrences."""
+    return compile_reward(reward, {e.name: _reader(e.name) for e in vocab.events})
+
+
+class UserEnvBatch(VectorEnv):
+    """``num_envs`` instances of a user env stepped in turn, with the study's conventions: same-step
+    autoreset (``info["final_obs"]``) or, with ``autoreset=False``, ended episodes kept done (`done`),
+    their actions ignored and their reward 0. The reward is the task's, from ``info["events"]``;
+    ``info["event_reward"]`` is its event part."""
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(self, adapter: UserEnvAdapter, reward: ir.Reward, num_envs: int, seed: int | np.random.Generator,
+                 autoreset: bool = True) -> None:
+        self.adapter, self.num_envs, self.autoreset = adapter, num_envs, autoreset
+        self.vocab = adapter.vocab
+        self.reward_fn = compile_user_reward(reward, self.vocab)
+        self.envs = [adapter.make_one() for _ in range(num_envs)]
+        self.rng = np.random.default_rng(seed)
+        self.native_space = adapter.native_observation_space
+        self.single_observation_space = adapter.observation_space
+        self._float = not np.issubdtype(self.native_space.dtype, np.integer)
+        self.single_action_space = spaces.Discrete(adapter.n_actions)
+        shape = self.single_observation_space.shape
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(num_envs, *shape),
+                                            dtype=self.single_observation_space.dtype)
+        self.action_space = spaces.MultiDiscrete(np.full(num_envs, adapter.n_actions))
+        self.done = np.zeros(num_envs, bool)
+        """With autoreset=False: which episodes have ended."""
+        self.t = np.zeros(num_envs, np.int64)
+        self.steps = 0
+        """Batch steps taken (for error messages)."""
+        self._obs = np.zeros((num_envs, *shape), self.single_observation_space.dtype)
+
+    def _stored(self, obs: np.ndarray) -> np.ndarray:
+        return to_unit_box(obs, self.native_space) if self._float else obs
+
+    def _seed(self) -> int:
+        return int(self.rng.integers(2**31 - 1))
+
+    def _start(self, i: int) -> None:
+        obs, _ = self.envs[i].reset(seed=self._seed())
+        self._obs[i] = self._stored(obs)
+        self.t[i] = 0
+        self.done[i] = False
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        for i in range(self.num_envs):
+            self._start(i)
+        return self._obs.copy(), {}
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        n = self.num_envs
+        self.steps += 1
+        report: list[list[Occurrence]] = [[] for _ in range(n)]
+        terminated, truncated = np.zeros(n, bool), np.zeros(n, bool)
+        final = self._obs.copy() if self.autoreset else None
+        for i in range(n):
+            if self.done[i]:
+                continue
+            obs, _, term, trunc, info = self.envs[i].step(int(actions[i]))
+            self.t[i] += 1
+            where = f"batch step {self.steps}, env {i}, episode step {self.t[i]}"
+            report[i] = parse_events(info, self.vocab, where)
+            self._obs[i] = self._stored(obs)
+            terminated[i], truncated[i] = bool(term), bool(trunc) and not term
+        live = ~self.done
+        event_reward = np.where(live, self.reward_fn(report) - self.reward_fn.constant, 0.0).astype(np.float32)
+        reward = np.where(live, event_reward + self.reward_fn.constant, 0.0).astype(np.float32)
+        info: dict[str, Any] = {"event_reward": event_reward}
+        ended = terminated | truncated
+        if self.autoreset:
+            final[:] = self._obs
+            info["final_obs"] = final
+            for i in np.flatnonzero(ended):
+                self._start(int(i))
+        else:
+            self.done |= ended
+        return self._obs.copy(), reward, terminated, truncated, info
+
+    def close(self, **kwargs: Any) -> None:
+        for e in self.envs:
+            e.close()
+
+
+class UserEnvAdapter(EnvAdapter):
+    """The adapter of one user env. Unlike a built-in adapter its vocabulary is per program, so it is an
+    instance attribute (`for_program`); instances pickle, for the study's worker processes."""
+
+    has_success = False
+
+    def __init__(self, params: dict[str, Any], vocab: EnvVocab, base_dir: Path) -> None:
+        super().__init__(params)
+        self.vocab = vocab  # type: ignore[misc]  # per instance here, a ClassVar of the built-in adapters
+        self.base_dir = base_dir
+        """Where an ``entry`` module is looked for first: the .kpr file's folder."""
+        kind = vocab.observation or "vector"
+        self.entry_point = vocab.entry or vocab.gym_id  # type: ignore[misc]
+        self.state_encoder = "conv" if kind == "image" else "mlp"  # type: ignore[misc]
+        self.budget_family = budget_family(vocab)  # type: ignore[misc]
+        self._space: spaces.Box | None = None
+        self._steps = DEFAULT_MAX_STEPS
+        self._notes: list[str] | None = None
+
+    @classmethod
+    def for_program(cls, program: ir.Program, params: dict[str, Any] | None = None) -> UserEnvAdapter:
+        """The adapter of the program's env (a user env: ``program.env.vocab`` is set), with ``params``
+        (default: the env's checked settings)."""
+        v = program.env.vocab
+        if v is None:
+            raise EnvReportError(f"env {program.env.name} is built in, not a user env")
+        return cls(dict(program.env.params if params is None else params), v, program.path.resolve().parent)
+
+    def make_one(self) -> gymnasium.Env:
+        """One instance (see the module docstring); `EnvReportError` when it cannot be made."""
+        v, params = self.vocab, dict(self.params)
+        cap = params.pop("max_episode_steps", None)
+        try:
+            if v.entry:
+                module, _, name = v.entry.partition(":")
+                folder = str(self.base_dir)
+                if folder not in sys.path:
+                    sys.path.insert(0, folder)
+                env_cls = getattr(importlib.import_module(module), name)
+                env = env_cls(**params)
+                spec_steps = env.spec.max_episode_steps if env.spec is not None else None
+                steps = int(cap) if cap is not None else int(spec_steps or DEFAULT_MAX_STEPS)
+                env = gymnasium.wrappers.TimeLimit(env, steps)
+            else:
+                env = gymnasium.make(v.gym_id, **params, **({"max_episode_steps": int(cap)} if cap is not None else {}))
+                steps = int(env.spec.max_episode_steps or DEFAULT_MAX_STEPS) if env.spec is not None else DEFAULT_MAX_STEPS
+                if env.spec is None or env.spec.max_episode_steps is None:
+                    env = gymnasium.wrappers.TimeLimit(env, steps)
+        except Exception as e:  # noqa: BLE001 - the user's code: whatever it raises is reported
+            raise EnvReportError(f"env {v.name}: cannot make {v.entry or repr(v.gym_id)} with {params or 'no settings'}: "
+                                 f"{type(e).__name__}: {e}") from None
+        if not isinstance(env.action_space, spaces.Discrete) or int(env.action_space.n) != v.n_actions:
+            raise EnvReportError(f"env {v.name}: its action space is {env.action_space}, the declaration says "
+                                 f"{v.n_actions} discrete actions")
+        if not isinstance(env.observation_space, spaces.Box):
+            raise EnvReportError(f"env {v.name}: its observation space is {env.observation_space}, not a Box")
+        self._steps = steps
+        return env
+
+    @property
+    def gym_id(self) -> str:
+        return self.vocab.gym_id
+
+    @property
+    def native_observation_space(self) -> spaces.Box:
+        """The env's own observation space."""
+        if self._space is None:
+            env = self.make_one()
+            self._space = env.observation_space
+            env.close()
+        return self._space
+
+    @property
+    def observation_space(self) -> spaces.Box:
+        """What the study stores (`unit_space`: a float Box mapped into [0, 1])."""
+        return unit_space(self.native_observation_space)
+
+    @property
+    def max_episode_steps(self) -> int:
+        _ = self.observation_space
+        return self._steps
+
+    def make(self, reward: ir.Reward, num_envs: int, seed: int | np.random.Generator, autoreset: bool = True) -> UserEnvBatch:
+        return UserEnvBatch(self, reward, num_envs, seed, autoreset)
+
+    def success(self, info: dict[str, Any], terminated: np.ndarray) -> np.ndarray:
+        return np.zeros(len(terminated), bool)
+
+    def cache_key(self) -> dict[str, Any]:
+        return {**super().cache_key(), "vocab": self.vocab.model_dump(mode="json")}
+
+    def notes(self) -> list[str]:
+        """What `check_env` says, computed once."""
+        if self._notes is None:
+            self._notes = self.check_env()
+        return list(self._notes)
+
+    def check_env(self) -> list[str]:
+        """Gymnasium's `check_env` on one instance: its warnings, and the error that stopped it, as
+        lines for the run log (nothing here stops the run: the events convention is checked on every
+        step anyway)."""
+        env = self.make_one()
+        notes: list[str] = []
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                check_env(env.unwrapped, skip_render_check=True)
+            except Exception as e:  # noqa: BLE001 - the checker's verdict on the user's env, reported
+                notes.append(f"env {self.vocab.name}: gymnasium check_env error: {type(e).__name__}: {e}")
+        env.close()
+        seen: set[str] = set()
+        for w in caught:
+            text = _ANSI.sub("", str(w.message)).strip().removeprefix("WARN: ")
+            if text not in seen:
+                seen.add(text)
+                notes.append(f"env {self.vocab.name}: gymnasium check_env warning: {text}")
+        return notes
