@@ -373,3 +373,17 @@ def test_every_observation_kind_has_a_budget_family_with_every_budget():
     for kind in ("vector", "image", "grid"):
         v = _sig_vocab().model_copy(update={"observation": kind})
         assert set(FAMILIES[budget_family(v)]) == set(registry.BUDGETS)
+
+
+def test_a_registered_gymnasium_id_is_made_and_must_report_its_events():
+    from runtime.envs.user import EnvReportError, UserEnvAdapter
+
+    text = ('env cp "CartPole-v1" {\n    actions = 2\n    max_episode_steps = 20\n    event alive\n}\n'
+            'main TM "m" { reward = alive }\n')
+    program = compile_text(text, "t.kpr").program
+    adapter = UserEnvAdapter.for_program(program)
+    assert adapter.observation_space.shape == (4,) and adapter.max_episode_steps == 20  # the setting: the cap
+    env = adapter.make(program.main.reward, 1, seed=0)
+    env.reset()
+    with pytest.raises(EnvReportError, match="env cp, batch step 1, env 0, episode step 1: info has no 'events'"):
+        env.step(np.array([0]))  # gymnasium's own CartPole reports no events

@@ -198,8 +198,9 @@ class UserEnvBatch(VectorEnv):
         self._float = not np.issubdtype(self.native_space.dtype, np.integer)
         self.single_action_space = spaces.Discrete(adapter.n_actions)
         shape = self.single_observation_space.shape
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(num_envs, *shape),
-                                            dtype=self.single_observation_space.dtype)
+        single = self.single_observation_space
+        self.observation_space = spaces.Box(np.broadcast_to(single.low, (num_envs, *shape)),
+                                            np.broadcast_to(single.high, (num_envs, *shape)), dtype=single.dtype)
         self.action_space = spaces.MultiDiscrete(np.full(num_envs, adapter.n_actions))
         self.done = np.zeros(num_envs, bool)
         """With autoreset=False: which episodes have ended."""
@@ -209,18 +210,23 @@ class UserEnvBatch(VectorEnv):
         self._obs = np.zeros((num_envs, *shape), self.single_observation_space.dtype)
 
     def _stored(self, obs: np.ndarray) -> np.ndarray:
+        """One instance's observation as the study stores it."""
         return to_unit_box(obs, self.native_space) if self._float else obs
 
     def _seed(self) -> int:
+        """The seed of the next episode's reset."""
         return int(self.rng.integers(2**31 - 1))
 
     def _start(self, i: int) -> None:
+        """Begin a new episode in instance ``i``."""
         obs, _ = self.envs[i].reset(seed=self._seed())
         self._obs[i] = self._stored(obs)
         self.t[i] = 0
         self.done[i] = False
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start every episode (each instance reset with a seed drawn from the batch's generator, renewed
+        from ``seed`` when given); returns the stored observations and an empty info."""
         if seed is not None:
             self.rng = np.random.default_rng(seed)
         for i in range(self.num_envs):
@@ -228,11 +234,13 @@ class UserEnvBatch(VectorEnv):
         return self._obs.copy(), {}
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """Step every live instance with its action; each one's ``info["events"]`` is checked (`parse_events`)
+        and read into the task's reward; returns stored obs, reward, terminated, truncated and info (see
+        the class docstring)."""
         n = self.num_envs
         self.steps += 1
         report: list[list[Occurrence]] = [[] for _ in range(n)]
         terminated, truncated = np.zeros(n, bool), np.zeros(n, bool)
-        final = self._obs.copy() if self.autoreset else None
         for i in range(n):
             if self.done[i]:
                 continue
@@ -248,8 +256,7 @@ class UserEnvBatch(VectorEnv):
         info: dict[str, Any] = {"event_reward": event_reward}
         ended = terminated | truncated
         if self.autoreset:
-            final[:] = self._obs
-            info["final_obs"] = final
+            info["final_obs"] = self._obs.copy()
             for i in np.flatnonzero(ended):
                 self._start(int(i))
         else:
