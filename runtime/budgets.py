@@ -228,9 +228,18 @@ def _vector_dqn(**overrides) -> DQNConfig:
     return dataclasses.replace(base, **overrides)
 
 
+def _vector_ppo(**overrides) -> PPOConfig:
+    """PPO with an MLP on a user env's vector observations: rewards unclipped (a task's reward is its own
+    scale, not a game score), episodes not cut at lost lives."""
+    base = PPOConfig(total_steps=100_000, num_envs=8, num_steps=128, clip_coef=0.2, episodic_life=False,
+                     clip_rewards=False, arch="mlp", hidden=(64, 64))
+    return dataclasses.replace(base, **overrides)
+
+
 _VECTOR_CPU = Budget(
     name="cpu",
     dqn=_vector_dqn(),
+    ppo=_vector_ppo(),
     eval_episodes=None,
     fusion_episodes=100,
     vae=VAEConfig(max_epochs=100, min_epochs=20, patience=10, batch_size=256),
@@ -241,6 +250,7 @@ VECTOR_BUDGETS: dict[str, Budget] = {
     "smoke": Budget(
         name="smoke",
         dqn=_vector_dqn(total_steps=1_024, buffer_size=2_048, batch_size=64, learning_starts=256, hidden=(64, 64)),
+        ppo=_vector_ppo(total_steps=1_024, num_steps=32, checkpoint_every=1),
         eval_episodes=4,
         fusion_episodes=4,
         vae=VAEConfig(max_epochs=1, batch_size=64),
@@ -251,10 +261,10 @@ VECTOR_BUDGETS: dict[str, Budget] = {
     ),
     "cpu": _VECTOR_CPU,
     "full": dataclasses.replace(_VECTOR_CPU, name="full", seeds=3, eps_sweep=True),
-    "paper": dataclasses.replace(_VECTOR_CPU, name="paper", dqn=_vector_dqn(total_steps=500_000), seeds=3,
-                                 eps_sweep=True),
+    "paper": dataclasses.replace(_VECTOR_CPU, name="paper", dqn=_vector_dqn(total_steps=500_000),
+                                 ppo=_vector_ppo(total_steps=500_000), seeds=3, eps_sweep=True),
 }
-"""A user env with vector observations (`observation = vector`; `runtime.envs.user`): MLP DQN. ``smoke``
+"""A user env with vector observations (`observation = vector`; `runtime.envs.user`): MLP DQN or PPO. ``smoke``
 trains 1,024 steps per policy on episodes capped at 64 steps (where the env has a ``max_episode_steps``
 setting), so CI runs the whole study; ``cpu`` is 100,000 steps per policy, untuned: a starting point
 for the user's own env, not a measured recipe."""

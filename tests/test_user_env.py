@@ -387,3 +387,12 @@ def test_a_registered_gymnasium_id_is_made_and_must_report_its_events():
     env.reset()
     with pytest.raises(EnvReportError, match="env cp, batch step 1, env 0, episode step 1: info has no 'events'"):
         env.step(np.array([0]))  # gymnasium's own CartPole reports no events
+
+
+def test_the_vector_family_trains_mlps_on_the_tasks_own_rewards():
+    from runtime.budgets import VECTOR_BUDGETS
+
+    for b in VECTOR_BUDGETS.values():
+        assert (b.dqn.arch, b.ppo.arch) == ("mlp", "mlp")
+        assert not b.ppo.clip_rewards and not b.ppo.episodic_life  # a task reward, no lives
+    assert VECTOR_BUDGETS["smoke"].env_caps == {"max_episode_steps": 64}
