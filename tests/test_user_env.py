@@ -396,3 +396,32 @@ def test_the_vector_family_trains_mlps_on_the_tasks_own_rewards():
         assert (b.dqn.arch, b.ppo.arch) == ("mlp", "mlp")
         assert not b.ppo.clip_rewards and not b.ppo.episodic_life  # a task reward, no lives
     assert VECTOR_BUDGETS["smoke"].env_caps == {"max_episode_steps": 64}
+
+
+def test_a_packaged_env_runs_through_the_same_adapter(tmp_path, monkeypatch):
+    """A package's entry point gives the vocabulary (with its ``entry`` class); the .kpr names it only."""
+    from runtime.envs.user import UserEnvAdapter
+
+    (tmp_path / "line_env.py").write_text(LINE_ENV)
+    _install(tmp_path, "line_vocab", """\
+        from kprlang.vocab import EnvVocab, EventArg, EventSig
+
+        VOCAB = EnvVocab(name="line", gym_id="", entry="line_env:Line", action_meanings=("left", "right"),
+                         events=(EventSig(name="at", args=(EventArg(name="pos", values=(0, 1, 2, 3, 4), type="int"),),
+                                          positional=True), EventSig(name="edge")),
+                         params=(), default_learner="dqn", eps=0.05, eps_sweep=(0.05,), attacks=("fgsm",),
+                         paper_episodes=10, observation="vector")
+        """, "line = line_vocab:VOCAB")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    program = compile_text('env line\nmain TM "m" { reward = 10 * edge - 1 }\n', str(tmp_path / "p.kpr")).program
+    assert program.env.source == "package"
+    env = UserEnvAdapter.for_program(program).make(program.main.reward, 1, seed=0, autoreset=False)
+    env.reset()
+    assert [env.step(np.array([1]))[1].tolist() for _ in range(2)] == [[-1.0], [9.0]]
+
+
+def test_the_parser_builds_env_blocks_as_lark_does():
+    from kprlang.parser import _parse, parse_text
+
+    for text in (DECLARED, PACKAGED, 'env e { actions = 1, event a, event b(x: int): value "d", event c(y = [1, 2],) }'):
+        assert parse_text(text, "t.kpr") == _parse(text, "t.kpr", fast=False)
