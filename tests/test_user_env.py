@@ -232,6 +232,7 @@ rules high { r1: TM -> T1 }
 
 def _line_program(tmp_path: Path, cls: str = "Line", report: str = "good"):
     (tmp_path / "line_env.py").write_text(LINE_ENV)
+    sys.modules.pop("line_env", None)  # another test's folder's
     kpr = tmp_path / "line.kpr"
     kpr.write_text(LINE_KPR % (cls, report))
     from kprlang import compile_file
@@ -403,6 +404,7 @@ def test_a_packaged_env_runs_through_the_same_adapter(tmp_path, monkeypatch):
     from runtime.envs.user import UserEnvAdapter
 
     (tmp_path / "line_env.py").write_text(LINE_ENV)
+    sys.modules.pop("line_env", None)
     _install(tmp_path, "line_vocab", """\
         from kprlang.vocab import EnvVocab, EventArg, EventSig
 
@@ -425,3 +427,14 @@ def test_the_parser_builds_env_blocks_as_lark_does():
 
     for text in (DECLARED, PACKAGED, 'env e { actions = 1, event a, event b(x: int): value "d", event c(y = [1, 2],) }'):
         assert parse_text(text, "t.kpr") == _parse(text, "t.kpr", fast=False)
+
+
+def test_the_cache_key_follows_the_entry_modules_source(tmp_path, monkeypatch):
+    from runtime.envs.user import UserEnvAdapter
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    program = _line_program(tmp_path)
+    before = UserEnvAdapter.for_program(program).cache_key()
+    assert before["entry_source"] is not None and before["vocab"]["name"] == "line"
+    (tmp_path / "line_env.py").write_text(LINE_ENV + "\n# an edit\n")
+    assert UserEnvAdapter.for_program(program).cache_key()["entry_source"] != before["entry_source"]

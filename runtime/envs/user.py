@@ -35,7 +35,9 @@ per dimension: affinely where the env's bounds are finite, by the logistic funct
 
 from __future__ import annotations
 
+import hashlib
 import importlib
+import importlib.util
 import re
 import sys
 import warnings
@@ -303,9 +305,7 @@ class UserEnvAdapter(EnvAdapter):
         try:
             if v.entry:
                 module, _, name = v.entry.partition(":")
-                folder = str(self.base_dir)
-                if folder not in sys.path:
-                    sys.path.insert(0, folder)
+                self._on_path()
                 env_cls = getattr(importlib.import_module(module), name)
                 env = env_cls(**params)
                 spec_steps = env.spec.max_episode_steps if env.spec is not None else None
@@ -356,8 +356,28 @@ class UserEnvAdapter(EnvAdapter):
     def success(self, info: dict[str, Any], terminated: np.ndarray) -> np.ndarray:
         return np.zeros(len(terminated), bool)
 
+    def _on_path(self) -> None:
+        """The .kpr file's folder on ``sys.path`` (first), where an ``entry`` module is looked for."""
+        folder = str(self.base_dir)
+        if folder not in sys.path:
+            sys.path.insert(0, folder)
+
+    def entry_digest(self) -> str | None:
+        """The SHA-256 of the ``entry`` module's source file (None for a gymnasium id, or a module with no
+        source file): an edit of the user's env then retrains what depends on it."""
+        if not self.vocab.entry:
+            return None
+        self._on_path()
+        try:
+            spec = importlib.util.find_spec(self.vocab.entry.partition(":")[0])
+        except (ImportError, ValueError):
+            return None  # `make_one` reports it
+        origin = Path(spec.origin) if spec is not None and spec.origin else None
+        return hashlib.sha256(origin.read_bytes()).hexdigest() if origin is not None and origin.is_file() else None
+
     def cache_key(self) -> dict[str, Any]:
-        return {**super().cache_key(), "vocab": self.vocab.model_dump(mode="json")}
+        """The built-in key, plus the whole vocabulary and the entry module's digest."""
+        return {**super().cache_key(), "vocab": self.vocab.model_dump(mode="json"), "entry_source": self.entry_digest()}
 
     def notes(self) -> list[str]:
         """What `check_env` says, computed once."""
