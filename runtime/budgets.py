@@ -181,7 +181,7 @@ def _foodcourt_dqn(**overrides) -> DQNConfig:
 _FOODCOURT_CPU = Budget(
     name="cpu",
     dqn=_foodcourt_dqn(total_steps=4_000),
-    bc=BCConfig(episodes=96, updates=2_500, dagger_rounds=2, dagger_episodes=16, dagger_updates=1_000),
+    bc=BCConfig(episodes=96, updates=2_500, dagger_rounds=2, dagger_episodes=64, dagger_updates=1_000),
     eval_episodes=None,
     fusion_episodes=128,
     vae=VAEConfig(max_epochs=20, min_epochs=8, patience=4, batch_size=128, max_states=3_000),
@@ -190,7 +190,8 @@ _FOODCOURT_CPU = Budget(
     env_caps={"max_steps": 200, "image_size": 64},
 )
 """Table 2 on 2 cores: every policy cloned from 96 expert episodes (2,500 steps) and two DAgger rounds
-of 16 episodes (1,000 steps each), then 4,000 env steps of DQN refinement; 128 fusion-data episodes and
+of 64 episodes (1,000 steps each; with rounds of 16 the main task's clone completed 84.5% of 200 seeded
+episodes, refined 80.5%; with 64, 95% and 94% of 100, in about the same 3 minutes), then 4,000 env steps of DQN refinement; 128 fusion-data episodes and
 40 fusion epochs; the paper's 50 evaluation episodes; 64 px frames and episodes capped at 200 steps (the
 expert needs 29 on average; at 128 px a policy took about 35 minutes). Measured: with 16 fusion-data
 episodes (629 states, 212 distinct: the greedy main policy repeats itself) and 20 epochs, every fusion
