@@ -4,10 +4,10 @@
 One file, top to bottom: the config, the demonstrations, the pre-training loop.
 
 Demonstrations are expert episodes of the task's own env (``env.expert_actions()`` gives the expert's
-action for every env's current state), stored as transitions ``(s, a_E, a, r, s', terminated)`` with
-each observation once, in its own dtype (uint8 frames stay uint8); ``a_E`` is the expert's label, ``a``
-the action executed (the expert's, a random one with DART's ``noise``, or the clone's own in a DAgger
-round).
+action for every env's current state), stored as labelled states ``(s, a_E, a)``, each observation
+once, in its own dtype (uint8 frames stay uint8); ``a_E`` is the expert's label, ``a`` the action
+executed (the expert's, a random one with DART's ``noise``, or the clone's own in a DAgger round).
+Rewards and successors are not kept: neither loss below uses them.
 
 Pre-training fits the Q-network's outputs, read as logits, to the expert's labels::
 
