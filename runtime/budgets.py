@@ -225,9 +225,19 @@ Nature CNNs per KPR decision)."""
 
 def _vector_dqn(**overrides) -> DQNConfig:
     """DQN with an MLP on a user env's flat vector observations (`runtime.envs.user`), stepped one
-    instance at a time in Python: few parallel envs, the usual discount of control tasks."""
-    base = DQNConfig(total_steps=100_000, num_envs=8, lr=5e-4, gamma=0.99, buffer_size=50_000, batch_size=128,
-                     learning_starts=2_000, gradient_steps=1, target_update_interval=500, exploration_fraction=0.3,
+    instance at a time in Python: few parallel envs, the usual discount of control tasks, CleanRL's
+    CartPole learning rate (2.5e-4) and exploration (epsilon 1 -> 0.05 over half the steps), the target
+    copied every 100 gradient steps (800 env steps; CleanRL: every 500) and a buffer that holds all
+    100,000 steps (nothing forgotten).
+
+    Measured on `examples/cartpole` (main task, episodes capped at 200 steps; 2-core Intel Xeon, loaded,
+    one torch thread, about 25 s a policy): greedy return over 20 episodes 200.0, 199.1, 197.2, 198.8 and
+    200.0 at seeds 0-4. The earlier preset (lr 5e-4, target every 500 updates, exploration over 30%,
+    buffer 50,000) gave 199.1, 144.2 and 200.0 at seeds 0-2 (at 200,000 steps 200.0, 105.0, 92.3: late
+    collapse); with the buffer at 50,000 this one gave 200.0, 187.7, 200.0, 184.6, 198.2, and 160.2 (100
+    episodes) as the study's main policy, and with Huber loss instead of MSE ~35 at 4 of 5 seeds (slow)."""
+    base = DQNConfig(total_steps=100_000, num_envs=8, lr=2.5e-4, gamma=0.99, buffer_size=100_000, batch_size=128,
+                     learning_starts=2_000, gradient_steps=1, target_update_interval=100, exploration_fraction=0.5,
                      hidden=(128, 128))
     return dataclasses.replace(base, **overrides)
 
@@ -270,8 +280,11 @@ VECTOR_BUDGETS: dict[str, Budget] = {
 }
 """A user env with vector observations (`observation = vector`; `runtime.envs.user`): MLP DQN or PPO. ``smoke``
 trains 1,024 steps per policy on episodes capped at 64 steps (where the env has a ``max_episode_steps``
-setting), so CI runs the whole study; ``cpu`` is 100,000 steps per policy, untuned: a starting point
-for the user's own env, not a measured recipe."""
+setting), so CI runs the whole study; ``cpu`` is 100,000 DQN steps per policy (`_vector_dqn`), tuned on
+`examples/cartpole` alone: its whole `kprc run --budget cpu` took 3 min 45 s on the loaded 2-core Intel
+Xeon (policies 102 s, fusion 100 s, evaluation 17 s; main policy 198.1 of 200 benign over 100 episodes,
+see examples/cartpole/README.md). A starting point for the user's own env, not a recipe measured on others;
+the PPO preset (100,000 steps) is untuned: nothing measured."""
 
 FAMILIES: dict[str, dict[str, Budget]] = {"gridworld": BUDGETS, "atari": ATARI_BUDGETS, "foodcourt": FOODCOURT_BUDGETS,
                                           "vector": VECTOR_BUDGETS}
