@@ -184,7 +184,8 @@ _FOODCOURT_CPU = Budget(
     bc=BCConfig(episodes=96, updates=2_500, dagger_rounds=2, dagger_episodes=64, dagger_updates=1_000),
     eval_episodes=None,
     fusion_episodes=128,
-    vae=VAEConfig(max_epochs=20, min_epochs=8, patience=4, batch_size=128, max_states=3_000),
+    vae=VAEConfig(max_epochs=12, min_epochs=6, patience=3, batch_size=32, max_states=2_000, beta=0.1,
+                  kl_warmup_epochs=2),
     fusion=FusionConfig(epochs=40, batch_size=256),
     latent_dim=32,
     env_caps={"max_steps": 200, "image_size": 64},
@@ -196,7 +197,12 @@ episodes, refined 80.5%; with 64, 95% and 94% of 100, in about the same 3 minute
 expert needs 29 on average; at 128 px a policy took about 35 minutes). Measured: with 16 fusion-data
 episodes (629 states, 212 distinct: the greedy main policy repeats itself) and 20 epochs, every fusion
 model had about 60 gradient steps, and distillation, MLP fusion and KPR completed no episode (the
-main policy 88%)."""
+main policy 88%).
+
+The state VAE is a beta-VAE (beta 0.1, KL warm-up over 2 epochs, batch 32): at beta 1 it collapsed to the
+mean image on these frames whatever the warm-up or free bits (0 of 32 units active), because the
+frames hold only about 103 nats beyond their mean image; at beta 0.1 (1,000 states, 5 epochs) it
+reconstructed 75 of them with 32 active units and a KL of 29 nats."""
 
 FOODCOURT_BUDGETS: dict[str, Budget] = {
     "smoke": Budget(

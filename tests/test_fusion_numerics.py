@@ -449,9 +449,33 @@ def test_vae_stops_early_keeps_its_best_epoch_and_reports_collapse() -> None:
         z = vae.embed(obs)  # standardised over the training states
         torch.testing.assert_close(z.mean(dim=0), torch.zeros(4), atol=0.35, rtol=0)
     collapsed = MLPVAE((1, 4, 6), latent_dim=4, hidden=64, seed=0)
-    fit_vae(collapsed, obs, VAEConfig(max_epochs=1, batch_size=32, lr=1e-5, seed=2))
+    with torch.no_grad():  # units 0 and 1 read nothing: their posterior means are constant
+        collapsed.encoder[-1].weight[:2].zero_()
+    fit_vae(collapsed, obs, VAEConfig(max_epochs=1, batch_size=32, lr=1e-9, seed=2))
     with torch.no_grad():  # an inactive unit is centred, never divided by its tiny spread
         mu = collapsed.encode(obs)[0]
         inactive = mu.var(dim=0) <= 0.01
         assert inactive.any() and bool((collapsed.z_scale[inactive] == 1.0).all())
         assert collapsed.embed(obs).std(dim=0)[inactive].max() < 0.1
+
+
+def test_vae_kl_warmup_schedule_and_best_epoch(monkeypatch) -> None:
+    """KL warm-up: epoch e < w trains with beta e / w (an autoencoder first), later epochs with beta; the held-out loss
+    is always the full-beta ELBO, and the kept weights are the best epoch after the warm-up."""
+    obs = (torch.rand(64, 1, 3, 3, generator=torch.Generator().manual_seed(0)) < 0.5).float()
+    seen: list[tuple[bool, float]] = []
+    original = MLPVAE.loss
+
+    def recording(self, x, beta=1.0, generator=None, free_bits=0.0):
+        seen.append((self.training, beta))
+        return original(self, x, beta, generator, free_bits)
+
+    monkeypatch.setattr(MLPVAE, "loss", recording)
+    held_out: list[float] = []
+    config = VAEConfig(max_epochs=6, patience=100, batch_size=64, val_fraction=0.25, lr=1e-2, beta=2.0,
+                       kl_warmup_epochs=3, seed=1)
+    info = fit_vae(MLPVAE((1, 3, 3), latent_dim=2, hidden=16), obs, config, progress=lambda e, loss: held_out.append(loss))
+    train_betas = [b for training, b in seen if training]  # 48 training states: one batch per epoch
+    assert train_betas == pytest.approx([0.0, 2 / 3, 4 / 3, 2.0, 2.0, 2.0])
+    assert all(b == 2.0 for training, b in seen if not training)
+    assert info["loss"] == pytest.approx(min(held_out[3:]))

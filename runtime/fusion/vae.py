@@ -14,12 +14,30 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 
+LEAKY_SLOPE = 0.01
+"""The negative slope of the image VAE's leaky ReLUs (PyTorch's default), and of the He initialisation
+of every VAE (for the MLP's plain ReLUs its gain differs from ReLU's by 5e-5)."""
+
+MEAN_CLAMP = 1e-3
+"""The mean image is clamped to ``[MEAN_CLAMP, 1 - MEAN_CLAMP]`` before its logit (`VAE.mean_image`): an
+entry constant over the training states would otherwise get an infinite logit.
+
+Why the centring: on food court frames (64 px, 3,000 states) the mean image's cross-entropy is 6,300
+nats a state and the frames' own entropy 6,197, so what a latent can explain is 103 nats, in a few
+hundred pixels. Measured (256 frames, batch 32, 100 Adam steps, a plain autoencoder): default init and
+no centring stayed at the mean image (6,293 nats); He init alone reached 6,241, centring alone 6,271,
+both 6,220."""
+
+
 class VAE(nn.Module):
     """A Gaussian-latent VAE with a Bernoulli decoder, for observations in ``[0, 1]``.
 
     Subclasses build ``encoder`` (observations ``(B, *in_shape)`` -> ``(B, 2 * latent_dim)``, the
     posterior mean and log-variance side by side) and ``decoder`` (``(B, latent_dim)`` -> Bernoulli
-    logits ``(B, *in_shape)``).
+    logits ``(B, *in_shape)``). Both are centred on ``mean_image`` ``(*in_shape)``, the training states'
+    per-entry mean (`fit_vae` sets it; 0.5 before): the encoder reads ``x - mean_image`` and the
+    decoder's logits are added to ``logit(mean_image)`` (clamped to `MEAN_CLAMP`), so the networks learn
+    only how a state departs from the mean image, whose own reconstruction costs them nothing.
     """
 
     encoder: nn.Module
@@ -32,15 +50,21 @@ class VAE(nn.Module):
         # The state node reads the latent standardised over the training states (`fit_vae` sets them).
         self.register_buffer("z_loc", torch.zeros(latent_dim))
         self.register_buffer("z_scale", torch.ones(latent_dim))
+        self.register_buffer("mean_image", torch.full(self.in_shape, 0.5))
 
     def reset_parameters(self) -> None:
+        """He initialisation (He et al. 2015, for the leaky ReLUs) of every weight, zero biases. PyTorch's
+        default layer init shrinks the signal layer by layer: through appendix E's five convolutions the
+        posterior means of food court frames varied by 1e-7 across states at init, the encoder's gradient
+        was 1e-3 of the decoder's, and the VAE collapsed before its latent carried anything."""
         for module in self.modules():
-            if module is not self and hasattr(module, "reset_parameters"):
-                module.reset_parameters()
+            if isinstance(module, (nn.Linear, nn.Conv2d, nn.ConvTranspose2d)):
+                nn.init.kaiming_normal_(module.weight, a=LEAKY_SLOPE, nonlinearity="leaky_relu")
+                nn.init.zeros_(module.bias)
 
     def encode(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``(B, *in_shape)`` -> posterior ``(mu, logvar)``, each ``(B, latent_dim)``."""
-        mu, logvar = self.encoder(x).chunk(2, dim=-1)
+        mu, logvar = self.encoder(x - self.mean_image).chunk(2, dim=-1)
         return mu, logvar
 
     def embed(self, x: Tensor) -> Tensor:
@@ -60,16 +84,21 @@ class VAE(nn.Module):
             device = generator.device if generator is not None else mu.device
             eps = torch.randn(mu.shape, generator=generator, device=device, dtype=mu.dtype).to(mu.device)
             z = mu + torch.exp(0.5 * logvar) * eps
-        return self.decoder(z), mu, logvar
+        offset = torch.logit(self.mean_image.clamp(MEAN_CLAMP, 1 - MEAN_CLAMP))
+        return self.decoder(z) + offset, mu, logvar
 
-    def loss(self, x: Tensor, beta: float = 1.0, generator: torch.Generator | None = None) -> Tensor:
+    def loss(self, x: Tensor, beta: float = 1.0, generator: torch.Generator | None = None,
+             free_bits: float = 0.0) -> Tensor:
         """The negative ELBO per state, averaged over the batch: the Bernoulli reconstruction
         cross-entropy summed over the observation's entries, plus ``beta`` times
-        :math:`KL(\\mathcal{N}(\\mu, \\sigma^2) \\Vert \\mathcal{N}(0, I))` summed over the latent."""
+        :math:`KL(\\mathcal{N}(\\mu, \\sigma^2) \\Vert \\mathcal{N}(0, I))` summed over the latent.
+        With ``free_bits`` > 0 each unit's batch-mean KL counts as at least ``free_bits`` nats (Kingma et
+        al. 2016): a unit below it is not pulled towards the prior, so the latent cannot collapse for
+        want of gradient; with 0 it is the ELBO."""
         recon_logits, mu, logvar = self(x, generator)
         recon = F.binary_cross_entropy_with_logits(recon_logits, x, reduction="none").flatten(1).sum(dim=1)
-        kl = 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).sum(dim=1)
-        return (recon + beta * kl).mean()
+        kl_units = 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).mean(dim=0)
+        return recon.mean() + beta * kl_units.clamp(min=free_bits).sum()
 
 
 class MLPVAE(VAE):
@@ -89,6 +118,7 @@ class MLPVAE(VAE):
             self.decoder = nn.Sequential(
                 nn.Linear(latent_dim, hidden), nn.ReLU(), nn.Linear(hidden, width), nn.Unflatten(1, self.in_shape)
             )
+            self.reset_parameters()
 
 
 class ConvVAE(VAE):
@@ -122,7 +152,7 @@ class ConvVAE(VAE):
             torch.manual_seed(seed)
             encoder: list[nn.Module] = []
             for c_in, c_out in zip((channels, *self.widths[:-1]), self.widths):
-                encoder += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), nn.LeakyReLU()]
+                encoder += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), nn.LeakyReLU(LEAKY_SLOPE)]
             encoder += [nn.Flatten(), nn.Linear(math.prod(last), 2 * latent_dim)]
             self.encoder = nn.Sequential(*encoder)
             decoder: list[nn.Module] = [nn.Linear(latent_dim, math.prod(last)), nn.Unflatten(1, last)]
@@ -130,9 +160,10 @@ class ConvVAE(VAE):
             for i, (c_in, c_out) in enumerate(zip(up_widths[:-1], up_widths[1:])):
                 (h_in, w_in), (h_out, w_out) = sizes[-1 - i], sizes[-2 - i]
                 padding = (h_out - (2 * h_in - 1), w_out - (2 * w_in - 1))
-                decoder += [nn.ConvTranspose2d(c_in, c_out, 3, stride=2, padding=1, output_padding=padding), nn.LeakyReLU()]
+                decoder += [nn.ConvTranspose2d(c_in, c_out, 3, stride=2, padding=1, output_padding=padding), nn.LeakyReLU(LEAKY_SLOPE)]
             decoder.append(nn.Conv2d(self.widths[0], channels, 3, padding=1))
             self.decoder = nn.Sequential(*decoder)
+            self.reset_parameters()
 
 
 @dataclass(frozen=True)
@@ -149,6 +180,16 @@ class VAEConfig:
     batch_size: int = 128
     lr: float = 1e-3
     beta: float = 1.0
+    kl_warmup_epochs: int = 0
+    """KL warm-up (Bowman et al. 2016; Sønderby et al. 2016): epoch ``e < kl_warmup_epochs`` weighs the KL
+    by ``beta * e / kl_warmup_epochs`` (the first epoch trains an autoencoder), so the encoder learns to
+    use its latent before the prior pulls it back; later epochs train the ELBO itself. The held-out loss is always read at the full
+    ``beta``, and only epochs after the warm-up (or the last one) are candidates for the best weights.
+    Measured on food court frames (64 px, 3,000 states, 20 epochs): without warm-up the image VAE
+    collapsed to the mean image (0 of 32 units active)."""
+    free_bits: float = 0.0
+    """Nats per latent unit the KL term does not penalise (`VAE.loss`), in training and in the held-out
+    loss that early stopping reads; the quality figures report the true KL."""
     max_states: int | None = None
     """Fit on a seeded subsample of at most this many states (None: all). The image VAE costs about 0.5
     GFLOP per state and epoch (forward and backward), so Atari budgets fit it on a subsample; every
@@ -228,22 +269,28 @@ def fit_vae(
         val, train = unit(val), unit(train)
     if n_val == 0:
         val = train  # too few states to hold any out: stop on the training loss
+    with torch.no_grad():
+        vae.mean_image.copy_(train.mean(dim=0))
     optimizer = torch.optim.Adam(vae.parameters(), lr=config.lr)
     was_training = vae.training
     best_loss, best_state, since_best, epochs = float("inf"), copy.deepcopy(vae.state_dict()), 0, 0
     for epoch in range(config.max_epochs):
         vae.train()
+        beta = config.beta * min(1.0, epoch / config.kl_warmup_epochs) if config.kl_warmup_epochs else config.beta
         for idx in torch.randperm(len(train), generator=generator, device=generator.device).split(config.batch_size):
-            loss = vae.loss(train[idx.to(train.device)], config.beta, generator)
+            loss = vae.loss(train[idx.to(train.device)], beta, generator, config.free_bits)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
         vae.eval()
         with torch.no_grad():  # eval mode: decodes the posterior mean, no noise
-            val_loss = sum(vae.loss(chunk, config.beta).item() * len(chunk) for chunk in val.split(CHUNK)) / len(val)
+            val_loss = sum(vae.loss(chunk, config.beta, free_bits=config.free_bits).item() * len(chunk)
+                           for chunk in val.split(CHUNK)) / len(val)
         epochs = epoch + 1
         if progress is not None:
             progress(epoch, val_loss)
+        if epoch < min(config.kl_warmup_epochs, config.max_epochs - 1):
+            continue  # still warming up: not a candidate (the last epoch always is)
         if val_loss < best_loss:
             best_loss, best_state, since_best = val_loss, copy.deepcopy(vae.state_dict()), 0
         else:

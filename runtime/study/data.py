@@ -42,7 +42,7 @@ from runtime.study.policies import Policies
 
 log = logging.getLogger("kprc.study")
 
-EMBEDDING = "centred; active units scaled to unit variance"
+EMBEDDING = "input centred on the mean image, He init; latent centred, active units scaled to unit variance"
 """How `VAE.embed` normalises the latent (set by `fit_vae`): part of the VAE's spec, so a change of rule
 refits the VAE and what reads it."""
 
