@@ -128,7 +128,9 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
         context = EvalContext(methods=methods, main=methods[0].decider.net, adapter=plan.adapter,
                               reward=program.main.reward, n_eval=plan.n_eval, eval_seed=eval_seed, seed=plan.seed,
                               device=plan.device, attacks=plan.budget.attacks)
-        run_parallel(_evaluate, list(todo.values()), plan.budget.train_workers if plan.device == "cpu" else 1,
+        # Cheapest first (an attacked target = self cell of a fused method queries every member's network).
+        order = sorted(todo.values(), key=lambda c: (plan.budget.attacks.forwards(c.attack), c.target == "self"))
+        run_parallel(_evaluate, order, plan.budget.train_workers if plan.device == "cpu" else 1,
                      evaluated, context, plan.import_paths)
 
     main_benign = stats[cells[0].artifact.path]["mean"]
