@@ -479,3 +479,30 @@ def test_vae_kl_warmup_schedule_and_best_epoch(monkeypatch) -> None:
     assert train_betas == pytest.approx([0.0, 2 / 3, 4 / 3, 2.0, 2.0, 2.0])
     assert all(b == 2.0 for training, b in seen if not training)
     assert info["loss"] == pytest.approx(min(held_out[3:]))
+
+
+def test_vae_free_bits_and_mean_image_centring() -> None:
+    """Free bits: each unit's batch-mean KL counts as at least `free_bits` nats (by hand on a fixed
+    posterior). Centring: after `fit_vae` the encoder reads x - mean_image and a decoder that outputs
+    zeros reconstructs the training states' mean image (its Bernoulli cross-entropy, by hand)."""
+    vae = MLPVAE((1, 2, 2), latent_dim=2, hidden=8).eval()
+    x = torch.tensor([[[[1.0, 0.0], [0.0, 1.0]]], [[[1.0, 1.0], [0.0, 0.0]]]])
+    with torch.no_grad():
+        logits, mu, logvar = vae(x)
+        recon = F.binary_cross_entropy_with_logits(logits, x, reduction="none").flatten(1).sum(1).mean()
+        kl_units = 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).mean(dim=0)
+        for free in (0.0, float(kl_units.min()), float(kl_units.max()) + 1.0):
+            expected = recon + 0.5 * torch.clamp(kl_units, min=free).sum()
+            torch.testing.assert_close(vae.loss(x, beta=0.5, free_bits=free), expected, rtol=1e-6, atol=1e-5)
+    fit_vae(vae, x, VAEConfig(max_epochs=1, val_fraction=0.0, batch_size=2, lr=1e-9))
+    torch.testing.assert_close(vae.mean_image, x.mean(dim=0))
+    with torch.no_grad():
+        vae.decoder[-2].weight.zero_()
+        vae.decoder[-2].bias.zero_()
+        recon = vae(x)[0]
+        mean = x.mean(dim=0).clamp(1e-3, 1 - 1e-3)  # MEAN_CLAMP
+        torch.testing.assert_close(torch.sigmoid(recon), mean.expand_as(x), rtol=1e-5, atol=1e-6)
+        shifted = MLPVAE((1, 2, 2), latent_dim=2, hidden=8).eval()
+        shifted.load_state_dict(vae.state_dict())
+        shifted.mean_image.add_(0.25)  # the encoder reads x - mean_image: the same input shifted reads the same
+        torch.testing.assert_close(shifted.encode(x + 0.25)[0], vae.encode(x)[0], rtol=1e-5, atol=1e-6)
