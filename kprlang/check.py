@@ -188,7 +188,9 @@ class _Checker:
             if v is None:
                 self.report("E104", f"unknown environment '{name}'", decl.name.span,
                             _did_you_mean(name, (*registry.ENVIRONMENTS, *registry.entry_point_names()),
-                                          "known environments"))
+                                          "known environments")
+                            + f"; or declare your own: env {name} {{ actions = [...]  event NAME \"...\" }},"
+                              f" or install a package with a {registry.ENTRY_POINT_GROUP} entry point")
                 return None
             source = "package"
         self.vocab = v
