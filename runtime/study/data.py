@@ -197,7 +197,7 @@ def fit_state_encoder(plan: StudyPlan, data: FusionData) -> StateEncoder:
     if info["collapsed"]:
         log.warning("the state VAE has collapsed (held-out reconstruction %.2f nats, mean image %.2f, %d active "
                     "units, %d epochs): the state node carries almost nothing; a smaller KL weight (the budget's "
-                    "VAEConfig beta, %g) lets the latent keep what the frames hold beyond their mean image",
+                    "VAEConfig beta, %g) lets the latent keep what the observations hold beyond their mean",
                     info["recon"], info["mean_image"], info["active_units"], info["epochs"], config.beta)
     freeze(vae)
     with torch.no_grad():
