@@ -290,7 +290,9 @@ class LoadedPolicy:
     Observations come in as the env emits them, one ``(*obs_shape)`` or a batch ``(B, *obs_shape)``,
     numpy or torch: integer observations (uint8 frames, {0, 1} planes) are divided by the observation
     space's upper bound exactly as the study does (`runtime.envs.to_unit_float`); floating-point input is
-    taken as the networks' own input, already in [0, 1] (what an attack perturbs).
+    taken as the networks' own input, already in [0, 1] (what an attack perturbs). A user env's float
+    observations are stored mapped into [0, 1] (`runtime.envs.user.to_unit_box`): `make_env` emits them
+    so, and `from_native` maps what the env itself emits; values outside [0, 1] are refused.
 
     * `act`: the method's decisions (greedy argmax; the ensemble's majority vote; KPR's vote of eq. 8),
       what the study evaluated: ``(B,)`` int64 numpy, or one np.int64 for one observation;
@@ -325,6 +327,12 @@ class LoadedPolicy:
                 f"run_dir={str(self.run_dir)!r}, obs {tuple(self.observation_space.shape)} "
                 f"{self.observation_space.dtype}, {self.n_actions} actions)")
 
+    def from_native(self, obs: np.ndarray | Sequence) -> np.ndarray:
+        """Observations (one, or a batch) as the env itself emits them -> as the study stored them, what
+        `act`, `logits` and `predict` read: a user env's float observations mapped into [0, 1], the
+        built-in envs' as they are."""
+        return self._adapter.from_native(np.asarray(obs))
+
     def unit(self, obs: np.ndarray | Tensor | Sequence) -> Tensor:
         """The networks' input: ``obs`` as a float32 batch ``(B, *obs_shape)`` in [0, 1] on the policy's
         device (one observation becomes a batch of one). A float tensor passes as it is (its autograd
@@ -349,6 +357,10 @@ class LoadedPolicy:
                 raise ValueError(f"float observations must be the networks' input in [0, 1] (this env stores "
                                  f"{self.observation_space.dtype} up to {self._high:g}: pass those as they are), "
                                  f"got values in [{low:g}, {high:g}]")
+            if self._high is None and (low < 0.0 or high > 1.0):
+                raise ValueError(f"observations must be in [0, 1], as the study stored them, got values in "
+                                 f"[{low:g}, {high:g}]: map the env's own observations with "
+                                 f"policy.from_native(obs), or step policy.make_env()")
         elif isinstance(obs, Tensor):
             x = unit_float(obs.to(self.device), self._high)
         else:

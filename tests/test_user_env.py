@@ -365,6 +365,20 @@ def test_cartpole_example_runs_end_to_end_at_smoke_budget(tmp_path):
     results = json.loads((out / "results.json").read_text())
     assert results["env"] == "cartpole"
     assert {row["method"] for row in results["rows"]} >= {"main", "kpr"}
+    # Deployed from Python on the env's own observations: raw ones are refused, mapped ones act.
+    import gymnasium
+
+    from runtime import load_policy
+    from runtime.envs.user import to_unit_box
+
+    policy = load_policy(out, "kpr")
+    raw = np.array([0.01, -0.4, -0.02, 0.3], np.float32)  # the cart's position/velocity, the pole's angle/velocity
+    with pytest.raises(ValueError, match=r"policy.from_native\(obs\)"):
+        policy.act(raw)
+    native = gymnasium.spaces.Box(-np.inf, np.inf, (4,), np.float32)
+    native.low[[0, 2]], native.high[[0, 2]] = [-4.8, -0.41887903], [4.8, 0.41887903]  # CartPole's own bounds
+    np.testing.assert_allclose(policy.from_native(raw), to_unit_box(raw, native), rtol=0, atol=1e-6)
+    assert policy.act(policy.from_native(raw)) in (0, 1)
 
 
 def test_every_observation_kind_has_a_budget_family_with_every_budget():
@@ -388,6 +402,13 @@ def test_a_registered_gymnasium_id_is_made_and_must_report_its_events():
     env.reset()
     with pytest.raises(EnvReportError, match="env cp, batch step 1, env 0, episode step 1: info has no 'events'"):
         env.step(np.array([0]))  # gymnasium's own CartPole reports no events
+    import hashlib
+    import inspect
+
+    from gymnasium.envs.classic_control import cartpole
+
+    source = hashlib.sha256(Path(inspect.getfile(cartpole)).read_bytes()).hexdigest()
+    assert adapter.cache_key()["entry_source"] == source  # the registered entry point's module
 
 
 def test_the_vector_family_trains_mlps_on_the_tasks_own_rewards():

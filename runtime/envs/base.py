@@ -97,6 +97,11 @@ class EnvAdapter(ABC):
     def success(self, info: dict[str, Any], terminated: np.ndarray) -> np.ndarray:
         """``(n,)`` bool: the episodes that ended on this step by achieving the task."""
 
+    def from_native(self, obs: np.ndarray) -> np.ndarray:
+        """Observations (one, or a batch) as the env itself emits them -> as the study stores them
+        (`observation_space`). The built-in envs emit what the study stores."""
+        return obs
+
     def failures(self, info: dict[str, Any]) -> dict[str, np.ndarray]:
         """Per `failure_modes` name, ``(n,)`` bool: the envs in which it happened on this step."""
         return {}

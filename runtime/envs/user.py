@@ -195,9 +195,7 @@ class UserEnvBatch(VectorEnv):
         self.reward_fn = compile_user_reward(reward, self.vocab)
         self.envs = [adapter.make_one() for _ in range(num_envs)]
         self.rng = np.random.default_rng(seed)
-        self.native_space = adapter.native_observation_space
         self.single_observation_space = adapter.observation_space
-        self._float = not np.issubdtype(self.native_space.dtype, np.integer)
         self.single_action_space = spaces.Discrete(adapter.n_actions)
         shape = self.single_observation_space.shape
         single = self.single_observation_space
@@ -211,9 +209,6 @@ class UserEnvBatch(VectorEnv):
         """Batch steps taken (for error messages)."""
         self._obs = np.zeros((num_envs, *shape), self.single_observation_space.dtype)
 
-    def _stored(self, obs: np.ndarray) -> np.ndarray:
-        """One instance's observation as the study stores it."""
-        return to_unit_box(obs, self.native_space) if self._float else obs
 
     def _seed(self) -> int:
         """The seed of the next episode's reset."""
@@ -222,7 +217,7 @@ class UserEnvBatch(VectorEnv):
     def _start(self, i: int) -> None:
         """Begin a new episode in instance ``i``."""
         obs, _ = self.envs[i].reset(seed=self._seed())
-        self._obs[i] = self._stored(obs)
+        self._obs[i] = self.adapter.from_native(obs)
         self.t[i] = 0
         self.done[i] = False
 
@@ -250,7 +245,7 @@ class UserEnvBatch(VectorEnv):
             self.t[i] += 1
             where = f"batch step {self.steps}, env {i}, episode step {self.t[i]}"
             report[i] = parse_events(info, self.vocab, where)
-            self._obs[i] = self._stored(obs)
+            self._obs[i] = self.adapter.from_native(obs)
             terminated[i], truncated[i] = bool(term), bool(trunc) and not term
         live = ~self.done
         event_reward = np.where(live, self.reward_fn(report) - self.reward_fn.constant, 0.0).astype(np.float32)
@@ -345,6 +340,11 @@ class UserEnvAdapter(EnvAdapter):
         """What the study stores (`unit_space`: a float Box mapped into [0, 1])."""
         return unit_space(self.native_observation_space)
 
+    def from_native(self, obs: np.ndarray) -> np.ndarray:
+        """A float observation (or batch) mapped into [0, 1] (`to_unit_box`); integer ones as they are."""
+        native = self.native_observation_space
+        return obs if np.issubdtype(native.dtype, np.integer) else to_unit_box(obs, native)
+
     @property
     def max_episode_steps(self) -> int:
         _ = self.observation_space
@@ -363,20 +363,30 @@ class UserEnvAdapter(EnvAdapter):
             sys.path.insert(0, folder)
 
     def entry_digest(self) -> str | None:
-        """The SHA-256 of the ``entry`` module's source file (None for a gymnasium id, or a module with no
-        source file): an edit of the user's env then retrains what depends on it."""
-        if not self.vocab.entry:
-            return None
-        self._on_path()
+        """The SHA-256 of the source file of the module that makes the env: the ``entry`` module, or for
+        a gymnasium id the module of its registered entry point (None when that has no source file, or
+        the id is not registered: `make_one` reports it). An edit of the user's env then retrains what
+        depends on it."""
+        if self.vocab.entry:
+            self._on_path()
+            module = self.vocab.entry.partition(":")[0]
+        else:
+            try:
+                entry = gymnasium.spec(self.gym_id).entry_point
+            except gymnasium.error.Error:
+                return None
+            module = entry.partition(":")[0] if isinstance(entry, str) else getattr(entry, "__module__", None)
+            if not module:
+                return None
         try:
-            spec = importlib.util.find_spec(self.vocab.entry.partition(":")[0])
+            spec = importlib.util.find_spec(module)
         except (ImportError, ValueError):
-            return None  # `make_one` reports it
+            return None
         origin = Path(spec.origin) if spec is not None and spec.origin else None
         return hashlib.sha256(origin.read_bytes()).hexdigest() if origin is not None and origin.is_file() else None
 
     def cache_key(self) -> dict[str, Any]:
-        """The built-in key, plus the whole vocabulary and the entry module's digest."""
+        """The built-in key, plus the whole vocabulary and the env module's digest (`entry_digest`)."""
         return {**super().cache_key(), "vocab": self.vocab.model_dump(mode="json"), "entry_source": self.entry_digest()}
 
     def notes(self) -> list[str]:
