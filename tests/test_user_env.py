@@ -459,3 +459,87 @@ def test_the_cache_key_follows_the_entry_modules_source(tmp_path, monkeypatch):
     assert before["entry_source"] is not None and before["vocab"]["name"] == "line"
     (tmp_path / "line_env.py").write_text(LINE_ENV + "\n# an edit\n")
     assert UserEnvAdapter.for_program(program).cache_key()["entry_source"] != before["entry_source"]
+
+
+DOT_ENV = """\"\"\"A dot on a 64x64 RGB canvas: move it left/right/up/down to the green goal cell.\"\"\"
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+
+
+class Dot(gymnasium.Env):
+    def __init__(self, size: int = 8, max_steps: int = 40):
+        self.size, self.max_steps = size, max_steps
+        self.observation_space = spaces.Box(0, 255, (3, 64, 64), np.uint8)
+        self.action_space = spaces.Discrete(4)
+
+    def _obs(self):
+        img = np.zeros((3, 64, 64), np.uint8)
+        c = 64 // self.size
+        gy, gx = self.goal
+        img[1, gy * c:(gy + 1) * c, gx * c:(gx + 1) * c] = 255
+        y, x = self.pos
+        img[0, y * c:(y + 1) * c, x * c:(x + 1) * c] = 255
+        return img
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.pos = tuple(self.np_random.integers(0, self.size, 2))
+        self.goal = tuple(self.np_random.integers(0, self.size, 2))
+        self.t = 0
+        return self._obs(), {"events": []}
+
+    def step(self, action):
+        dy, dx = [(0, -1), (0, 1), (-1, 0), (1, 0)][int(action)]
+        y, x = self.pos
+        self.pos = (min(max(y + dy, 0), self.size - 1), min(max(x + dx, 0), self.size - 1))
+        self.t += 1
+        events = [{"name": "moved", "args": {"way": ["left", "right", "up", "down"][int(action)]}}]
+        done = self.pos == self.goal
+        if done:
+            events.append({"name": "reached"})
+        return self._obs(), 0.0, done, self.t >= self.max_steps, {"events": events}
+"""
+
+DOT_KPR = """env dot {
+    entry = "dot_env:Dot"
+    actions = [left, right, up, down]
+    observation = image
+    event moved(way = [left, right, up, down]) "the dot moved"
+    event reached "the dot is on the goal"
+}
+main TM "reach the goal" { reward = 10 * reached - 0.1 }
+task L "go left" { reward = moved(way=left) }
+task R "go right" { reward = moved(way=right) }
+rules r { r1: TM -> L | R }
+experiment { methods = [main, kpr], attacks = [fgsm] }
+"""
+
+
+def test_an_image_env_of_your_own_runs_end_to_end_with_the_conv_networks(tmp_path):
+    """uint8 frames: stored as they are, Nature CNN policies, the image VAE as the state node, and a
+    deployed policy that acts on the env's own frames."""
+    (tmp_path / "dot_env.py").write_text(DOT_ENV)
+    (tmp_path / "dot.kpr").write_text(DOT_KPR)
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "kprlang.cli", "run", str(tmp_path / "dot.kpr"), "--budget", "smoke",
+                        "--out", str(out), "--no-progress"], capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "| KPR (r) |" in (out / "report.md").read_text()
+    assert "of 32 units active" in (out / "run.log").read_text()  # latent_dim 32: the image VAE
+    from runtime import load_policy
+
+    sys.path.insert(0, str(tmp_path))
+    try:
+        policy = load_policy(out, "kpr")
+        assert policy.observation_space.shape == (3, 64, 64) and policy.observation_space.dtype == np.uint8
+        frame, _ = policy.make_env().reset(seed=0)
+        assert frame.dtype == np.uint8 and policy.act(frame) in range(4)
+        import torch
+        from runtime.fusion.vae import ConvVAE
+
+        assert all(any(isinstance(m, torch.nn.Conv2d) for m in aux.modules()) for aux in policy.decider.aux)
+        assert isinstance(policy.decider.encoder, ConvVAE)
+    finally:
+        sys.path.remove(str(tmp_path))
+        sys.modules.pop("dot_env", None)
