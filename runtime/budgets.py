@@ -200,9 +200,10 @@ model had about 60 gradient steps, and distillation, MLP fusion and KPR complete
 main policy 88%).
 
 The state VAE is a beta-VAE (beta 0.1, KL warm-up over 2 epochs, batch 32): at beta 1 it collapsed to the
-mean image on these frames whatever the warm-up or free bits (0 of 32 units active), because the
-frames hold only about 103 nats beyond their mean image; at beta 0.1 (1,000 states, 5 epochs) it
-reconstructed 75 of them with 32 active units and a KL of 29 nats."""
+mean image on these frames (0 of 32 units active) with a warm-up, and with free bits of 0.5 nats a unit
+(a variant tried and dropped), because the frames hold only about 103 nats beyond their mean image. At
+beta 0.1, in the study: 12 epochs on 2,000 states, held-out reconstruction 6,203 nats against 6,298 for
+the mean image, KL 27 nats, 32 of 32 units active."""
 
 FOODCOURT_BUDGETS: dict[str, Budget] = {
     "smoke": Budget(

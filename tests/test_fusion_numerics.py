@@ -466,9 +466,9 @@ def test_vae_kl_warmup_schedule_and_best_epoch(monkeypatch) -> None:
     seen: list[tuple[bool, float]] = []
     original = MLPVAE.loss
 
-    def recording(self, x, beta=1.0, generator=None, free_bits=0.0):
+    def recording(self, x, beta=1.0, generator=None):
         seen.append((self.training, beta))
-        return original(self, x, beta, generator, free_bits)
+        return original(self, x, beta, generator)
 
     monkeypatch.setattr(MLPVAE, "loss", recording)
     held_out: list[float] = []
@@ -481,19 +481,11 @@ def test_vae_kl_warmup_schedule_and_best_epoch(monkeypatch) -> None:
     assert info["loss"] == pytest.approx(min(held_out[3:]))
 
 
-def test_vae_free_bits_and_mean_image_centring() -> None:
-    """Free bits: each unit's batch-mean KL counts as at least `free_bits` nats (by hand on a fixed
-    posterior). Centring: after `fit_vae` the encoder reads x - mean_image and a decoder that outputs
-    zeros reconstructs the training states' mean image (its Bernoulli cross-entropy, by hand)."""
+def test_vae_mean_image_centring() -> None:
+    """After `fit_vae` the encoder reads x - mean_image and a decoder that outputs zeros reconstructs the
+    training states' mean image (clamped to MEAN_CLAMP), by hand."""
     vae = MLPVAE((1, 2, 2), latent_dim=2, hidden=8).eval()
     x = torch.tensor([[[[1.0, 0.0], [0.0, 1.0]]], [[[1.0, 1.0], [0.0, 0.0]]]])
-    with torch.no_grad():
-        logits, mu, logvar = vae(x)
-        recon = F.binary_cross_entropy_with_logits(logits, x, reduction="none").flatten(1).sum(1).mean()
-        kl_units = 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).mean(dim=0)
-        for free in (0.0, float(kl_units.min()), float(kl_units.max()) + 1.0):
-            expected = recon + 0.5 * torch.clamp(kl_units, min=free).sum()
-            torch.testing.assert_close(vae.loss(x, beta=0.5, free_bits=free), expected, rtol=1e-6, atol=1e-5)
     fit_vae(vae, x, VAEConfig(max_epochs=1, val_fraction=0.0, batch_size=2, lr=1e-9))
     torch.testing.assert_close(vae.mean_image, x.mean(dim=0))
     with torch.no_grad():

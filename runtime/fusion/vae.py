@@ -87,18 +87,14 @@ class VAE(nn.Module):
         offset = torch.logit(self.mean_image.clamp(MEAN_CLAMP, 1 - MEAN_CLAMP))
         return self.decoder(z) + offset, mu, logvar
 
-    def loss(self, x: Tensor, beta: float = 1.0, generator: torch.Generator | None = None,
-             free_bits: float = 0.0) -> Tensor:
+    def loss(self, x: Tensor, beta: float = 1.0, generator: torch.Generator | None = None) -> Tensor:
         """The negative ELBO per state, averaged over the batch: the Bernoulli reconstruction
         cross-entropy summed over the observation's entries, plus ``beta`` times
-        :math:`KL(\\mathcal{N}(\\mu, \\sigma^2) \\Vert \\mathcal{N}(0, I))` summed over the latent.
-        With ``free_bits`` > 0 each unit's batch-mean KL counts as at least ``free_bits`` nats (Kingma et
-        al. 2016): a unit below it is not pulled towards the prior, so the latent cannot collapse for
-        want of gradient; with 0 it is the ELBO."""
+        :math:`KL(\\mathcal{N}(\\mu, \\sigma^2) \\Vert \\mathcal{N}(0, I))` summed over the latent."""
         recon_logits, mu, logvar = self(x, generator)
         recon = F.binary_cross_entropy_with_logits(recon_logits, x, reduction="none").flatten(1).sum(dim=1)
-        kl_units = 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).mean(dim=0)
-        return recon.mean() + beta * kl_units.clamp(min=free_bits).sum()
+        kl = 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).sum(dim=1)
+        return (recon + beta * kl).mean()
 
 
 class MLPVAE(VAE):
@@ -183,13 +179,11 @@ class VAEConfig:
     kl_warmup_epochs: int = 0
     """KL warm-up (Bowman et al. 2016; Sønderby et al. 2016): epoch ``e < kl_warmup_epochs`` weighs the KL
     by ``beta * e / kl_warmup_epochs`` (the first epoch trains an autoencoder), so the encoder learns to
-    use its latent before the prior pulls it back; later epochs train the ELBO itself. The held-out loss is always read at the full
-    ``beta``, and only epochs after the warm-up (or the last one) are candidates for the best weights.
-    Measured on food court frames (64 px, 3,000 states, 20 epochs): without warm-up the image VAE
-    collapsed to the mean image (0 of 32 units active)."""
-    free_bits: float = 0.0
-    """Nats per latent unit the KL term does not penalise (`VAE.loss`), in training and in the held-out
-    loss that early stopping reads; the quality figures report the true KL."""
+    use its latent before the prior pulls it back; later epochs train the objective itself. The held-out
+    loss is always read at the full ``beta``, and only epochs after the warm-up (or the last one) are
+    candidates for the best weights. On food court frames warm-up alone did not keep the latent (at beta
+    1 it collapsed in the first epoch with a KL weight, whatever the warm-up); the food court preset pairs
+    it with beta 0.1 (`runtime.budgets`)."""
     max_states: int | None = None
     """Fit on a seeded subsample of at most this many states (None: all). The image VAE costs about 0.5
     GFLOP per state and epoch (forward and backward), so Atari budgets fit it on a subsample; every
@@ -278,14 +272,13 @@ def fit_vae(
         vae.train()
         beta = config.beta * min(1.0, epoch / config.kl_warmup_epochs) if config.kl_warmup_epochs else config.beta
         for idx in torch.randperm(len(train), generator=generator, device=generator.device).split(config.batch_size):
-            loss = vae.loss(train[idx.to(train.device)], beta, generator, config.free_bits)
+            loss = vae.loss(train[idx.to(train.device)], beta, generator)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
         vae.eval()
         with torch.no_grad():  # eval mode: decodes the posterior mean, no noise
-            val_loss = sum(vae.loss(chunk, config.beta, free_bits=config.free_bits).item() * len(chunk)
-                           for chunk in val.split(CHUNK)) / len(val)
+            val_loss = sum(vae.loss(chunk, config.beta).item() * len(chunk) for chunk in val.split(CHUNK)) / len(val)
         epochs = epoch + 1
         if progress is not None:
             progress(epoch, val_loss)
