@@ -37,3 +37,8 @@ def test_foodcourt_smoke_study(tmp_path):
         assert meta["bc"]["updates"] == 10 + 5
     report = (out / "report.md").read_text()
     assert "## Failure: wrong_table, target = main" in report and "## Table: every attack at eps" in report
+    for name in ("TM", "T1"):  # the clone's figures beside the refined policy's in the training table
+        figures = results["training"][name]
+        assert set(figures) == {"train_return", "seconds", "clone_accuracy", "clone_success"}
+        assert 0.0 <= figures["clone_accuracy"] <= 1.0 and 0.0 <= figures["clone_success"] <= 1.0
+        assert f"| {name} | train_return " in report and "clone_accuracy" in report

@@ -37,6 +37,18 @@ from runtime.study.plan import RunError, describe_machine, make_plan, run_source
 from runtime.study.policies import train_policies
 
 
+def _training_figures(meta: dict) -> dict:
+    """A trained policy's row of the report's training table: its final training return and seconds,
+    and for a cloned policy (`train(dqn, init = bc)`) the clone's fit to the labelled states and the
+    fraction of the last DAgger round's episodes it completed."""
+    figures = {"train_return": meta["train_return"], "seconds": round(meta["seconds"], 1)}
+    if "bc" in meta:
+        figures["clone_accuracy"] = meta["bc"]["accuracy"]
+        if meta["bc"]["clone_success"]:
+            figures["clone_success"] = meta["bc"]["clone_success"][-1]
+    return figures
+
+
 def run_study(program: ir.Program, out: str | Path | None = None, budget: str | Budget | None = None,
               seed: int | None = None, device: str = "auto", episodes: int | None = None,
               progress: bool = True, seeds: tuple[int, ...] | None = None) -> Results:
@@ -75,8 +87,7 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
                     seed_rows, random_return = evaluate(replicate, methods)
                 rows += seed_rows
                 random_returns.append(random_return)
-                trained = {name: {"train_return": p.meta["train_return"], "seconds": round(p.meta["seconds"], 1)}
-                           for name, p in policies.trained.items()}
+                trained = {name: _training_figures(p.meta) for name, p in policies.trained.items()}
                 training.update({name + tag: info for name, info in {**trained, **fitted}.items()})
                 suffix = "" if len(plan.seeds) == 1 else f"-seed{s}"
                 curves.update({name + suffix: p.curve for name, p in policies.trained.items() if p.curve is not None})
