@@ -55,8 +55,9 @@ class VAE(nn.Module):
     def reset_parameters(self) -> None:
         """He initialisation (He et al. 2015, for the leaky ReLUs) of every weight, zero biases. PyTorch's
         default layer init shrinks the signal layer by layer: through appendix E's five convolutions the
-        posterior means of food court frames varied by 1e-7 across states at init, the encoder's gradient
-        was 1e-3 of the decoder's, and the VAE collapsed before its latent carried anything."""
+        posterior means of food court frames had a variance of 1e-7 across states at init, the encoder's
+        gradient norm was 1e-5 to 1e-3 of the decoder's over the first 25 steps, and the VAE collapsed
+        before its latent carried anything."""
         for module in self.modules():
             if isinstance(module, (nn.Linear, nn.Conv2d, nn.ConvTranspose2d)):
                 nn.init.kaiming_normal_(module.weight, a=LEAKY_SLOPE, nonlinearity="leaky_relu")
