@@ -161,3 +161,10 @@ def test_square_all_standing_shortcut_is_the_general_loop(eps):
         fast = Square(eps, n_queries=40, generator=torch.Generator().manual_seed(3))(model, obs)
         reference = _square_reference(Square(eps, n_queries=40, generator=torch.Generator().manual_seed(3)), model, obs)
     assert torch.equal(fast, reference)
+
+
+def test_attack_cost_per_decision_orders_the_evaluation() -> None:
+    from runtime.attacks import AttackSettings
+
+    s = AttackSettings(pgd_steps=7, jitter_steps=3, square_queries=50)
+    assert [s.forwards(a) for a in ("none", "fgsm", "pgd", "jitter", "square")] == [0, 1, 7, 3, 50]

@@ -33,8 +33,7 @@ class AttackSettings:
         """Model passes (forward or forward-and-backward) an attack spends per decision: 0 for ``"none"``
         (no attack), 1 for FGSM, the steps of PGD and Jitter, the queries of Square. The evaluation runs
         cheap cells first by it, so an interrupted study has its cheap columns whole."""
-        return {"none": 0, "fgsm": 1, "pgd": self.pgd_steps, "jitter": self.jitter_steps,
-                "square": self.square_queries}[attack]
+        return 0 if attack == "none" else max([1, *self.of(attack).values()])
 
     def of(self, attack: str) -> dict[str, int]:
         """The settings of one attack, as its constructor's keyword arguments (and its cells' key)."""
