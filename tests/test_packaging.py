@@ -1,5 +1,5 @@
-"""A non-editable install works: the grammar ships inside the wheel and `kprc check` runs from it; the
-compiler alone (no `run` extra) installs and checks without torch."""
+"""A non-editable install works: the grammar ships inside the wheel and `kprc check` runs from it, and
+pygments finds the `kpr` lexer through its entry point; the compiler alone (no `run` extra) installs and checks without torch."""
 
 import subprocess
 import sys
@@ -21,6 +21,13 @@ def test_wheel_ships_the_grammar_and_checks_from_it(tmp_path):
             "from kprlang.cli import main; sys.exit(main(['check', sys.argv[2]]))")
     r = subprocess.run([sys.executable, "-I", "-c", f"import sys; sys.path.insert(0, {str(site)!r}); {code}",
                         str(site), str(ROOT / "knowledge" / "goalgrid.kpr")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    # the `kpr` lexer is found by pygments through the wheel's entry point, from the wheel's files
+    code = ("import sys; from pygments.lexers import get_lexer_by_name, get_lexer_for_filename as by_file;"
+            "lexer = get_lexer_by_name('kpr'); assert type(lexer) is type(by_file('x.kpr')), by_file('x.kpr');"
+            "assert sys.modules[type(lexer).__module__].__file__.startswith(sys.argv[1])")
+    r = subprocess.run([sys.executable, "-I", "-c", f"import sys; sys.path.insert(0, {str(site)!r}); {code}",
+                        str(site)], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
 
 
