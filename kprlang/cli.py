@@ -1,4 +1,4 @@
-"""`kprc`: check .kpr files, export their formula graphs, run the KPR study.
+"""`kprc`: check .kpr files, explain their diagnostics, export their formula graphs, run the KPR study.
 
 Exit codes: 0 no error; 1 errors (or warnings with ``--strict``) or a failed run; 2 usage errors,
 unreadable files (and a file the checker failed on: a bug, reported on stderr while the other files are
@@ -112,6 +112,19 @@ def cmd_rules(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_explain(args: argparse.Namespace) -> int:
+    from kprlang import explanations  # the rules' long texts: read by this command and SARIF output only
+
+    rule = explanations.find(args.code)
+    if rule is None:
+        near = ", ".join(f"{c} ({RULES[c].name})" for c in explanations.near(args.code))
+        print(f"kprc explain: no rule code or name {args.code!r}" + (f"; did you mean {near}?" if near else "")
+              + " (`kprc rules` lists them)", file=sys.stderr)
+        return 2
+    print(json.dumps(explanations.to_json(rule), indent=2) if args.format == "json" else explanations.to_markdown(rule))
+    return 0
+
+
 def cmd_graph(args: argparse.Namespace) -> int:
     from kprlang import export  # networkx/matplotlib only; kept out of `check`'s import path
 
@@ -152,7 +165,7 @@ def cmd_graph(args: argparse.Namespace) -> int:
     return 0
 
 
-BUILTIN_COMMANDS = ("check", "rules", "graph")
+BUILTIN_COMMANDS = ("check", "rules", "explain", "graph")
 """The commands of this package; any other (`kprc run`) comes from the ``kprlang.commands`` entry points."""
 
 
@@ -180,6 +193,14 @@ def build_parser(plugins: bool = True) -> argparse.ArgumentParser:
                        "a line, `# kprc: allow CODE` on a line of its own, or `kprc check --ignore CODE`.")
     r.add_argument("--format", choices=("text", "json"), default="text")
     r.set_defaults(func=cmd_rules)
+
+    x = sub.add_parser("explain", help="explain a diagnostic code, with an example and its fix",
+                       description="Explain one diagnostic code (E102) or rule name (undefined-task): what it checks, "
+                       "why it matters, a file that triggers it and the same file fixed, as Markdown or JSON. "
+                       "Exit 2 for an unknown code, with the nearest ones.")
+    x.add_argument("code", metavar="CODE", help="a code such as W204, or a rule name such as subsumed-formula")
+    x.add_argument("--format", choices=("text", "json"), default="text", help="text (Markdown, default) or json")
+    x.set_defaults(func=cmd_explain)
 
     g = sub.add_parser("graph", help="export the formula graphs of a rule set",
                        description="Export the logical graphs (paper section 3.1) of one rule set: DOT, "

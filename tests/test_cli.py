@@ -80,7 +80,8 @@ def test_graph_json_dot_png(tmp_path, capsys):
 
 
 def test_help_is_complete(capsys):
-    for argv in (["--help"], ["check", "--help"], ["graph", "--help"], ["run", "--help"], ["rules", "--help"]):
+    for argv in (["--help"], ["check", "--help"], ["graph", "--help"], ["run", "--help"], ["rules", "--help"],
+                 ["explain", "--help"]):
         with pytest.raises(SystemExit) as e:
             main(argv)
         assert e.value.code == 0
