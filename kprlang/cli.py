@@ -22,18 +22,28 @@ from pathlib import Path
 from typing import Sequence
 
 from kprlang.compiler import Compiled, compile_file
-from kprlang.diagnostics import RULES, render_json, render_text
+from kprlang.diagnostics import RULES, render_github, render_json, render_text
 
 
 def _print_diagnostics(results: Sequence[Compiled], fmt: str) -> None:
+    """The diagnostics in format ``fmt`` on stdout; for text and github, the counts on stderr."""
     if fmt == "json":
         print(render_json(d for r in results for d in r.diagnostics))
         return
-    for r in results:
-        lines = r.source.split("\n") if r.source and r.diagnostics else None
-        for d in r.diagnostics:
-            print(render_text(d, r.source, lines))
-            print()
+    if fmt == "sarif":
+        from kprlang.sarif import render_sarif  # with the rules' explanations: kept off the other formats' path
+
+        print(render_sarif(d for r in results for d in r.diagnostics))
+        return
+    if fmt == "github":
+        if annotations := render_github(d for r in results for d in r.diagnostics):
+            print(annotations)
+    else:
+        for r in results:
+            lines = r.source.split("\n") if r.source and r.diagnostics else None
+            for d in r.diagnostics:
+                print(render_text(d, r.source, lines))
+                print()
     errors = sum(len(r.errors) for r in results)
     warnings = sum(len(r.warnings) for r in results)
     files = len(results)
@@ -180,10 +190,12 @@ def build_parser(plugins: bool = True) -> argparse.ArgumentParser:
 
     c = sub.add_parser("check", help="lint .kpr files (fast; imports no torch)",
                        description="Parse and check .kpr files. Diagnostics are printed as "
-                       "`path:line:col: CODE message` with the source line, or as JSON. Exit 0 without errors, "
+                       "`path:line:col: CODE message` with the source line, as JSON, as GitHub Actions annotations "
+                       "or as a SARIF 2.1.0 log. Exit 0 without errors, "
                        "1 with errors (or warnings under --strict), 2 when a file cannot be read.")
     c.add_argument("files", nargs="+", metavar="FILE", help=".kpr files to check")
-    c.add_argument("--format", choices=("text", "json"), default="text", help="output format (default: text)")
+    c.add_argument("--format", choices=("text", "json", "github", "sarif"), default="text",
+                   help="text (default), json, github (GitHub Actions annotations) or sarif (SARIF 2.1.0)")
     c.add_argument("--strict", action="store_true", help="exit 1 on warnings too")
     c.add_argument("--ignore", metavar="CODES", help="comma-separated warning codes to silence, e.g. W204,W205")
     c.set_defaults(func=cmd_check)

@@ -10,6 +10,9 @@ Text form::
 
 JSON form: a list of objects with ``file, line, column, end_line, end_column, code, severity, message``
 (1-based, ``end_column`` exclusive), plus ``hint`` and ``name``.
+
+GitHub form: one workflow command a diagnostic, which GitHub Actions shows as an annotation on the
+file (`render_github`). SARIF 2.1.0, for code-scanning tools, is `kprlang.sarif`.
 """
 
 from __future__ import annotations
@@ -181,6 +184,37 @@ def _value(v) -> str:
     if type(v) is int:
         return int.__repr__(v)
     return json.dumps(v)
+
+
+def render_github(diags: Iterable[Diagnostic]) -> str:
+    """GitHub Actions workflow commands, one line each:
+    ``::error file=F,line=L,col=C,endLine=L2,endColumn=C2,title=CODE::message``, ``::warning ...`` for a
+    warning; the hint follows the message on a line of its own. Columns as in the JSON form (1-based,
+    ``endColumn`` exclusive), and left out for a span over several lines, which annotations cannot
+    take. Escaped as GitHub's toolkit does: ``%``, CR and LF everywhere, ``:`` and ``,`` in properties."""
+    lines = []
+    for d in diags:
+        s = d.span
+        props: dict[str, object] = {"file": s.file, "line": s.line, "endLine": s.end_line}
+        if s.end_line == s.line:
+            props |= {"col": s.col, "endColumn": s.end_col}
+        props["title"] = d.code
+        listed = ",".join(f"{k}={_github_property(str(v))}" for k, v in props.items())
+        lines.append(f"::{d.severity} {listed}::{_github_data(message_with_hint(d))}")
+    return "\n".join(lines)
+
+
+def message_with_hint(diag: Diagnostic) -> str:
+    """The message, and the hint on a line of its own (for formats with one text per diagnostic)."""
+    return f"{diag.message}\nhint: {diag.hint}" if diag.hint else diag.message
+
+
+def _github_data(text: str) -> str:
+    return text.replace("%", "%25").replace("\r", "%0D").replace("\n", "%0A")
+
+
+def _github_property(text: str) -> str:
+    return _github_data(text).replace(":", "%3A").replace(",", "%2C")
 
 
 _CODES = r"[A-Z]\d{3}(?:\s*,\s*[A-Z]\d{3})*"
