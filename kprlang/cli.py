@@ -1,6 +1,7 @@
 """`kprc`: check .kpr files, explain their diagnostics, export their formula graphs, run the KPR study.
 
-Exit codes: 0 no error; 1 errors (or warnings with ``--strict``) or a failed run; 2 usage errors,
+Exit codes: 0 no error; 1 errors (shown or left out by ``--select``/``--ignore``: a file with an error
+does not compile), or shown warnings with ``--strict``, or a failed run; 2 usage errors,
 unreadable files (and a file the checker failed on: a bug, reported on stderr while the other files are
 still checked); 141 when the reader of stdout goes away (`kprc graph f.kpr | head`), as for a process
 that SIGPIPE ends, without a traceback. `check` and `graph` import no torch. More commands come from the ``kprlang.commands``
@@ -19,36 +20,43 @@ import threading
 from contextlib import contextmanager
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Sequence
+from typing import Collection, Sequence
 
 from kprlang.compiler import Compiled, compile_file
-from kprlang.diagnostics import RULES, render_github, render_json, render_text
+from kprlang.diagnostics import RULES, render_github, render_json, render_text, selected_codes, unmatched_selectors
+
+ALL_CODES = frozenset(RULES)
 
 
-def _print_diagnostics(results: Sequence[Compiled], fmt: str) -> None:
-    """The diagnostics in format ``fmt`` on stdout; for text and github, the counts on stderr."""
+def _print_diagnostics(results: Sequence[Compiled], fmt: str, shown: Collection[str] = ALL_CODES) -> None:
+    """The diagnostics of the codes in ``shown``, in format ``fmt``, on stdout; for text and github, the
+    counts on stderr, and how many errors were left out (they still fail the check: `_exit_code`)."""
+    per_file = [(r, [d for d in r.diagnostics if d.code in shown]) for r in results]
     if fmt == "json":
-        print(render_json(d for r in results for d in r.diagnostics))
+        print(render_json(d for _, diags in per_file for d in diags))
         return
     if fmt == "sarif":
         from kprlang.sarif import render_sarif  # with the rules' explanations: kept off the other formats' path
 
-        print(render_sarif(d for r in results for d in r.diagnostics))
+        print(render_sarif(d for _, diags in per_file for d in diags))
         return
     if fmt == "github":
-        if annotations := render_github(d for r in results for d in r.diagnostics):
+        if annotations := render_github(d for _, diags in per_file for d in diags):
             print(annotations)
     else:
-        for r in results:
-            lines = r.source.split("\n") if r.source and r.diagnostics else None
-            for d in r.diagnostics:
+        for r, diags in per_file:
+            lines = r.source.split("\n") if r.source and diags else None
+            for d in diags:
                 print(render_text(d, r.source, lines))
                 print()
-    errors = sum(len(r.errors) for r in results)
-    warnings = sum(len(r.warnings) for r in results)
+    errors = sum(d.severity == "error" for _, diags in per_file for d in diags)
+    warnings = sum(d.severity == "warning" for _, diags in per_file for d in diags)
+    hidden = sum(len(r.errors) for r in results) - errors
     files = len(results)
     print(f"{files} file{'s' * (files != 1)} checked: {errors} error{'s' * (errors != 1)}, "
-          f"{warnings} warning{'s' * (warnings != 1)}", file=sys.stderr)
+          f"{warnings} warning{'s' * (warnings != 1)}"
+          + (f"; {hidden} error{'s' * (hidden != 1)} not shown (deselected) still fail{'s' * (hidden == 1)} "
+             "the check" if hidden else ""), file=sys.stderr)
 
 
 _GC_LOCK = threading.Lock()
@@ -80,36 +88,47 @@ def _collector_paused():
                 gc.enable()
 
 
-def _compile(path: str, ignore: Sequence[str] = ()) -> Compiled | None:
+def _compile(path: str) -> Compiled | None:
     """`compile_file`, or None after saying on stderr that the checker itself failed on ``path`` (a
     bug: every input is meant to give diagnostics), so that the other files are still checked."""
     try:
-        return compile_file(path, ignore)
+        return compile_file(path)
     except Exception as e:  # noqa: BLE001 - a safety net around a bug, reported and counted
         print(f"kprc: internal error while checking {path}: {type(e).__name__}: {e} "
               "(please report it with the file)", file=sys.stderr)
         return None
 
 
-def _exit_code(results: Sequence[Compiled], strict: bool, failed: bool = False) -> int:
+def _exit_code(results: Sequence[Compiled], strict: bool, shown: Collection[str] = ALL_CODES,
+               failed: bool = False) -> int:
+    """2 for an unreadable file or a checker failure, 1 for any error (shown or not: a file with an error
+    does not compile, whatever the output shows) or, under ``strict``, a shown warning; else 0."""
     if failed or any(d.code == "E002" for r in results for d in r.diagnostics):
         return 2
-    if any(r.errors for r in results) or (strict and any(r.warnings for r in results)):
+    if any(r.errors for r in results) or (strict and any(d.code in shown for r in results for d in r.warnings)):
         return 1
     return 0
 
 
+def _selectors(text: str | None) -> list[str]:
+    """The comma-separated codes or prefixes of a --select/--ignore value, upper case."""
+    return [c.strip().upper() for c in text.split(",") if c.strip()] if text else []
+
+
 def cmd_check(args: argparse.Namespace) -> int:
-    ignore = [c.strip().upper() for c in args.ignore.split(",") if c.strip()] if args.ignore else []
-    unknown = [c for c in ignore if c not in RULES]
+    select, ignore = _selectors(args.select) or ["ALL"], _selectors(args.ignore)
+    unknown = [f"--{option} {s}" for option, given in (("select", select), ("ignore", ignore))
+               for s in unmatched_selectors(given)]
     if unknown:
-        print(f"kprc check: unknown rule code {', '.join(unknown)} in --ignore (see `kprc rules`)", file=sys.stderr)
+        print(f"kprc check: {', '.join(unknown)} match{'es' * (len(unknown) == 1)} no rule code (see `kprc rules`)",
+              file=sys.stderr)
         return 2
+    shown = selected_codes(select, ignore)
     with _collector_paused():
-        compiled = [_compile(f, ignore) for f in args.files]
+        compiled = [_compile(f) for f in args.files]
         results = [r for r in compiled if r is not None]
-        _print_diagnostics(results, args.format)
-        return _exit_code(results, args.strict, failed=len(results) < len(compiled))
+        _print_diagnostics(results, args.format, shown)
+        return _exit_code(results, args.strict, shown, failed=len(results) < len(compiled))
 
 
 def cmd_rules(args: argparse.Namespace) -> int:
@@ -197,7 +216,11 @@ def build_parser(plugins: bool = True) -> argparse.ArgumentParser:
     c.add_argument("--format", choices=("text", "json", "github", "sarif"), default="text",
                    help="text (default), json, github (GitHub Actions annotations) or sarif (SARIF 2.1.0)")
     c.add_argument("--strict", action="store_true", help="exit 1 on warnings too")
-    c.add_argument("--ignore", metavar="CODES", help="comma-separated warning codes to silence, e.g. W204,W205")
+    c.add_argument("--select", metavar="CODES",
+                   help="show only these codes: comma-separated codes or prefixes, e.g. W2 or E1,W204 (default: ALL)")
+    c.add_argument("--ignore", metavar="CODES",
+                   help="leave out these codes or prefixes, e.g. W204,W205 or W20; the longest matching "
+                   "--select/--ignore prefix decides. Errors left out still exit 1")
     c.set_defaults(func=cmd_check)
 
     r = sub.add_parser("rules", help="list every diagnostic code", description="List every diagnostic code "

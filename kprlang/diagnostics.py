@@ -91,6 +91,26 @@ RULES: dict[str, Rule] = {
 }
 
 
+def selected_codes(select: Iterable[str] = ("ALL",), ignore: Iterable[str] = ()) -> frozenset[str]:
+    """The codes that ``kprc check --select ... --ignore ...`` shows, by ruff's rules: each selector is a
+    prefix of codes (``W2``, ``W20``, ``W204``) or ``ALL`` (every code); for each code, the longest
+    selector that matches it decides, and ``ignore`` wins between two of the same length, so
+    ``--select W2 --ignore W204`` keeps W201-W209 but W204, and ``--ignore W2 --select W204`` keeps W204
+    alone. Prefixes are upper case (`unmatched_selectors` finds those that match no code)."""
+    select, ignore = list(select), list(ignore)
+
+    def depth(selectors: list[str], code: str) -> int:
+        """The length of the longest selector matching ``code`` (ALL: 0); -1 if none does."""
+        return max((0 if s == "ALL" else len(s) for s in selectors if s == "ALL" or code.startswith(s)), default=-1)
+
+    return frozenset(code for code in RULES if depth(select, code) > depth(ignore, code))
+
+
+def unmatched_selectors(selectors: Iterable[str]) -> list[str]:
+    """The selectors (upper case) that are neither ``ALL`` nor the prefix of any code."""
+    return [s for s in selectors if s != "ALL" and not any(code.startswith(s) for code in RULES)]
+
+
 class Diagnostic(BaseModel):
     model_config = ConfigDict(frozen=True)
 
