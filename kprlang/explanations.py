@@ -48,6 +48,12 @@ _HEAD = _ENV + _MAIN + _T1
 """The start of most examples: the gridworld, its main task and one auxiliary task."""
 _R1 = "rules high { r1: TM -> T1 }\n"
 
+
+def _main_with(policy: str) -> str:
+    """`_MAIN` with ``policy = POLICY`` beside its reward."""
+    return f'main TM "find the orange object" {{\n    reward = 10 * reach(color=orange) - 1\n    policy = {policy}\n}}\n'
+
+
 EXPLANATIONS: dict[str, Explanation] = {
     "E001": Explanation(
         why="A file that does not parse has no syntax tree, so nothing else in it is checked and `kprc run` "
@@ -153,10 +159,8 @@ EXPLANATIONS: dict[str, Explanation] = {
             "other call, or one with malformed arguments, gives `kprc run` no policy to build.",
         fix="Use one of the four policy sources with its arguments (`train(dqn)`, `checkpoint(\"path\")`, "
             "`rule(\"package.module:function\")`, `module(\"package.module:factory\")`).",
-        example=_ENV + 'main TM "find the orange object" {\n    reward = 10 * reach(color=orange) - 1\n'
-                       "    policy = trian(dqn)\n}\n",
-        fixed=_ENV + 'main TM "find the orange object" {\n    reward = 10 * reach(color=orange) - 1\n'
-                     "    policy = train(dqn)\n}\n",
+        example=_ENV + _main_with("trian(dqn)"),
+        fixed=_ENV + _main_with("train(dqn)"),
     ),
     "E109": Explanation(
         why="A recycled policy is loaded from its checkpoint when the run starts: a missing file would stop the "
@@ -193,12 +197,8 @@ EXPLANATIONS: dict[str, Explanation] = {
         why="FGSM, PGD and the other gradient attacks differentiate the victim's policy with respect to its "
             "observation; a hand-written rule has no gradient, so the attack could not be computed.",
         fix="Use a gradient-free attack (`attacks = [square]`), or give the main task a trained policy.",
-        example=_ENV + 'main TM "find the orange object" {\n    reward = 10 * reach(color=orange) - 1\n'
-                       '    policy = rule("mypkg.rules:go_orange")\n}\n' + _T1 + _R1
-                       + "experiment { attacks = [fgsm] }\n",
-        fixed=_ENV + 'main TM "find the orange object" {\n    reward = 10 * reach(color=orange) - 1\n'
-                     '    policy = rule("mypkg.rules:go_orange")\n}\n' + _T1 + _R1
-                     + "experiment { attacks = [square] }\n",
+        example=_ENV + _main_with('rule("mypkg.rules:go_orange")') + _T1 + _R1 + "experiment { attacks = [fgsm] }\n",
+        fixed=_ENV + _main_with('rule("mypkg.rules:go_orange")') + _T1 + _R1 + "experiment { attacks = [square] }\n",
     ),
     "E114": Explanation(
         why="Under `target = self` each method is attacked through its own path. MLP fusion, and KPR without "
@@ -215,10 +215,8 @@ EXPLANATIONS: dict[str, Explanation] = {
             "Court, PPO on the Atari games): any other would fail when training starts.",
         fix="Use a learner the environment supports (the hint lists them), or leave its name out (`train()`) "
             "for the environment's default.",
-        example=_ENV + 'main TM "find the orange object" {\n    reward = 10 * reach(color=orange) - 1\n'
-                       "    policy = train(ppo)\n}\n",
-        fixed=_ENV + 'main TM "find the orange object" {\n    reward = 10 * reach(color=orange) - 1\n'
-                     "    policy = train(dqn)\n}\n",
+        example=_ENV + _main_with("train(ppo)"),
+        fixed=_ENV + _main_with("train(dqn)"),
     ),
     "E116": Explanation(
         why="The gymnasium id in the file is the environment that runs, never a comment: an id that is not the "
@@ -241,10 +239,8 @@ EXPLANATIONS: dict[str, Explanation] = {
         why="`init = bc` starts training by cloning the environment's scripted expert (the Food Court has one): "
             "in an environment without one there is nothing to clone.",
         fix="Drop `init = bc` (and `demos`), or use an environment with a scripted expert.",
-        example=_ENV + 'main TM "find the orange object" {\n    reward = 10 * reach(color=orange) - 1\n'
-                       "    policy = train(dqn, init = bc)\n}\n",
-        fixed=_ENV + 'main TM "find the orange object" {\n    reward = 10 * reach(color=orange) - 1\n'
-                     "    policy = train(dqn)\n}\n",
+        example=_ENV + _main_with("train(dqn, init = bc)"),
+        fixed=_ENV + _main_with("train(dqn)"),
     ),
     "E119": Explanation(
         why="A checkpoint holding only weights (a CleanRL state dict) is loaded into the network `arch` names: "
