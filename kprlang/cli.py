@@ -1,11 +1,13 @@
-"""`kprc`: check .kpr files, explain their diagnostics, export their formula graphs, run the KPR study.
+"""`kprc`: check, format and explain .kpr files, export their formula graphs, run the KPR study.
 
 Exit codes: 0 no error; 1 errors (shown or left out by ``--select``/``--ignore``: a file with an error
 does not compile), or shown warnings with ``--strict``, or a failed run; 2 usage errors,
 unreadable files (and a file the checker failed on: a bug, reported on stderr while the other files are
 still checked); 141 when the reader of stdout goes away (`kprc graph f.kpr | head`), as for a process
-that SIGPIPE ends, without a traceback. `check` and `graph` import no torch. More commands come from the ``kprlang.commands``
-entry point group: `kprc run` is the runtime's (`runtime.cli`), so this package never imports it.
+that SIGPIPE ends, without a traceback. `fmt` exits 1 when a file has syntax errors or cannot be
+formatted safely, and under ``--check``/``--diff`` when a file would change. `check` and `graph` import
+no torch. More commands come from the ``kprlang.commands`` entry point group: `kprc run` is the
+runtime's (`runtime.cli`), so this package never imports it.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import gc
 import io
 import json
 import os
+import stat
 import sys
 import threading
 from contextlib import contextmanager
@@ -194,7 +197,70 @@ def cmd_graph(args: argparse.Namespace) -> int:
     return 0
 
 
-BUILTIN_COMMANDS = ("check", "rules", "explain", "graph")
+def cmd_fmt(args: argparse.Namespace) -> int:
+    """Format each file in place, atomically (``--check``, ``--diff``: write nothing). A file with syntax
+    errors gets its diagnostics, as `check` prints them; one the formatter would change more than the
+    layout of is left as it is, with the reason on stderr."""
+    from kprlang.files import write_text_atomic
+    from kprlang.fmt import FormatError, format_text
+    from kprlang.parser import SourceError, read_source
+
+    dry = args.check or args.diff
+    changed = unchanged = failed = broken = 0
+    for path in args.files:
+        try:
+            text = read_source(path)
+        except SourceError as e:
+            print(render_text(e.diagnostic, None))
+            print()
+            broken += 1
+            continue
+        try:
+            new = format_text(text, path)
+        except SourceError as e:
+            print(render_text(e.diagnostic, text))
+            print()
+            failed += 1
+            continue
+        except FormatError as e:
+            print(f"kprc fmt: {e}; {path} left as it is", file=sys.stderr)
+            failed += 1
+            continue
+        except Exception as e:  # noqa: BLE001 - a safety net around a bug, reported and counted
+            print(f"kprc fmt: internal error while formatting {path}: {type(e).__name__}: {e} "
+                  "(please report it with the file); the file is left as it is", file=sys.stderr)
+            broken += 1
+            continue
+        if new == text:
+            unchanged += 1
+            continue
+        changed += 1
+        if args.check:
+            print(f"would reformat {path}")
+        if args.diff:
+            sys.stdout.write(_unified_diff(text, new, path))
+        if not dry:
+            target = Path(os.path.realpath(path))  # through a symlink: the file it names is rewritten
+            write_text_atomic(target, new, mode=stat.S_IMODE(os.stat(target).st_mode))
+    summary = (f"{changed} file{'s' * (changed != 1)} {'would be reformatted' if dry else 'reformatted'}, "
+               f"{unchanged} {'already formatted' if dry else 'left unchanged'}")
+    if failed + broken:
+        summary += f", {failed + broken} not formatted"
+    print(summary, file=sys.stderr)
+    if broken:
+        return 2
+    return 1 if failed or (dry and changed) else 0
+
+
+def _unified_diff(old: str, new: str, path: str) -> str:
+    """``diff -u`` of the two texts, ``path`` on both sides (``patch -p0`` applies it)."""
+    import difflib
+
+    lines = difflib.unified_diff(old.splitlines(keepends=True), new.splitlines(keepends=True), fromfile=path, tofile=path)
+    return "".join(line if line.endswith("\n") else line + "\n\\ No newline at end of file\n" for line in lines)
+
+
+BUILTIN_COMMANDS = ("check", "rules", "explain", "graph", "fmt")
 """The commands of this package; any other (`kprc run`) comes from the ``kprlang.commands`` entry points."""
 
 
@@ -246,6 +312,17 @@ def build_parser(plugins: bool = True) -> argparse.ArgumentParser:
     g.add_argument("-o", "--output", metavar="PATH",
                    help="write here (default: stdout; for png FILE-STEM.RULES.png in the current directory)")
     g.set_defaults(func=cmd_graph)
+
+    f = sub.add_parser("fmt", help="format .kpr files in place (one canonical layout)",
+                       description="Rewrite .kpr files in the one layout of the language (see kprlang/fmt.py), "
+                       "atomically, keeping every comment. A file is written only when its formatted text "
+                       "parses to the same program with the same comments. Exit 0 when every file is "
+                       "formatted; 1 when a file has syntax errors (their diagnostics are printed), cannot be "
+                       "formatted safely, or, under --check or --diff, would change; 2 when a file cannot be read.")
+    f.add_argument("files", nargs="+", metavar="FILE", help=".kpr files to format")
+    f.add_argument("--check", action="store_true", help="write nothing; list the files that would change")
+    f.add_argument("--diff", action="store_true", help="write nothing; print a unified diff of each change")
+    f.set_defaults(func=cmd_fmt)
 
     if plugins:
         commands = {e.name: e for e in entry_points(group="kprlang.commands")}  # one per name, whoever installed it

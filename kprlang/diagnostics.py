@@ -242,6 +242,12 @@ _NOQA = re.compile(rf"#\s*noqa\b(?::\s*(?P<codes>{_CODES}))?", re.IGNORECASE)
 _ALLOW = re.compile(rf"^#\s*kprc:\s*allow\s+(?P<codes>{_CODES})", re.IGNORECASE)
 
 
+def is_noqa(comment: str) -> bool:
+    """Whether a comment's text holds a ``# noqa`` (bare or with codes), which silences the warnings
+    that start on its line."""
+    return _NOQA.search(comment) is not None
+
+
 def _codes(text: str) -> list[str]:
     return list(dict.fromkeys(c.strip().upper() for c in text.split(",")))
 
