@@ -3,6 +3,7 @@ program kept, `--check`/`--diff`, and the refusal to write a file the formatter 
 than the layout of."""
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -14,6 +15,8 @@ from kprlang.fmt import FormatError, format_text
 from kprlang.parser import SourceError, parse_text
 from test_fuzz import KNOWLEDGE, TOKENS, _mutate
 
+ROOT = Path(__file__).parent.parent
+FORMATTED = sorted(str(p) for p in (*(ROOT / "knowledge").glob("*.kpr"), ROOT / "examples" / "cartpole" / "cartpole.kpr"))
 
 # Each construct as written carelessly, and as `kprc fmt` writes it.
 PAIRS = {
@@ -344,6 +347,11 @@ def test_deep_formulas_are_formatted_without_recursion():
 
 
 # ---- the command -------------------------------------------------------------------------------
+
+def test_the_committed_kpr_files_are_formatted(capsys):
+    assert main(["fmt", "--check", *FORMATTED]) == 0
+    assert capsys.readouterr().out == ""
+
 
 def test_check_diff_and_in_place(tmp_path, capsys):
     messy = tmp_path / "messy.kpr"
