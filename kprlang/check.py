@@ -963,3 +963,16 @@ def check(file: ast.File) -> tuple[ir.Program | None, list[Diagnostic]]:
     program = c.run()
     diags = sorted(c.diags, key=lambda d: (d.span.line, d.span.col, d.code))
     return program, diags
+
+
+def vocabulary(file: ast.File) -> vocab.EnvVocab | None:
+    """The vocabulary the file's (first) `env` declaration resolves to, whatever errors the rest of the file
+    has: a built-in one, an installed package's, or the one the file declares (its well-formed events only,
+    when that declaration has errors); None without an `env` or for an unknown one. What an editor
+    describes and completes events from (`kprlang.lsp`)."""
+    env = next((d for d in file.decls if isinstance(d, ast.EnvDecl)), None)
+    if env is None:
+        return None
+    c = _Checker(file)
+    c._env(env)
+    return c.vocab

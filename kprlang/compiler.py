@@ -7,6 +7,7 @@ from typing import Iterable
 
 from pydantic import BaseModel, ConfigDict
 
+from kprlang.ast import File
 from kprlang.check import check
 from kprlang.diagnostics import Diagnostic, suppressed
 from kprlang.ir import Program
@@ -22,6 +23,8 @@ class Compiled(BaseModel):
     program: Program | None
     """None when there is any error."""
     diagnostics: tuple[Diagnostic, ...]
+    tree: File | None = None
+    """The syntax tree, with its spans (what an editor navigates); None when the text does not parse."""
 
     @property
     def errors(self) -> tuple[Diagnostic, ...]:
@@ -41,7 +44,7 @@ def compile_text(text: str, path: str = "<input>", ignore: Iterable[str] = ()) -
     except SourceError as e:
         return Compiled(path=path, source=text, program=None, diagnostics=(e.diagnostic,))
     return Compiled(path=path, source=text, program=program,
-                    diagnostics=tuple(suppressed(diags, file.comments, ignore)))
+                    diagnostics=tuple(suppressed(diags, file.comments, ignore)), tree=file)
 
 
 def compile_file(path: str | Path, ignore: Iterable[str] = ()) -> Compiled:
