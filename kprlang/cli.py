@@ -260,7 +260,18 @@ def _unified_diff(old: str, new: str, path: str) -> str:
     return "".join(line if line.endswith("\n") else line + "\n\\ No newline at end of file\n" for line in lines)
 
 
-BUILTIN_COMMANDS = ("check", "rules", "explain", "graph", "fmt")
+def cmd_lsp(args: argparse.Namespace) -> int:
+    try:  # pygls only here: the `lsp` extra, never on `check`'s import path
+        from kprlang import lsp
+    except ModuleNotFoundError as e:
+        if (e.name or "").split(".")[0] not in ("pygls", "lsprotocol"):
+            raise
+        print(f"kprc lsp: the language server needs pygls ({e}); install `kprlang[lsp]`", file=sys.stderr)
+        return 2
+    return lsp.serve((args.host, args.port) if args.tcp else None)
+
+
+BUILTIN_COMMANDS = ("check", "rules", "explain", "graph", "fmt", "lsp")
 """The commands of this package; any other (`kprc run`) comes from the ``kprlang.commands`` entry points."""
 
 
@@ -323,6 +334,15 @@ def build_parser(plugins: bool = True) -> argparse.ArgumentParser:
     f.add_argument("--check", action="store_true", help="write nothing; list the files that would change")
     f.add_argument("--diff", action="store_true", help="write nothing; print a unified diff of each change")
     f.set_defaults(func=cmd_fmt)
+
+    s = sub.add_parser("lsp", help="the language server for editors (stdio; needs the `lsp` extra)",
+                       description="Serve the Language Server Protocol for .kpr files: diagnostics as you type, "
+                       "hover, go to definition, completion, document symbols. On stdin/stdout, "
+                       "as editors start it, or on TCP with --tcp.")
+    s.add_argument("--tcp", action="store_true", help="listen on TCP instead of stdio")
+    s.add_argument("--host", default="127.0.0.1", help="TCP address (default: 127.0.0.1)")
+    s.add_argument("--port", type=int, default=2087, help="TCP port (default: 2087)")
+    s.set_defaults(func=cmd_lsp)
 
     if plugins:
         commands = {e.name: e for e in entry_points(group="kprlang.commands")}  # one per name, whoever installed it

@@ -99,7 +99,7 @@ def test_check_imports_no_torch_nor_the_runtime_runs_no_rule_and_loads_no_checkp
                    "rules h { r: TM -> T1 & T2 & T3 }\n")
     code = ("import sys; from kprlang.cli import main; rc = main(['check', '--strict', sys.argv[1]]);"
             "assert 'torch' not in sys.modules, 'torch imported';"
-            "assert not [m for m in sys.modules if m.split('.')[0] in ('runtime', 'networkx', 'pygments')], 'runtime imported';"
+            "assert not [m for m in sys.modules if m.split('.')[0] in ('runtime', 'networkx', 'pygments', 'pygls', 'lsprotocol')], 'runtime imported';"
             "sys.exit(rc)")
     r = subprocess.run([sys.executable, "-c", code, str(kpr)], cwd=tmp_path, capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr

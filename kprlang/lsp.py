@@ -1,0 +1,621 @@
+"""`kprc lsp`: the language server of .kpr files (the Language Server Protocol over stdio, or TCP), on pygls.
+
+Only `kprc lsp` imports this module (pygls and lsprotocol are the ``lsp`` extra); `kprc check` never does.
+It answers from the compiler's own results (`kprlang.compiler.compile_text`: the diagnostics and the
+syntax tree with its spans; `kprlang.check.vocabulary`: the environment's events), so an editor shows
+what `kprc check` prints:
+
+* diagnostics as you type (on open, change and save): the same codes, spans, severities and hints
+  (the hint as related information where the client shows it, else on a second line of the message),
+  ``source`` ``kprc``; ``# noqa`` and ``# kprc: allow`` comments are honoured as by `kprc check`;
+* hover: a task (in its declaration or a formula) shows its description, its reward and its policy as
+  written; an event or an event argument (in a reward or an `env` block) its documentation from the
+  environment's vocabulary; a rule set or a formula reference its declaration;
+* go to definition: of a task (from a formula), a rule set (from a subset, a ``sample(...)`` or the
+  experiment's ``levels``), a formula (from a subset's members), and of an event the file declares;
+* completion: task names inside a `rules` block, events inside a reward, and inside an event's
+  parentheses its argument names and their values; it reads the text before the cursor (what is being
+  typed seldom parses), and names from the last version of the file that parsed;
+* document symbols: the env (its declared events as children), the tasks, the rule sets (their formulas
+  as children) and the experiment.
+
+Positions: kprlang's spans are 1-based, columns counted in code points; LSP's are 0-based, columns in
+the negotiated encoding (UTF-16 code units unless the client offers another), converted line by line
+with pygls' position codec. Lines end at ``\\n``, ``\\r\\n`` or ``\\r``, as for LSP and the parser
+(`compile_text` normalises them). Documents are synchronised whole (``TextDocumentSyncKind.Full``): a
+.kpr file is small, and it keeps this server's lines the client's.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import os
+import re
+import sys
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Iterator, Literal
+
+from lsprotocol import types
+from pygls.lsp.server import LanguageServer
+from pygls.uris import to_fs_path
+from pygls.workspace import PositionCodec
+
+from kprlang import ast
+from kprlang.ast import Span
+from kprlang.check import vocabulary
+from kprlang.compiler import Compiled, compile_text
+from kprlang.diagnostics import Diagnostic
+from kprlang.lower import walk
+from kprlang.vocab import EnvVocab, EventArg, EventSig
+
+SOURCE = "kprc"
+"""The ``source`` of every diagnostic this server publishes."""
+
+_UNNECESSARY = frozenset({"W205", "W209"})
+"""Codes whose span is code that does nothing (an unused task, a noqa comment that silences nothing):
+tagged so that editors fade it."""
+
+
+# ---- a document as the compiler sees it ----------------------------------------------------------
+
+
+@dataclass
+class Document:
+    """One open file: its compiled text, its lines, and the last syntax tree it had (for completion
+    while the text being typed does not parse)."""
+
+    compiled: Compiled
+    known: ast.File | None
+    """This text's tree, or the last one that parsed when this text does not."""
+    lines: list[str] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.lines = (self.compiled.source or "").split("\n")
+
+    @property
+    def tree(self) -> ast.File | None:
+        return self.compiled.tree
+
+    @cached_property
+    def vocab(self) -> EnvVocab | None:
+        """The vocabulary of the known tree's environment (`kprlang.check.vocabulary`)."""
+        return vocabulary(self.known) if self.known is not None else None
+
+    def text(self, span: Span) -> str:
+        """The source the span covers; its continuation lines dedented by the span's own column."""
+        first, last = span.line - 1, span.end_line - 1
+        if first == last:
+            return self.lines[first][span.col - 1:span.end_col - 1]
+        rest = [*self.lines[first + 1:last], self.lines[last][:span.end_col - 1]]
+        return "\n".join([self.lines[first][span.col - 1:], *(_dedent(line, span.col - 1) for line in rest)])
+
+
+def _dedent(line: str, n: int) -> str:
+    """``line`` without up to ``n`` leading blanks."""
+    return line[min(n, len(line) - len(line.lstrip(" \t"))):]
+
+
+def analyse(text: str, path: str, previous: Document | None = None) -> Document:
+    """Compile ``text``; ``previous`` (the document's last analysis) lends its tree when this text does
+    not parse."""
+    compiled = compile_text(text, path)
+    known = compiled.tree if compiled.tree is not None else previous.known if previous else None
+    return Document(compiled=compiled, known=known)
+
+
+# ---- positions ------------------------------------------------------------------------------------
+
+
+def _position(doc: Document, line: int, col: int, codec: PositionCodec) -> types.Position:
+    """kprlang's 1-based line and code-point column as an LSP position (clamped to the document)."""
+    if line > len(doc.lines):
+        line, col = len(doc.lines), len(doc.lines[-1]) + 1
+    text = doc.lines[max(line, 1) - 1]
+    return types.Position(line=max(line, 1) - 1, character=codec.client_num_units(text[:max(col, 1) - 1]))
+
+
+def to_range(doc: Document, span: Span, codec: PositionCodec) -> types.Range:
+    return types.Range(start=_position(doc, span.line, span.col, codec),
+                       end=_position(doc, span.end_line, span.end_col, codec))
+
+
+def _point(doc: Document, pos: types.Position, codec: PositionCodec) -> tuple[int, int]:
+    """An LSP position as kprlang's (line, column), both 1-based, the column in code points."""
+    if pos.line >= len(doc.lines):
+        return len(doc.lines), len(doc.lines[-1]) + 1
+    at = codec.position_from_client_units([doc.lines[pos.line]], types.Position(line=0, character=pos.character))
+    return pos.line + 1, at.character + 1
+
+
+def _inside(span: Span, line: int, col: int) -> bool:
+    """Whether (line, col) is in ``span`` or just after its end (where the cursor stands after a name)."""
+    return (span.line, span.col) <= (line, col) <= (span.end_line, span.end_col)
+
+
+# ---- diagnostics ----------------------------------------------------------------------------------
+
+
+def diagnostics(doc: Document, uri: str, codec: PositionCodec, related: bool) -> list[types.Diagnostic]:
+    """The document's diagnostics for the client; ``related``: whether it shows related information
+    (the hint goes there, else onto the message's second line)."""
+    return [_diagnostic(d, doc, uri, codec, related) for d in doc.compiled.diagnostics]
+
+
+def _diagnostic(d: Diagnostic, doc: Document, uri: str, codec: PositionCodec, related: bool) -> types.Diagnostic:
+    where = to_range(doc, d.span, codec)
+    message, info = d.message, None
+    if d.hint and related:
+        info = [types.DiagnosticRelatedInformation(location=types.Location(uri=uri, range=where),
+                                                   message=f"hint: {d.hint}")]
+    elif d.hint:
+        message += f"\nhint: {d.hint}"
+    return types.Diagnostic(
+        range=where, message=message, code=d.code, source=SOURCE, related_information=info,
+        severity=types.DiagnosticSeverity.Error if d.severity == "error" else types.DiagnosticSeverity.Warning,
+        tags=[types.DiagnosticTag.Unnecessary] if d.code in _UNNECESSARY else None,
+    )
+
+
+# ---- what a name in the file refers to ------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Ref:
+    """A name in the file and what it names."""
+
+    kind: Literal["task", "event", "argument", "rules", "formula"]
+    name: str
+    span: Span
+    owner: str | None = None
+    """The event of an argument; the rule set a formula is looked up in."""
+
+
+def _refs(decl: ast.Decl) -> Iterator[Ref]:
+    """Every name ``decl`` declares or refers to, in source order."""
+    if isinstance(decl, ast.TaskDecl):
+        yield Ref("task", decl.name.value, decl.name.span)
+        for f in decl.fields:
+            if isinstance(f.value, ast.Reward):
+                for term in f.value.terms:
+                    if term.event is not None:
+                        yield from _event_refs(term.event.func, term.event.args)
+    elif isinstance(decl, ast.EnvDecl):
+        for e in decl.events:
+            yield Ref("event", e.name.value, e.name.span)
+            for p in e.params:
+                yield Ref("argument", p.name.value, p.name.span, e.name.value)
+    elif isinstance(decl, ast.RulesDecl):
+        yield Ref("rules", decl.name.value, decl.name.span)
+        for f in decl.formulas:
+            yield Ref("formula", f.name.value, f.name.span, decl.name.value)
+            for v in walk(f.expr):
+                if isinstance(v, ast.Var):
+                    yield Ref("task", v.name, v.span)
+    elif isinstance(decl, ast.SubsetDecl):
+        yield Ref("rules", decl.name.value, decl.name.span)
+        yield Ref("rules", decl.base.value, decl.base.span)
+        for m in decl.members:
+            yield Ref("formula", m.value, m.span, decl.base.value)
+    elif isinstance(decl, ast.SampleDecl):
+        yield Ref("rules", decl.name.value, decl.name.span)
+        for a in decl.call.args:
+            if a.name is None and a.value.kind == "name":
+                yield Ref("rules", str(a.value.value), a.value.span)
+    elif isinstance(decl, ast.ExperimentDecl):
+        for s in decl.settings:
+            if s.key.value == "levels" and isinstance(s.value, ast.ListValue):
+                for item in s.value.items:
+                    if item.kind == "name":
+                        yield Ref("rules", str(item.value), item.span)
+
+
+def _event_refs(func: ast.Name, args: tuple[ast.Arg, ...]) -> Iterator[Ref]:
+    yield Ref("event", func.value, func.span)
+    for a in args:
+        if a.name is not None:
+            yield Ref("argument", a.name.value, a.name.span, func.value)
+
+
+def ref_at(tree: ast.File, line: int, col: int) -> Ref | None:
+    """The name at (line, col), 1-based, if any."""
+    for decl in tree.decls:
+        if _inside(decl.span, line, col):
+            return next((r for r in _refs(decl) if _inside(r.span, line, col)), None)
+    return None
+
+
+def _task(tree: ast.File, name: str) -> ast.TaskDecl | None:
+    return next((d for d in tree.decls if isinstance(d, ast.TaskDecl) and d.name.value == name), None)
+
+
+_RuleSetDecl = ast.RulesDecl | ast.SubsetDecl | ast.SampleDecl
+
+
+def _rule_set(tree: ast.File, name: str) -> _RuleSetDecl | None:
+    return next((d for d in tree.decls if isinstance(d, _RuleSetDecl) and d.name.value == name), None)
+
+
+def _formula(tree: ast.File, rules: str, name: str) -> ast.FormulaDecl | None:
+    """Formula ``name`` of rule set ``rules``, looked up through subsets and samples to the rule set
+    that writes it out."""
+    seen: set[str] = set()
+    while rules not in seen:
+        seen.add(rules)
+        decl = _rule_set(tree, rules)
+        if isinstance(decl, ast.RulesDecl):
+            return next((f for f in decl.formulas if f.name.value == name), None)
+        if isinstance(decl, ast.SubsetDecl):
+            rules = decl.base.value
+        elif isinstance(decl, ast.SampleDecl):
+            rules = next((str(a.value.value) for a in decl.call.args if a.name is None), "")
+        else:
+            return None
+    return None
+
+
+def _declared_event(tree: ast.File, event: str) -> ast.EventDecl | None:
+    env = next((d for d in tree.decls if isinstance(d, ast.EnvDecl)), None)
+    return next((e for e in env.events if e.name.value == event), None) if env else None
+
+
+def definition(tree: ast.File, ref: Ref) -> Span | None:
+    """Where ``ref``'s name is declared (the declaration's name), None for a name declared nowhere in
+    the file (an undefined one, or a built-in environment's event)."""
+    if ref.kind == "task":
+        decl = _task(tree, ref.name)
+        return decl.name.span if decl else None
+    if ref.kind == "rules":
+        decl = _rule_set(tree, ref.name)
+        return decl.name.span if decl else None
+    if ref.kind == "formula":
+        found = _formula(tree, ref.owner or "", ref.name)
+        return found.name.span if found else None
+    event = _declared_event(tree, ref.owner if ref.kind == "argument" else ref.name)
+    if event is None:
+        return None
+    if ref.kind == "event":
+        return event.name.span
+    return next((p.name.span for p in event.params if p.name.value == ref.name), None)
+
+
+# ---- hover ----------------------------------------------------------------------------------------
+
+
+def hover_text(doc: Document, ref: Ref) -> str | None:
+    """Markdown describing what ``ref`` names, None when it names nothing known."""
+    tree = doc.tree
+    if tree is None:
+        return None
+    if ref.kind == "task":
+        decl = _task(tree, ref.name)
+        return _task_hover(doc, decl) if decl else None
+    if ref.kind == "rules":
+        decl = _rule_set(tree, ref.name)
+        if decl is None:
+            return None
+        if not isinstance(decl, ast.RulesDecl):
+            return _code(doc.text(decl.span))
+        shown = [doc.text(f.span) for f in decl.formulas[:_SHOWN_FORMULAS]]
+        more = len(decl.formulas) - len(shown)
+        return (f"**rules {decl.name.value}**: {len(decl.formulas)} formulas\n\n" + _code("\n".join(shown))
+                + (f"\n\nand {more} more" if more > 0 else ""))
+    if ref.kind == "formula":
+        found = _formula(tree, ref.owner or "", ref.name)
+        return _code(doc.text(found.span)) if found else None
+    sig = doc.vocab.event(ref.owner if ref.kind == "argument" else ref.name) if doc.vocab else None
+    if sig is None:
+        return None
+    if ref.kind == "event":
+        return _event_hover(sig, doc.vocab)
+    arg = sig.arg(ref.name)
+    return f"argument `{arg.name}` of event `{sig.name}`: {_values(arg)}" if arg else None
+
+
+_SHOWN_FORMULAS = 20
+"""A rule set's hover shows its first formulas, this many."""
+
+
+def _code(text: str) -> str:
+    return f"```kpr\n{text}\n```"
+
+
+def _task_hover(doc: Document, decl: ast.TaskDecl) -> str:
+    kind = "main task" if decl.is_main else "task"
+    fields = {f.key.value: doc.text(f.span) for f in reversed(decl.fields)}  # the first of each kind
+    if "policy" not in fields and "reward" in fields:
+        learner = doc.vocab.default_learner if doc.vocab else "dqn"
+        fields["policy"] = f"policy = train({learner})   # the default: trained from its reward"
+    body = "\n".join(fields[k] for k in ("reward", "policy") if k in fields) or "# no reward, no policy"
+    return f"**{kind} {decl.name.value}**: {decl.description}\n\n{_code(body)}"
+
+
+def _event_hover(sig: EventSig, env: EnvVocab) -> str:
+    params = ", ".join(a.name for a in sig.args)
+    kind = "a magnitude" if sig.kind == "value" else "a flag: 1 on the step it happens, else 0"
+    lines = [f"**event {sig.name}**({params}) of env {env.name}: {kind}"]
+    if sig.doc:
+        lines += ["", sig.doc]
+    if sig.args:
+        lines.append("")
+        lines += [f"- `{a.name}`: {_values(a)}" for a in sig.args]
+    if sig.positional:
+        lines += ["", f"its argument may be given without its name: `{sig.name}({_example(sig.args[0])})`"]
+    return "\n".join(lines)
+
+
+def _values(arg: EventArg) -> str:
+    if arg.any_value or not arg.values:
+        return f"any {arg.type}"
+    return "one of " + ", ".join(map(str, arg.values))
+
+
+def _example(arg: EventArg) -> str:
+    return str(arg.values[0]) if arg.values else "1" if arg.type == "int" else "name"
+
+
+# ---- completion -----------------------------------------------------------------------------------
+
+_OPAQUE = re.compile(r'"(?:[^"\\\n]|\\.)*"?|#[^\n]*')
+"""Strings (one still being typed runs to the end of its line) and comments: blanked before scanning."""
+_TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*|[{}()=,]")
+_WORD_END = re.compile(r"[A-Za-z0-9_]*\Z")
+_DECLARATIONS = frozenset({"env", "main", "task", "rules", "experiment"})
+
+
+def _is_name(token: str) -> bool:
+    return token[0].isalpha() or token[0] == "_"
+
+
+@dataclass(frozen=True)
+class Context:
+    """Where the cursor stands, for completion."""
+
+    kind: Literal["formula", "event", "argument", "value"]
+    event: str | None = None
+    argument: str | None = None
+    given: tuple[str, ...] = ()
+    """The arguments the event's call already names."""
+
+
+def context(before: str) -> Context | None:
+    """The completion context of a cursor after the text ``before`` (the word being typed included);
+    None where nothing is completed. A scan of the tokens, strings and comments blanked: the declaration
+    open at the top level, the braces, the task field (``reward``) and the open event call."""
+    before = _OPAQUE.sub(lambda m: " " * len(m[0]), before)
+    before = before[:len(before) - len(_WORD_END.search(before)[0])]
+    decl: str | None = None
+    field_: str | None = None
+    depth = 0
+    calls: list[tuple[str | None, list[str]]] = []  # open parentheses: the name before each, its named args
+    since: list[str] = []  # the tokens since the innermost call's `(` or last `,`
+    prev: str | None = None
+    for m in _TOKEN.finditer(before):
+        t = m[0]
+        if t == "{":
+            depth += 1
+        elif t == "}":
+            depth = max(0, depth - 1)
+            if depth == 0:
+                decl, field_, calls = None, None, []
+        elif t == "(":
+            calls.append((prev, []))
+            since = []
+        elif t == ")":
+            if calls:
+                calls.pop()
+            since = []
+        elif t == ",":
+            since = []
+        elif depth == 0 and t in _DECLARATIONS:
+            decl, field_, calls = t, None, []
+        elif depth == 1 and not calls and t in ("reward", "policy"):
+            field_ = t
+        else:
+            since.append(t)
+            if t == "=" and calls and prev is not None and _is_name(prev):
+                calls[-1][1].append(prev)
+        prev = t
+    if decl == "rules" and depth == 1:
+        return Context("formula")
+    if decl not in ("main", "task") or depth != 1 or field_ != "reward":
+        return None
+    if not calls:
+        return Context("event")
+    event, given = calls[-1]
+    if event is None:
+        return None
+    if len(since) == 2 and since[1] == "=":
+        return Context("value", event, since[0])
+    return Context("argument", event, None, tuple(given)) if not since else None
+
+
+def completions(doc: Document, ctx: Context) -> list[types.CompletionItem]:
+    """What may be written at ``ctx``: the known tree's task names, the vocabulary's events, an event's
+    arguments (those not given yet) and their values."""
+    if ctx.kind == "formula":
+        tasks = [d for d in (doc.known.decls if doc.known else ()) if isinstance(d, ast.TaskDecl)]
+        return [types.CompletionItem(label=d.name.value, kind=types.CompletionItemKind.Class,
+                                     detail=f"{'main: ' if d.is_main else ''}{d.description}") for d in tasks]
+    env = doc.vocab
+    if env is None:
+        return []
+    if ctx.kind == "event":
+        return [types.CompletionItem(label=e.name, kind=types.CompletionItemKind.Event,
+                                     detail=f"{e.name}({', '.join(a.name for a in e.args)})",
+                                     documentation=e.doc or None) for e in env.events]
+    sig = env.event(ctx.event or "")
+    if sig is None:
+        return []
+    if ctx.kind == "argument":
+        items = [types.CompletionItem(label=a.name, kind=types.CompletionItemKind.Field, insert_text=f"{a.name}=",
+                                      detail=_values(a)) for a in sig.args if a.name not in ctx.given]
+        if sig.positional and not ctx.given:
+            items += _value_items(sig.args[0])
+        return items
+    arg = sig.arg(ctx.argument or "")
+    return _value_items(arg) if arg else []
+
+
+def _value_items(arg: EventArg) -> list[types.CompletionItem]:
+    return [types.CompletionItem(label=str(v), kind=types.CompletionItemKind.EnumMember, detail=f"{arg.name}")
+            for v in arg.values]
+
+
+# ---- document symbols -----------------------------------------------------------------------------
+
+
+def symbols(doc: Document, codec: PositionCodec) -> list[types.DocumentSymbol]:
+    """The outline: env (its declared events), tasks, rule sets (their formulas), experiment."""
+    out: list[types.DocumentSymbol] = []
+    for decl in doc.tree.decls if doc.tree else ():
+        if isinstance(decl, ast.EnvDecl):
+            events = [_symbol(doc, e.name.value, types.SymbolKind.Event, e, e.name.span, codec, e.doc)
+                      for e in decl.events]
+            out.append(_symbol(doc, decl.name.value, types.SymbolKind.Module, decl, decl.name.span, codec, "env",
+                               events))
+        elif isinstance(decl, ast.TaskDecl):
+            out.append(_symbol(doc, decl.name.value, types.SymbolKind.Function, decl, decl.name.span, codec,
+                               f"{'main: ' if decl.is_main else ''}{decl.description}"))
+        elif isinstance(decl, ast.RulesDecl):
+            formulas = [_symbol(doc, f.name.value, types.SymbolKind.Boolean, f, f.name.span, codec,
+                                " ".join(doc.text(f.expr.span).split())) for f in decl.formulas]
+            out.append(_symbol(doc, decl.name.value, types.SymbolKind.Namespace, decl, decl.name.span, codec,
+                               f"{len(decl.formulas)} formulas", formulas))
+        elif isinstance(decl, (ast.SubsetDecl, ast.SampleDecl)):
+            start = decl.base.span if isinstance(decl, ast.SubsetDecl) else decl.call.span
+            source = Span(start.file, start.line, start.col, decl.span.end_line, decl.span.end_col)
+            out.append(_symbol(doc, decl.name.value, types.SymbolKind.Namespace, decl, decl.name.span, codec,
+                               "= " + " ".join(doc.text(source).split())))
+        elif isinstance(decl, ast.ExperimentDecl):
+            s = decl.span
+            keyword = Span(s.file, s.line, s.col, s.line, s.col + len("experiment"))
+            out.append(_symbol(doc, "experiment", types.SymbolKind.Object, decl, keyword, codec))
+    return out
+
+
+def _symbol(doc: Document, name: str, kind: types.SymbolKind, node: ast.Node, selection: Span,
+            codec: PositionCodec, detail: str | None = None,
+            children: list[types.DocumentSymbol] | None = None) -> types.DocumentSymbol:
+    return types.DocumentSymbol(name=name, kind=kind, range=to_range(doc, node.span, codec),
+                                selection_range=to_range(doc, selection, codec), detail=detail or None,
+                                children=children or None)
+
+
+# ---- the server -----------------------------------------------------------------------------------
+
+
+class KprLanguageServer(LanguageServer):
+    """pygls' server with the analysis of every open document."""
+
+    def __init__(self) -> None:
+        try:
+            version = importlib.metadata.version("kprlang")
+        except importlib.metadata.PackageNotFoundError:  # run from a checkout, not installed
+            version = "unknown"
+        super().__init__("kprc", version, text_document_sync_kind=types.TextDocumentSyncKind.Full)
+        self.documents: dict[str, Document] = {}
+        self.shut_down = False
+        """Whether the client asked for a shutdown (before its exit, as LSP wants)."""
+
+    @property
+    def codec(self) -> PositionCodec:
+        return self.workspace.position_codec
+
+    def refresh(self, uri: str) -> None:
+        """Analyse the document's current text and publish its diagnostics."""
+        text = self.workspace.get_text_document(uri)
+        doc = self.documents[uri] = analyse(text.source, to_fs_path(uri) or uri, self.documents.get(uri))
+        caps = self.client_capabilities.text_document
+        related = bool(caps and caps.publish_diagnostics and caps.publish_diagnostics.related_information)
+        self.text_document_publish_diagnostics(types.PublishDiagnosticsParams(
+            uri=uri, version=text.version, diagnostics=diagnostics(doc, uri, self.codec, related)))
+
+    def document(self, uri: str) -> Document:
+        """The analysis of an open document (made now for one the client did not open)."""
+        if uri not in self.documents:
+            text = self.workspace.get_text_document(uri)
+            self.documents[uri] = analyse(text.source, to_fs_path(uri) or uri)
+        return self.documents[uri]
+
+    def ref(self, params: types.TextDocumentPositionParams) -> tuple[Document, Ref | None]:
+        doc = self.document(params.text_document.uri)
+        if doc.tree is None:
+            return doc, None
+        return doc, ref_at(doc.tree, *_point(doc, params.position, self.codec))
+
+
+def make_server() -> KprLanguageServer:
+    """The server with its features registered."""
+    server = KprLanguageServer()
+
+    @server.feature(types.SHUTDOWN)
+    def shutdown(ls: KprLanguageServer, params: None) -> None:
+        ls.shut_down = True
+
+    @server.feature(types.TEXT_DOCUMENT_DID_OPEN)
+    def did_open(ls: KprLanguageServer, params: types.DidOpenTextDocumentParams) -> None:
+        ls.refresh(params.text_document.uri)
+
+    @server.feature(types.TEXT_DOCUMENT_DID_CHANGE)
+    def did_change(ls: KprLanguageServer, params: types.DidChangeTextDocumentParams) -> None:
+        ls.refresh(params.text_document.uri)
+
+    @server.feature(types.TEXT_DOCUMENT_DID_SAVE)
+    def did_save(ls: KprLanguageServer, params: types.DidSaveTextDocumentParams) -> None:
+        ls.refresh(params.text_document.uri)
+
+    @server.feature(types.TEXT_DOCUMENT_DID_CLOSE)
+    def did_close(ls: KprLanguageServer, params: types.DidCloseTextDocumentParams) -> None:
+        ls.documents.pop(params.text_document.uri, None)
+        ls.text_document_publish_diagnostics(
+            types.PublishDiagnosticsParams(uri=params.text_document.uri, diagnostics=[]))
+
+    @server.feature(types.TEXT_DOCUMENT_HOVER)
+    def hover(ls: KprLanguageServer, params: types.HoverParams) -> types.Hover | None:
+        doc, ref = ls.ref(params)
+        text = hover_text(doc, ref) if ref else None
+        if text is None:
+            return None
+        return types.Hover(contents=types.MarkupContent(kind=types.MarkupKind.Markdown, value=text),
+                           range=to_range(doc, ref.span, ls.codec))
+
+    @server.feature(types.TEXT_DOCUMENT_DEFINITION)
+    def goto_definition(ls: KprLanguageServer, params: types.DefinitionParams) -> types.Location | None:
+        doc, ref = ls.ref(params)
+        span = definition(doc.tree, ref) if ref else None
+        if span is None:
+            return None
+        return types.Location(uri=params.text_document.uri, range=to_range(doc, span, ls.codec))
+
+    @server.feature(types.TEXT_DOCUMENT_COMPLETION,
+                    types.CompletionOptions(trigger_characters=["(", ",", "="]))
+    def complete(ls: KprLanguageServer, params: types.CompletionParams) -> types.CompletionList:
+        doc = ls.document(params.text_document.uri)
+        line, col = _point(doc, params.position, ls.codec)
+        before = "\n".join([*doc.lines[:line - 1], doc.lines[line - 1][:col - 1]])
+        ctx = context(before)
+        return types.CompletionList(is_incomplete=False, items=completions(doc, ctx) if ctx else [])
+
+    @server.feature(types.TEXT_DOCUMENT_DOCUMENT_SYMBOL)
+    def document_symbols(ls: KprLanguageServer, params: types.DocumentSymbolParams) -> list[types.DocumentSymbol]:
+        return symbols(ls.document(params.text_document.uri), ls.codec)
+
+    return server
+
+
+def serve(tcp: tuple[str, int] | None = None) -> int:
+    """Run the server on stdio, or on TCP at ``(host, port)``, until the client says exit (or goes away);
+    the exit status LSP asks for: 0 after a shutdown request, else 1.
+
+    On stdio the protocol gets its own handle on the standard output, and ``sys.stdout`` becomes the
+    standard error: a stray ``print`` cannot corrupt the protocol, and pygls closing its stream at exit
+    leaves ``sys.stdout`` usable."""
+    server = make_server()
+    if tcp is not None:
+        server.start_tcp(*tcp)
+    else:
+        protocol_out = os.fdopen(os.dup(sys.stdout.fileno()), "wb")
+        sys.stdout = sys.stderr
+        server.start_io(sys.stdin.buffer, protocol_out)
+    return 0 if server.shut_down else 1

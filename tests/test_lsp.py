@@ -1,0 +1,364 @@
+"""`kprc lsp` as an editor drives it: JSON-RPC over the pipes of a `python -m kprlang.cli lsp` process.
+
+One server serves the module (a start costs about half a second). The messages are the wire's, so the
+positions checked are what an editor gets: 0-based lines, columns in UTF-16 code units.
+`pytest -s tests/test_lsp.py -k transcript` prints the exchange of a session (initialize, a file with an
+error, its diagnostic, hover, definition), as JSON-RPC messages.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("pygls")
+
+ROOT = Path(__file__).parent.parent
+TIMEOUT = 20.0
+
+
+class Client:
+    """A JSON-RPC client over a byte stream pair, with LSP's ``Content-Length`` framing; every message
+    sent and received is kept in ``transcript``."""
+
+    def __init__(self, reader, writer):
+        self.writer = writer
+        self.incoming: queue.Queue = queue.Queue()
+        self.transcript: list[tuple[str, dict]] = []
+        self.next_id = 0
+        threading.Thread(target=self._read, args=(reader,), daemon=True).start()
+
+    def _read(self, reader) -> None:
+        while True:
+            headers = {}
+            while (line := reader.readline()) not in (b"\r\n", b""):
+                key, _, value = line.decode("ascii").partition(":")
+                headers[key.strip().lower()] = value.strip()
+            if not headers:
+                self.incoming.put(None)
+                return
+            self.incoming.put(json.loads(reader.read(int(headers["content-length"]))))
+
+    def send(self, message: dict) -> None:
+        message = {"jsonrpc": "2.0", **message}
+        self.transcript.append(("client", message))
+        body = json.dumps(message).encode("utf-8")
+        self.writer.write(b"Content-Length: %d\r\n\r\n%s" % (len(body), body))
+        self.writer.flush()
+
+    def receive(self, match) -> dict:
+        """The next message for which ``match`` is true (the others are kept in the transcript only)."""
+        deadline = time.monotonic() + TIMEOUT
+        while True:
+            try:
+                message = self.incoming.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                raise AssertionError(f"the server sent nothing awaited in {TIMEOUT:.0f} s") from None
+            assert message is not None, "the server closed the connection"
+            self.transcript.append(("server", message))
+            if match(message):
+                return message
+
+    def request(self, method: str, params) -> dict:
+        self.next_id += 1
+        ident = self.next_id
+        self.send({"id": ident, "method": method, "params": params})
+        response = self.receive(lambda m: m.get("id") == ident and "method" not in m)
+        assert "error" not in response, response["error"]
+        return response["result"]
+
+    def notify(self, method: str, params) -> None:
+        self.send({"method": method, "params": params})
+
+    def diagnostics(self, uri: str) -> list[dict]:
+        message = self.receive(lambda m: m.get("method") == "textDocument/publishDiagnostics"
+                               and m["params"]["uri"] == uri)
+        return message["params"]["diagnostics"]
+
+    def initialize(self, related: bool = True) -> dict:
+        """``related``: whether the client shows a diagnostic's related information (its hint)."""
+        capabilities = {"textDocument": {"publishDiagnostics": {"relatedInformation": related},
+                                         "hover": {"contentFormat": ["markdown"]}},
+                        "general": {"positionEncodings": ["utf-16"]}}
+        result = self.request("initialize", {"processId": os.getpid(), "rootUri": None, "capabilities": capabilities})
+        self.notify("initialized", {})
+        return result
+
+    def open(self, uri: str, text: str) -> list[dict]:
+        self.notify("textDocument/didOpen",
+                    {"textDocument": {"uri": uri, "languageId": "kpr", "version": 1, "text": text}})
+        return self.diagnostics(uri)
+
+    def change(self, uri: str, text: str, version: int) -> list[dict]:
+        self.notify("textDocument/didChange", {"textDocument": {"uri": uri, "version": version},
+                                               "contentChanges": [{"text": text}]})
+        return self.diagnostics(uri)
+
+    def at(self, method: str, uri: str, line: int, character: int):
+        return self.request(method, {"textDocument": {"uri": uri}, "position": {"line": line, "character": character}})
+
+
+def _start(*args: str) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    return subprocess.Popen([sys.executable, "-m", "kprlang.cli", "lsp", *args], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT)
+
+
+@pytest.fixture(scope="module")
+def server():
+    proc = _start()
+    client = Client(proc.stdout, proc.stdin)
+    client.initialize(related=False)
+    yield client
+    proc.kill()
+    proc.wait()
+
+
+HEAD = 'env goalgrid "kpr/GoalGrid-v0" { size = 7 }\n'
+TEXT = (HEAD
+        + 'main TM "find the orange star" {\n'
+        + '    reward = 10 * reach(color=orange, shape=star) - 1\n'
+        + '}\n'
+        + 'task T1 "find the orange object" { reward = 10 * reach(color=orange) - 1 }\n'
+        + 'task T2 "a hand-written policy" { policy = rule("rules:avoid") }\n'
+        + 'rules high {\n'
+        + '    r1: TM -> T1\n'
+        + '    r2: TM -> !T2\n'
+        + '}\n'
+        + 'rules low = high[r2]\n'
+        + 'experiment { levels = [low, high] }\n')
+
+
+def _uri(name: str) -> str:
+    return (ROOT / "tests" / name).as_uri()
+
+
+def _at(text: str, needle: str, offset: int = 0) -> tuple[int, int]:
+    """0-based (line, character) of the first ``needle``, plus ``offset`` (lines of ASCII before it)."""
+    for i, line in enumerate(text.split("\n")):
+        if needle in line:
+            return i, line.index(needle) + offset
+    raise AssertionError(needle)
+
+
+def _range(start: tuple[int, int], length: int) -> dict:
+    line, character = start
+    return {"start": {"line": line, "character": character}, "end": {"line": line, "character": character + length}}
+
+
+def test_transcript_of_a_session():
+    """initialize, didOpen of a file with an error, its diagnostic, hover, definition, shutdown, exit;
+    the messages are printed (`pytest -s`)."""
+    proc = _start()
+    client = Client(proc.stdout, proc.stdin)
+    try:
+        caps = client.initialize()["capabilities"]
+        assert caps["textDocumentSync"]["change"] == 1  # whole documents
+        for feature in ("hoverProvider", "definitionProvider", "completionProvider", "documentSymbolProvider"):
+            assert caps[feature], feature
+        uri = _uri("transcript.kpr")
+        text = TEXT.replace("!T2", "!T2 & T9")
+        (d,) = client.open(uri, text)
+        assert (d["code"], d["source"], d["severity"], d["message"]) == ("E102", "kprc", 1, "undefined task 'T9'")
+        assert d["range"] == _range(_at(text, "T9"), 2)
+        assert d["relatedInformation"] == [{"location": {"uri": uri, "range": d["range"]},
+                                            "message": "hint: declared tasks: T1, T2, TM"}]
+        hover = client.at("textDocument/hover", uri, *_at(text, "TM -> T1", 6))
+        assert hover["contents"]["value"].startswith("**task T1**: find the orange object")
+        assert hover["range"] == _range(_at(text, "TM -> T1", 6), 2)
+        target = client.at("textDocument/definition", uri, *_at(text, "TM -> T1", 7))  # the cursor after T1
+        assert target == {"uri": uri, "range": _range(_at(text, 'T1 "find'), 2)}
+        assert client.request("shutdown", None) is None
+        client.notify("exit", None)
+        assert proc.wait(timeout=TIMEOUT) == 0
+    finally:
+        proc.kill()
+        proc.wait()
+    for who, message in client.transcript:
+        print(f"--> {who}" if who == "client" else f"<-- {who}")
+        print(json.dumps(message, indent=1, ensure_ascii=False))
+
+
+def test_diagnostics_follow_the_text_and_honour_suppressions(server):
+    uri = _uri("edited.kpr")
+    unused = TEXT + 'task T3 "never used" { reward = reach(color=blue) }\n'
+    (d,) = server.open(uri, unused)
+    assert (d["code"], d["severity"], d["tags"]) == ("W205", 2, [1])  # a warning, faded as unnecessary
+    assert d["range"] == _range(_at(unused, 'T3 "never'), 2)
+    assert d["message"].startswith("task 'T3' is used by no formula\nhint: ")  # the client shows no related info
+    assert server.change(uri, unused.replace("blue) }", "blue) }  # noqa: W205"), 2) == []
+    assert [d["code"] for d in server.change(uri, "# kprc: allow W205\n" + unused, 3)] == []
+    broken = TEXT.replace("r1: TM -> T1", "r1: TM -> T1 &")
+    (d,) = server.change(uri, broken, 4)
+    assert d["code"] == "E001" and d["range"] == _range(_at(broken, "r2:", 2), 1)  # at the colon
+    assert server.change(uri, TEXT, 5) == []  # the error fixed
+    server.notify("textDocument/didSave", {"textDocument": {"uri": uri}})
+    assert server.diagnostics(uri) == []
+    server.notify("textDocument/didClose", {"textDocument": {"uri": uri}})
+    assert server.diagnostics(uri) == []
+
+
+def test_columns_are_utf16_code_units(server):
+    """An emoji is two UTF-16 code units, an accented letter one: ranges and positions count them so."""
+    uri = _uri("unicode.kpr")
+    line = 'task T3 "évite 🙂 le bleu" { reward = -10 * reach(colour=blue) }'
+    text = TEXT.replace("r2: TM -> !T2", "r2: TM -> !T2 & !T3") + line + "\n"
+    (d,) = server.open(uri, text)
+    before = line[:line.index("colour")]
+    assert d["code"] == "E106"
+    assert d["range"] == _range((text.count("\n") - 1, len(before.encode("utf-16-le")) // 2), len("colour"))
+    assert len(before.encode("utf-16-le")) // 2 == len(before) + 1
+    reach = len(line[:line.index("reach")].encode("utf-16-le")) // 2
+    hover = server.at("textDocument/hover", uri, text.count("\n") - 1, reach + 2)
+    assert hover["contents"]["value"].startswith("**event reach**(color, shape, letter)")
+    assert hover["range"] == _range((text.count("\n") - 1, reach), len("reach"))
+
+
+def test_hover(server):
+    uri = _uri("hover.kpr")
+    assert server.open(uri, TEXT) == []
+
+    def hover(needle: str, offset: int = 0) -> str | None:
+        result = server.at("textDocument/hover", uri, *_at(TEXT, needle, offset))
+        return result and result["contents"]["value"]
+
+    main = hover("TM ")  # on its declaration
+    assert main.startswith("**main task TM**: find the orange star")
+    assert "reward = 10 * reach(color=orange, shape=star) - 1" in main
+    assert "policy = train(dqn)" in main  # the default, said so
+    assert 'policy = rule("rules:avoid")' in hover("!T2", 1)
+    reach = hover("reach(color=orange)")
+    assert "the agent steps onto an object" in reach and "- `color`: one of orange, blue, green, purple" in reach
+    assert hover("color=orange)") == "argument `color` of event `reach`: one of orange, blue, green, purple"
+    assert hover("low, high") == "```kpr\nrules low = high[r2]\n```"
+    assert hover("high]").startswith("**rules high**: 2 formulas\n\n```kpr\nr1: TM -> T1\nr2: TM -> !T2\n```")
+    assert hover("r2]") == "```kpr\nr2: TM -> !T2\n```"
+    assert hover("find the orange star") is None  # a description names nothing
+
+
+def test_definition(server):
+    uri = _uri("definition.kpr")
+    text = TEXT + "rules some = sample(high, formulas = 1, draws = 1)\nrules odd = high[r1, r7]\n"
+    assert [d["code"] for d in server.open(uri, text)] == ["E103"]  # r7
+
+    def target(needle: str, offset: int = 0):
+        result = server.at("textDocument/definition", uri, *_at(text, needle, offset))
+        return result and (result["range"]["start"]["line"], result["range"]["start"]["character"])
+
+    assert target("TM -> !T2", 7) == _at(text, 'T2 "a hand')  # a task, from a formula
+    assert target("low, high") == _at(text, "low =")  # rule sets, from the experiment's levels
+    assert target("high, formulas") == _at(text, "high {")  # from a sample
+    assert target("high[r2]") == _at(text, "high {")  # from a subset
+    assert target("r2]") == _at(text, "r2: TM")  # a formula, from a subset's members
+    assert target("r7]") is None  # undefined
+    assert target("reach(color=orange)") is None  # a built-in environment's event is declared nowhere here
+
+
+ENV_DECLARED = ('env cartpole "CartPole-v1" {\n'
+                '    actions = [push_left, push_right]\n'
+                '    observation = vector\n'
+                '    event upright "the pole within 6 degrees of vertical"\n'
+                '    event cart_in(zone = [center, left, right]): flag "the cart in that third of the track"\n'
+                '}\n'
+                'main TM "balance" { reward = upright + cart_in(zone=center) }\n')
+
+
+def test_events_of_an_environment_the_file_declares(server):
+    uri = _uri("declared.kpr")
+    assert server.open(uri, ENV_DECLARED) == []
+    hover = server.at("textDocument/hover", uri, *_at(ENV_DECLARED, "upright +"))
+    assert hover["contents"]["value"].startswith("**event upright**() of env cartpole: a flag")
+    assert "the pole within 6 degrees of vertical" in hover["contents"]["value"]
+    target = server.at("textDocument/definition", uri, *_at(ENV_DECLARED, "upright +"))
+    assert target["range"] == _range(_at(ENV_DECLARED, 'upright "the'), len("upright"))
+    target = server.at("textDocument/definition", uri, *_at(ENV_DECLARED, "zone=center"))
+    assert target["range"] == _range(_at(ENV_DECLARED, "zone = ["), len("zone"))
+    values = server.at("textDocument/completion", uri, *_at(ENV_DECLARED, "zone=center", len("zone=")))
+    assert [i["label"] for i in values["items"]] == ["center", "left", "right"]
+
+
+def test_completion(server):
+    uri = _uri("completion.kpr")
+    assert server.open(uri, TEXT) == []
+
+    def labels(text: str, needle: str, offset: int) -> list[str]:
+        return [i["label"] for i in server.at("textDocument/completion", uri, *_at(text, needle, offset))["items"]]
+
+    assert labels(TEXT, "r1: TM -> T1", len("r1: TM -> ")) == ["TM", "T1", "T2"]  # in a formula
+    assert labels(TEXT, "10 * reach(color=orange, shape", len("10 * ")) == ["reach"]  # in a reward
+    assert labels(TEXT, "shape=star", 0) == ["shape", "letter"]  # the arguments not given yet
+    assert labels(TEXT, "shape=star", len("shape=")) == ["star", "diamond", "circle", "square"]
+    assert labels(TEXT, 'rule("rules', len('rule("')) == []  # inside a string
+    assert labels(TEXT, "size = 7", len("size = ")) == []  # an env setting
+    # strings and comments say nothing about where the cursor is
+    quoted = TEXT.replace('task T1 "find the orange object" {', 'task T1 "a {brace" {  # reward = (\n   ')
+    server.change(uri, quoted, 2)
+    assert labels(quoted, "reach(color=orange) - 1 }", len("reach(color=")) == ["orange", "blue", "green", "purple"]
+    # while the text being typed does not parse, the names come from the last version that did
+    typing = TEXT.replace("r2: TM -> !T2", "r2: TM -> !T2 & (")
+    assert server.change(uri, typing, 3)[0]["code"] == "E001"
+    assert labels(typing, "!T2 & (", len("!T2 & (")) == ["TM", "T1", "T2"]
+    typing = TEXT.replace("shape=star) - 1", "shape=star, letter=) - 1")
+    server.change(uri, typing, 4)
+    assert labels(typing, "letter=)", len("letter=")) == ["T", "O", "A", "X"]
+
+
+def test_document_symbols(server):
+    uri = _uri("symbols.kpr")
+    server.open(uri, TEXT)
+    symbols = server.request("textDocument/documentSymbol", {"textDocument": {"uri": uri}})
+    outline = [(s["name"], s["kind"], s.get("detail"), [c["name"] for c in s.get("children", [])]) for s in symbols]
+    assert outline == [
+        ("goalgrid", 2, "env", []),
+        ("TM", 12, "main: find the orange star", []),
+        ("T1", 12, "find the orange object", []),
+        ("T2", 12, "a hand-written policy", []),
+        ("high", 3, "2 formulas", ["r1", "r2"]),
+        ("low", 3, "= high[r2]", []),
+        ("experiment", 19, None, []),
+    ]
+    high = symbols[4]
+    assert high["range"]["start"] == {"line": 6, "character": 0} and high["range"]["end"] == {"line": 9, "character": 1}
+    assert high["selectionRange"] == _range(_at(TEXT, "high {"), 4)
+    assert high["children"][1]["detail"] == "TM -> !T2"
+
+
+def test_tcp():
+    with socket.socket() as s:  # a free port (a race with other processes, unlikely)
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = _start("--tcp", "--port", str(port))
+    try:
+        deadline = time.monotonic() + TIMEOUT
+        while True:
+            try:
+                conn = socket.create_connection(("127.0.0.1", port), timeout=TIMEOUT)
+                break
+            except ConnectionRefusedError:
+                assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read().decode()
+                time.sleep(0.05)
+        with conn:
+            client = Client(conn.makefile("rb"), conn.makefile("wb"))
+            client.initialize()
+            assert [d["code"] for d in client.open(_uri("tcp.kpr"), "env nowhere\n")] == ["E004", "E104"]
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_without_pygls_a_clear_error(monkeypatch, capsys):
+    from kprlang.cli import main
+
+    monkeypatch.setitem(sys.modules, "pygls", None)  # importing it now fails
+    monkeypatch.delitem(sys.modules, "kprlang.lsp", raising=False)
+    assert main(["lsp"]) == 2
+    assert "install `kprlang[lsp]`" in capsys.readouterr().err
