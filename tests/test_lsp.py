@@ -175,7 +175,7 @@ def test_transcript_of_a_session():
         hover = client.at("textDocument/hover", uri, *_at(text, "TM -> T1", 6))
         assert hover["contents"]["value"].startswith("**task T1**: find the orange object")
         assert hover["range"] == _range(_at(text, "TM -> T1", 6), 2)
-        target = client.at("textDocument/definition", uri, *_at(text, "TM -> T1", 7))  # the cursor after T1
+        target = client.at("textDocument/definition", uri, *_at(text, "TM -> T1", 8))  # the cursor just after T1
         assert target == {"uri": uri, "range": _range(_at(text, 'T1 "find'), 2)}
         assert client.request("shutdown", None) is None
         client.notify("exit", None)
@@ -183,9 +183,8 @@ def test_transcript_of_a_session():
     finally:
         proc.kill()
         proc.wait()
-    for who, message in client.transcript:
-        print(f"--> {who}" if who == "client" else f"<-- {who}")
-        print(json.dumps(message, indent=1, ensure_ascii=False))
+    for who, message in client.transcript:  # one message a line, as sent: --> to the server, <-- from it
+        print("-->" if who == "client" else "<--", json.dumps(message, ensure_ascii=False))
 
 
 def test_diagnostics_follow_the_text_and_honour_suppressions(server):
@@ -310,6 +309,16 @@ def test_completion(server):
     typing = TEXT.replace("shape=star) - 1", "shape=star, letter=) - 1")
     server.change(uri, typing, 4)
     assert labels(typing, "letter=)", len("letter=")) == ["T", "O", "A", "X"]
+
+
+def test_completion_of_a_positional_argument(server):
+    """`arrive(stall)`: inside its parentheses, its one argument's name and its values."""
+    uri = _uri("positional.kpr")
+    text = 'env foodcourt\nmain TM "serve" { reward = 10 * complete + arrive() }\n'
+    server.open(uri, text)
+    items = server.at("textDocument/completion", uri, *_at(text, "arrive()", len("arrive(")))["items"]
+    assert [(i["label"], i.get("insertText")) for i in items[:2]] == [("place", "place="), ("stall", None)]
+    assert [i["label"] for i in items[1:]] == ["stall", "table", "tray_return", "other_stall", "other_table"]
 
 
 def test_document_symbols(server):
