@@ -337,7 +337,7 @@ def build_parser(plugins: bool = True) -> argparse.ArgumentParser:
 
     s = sub.add_parser("lsp", help="the language server for editors (stdio; needs the `lsp` extra)",
                        description="Serve the Language Server Protocol for .kpr files: diagnostics as you type, "
-                       "hover, go to definition, completion, document symbols. On stdin/stdout, "
+                       "hover, go to definition, completion, document symbols, formatting. On stdin/stdout, "
                        "as editors start it, or on TCP with --tcp.")
     s.add_argument("--tcp", action="store_true", help="listen on TCP instead of stdio")
     s.add_argument("--host", default="127.0.0.1", help="TCP address (default: 127.0.0.1)")

@@ -17,7 +17,9 @@ what `kprc check` prints:
   parentheses its argument names and their values; it reads the text before the cursor (what is being
   typed seldom parses), and names from the last version of the file that parsed;
 * document symbols: the env (its declared events as children), the tasks, the rule sets (their formulas
-  as children) and the experiment.
+  as children) and the experiment;
+* formatting: `kprlang.fmt`'s layout (what `kprc fmt` writes), as one edit of the lines that change;
+  none for a text that does not parse, and none, with a message saying why, where the formatter refuses.
 
 Positions: kprlang's spans are 1-based, columns counted in code points; LSP's are 0-based, columns in
 the negotiated encoding (UTF-16 code units unless the client offers another), converted line by line
@@ -46,6 +48,7 @@ from kprlang.ast import Span
 from kprlang.check import vocabulary
 from kprlang.compiler import Compiled, compile_text
 from kprlang.diagnostics import Diagnostic
+from kprlang.fmt import FormatError, format_text
 from kprlang.lower import walk
 from kprlang.vocab import EnvVocab, EventArg, EventSig
 
@@ -502,6 +505,31 @@ def _symbol(doc: Document, name: str, kind: types.SymbolKind, node: ast.Node, se
                                 children=children or None)
 
 
+# ---- formatting -----------------------------------------------------------------------------------
+
+
+def format_edits(doc: Document, codec: PositionCodec) -> list[types.TextEdit]:
+    """`kprlang.fmt.format_text`'s layout of the document as at most one edit, which replaces the lines
+    from the first that changes to the last; none when the text does not parse or is formatted already.
+    Raises `FormatError` where the formatter refuses."""
+    if doc.tree is None:
+        return []
+    old, new = doc.lines, format_text(doc.compiled.source or "", doc.compiled.path).split("\n")
+    if old == new:
+        return []
+    n = min(len(old), len(new))
+    head = next((i for i in range(n) if old[i] != new[i]), n)
+    tail = next((i for i in range(n - head) if old[-1 - i] != new[-1 - i]), n - head)
+    start = types.Position(line=head, character=0)
+    if tail:  # whole lines, up to the first of the unchanged end
+        end = types.Position(line=len(old) - tail, character=0)
+        text = "".join(line + "\n" for line in new[head:len(new) - tail])
+    else:  # to the end of the text
+        end = _position(doc, len(old), len(old[-1]) + 1, codec)
+        text = "\n".join(new[head:])
+    return [types.TextEdit(range=types.Range(start=start, end=end), new_text=text)]
+
+
 # ---- the server -----------------------------------------------------------------------------------
 
 
@@ -600,6 +628,15 @@ def make_server() -> KprLanguageServer:
     @server.feature(types.TEXT_DOCUMENT_DOCUMENT_SYMBOL)
     def document_symbols(ls: KprLanguageServer, params: types.DocumentSymbolParams) -> list[types.DocumentSymbol]:
         return symbols(ls.document(params.text_document.uri), ls.codec)
+
+    @server.feature(types.TEXT_DOCUMENT_FORMATTING)
+    def formatting(ls: KprLanguageServer, params: types.DocumentFormattingParams) -> list[types.TextEdit]:
+        try:
+            return format_edits(ls.document(params.text_document.uri), ls.codec)
+        except FormatError as e:
+            ls.window_show_message(types.ShowMessageParams(type=types.MessageType.Warning,
+                                                           message=f"kprc: not formatted: {e}"))
+            return []
 
     return server
 

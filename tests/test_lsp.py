@@ -163,7 +163,8 @@ def test_transcript_of_a_session():
     try:
         caps = client.initialize()["capabilities"]
         assert caps["textDocumentSync"]["change"] == 1  # whole documents
-        for feature in ("hoverProvider", "definitionProvider", "completionProvider", "documentSymbolProvider"):
+        for feature in ("hoverProvider", "definitionProvider", "completionProvider", "documentSymbolProvider",
+                        "documentFormattingProvider"):
             assert caps[feature], feature
         uri = _uri("transcript.kpr")
         text = TEXT.replace("!T2", "!T2 & T9")
@@ -339,6 +340,45 @@ def test_document_symbols(server):
     assert high["range"]["start"] == {"line": 6, "character": 0} and high["range"]["end"] == {"line": 9, "character": 1}
     assert high["selectionRange"] == _range(_at(TEXT, "high {"), 4)
     assert high["children"][1]["detail"] == "TM -> !T2"
+
+
+def _apply(text: str, edits: list[dict]) -> str:
+    """``text`` with the (ASCII) edits applied, the last first."""
+    lines = text.split("\n")
+    offsets = [sum(len(line) + 1 for line in lines[:i]) for i in range(len(lines) + 1)]
+    for e in sorted(edits, key=lambda e: (e["range"]["start"]["line"], e["range"]["start"]["character"]), reverse=True):
+        start, end = (offsets[e["range"][k]["line"]] + e["range"][k]["character"] for k in ("start", "end"))
+        text = text[:start] + e["newText"] + text[end:]
+    return text
+
+
+@pytest.mark.parametrize("where", ["middle", "end"])
+def test_formatting(server, where):
+    """kprc fmt's layout, as one edit of the lines from the first that changes to the last; a file that
+    does not parse gets none."""
+    from kprlang.fmt import format_text
+
+    uri = _uri(f"format-{where}.kpr")
+    formatted = format_text(TEXT)
+    messy = formatted.replace('task T1 "find', 'task   T1"find').replace("r1: TM -> T1", "r1 :TM->T1")
+    if where == "end":
+        messy = messy.rstrip("\n")  # the last line changes too: it gets its newline
+    server.open(uri, messy)
+
+    def formatting() -> list[dict]:
+        return server.request("textDocument/formatting",
+                              {"textDocument": {"uri": uri}, "options": {"tabSize": 4, "insertSpaces": True}})
+
+    (edit,) = formatting()
+    assert _apply(messy, [edit]) == formatted
+    lines = messy.split("\n")
+    end = ({"line": len(lines) - 1, "character": len(lines[-1])} if where == "end"
+           else {"line": _at(messy, "r1 :TM")[0] + 1, "character": 0})
+    assert edit["range"] == {"start": {"line": _at(messy, "task   T1")[0], "character": 0}, "end": end}
+    server.change(uri, formatted, 2)
+    assert formatting() == []  # formatted already
+    server.change(uri, messy.replace("r2:", "r2 TM"), 3)
+    assert formatting() == []  # a syntax error: no edit
 
 
 def test_tcp():
