@@ -16,15 +16,20 @@ from kprlang.ast import Formula, Var
 MAX_VARS = 20
 
 
+_COLUMN_BYTE = (b"\xaa", b"\xcc", b"\xf0")
+"""The byte that repeats in the columns of variables 0, 1 and 2 (runs of 1, 2 and 4 rows: shorter
+than a byte)."""
+
+
 @lru_cache(maxsize=64)
 def _column(i: int, k: int) -> int:
-    """Bits of the rows on which variable ``i`` of ``k`` is true."""
-    block = ((1 << (1 << i)) - 1) << (1 << i)  # 2^i zeros then 2^i ones
-    period = 1 << (i + 1)
-    col = 0
-    for start in range(0, 1 << k, period):
-        col |= block << start
-    return col
+    """Bits of the rows on which variable ``i`` of ``k`` is true: runs of ``2**i`` false rows then
+    ``2**i`` true ones, made as one ``bytes`` repetition (little-endian: row 0 is the lowest bit), so
+    the cost is a copy of ``2**k / 8`` bytes (shifting a block into place once per period was
+    quadratic: 1.9 s for one column of 20 variables)."""
+    period = _COLUMN_BYTE[i] if i < 3 else bytes(1 << (i - 3)) + b"\xff" * (1 << (i - 3))
+    repeats = max(1, (1 << k) // (8 * len(period)))
+    return int.from_bytes(period * repeats, "little") & full(k)
 
 
 def full(k: int) -> int:

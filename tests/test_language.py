@@ -127,6 +127,14 @@ def test_truth_table_matches_brute_force(text):
         assert bool(t >> row & 1) == _brute(e, env)
 
 
+def test_variable_columns_are_the_rows_where_the_variable_is_true():
+    """`logic._column` (bytes repeated) against the definition, row by row, for every variable of up
+    to 11: bit r is set exactly when bit i of r is, and no bit past the 2^k rows."""
+    for k in range(12):
+        for i in range(k):
+            assert logic._column(i, k) == sum(1 << r for r in range(1 << k) if r >> i & 1), (i, k)
+
+
 # ---- reentrancy: no per-parse state is shared between calls ------------------------------------------
 
 
