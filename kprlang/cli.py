@@ -13,19 +13,16 @@ runtime's (`runtime.cli`), so this package never imports it.
 from __future__ import annotations
 
 import argparse
-import gc
 import io
 import json
 import os
 import stat
 import sys
-import threading
-from contextlib import contextmanager
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Collection, Sequence
 
-from kprlang.compiler import Compiled, compile_file
+from kprlang.compiler import Compiled, compile_file, full_collections_paused
 from kprlang.diagnostics import RULES, render_github, render_json, render_text, selected_codes, unmatched_selectors
 
 ALL_CODES = frozenset(RULES)
@@ -60,35 +57,6 @@ def _print_diagnostics(results: Sequence[Compiled], fmt: str, shown: Collection[
           f"{warnings} warning{'s' * (warnings != 1)}"
           + (f"; {hidden} error{'s' * (hidden != 1)} not shown (deselected) still fail{'s' * (hidden == 1)} "
              "the check" if hidden else ""), file=sys.stderr)
-
-
-_GC_LOCK = threading.Lock()
-_gc_holders = 0
-_gc_resume = False
-
-
-@contextmanager
-def _collector_paused():
-    """Python's cyclic garbage collector off while `check` or `graph` runs (the library itself never
-    touches it).
-
-    The front end makes some 50 objects per task (tree, then program) and no cyclic garbage, so the
-    collector frees nothing, but its full passes over the growing heap (one each time it grows by a
-    quarter) were half the time of a 20,000-task file. Counted across threads (`main` called from
-    several: the last one out restores it); a collector that was off stays off."""
-    global _gc_holders, _gc_resume
-    with _GC_LOCK:
-        if _gc_holders == 0:
-            _gc_resume = gc.isenabled()
-            gc.disable()
-        _gc_holders += 1
-    try:
-        yield
-    finally:
-        with _GC_LOCK:
-            _gc_holders -= 1
-            if _gc_holders == 0 and _gc_resume:
-                gc.enable()
 
 
 def _compile(path: str) -> Compiled | None:
@@ -127,7 +95,7 @@ def cmd_check(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 2
     shown = selected_codes(select, ignore)
-    with _collector_paused():
+    with full_collections_paused():
         compiled = [_compile(f) for f in args.files]
         results = [r for r in compiled if r is not None]
         _print_diagnostics(results, args.format, shown)
@@ -160,8 +128,7 @@ def cmd_explain(args: argparse.Namespace) -> int:
 def cmd_graph(args: argparse.Namespace) -> int:
     from kprlang import export  # networkx/matplotlib only; kept out of `check`'s import path
 
-    with _collector_paused():
-        result = _compile(args.file)
+    result = _compile(args.file)
     if result is None:
         return 2
     if result.program is None:

@@ -1,9 +1,21 @@
-"""The front end in one call: read, parse, check, lower. Imports no torch."""
+"""The front end in one call: read, parse, check, lower. Imports no torch.
+
+`compile_text` holds off the cyclic garbage collector's full passes (`full_collections_paused`). The
+front end makes some 50 objects per task and no cyclic garbage, so the collector frees nothing, and
+its full passes over a growing heap (one each time the heap grows by a quarter) made compiling
+superlinear: by `benchmarks/bench_compile.py`, 20,000 formulas took 2.3 to 3 times as long as 10,000,
+and an editor's re-check of a 1,000-line file paid them too. Its young collections still run: with
+the collector off altogether, its first pass afterwards went over all that the compile had made at
+once (31 ms after 10,000 formulas, 83 ms after 20,000), more than the young passes cost on the way.
+"""
 
 from __future__ import annotations
 
+import gc
+import threading
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, Iterator
 
 from pydantic import BaseModel, ConfigDict
 
@@ -35,16 +47,45 @@ class Compiled(BaseModel):
         return tuple(d for d in self.diagnostics if d.severity == "warning")
 
 
+_GC_LOCK = threading.Lock()
+_gc_holders = 0
+_gc_thresholds = gc.get_threshold()
+_NO_FULL_PASS = 1 << 30
+"""The oldest generation's threshold while `full_collections_paused` holds: never reached."""
+
+
+@contextmanager
+def full_collections_paused() -> Iterator[None]:
+    """The cyclic garbage collector's full passes (of its oldest generation) held off for the duration:
+    `compile_text`, and `kprc check` around all its files and their diagnostics. Nested and concurrent
+    uses are counted across threads; the last one out restores the thresholds as they were. Whether
+    the collector is enabled is left alone."""
+    global _gc_holders, _gc_thresholds
+    with _GC_LOCK:
+        if _gc_holders == 0:
+            _gc_thresholds = gc.get_threshold()
+            gc.set_threshold(*_gc_thresholds[:2], _NO_FULL_PASS)
+        _gc_holders += 1
+    try:
+        yield
+    finally:
+        with _GC_LOCK:
+            _gc_holders -= 1
+            if _gc_holders == 0:
+                gc.set_threshold(*_gc_thresholds)
+
+
 def compile_text(text: str, path: str = "<input>", ignore: Iterable[str] = ()) -> Compiled:
     """Compile source text; ``path`` names it in diagnostics and anchors relative checkpoint paths."""
     text = text.replace("\r\n", "\n").replace("\r", "\n")  # lines as the parser counts them
-    try:
-        file = parse_text(text, path)
-        program, diags = check(file)
-    except SourceError as e:
-        return Compiled(path=path, source=text, program=None, diagnostics=(e.diagnostic,))
-    return Compiled(path=path, source=text, program=program,
-                    diagnostics=tuple(suppressed(diags, file.comments, ignore)), tree=file)
+    with full_collections_paused():
+        try:
+            file = parse_text(text, path)
+            program, diags = check(file)
+        except SourceError as e:
+            return Compiled(path=path, source=text, program=None, diagnostics=(e.diagnostic,))
+        return Compiled(path=path, source=text, program=program,
+                        diagnostics=tuple(suppressed(diags, file.comments, ignore)), tree=file)
 
 
 def compile_file(path: str | Path, ignore: Iterable[str] = ()) -> Compiled:

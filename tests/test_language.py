@@ -205,6 +205,33 @@ def test_threads_compiling_different_files_get_their_own_diagnostics_and_paths()
     assert failures == []
 
 
+def test_compile_text_holds_off_full_collections_and_restores_the_thresholds(monkeypatch):
+    import gc
+
+    from kprlang import compiler
+
+    seen: list[tuple[tuple[int, int, int], bool]] = []
+    real = compiler.check
+    def check(file):
+        seen.append((gc.get_threshold(), gc.isenabled()))
+        return real(file)
+
+    monkeypatch.setattr(compiler, "check", check)
+    text = HEAD + 'task T1 "a" { reward = reach(shape=star) }\nrules h { r1: TM -> T1 }\n'
+    before = gc.get_threshold()
+    assert compile_text(text).program is not None and gc.get_threshold() == before
+    gc.disable()
+    try:
+        assert compile_text(text).program is not None and not gc.isenabled()  # a collector that was off stays off
+    finally:
+        gc.enable()
+    assert seen == [((*before[:2], compiler._NO_FULL_PASS), True), ((*before[:2], compiler._NO_FULL_PASS), False)]
+    monkeypatch.setattr(compiler, "check", lambda file: 1 / 0)
+    with pytest.raises(ZeroDivisionError):  # restored when the front end raises too
+        compile_text(text)
+    assert gc.get_threshold() == before and gc.isenabled()
+
+
 def test_a_parse_inside_a_parse_keeps_both_files_apart(monkeypatch):
     """A parse started while another is running (here from the lexer's comment callback) has its
     own state, and the outer parse resumes with its own file name and comments."""
