@@ -3,18 +3,22 @@
 The grammar (`grammars/kpr.lark`, shipped as package data) is the spec of the syntax; `_ToAst` is the
 one place where the parse tree becomes typed AST nodes.
 
-Reentrant: the LALR parser is built once per process and shared by every call and thread; what one
-parse collects (the file's name for spans, the comments the lexer met) lives in a `_Pass` that
-`parse_text` creates and binds to the `_PASS` context variable for the duration of the call, so
-threads, and a parse started while another is running, each see their own.
+Reentrant: the LALR parser is made once per process (loaded from the user's cache directory when an
+earlier process built it, `_cached_lark`) and shared by every call and thread; what one parse collects
+(the file's name for spans, the comments the lexer met) lives in a `_Pass` that `parse_text` creates
+and binds to the `_PASS` context variable for the duration of the call, so threads, and a parse
+started while another is running, each see their own.
 """
 
 from __future__ import annotations
 
+import hashlib
+import marshal
 import math
 import os
 import re
 import stat
+import sys
 import threading
 import unicodedata
 from contextvars import ContextVar
@@ -23,9 +27,11 @@ from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 
+import lark
 from lark import Lark, Token, Transformer
 from lark.exceptions import UnexpectedCharacters, UnexpectedInput, UnexpectedToken
-from lark.lexer import PatternStr
+from lark.grammar import Rule
+from lark.lexer import PatternStr, TerminalDef
 
 from kprlang import ast
 from kprlang.ast import Span
@@ -86,15 +92,77 @@ _LARK_LOCK = threading.Lock()
 
 
 def _lark() -> Lark:
-    """The parser, built once per process, with `_ToAst` applied during parsing (LALR builds no
-    intermediate tree) and comments handed to `_on_comment`. Neither holds per-parse state."""
+    """The parser, made once per process (`_cached_lark`), with `_ToAst` applied during parsing (LALR
+    builds no intermediate tree) and comments handed to `_on_comment`. Neither holds per-parse state."""
     global _LARK
     if _LARK is None:
-        with _LARK_LOCK:  # two threads' first parses build it once
+        with _LARK_LOCK:  # two threads' first parses make it once
             if _LARK is None:
-                _LARK = Lark(grammar_text(), parser="lalr", lexer="contextual", cache=False,
-                             transformer=_ToAst(), lexer_callbacks={"COMMENT": _on_comment})
+                _LARK = _cached_lark(grammar_text(), _runtime_options())
     return _LARK
+
+
+def _runtime_options() -> dict:
+    """The options of `_lark` that are objects of this process (never stored with the tables)."""
+    return {"transformer": _ToAst(), "lexer_callbacks": {"COMMENT": _on_comment}}
+
+
+# ---- the parser's tables, kept on disk between processes ----------------------------------------
+#
+# Building the parser (lark reads the grammar, then computes its LALR table) took 35 ms of the 0.24 s
+# `kprc check` of the five knowledge files; loading what it built takes 5 ms. It is kept in the
+# user's cache directory, not generated at build time: an editable install and an edited grammar
+# would need a build step to stay in step, a cache keyed by the grammar's text cannot fall out of it.
+
+
+CACHE_FORMAT = 1
+"""The layout of a cache file (`_cached_lark`); a file of another layout is not read."""
+
+
+def _cache_file(grammar: str) -> Path | None:
+    """Where the parser of ``grammar`` is kept: ``kprlang/`` in the user's cache directory
+    (``$XDG_CACHE_HOME``, else ``~/.cache``; ``%LOCALAPPDATA%`` on Windows), named by a digest of the
+    grammar's text, lark's version and the Python that marshals it. None without a home directory."""
+    root = os.environ.get("XDG_CACHE_HOME") or (os.environ.get("LOCALAPPDATA") if os.name == "nt" else None)
+    try:
+        base = Path(root) if root else Path.home() / ".cache"
+    except RuntimeError:  # no home directory to be found
+        return None
+    key = "\0".join((grammar, lark.__version__, sys.implementation.cache_tag, str(marshal.version)))
+    return base / "kprlang" / f"parser-{hashlib.sha256(key.encode()).hexdigest()[:32]}.marshal"
+
+
+def _cached_lark(grammar: str, runtime: dict) -> Lark:
+    """The LALR parser of ``grammar`` with the options ``runtime`` (`_runtime_options`): loaded from
+    `_cache_file` when that holds this grammar built by this lark, else built, and then stored there
+    for the next process.
+
+    The file holds lark's own serialisation of the parser (`Lark.memo_serialize`: dicts, lists,
+    strings and numbers) in `marshal`'s format, that of Python's bytecode caches: no pickle, loading it
+    runs no code. It is loaded as lark's standalone parsers load theirs (`Lark._load_from_dict`), once
+    the grammar text and lark version stored in it are this process's. It is written atomically (a
+    concurrent `kprc check` reads the old file or the whole new one). Any failure to read, load or
+    store it (a damaged file, a read-only or full disk, a lark whose serialisation changed) only
+    means that the parser is built, as without a cache."""
+    path = _cache_file(grammar)
+    if path is not None:
+        try:
+            stored = marshal.loads(path.read_bytes())
+            if stored[:3] == (CACHE_FORMAT, grammar, lark.__version__):
+                return Lark._load_from_dict(stored[3], stored[4], **runtime)
+        except Exception:  # noqa: BLE001 - no cache or an unusable one: built below
+            pass
+    parser = Lark(grammar, parser="lalr", lexer="contextual", cache=False, **runtime)
+    if path is not None:
+        try:
+            from kprlang.files import write_bytes_atomic
+
+            data, memo = parser.memo_serialize([TerminalDef, Rule])
+            data["options"] = {k: v for k, v in data["options"].items() if k not in runtime}
+            write_bytes_atomic(path, marshal.dumps((CACHE_FORMAT, grammar, lark.__version__, data, memo)))
+        except Exception:  # noqa: BLE001 - not stored (unwritable, or unmarshallable): built next time
+            pass
+    return parser
 
 
 class SourceError(Exception):

@@ -191,3 +191,34 @@ def test_fast_parse_matches_lark_on_token_soup(text):
 def test_fast_parse_matches_lark_on_mutated_knowledge(source, data):
     text = _mutate(source, data, cut=6, edits=3)
     assert _same(_fast(text), _reference(text))
+
+
+@pytest.fixture(scope="module")
+def built_and_loaded(tmp_path_factory):
+    """A parser built from the grammar, and the one a next process loads from what it stored."""
+    from kprlang import parser
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("XDG_CACHE_HOME", str(tmp_path_factory.mktemp("cache")))
+        built = parser._cached_lark(parser.grammar_text(), parser._runtime_options())
+        loaded = parser._cached_lark(parser.grammar_text(), parser._runtime_options())
+    assert parser._cache_file(parser.grammar_text()) is not None and loaded is not built
+    return built, loaded
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.data())
+def test_a_parser_loaded_from_the_cache_parses_as_a_built_one(built_and_loaded, data):
+    """Both ways (`_drive` on its tables, lark's own loop), on mutated knowledge files: up to 15 per
+    example, since switching parsers rebuilds `_drive`'s tables."""
+    from kprlang import parser
+
+    n = data.draw(st.integers(1, 15))
+    texts = [_mutate(data.draw(st.sampled_from(KNOWLEDGE)), data, cut=6, edits=3) for _ in range(n)]
+    results = []
+    for p in built_and_loaded:
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(parser, "_LARK", p)
+            results.append([(_fast(t), _reference(t)) for t in texts])
+    built, loaded = results
+    assert all(_same(a[0], b[0]) and _same(a[1], b[1]) and _same(a[0], a[1]) for a, b in zip(built, loaded))
