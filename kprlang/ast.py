@@ -17,8 +17,10 @@ def _node(cls):
 
     A frozen dataclass's own ``__init__`` goes through ``object.__setattr__`` for every field, about
     1 us for a Span against 0.35 us here, and the parser makes some 25 nodes per task. Everything
-    else (frozen, eq, hash, repr, ``replace``, the signature) is the dataclass's."""
-    cls = dataclass(frozen=True, slots=True)(cls)
+    else (frozen, eq, hash, repr, ``replace``, the signature) is the dataclass's; it is asked for no
+    ``__init__`` of its own (``init=False``), which would be compiled only to be replaced (10% of this
+    module's import)."""
+    cls = dataclass(frozen=True, slots=True, init=False)(cls)
     names = [f.name for f in fields(cls)]
     env: dict = {f"_set_{n}": getattr(cls, n).__set__ for n in names}  # the slots' member descriptors
     params = []
