@@ -21,7 +21,7 @@ from kprlang import ast, ir, logic, registry, vocab
 from kprlang.ast import Span
 from kprlang.diagnostics import Diagnostic
 from kprlang.levels import SampleError, draw_subsets
-from kprlang.lower import task_names, to_text, walk
+from kprlang.lower import to_text, walk
 
 SUBSUMPTION_BUDGET = 1 << 30
 """W204 compares every pair of a rule set's formulas over all the k tasks they mention: (n^2 + s) * 2^k
@@ -780,7 +780,7 @@ class _Checker:
         out: list[ir.Formula] = []
         first: dict[str, Span] = {}
         self.formula_names[d.name.value] = first.keys()
-        linted: list[tuple[ast.FormulaDecl, tuple[str, ...]]] = []
+        linted: list[tuple[ast.FormulaDecl, tuple[str, ...], int]] = []  # and its tasks, its size
         for f in d.formulas:
             name = f.name.value
             if name in first:
@@ -788,7 +788,7 @@ class _Checker:
                             f.name.span, f"first declared on line {first[name].line}")
                 continue
             first[name] = f.span
-            variables = _vars(f.expr)
+            variables, size = _occurrences(f.expr)
             names = tuple(dict.fromkeys(v.name for v in variables))
             self.mentioned.update(names)
             undefined = [v for v in variables if v.name not in declared]
@@ -800,56 +800,63 @@ class _Checker:
             if main is not None and main not in names:
                 self.report("W201", f"formula '{name}' does not mention the main task {main}", f.expr.span,
                             f"KPR formulas relate the auxiliary tasks to {main}, as in `{main} -> ...`")
-            # Built by the compiler from checked parts: skip re-validation, it is the hot path of big files.
-            formula = ir.Formula.model_construct(name=name, text=to_text(f.expr), tasks=names, span=f.span)
+            # Validated, as the other models are: with pydantic 2.14 validating (1.9 us) costs less than
+            # the model_construct (3.3 us) that this hot path of big files used before.
+            formula = ir.Formula(name=name, text=to_text(f.expr), tasks=names, span=f.span)
             formula._expr = f.expr
             out.append(formula)
-            linted.append((f, names, _size(f.expr)))
+            linted.append((f, names, size))
         self._logic(linted, main)
         return out
 
     def _logic(self, formulas: list[tuple[ast.FormulaDecl, tuple[str, ...], int]], main: str | None) -> None:
         """E111, W202 and W203 per formula (linear, within `FORMULA_BUDGET` and `FILE_BUDGET`); W204 over
-        pairs within `SUBSUMPTION_BUDGET`."""
+        pairs within `SUBSUMPTION_BUDGET`.
+
+        When W204 can afford all the rule set's formulas, each one's table is made once, over all the
+        rule set's tasks, for both (a formula's value does not depend on the tasks it does not
+        mention, so every lint reads the same from it); otherwise over its own tasks, and W204 makes
+        its own when the formulas left for it fit."""
+        shared = _shared_variables(formulas)
         canonical: dict[tuple[tuple[str, ...], int], ast.FormulaDecl] = {}
-        contingent: list[ast.FormulaDecl] = []
-        sizes: list[int] = []
+        contingent: list[tuple[ast.FormulaDecl, tuple[str, ...], int, int]] = []  # and names, size, table
         for f, names, size in formulas:
             k = len(names)
             cost = size << k if k <= logic.MAX_VARS else None
             if cost is None or cost > FORMULA_BUDGET or cost > self.logic_left:
                 continue
             self.logic_left -= cost
-            variables = tuple(sorted(names))
+            own = tuple(sorted(names))
+            variables = own if shared is None else shared
             t = logic.table(f.expr, variables)
-            if t == logic.full(k):
+            if t == logic.full(len(variables)):
                 self.report("W202", f"formula '{f.name.value}' is a tautology: it holds whatever the tasks do",
                             f.expr.span, "it carries no knowledge about the main task")
                 continue
-            if main in variables and logic.restrict(t, variables, main, True) == 0:
+            if main in names and logic.restrict(t, variables, main, True) == 0:
                 self.report("E111", f"formula '{f.name.value}' cannot hold while {main} holds", f.expr.span,
                             f"under {main} = true it is a contradiction; check the negations")
                 continue
             if t == 0:
                 self.report("E111", f"formula '{f.name.value}' can never hold", f.expr.span)
                 continue
-            key = (variables, t)
+            key = (own, t)  # the same tasks and the same table: equivalent
             if key in canonical:
                 other = canonical[key]
                 self.report("W203", f"formula '{f.name.value}' is equivalent to '{other.name.value}'", f.expr.span,
                             f"'{other.name.value}' is on line {other.span.line}")
                 continue
             canonical[key] = f
-            contingent.append(f)
-            sizes.append(size)
-        variables = tuple(sorted({v for f in contingent for v in task_names(f.expr)}))
-        n, k = len(contingent), len(variables)
-        if n < 2 or k > logic.MAX_VARS or (n * n + sum(sizes)) << k > SUBSUMPTION_BUDGET:
+            contingent.append((f, names, size, t))
+        variables = tuple(sorted({task for _, names, _, _ in contingent for task in names}))
+        n, size = len(contingent), sum(c[2] for c in contingent)
+        if n < 2 or not _subsumption_fits(n, size, len(variables)):
             return
-        tables = [logic.table(f.expr, variables) for f in contingent]
-        for j, fb in enumerate(contingent):
-            for i, fa in enumerate(contingent):
-                if i != j and logic.implies(tables[i], tables[j], k):
+        decls = [c[0] for c in contingent]
+        tables = [logic.table(f.expr, variables) for f in decls] if shared is None else [c[3] for c in contingent]
+        for j, fb in enumerate(decls):
+            for i, fa in enumerate(decls):
+                if i != j and logic.implies(tables[i], tables[j]):
                     self.report("W204", f"formula '{fb.name.value}' is implied by '{fa.name.value}'", fb.expr.span,
                                 f"'{fa.name.value}' (line {fa.span.line}) already says all of it")
                     break
@@ -948,13 +955,29 @@ def _items(value: ast.Value | ast.ListValue) -> tuple[ast.Value, ...]:
     return value.items if isinstance(value, ast.ListValue) else (value,)
 
 
-def _vars(e: ast.Formula) -> list[ast.Var]:
-    """The task occurrences of ``e``, left to right."""
-    return [v for v in walk(e) if isinstance(v, ast.Var)]
+def _occurrences(e: ast.Formula) -> tuple[list[ast.Var], int]:
+    """The task occurrences of ``e``, left to right, and its number of nodes (tasks and operators)."""
+    variables: list[ast.Var] = []
+    size = 0
+    for node in walk(e):
+        size += 1
+        if isinstance(node, ast.Var):
+            variables.append(node)
+    return variables, size
 
 
-def _size(e: ast.Formula) -> int:
-    return sum(1 for _ in walk(e))
+def _subsumption_fits(n: int, size: int, k: int) -> bool:
+    """Whether W204 may compare ``n`` formulas of ``size`` nodes in all over ``k`` tasks
+    (`SUBSUMPTION_BUDGET`)."""
+    return k <= logic.MAX_VARS and (n * n + size) << k <= SUBSUMPTION_BUDGET
+
+
+def _shared_variables(formulas: list[tuple[ast.FormulaDecl, tuple[str, ...], int]]) -> tuple[str, ...] | None:
+    """All the tasks of a rule set's formulas (each with its tasks and size) when W204 can afford to
+    compare them all: `_Checker._logic` then makes each formula's table over these, once for every
+    lint. None otherwise (each table over the formula's own tasks)."""
+    everywhere = tuple(sorted({task for _, names, _ in formulas for task in names}))
+    return everywhere if _subsumption_fits(len(formulas), sum(size for *_, size in formulas), len(everywhere)) else None
 
 
 def check(file: ast.File) -> tuple[ir.Program | None, list[Diagnostic]]:

@@ -87,6 +87,7 @@ def restrict(t: int, variables: tuple[str, ...], name: str, value: bool) -> int:
     return t & (col if value else full(len(variables)) & ~col)
 
 
-def implies(a: int, b: int, k: int) -> bool:
-    """Whether table ``a`` entails table ``b`` (both over the same ``k`` variables)."""
-    return a & ~b & full(k) == 0
+def implies(a: int, b: int) -> bool:
+    """Whether table ``a`` entails table ``b`` (both over the same variables): no row of ``a`` is
+    outside ``b`` (``a`` holds no bit past its rows, so nothing needs masking)."""
+    return a & ~b == 0

@@ -103,16 +103,6 @@ def walk(expr: Formula):
             stack.extend(reversed(e.args))
 
 
-def task_names(expr: Formula) -> tuple[str, ...]:
-    """Distinct task names in order of first appearance."""
-    return tuple(dict.fromkeys(e.name for e in walk(expr) if isinstance(e, Var)))
-
-
-def size(expr: Formula) -> int:
-    """The number of nodes (task occurrences and operators)."""
-    return sum(1 for _ in walk(expr))
-
-
 def to_text(expr: Formula) -> str:
     """The formula in .kpr syntax with the fewest parentheses that keep its structure."""
     out: list[str] = []

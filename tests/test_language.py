@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from kprlang import ast, compile_text, logic
-from kprlang.lower import task_names, to_graph, to_text
+from kprlang.lower import to_graph, to_text
 from kprlang.parser import SourceError, parse_text
 
 HEAD = 'env goalgrid\nmain TM "m" { reward = 10 * reach(color=orange) - 1 }\n'
@@ -58,7 +58,9 @@ def test_graph_of_tm_implies_t1_and_not_t2():
 
 def test_repeated_task_gets_one_leaf_per_occurrence():
     e = _expr("TM -> T1 | (T1 & T2)")
-    assert task_names(e) == ("TM", "T1", "T2")
+    tasks = 'task T1 "a" { reward = reach(shape=star) }\ntask T2 "b" { reward = reach(shape=star) }\n'
+    (formula,) = compile_text(HEAD + tasks + "rules h { r1: TM -> T1 | (T1 & T2) }").program.rule_sets["h"].formulas
+    assert formula.tasks == ("TM", "T1", "T2")  # distinct, in order of first appearance
     assert [d["name"] for _, d in to_graph(e).nodes(data=True)].count("T1") == 2
 
 
@@ -125,6 +127,29 @@ def test_truth_table_matches_brute_force(text):
     for row, values in enumerate(itertools.product([False, True], repeat=len(VARS))):
         env = dict(zip(VARS, reversed(values)))  # bit i of the row is variable i
         assert bool(t >> row & 1) == _brute(e, env)
+
+
+_LINTED = HEAD + "".join(f'task {v} "x" {{ reward = reach(shape=star) }}\n' for v in VARS)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.booleans(), formulas), min_size=1, max_size=7))
+def test_logic_lints_read_the_same_from_shared_tables_as_from_each_formulas_own(drawn):
+    """`_logic` makes a rule set's tables once over all its tasks when W204 can afford them; every
+    diagnostic (E111, W202, W203, W204, and W201 beside them) is the one that tables over each
+    formula's own tasks give. ``True``: the formula is written `TM -> ...`."""
+    from kprlang import check
+
+    body = "\n".join(f"  f{i}: {'TM -> ' if under else ''}{text}" for i, (under, text) in enumerate(drawn))
+    text = _LINTED + f"rules h {{\n{body}\n}}\n"
+
+    def diagnostics():
+        return [(d.code, d.span.line, d.message) for d in compile_text(text).diagnostics]
+
+    shared = diagnostics()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(check, "_shared_variables", lambda formulas: None)
+        assert diagnostics() == shared
 
 
 def test_variable_columns_are_the_rows_where_the_variable_is_true():
