@@ -2,9 +2,9 @@
 
 Every file is written atomically; the figures are matplotlib (Agg) PNGs:
 
-* ``fig4_bc.png``: each method's return, benign (figure 4 B) and under the study's attack at its eps
-  with ``target = main`` (figure 4 C);
-* ``fig4_de.png``: KPR's return per knowledge level, benign and attacked (figure 4 D/E);
+* ``fig4_bc.png``: each method's return, benign (figure 4 B) and under the study's first attack at its
+  eps with ``target = main`` (figure 4 C; an experiment without that target: its first one);
+* ``fig4_de.png``: KPR's return per knowledge level, benign and attacked so (figure 4 D/E);
 * ``return_vs_eps_<attack>_<target>.png``: normalised return of every method against eps (the raw
   return where normalisation is undefined);
 * ``flip_rate_<target>.png``: the fraction of decisions each attack changed, per method, at the study's eps;
@@ -154,11 +154,17 @@ def _aggregate_table(results: Results, target: str) -> str:
     return "\n".join(lines)
 
 
+def figure_target(exp: ir.Experiment) -> str:
+    """The target of figure 4 and the levels table: the paper's ``main`` where the experiment has it,
+    else its first."""
+    return "main" if "main" in exp.targets else exp.targets[0]
+
+
 def _levels_table(results: Results, program: ir.Program) -> str:
-    """KPR per knowledge level: its draws, benign and each attack at the study's eps (target main)."""
+    """KPR per knowledge level: its draws, benign and each attack at the study's eps (`figure_target`)."""
     exp = program.experiment
     text = _cell_text(results)
-    conds = [("none", None)] + [(a, "main") for a in exp.attacks]
+    conds = [("none", None)] + [(a, figure_target(exp)) for a in exp.attacks]
     head = ["level", "draws", "formulas / tasks per draw"] + [
         "benign" if a == "none" else attack_name(a) for a, _ in conds]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -276,7 +282,8 @@ def _markdown(results: Results, program: ir.Program) -> str:
                       f"Episodes in which it happened: {ADAPTERS[results.env].failure_modes.get(mode, mode)}.", "",
                       failure_table(results, mode, target, exp.attacks, exp.eps)]
     parts += ["", "## Knowledge levels (figure 4 D/E)", "",
-              f"KPR per level, benign and under each attack at eps = {exp.eps:g} with target = main.", "",
+              f"KPR per level, benign and under each attack at eps = {exp.eps:g} with target = "
+              f"{figure_target(exp)}.", "",
               _levels_table(results, program)]
     for target in exp.targets:
         for attack in exp.attacks:
@@ -358,7 +365,7 @@ def _figures(results: Results, program: ir.Program) -> dict[str, bytes]:
     import matplotlib.pyplot as plt
 
     exp = program.experiment
-    attack, target = exp.attacks[0], exp.targets[0]
+    attack, target = exp.attacks[0], figure_target(exp)
     summary = results.summary
     rows = _one_row(results)
     seeds = len(results.seeds) > 1
@@ -394,7 +401,7 @@ def _figures(results: Results, program: ir.Program) -> dict[str, bytes]:
     out: dict[str, bytes] = {}
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
-    for ax, data, title in ((axes[0], benign, "B. benign"), (axes[1], hit, f"C. {attack_name(attack)} eps={exp.eps:g}")):
+    for ax, data, title in ((axes[0], benign, "B. benign"), (axes[1], hit, f"C. {attack_name(attack)} eps={exp.eps:g}, target = {target}")):
         bars(ax, list(data.values()), list(data))
         ax.set_title(title)
         baseline(ax)
@@ -407,12 +414,12 @@ def _figures(results: Results, program: ir.Program) -> dict[str, bytes]:
     fig, axes = plt.subplots(1, 2, figsize=(9, 4), sharey=True)
     for ax, cond, title in ((axes[0], "none", "D. benign"), (axes[1], attack, f"E. {attack_name(attack)} eps={exp.eps:g}")):
         cells = [next(c for c in summary if c.method == "kpr" and c.level == name and c.attack == cond
-                      and (cond == "none" or (c.target == "main" and c.eps == exp.eps))) for name in levels]
+                      and (cond == "none" or (c.target == target and c.eps == exp.eps))) for name in levels]
         bars(ax, cells, levels)
         for i, c in enumerate(cells):  # each draw of a sampled level (its mean over seeds)
             if c.draw_means:
                 ax.scatter([i] * len(c.draw_means), c.draw_means, color="black", s=12, zorder=3)
-        ax.set_title(title + ("" if cond == "none" else ", target = main"))
+        ax.set_title(title + ("" if cond == "none" else f", target = {target}"))
         ax.set_xlabel("knowledge level")
     axes[0].set_ylabel("KPR " + ylabel + " (dots: draws)")
     out["fig4_de.png"] = _png(fig)

@@ -57,3 +57,25 @@ def test_kprc_table_reads_run_directories(tmp_path, capsys):
     assert "## target = main" in text and "## target = self" in text and "spaceinvaders smoke" in text
     assert kprc(["table", str(tmp_path / "nowhere")]) == 2
     assert "nowhere/results.json: cannot read it" in capsys.readouterr().err
+
+
+def test_report_of_an_experiment_without_target_main_uses_its_own_target(tmp_path):
+    """Figure 4 and the levels table read `target = main` where the experiment has it, else its first
+    target (a study of `targets = [self]` alone once ended in a StopIteration from the figures)."""
+    from kprlang.compiler import compile_text
+    from runtime.report import write_report
+
+    program = compile_text(
+        'env goalgrid\nmain TM "m" { reward = 10 * reach(color=orange) - 1 }\n'
+        'task T1 "a" { reward = 10 * reach(shape=star) - 1 }\nrules high { r1: TM -> T1 }\n'
+        "experiment { attacks = [fgsm]\n eps = 0.01\n targets = [self] }\n", str(tmp_path / "self.kpr")).program
+    rows = [_row("main", "none", 8.0), _row("main", "fgsm", 2.0, "self"),
+            _row("kpr", "none", 7.0, level="high"), _row("kpr", "fgsm", 5.0, "self", "high")]
+    summary, aggregates = summarise(rows, 0.01, ["fgsm"], ["self"])
+    results = Results(program=str(program.path), env="goalgrid", budget="smoke", seed=0, seeds=(0,), device="cpu",
+                      episodes=2, ensemble_size=5, random_return=0.0, rows=tuple(rows), summary=summary,
+                      aggregates=aggregates, timings={}, training={}, machine={})
+    write_report(results, program, tmp_path, {})
+    report = (tmp_path / "report.md").read_text()
+    assert "with target = self." in report
+    assert (tmp_path / "figures" / "fig4_de.png").stat().st_size > 0
