@@ -13,6 +13,9 @@ from kprlang.diagnostics import render_text
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    if args.ray_address is not None and args.executor != "ray":
+        print("kprc run: --ray-address names a Ray cluster; it needs --executor ray", file=sys.stderr)
+        return 2
     result = compile_file(args.file)
     if result.program is None:
         for d in result.diagnostics:
@@ -21,14 +24,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     for d in result.warnings:
         print(render_text(d, result.source), file=sys.stderr)
     try:
-        from runtime.study import RunError, run_study  # the torch import happens here
+        from runtime.study import Executor, RunError, run_study  # the torch import happens here
     except ImportError as e:
         print(f"kprc run: the runtime's dependencies are not installed ({e}); install them with "
               "`pip install 'kprlang[run]'`", file=sys.stderr)
         return 2
     try:
         run_study(result.program, out=args.out, budget=args.budget, seed=args.seed, device=args.device,
-                  episodes=args.episodes, progress=not args.no_progress, seeds=args.seeds)
+                  episodes=args.episodes, progress=not args.no_progress, seeds=args.seeds,
+                  executor=Executor(kind=args.executor, address=args.ray_address))
     except RunError as e:
         print(f"kprc run: {e}", file=sys.stderr)
         return 1
@@ -96,6 +100,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     u.add_argument("--device", default="auto", help="torch device: auto (cuda when present), cpu, cuda, cuda:1 ...")
     u.add_argument("--episodes", type=int, default=None, help="evaluation episodes per condition (override)")
     u.add_argument("--no-progress", action="store_true", help="no progress output on the console")
+    u.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="where the jobs run: local processes (default), or one Ray task per job (`pip install "
+                   "'kprlang[ray]'`)")
+    u.add_argument("--ray-address", metavar="ADDR", default=None,
+                   help="with --executor ray: the cluster to join (auto, ray://HOST:10001, HOST:6379; default: "
+                   "start a local one)")
     u.set_defaults(func=cmd_run)
 
     t = sub.add_parser("table", help="the paper's table 1 over finished runs (one per game)",

@@ -4,6 +4,11 @@ cores while every result stays a pure function of its job.
 What every job of a batch shares (the fusion data, the evaluated deciders) is the batch's *context*, a
 typed object (`runtime.study.models.FitContext`, `runtime.study.evaluation.EvalContext`): sent once per
 worker, not once per job, and read there with `worker_context`.
+
+Where the jobs run is the run's `Executor`, chosen once (`StudyPlan.executor`, ``kprc run --executor``):
+the local pool below (the default), or one Ray task per job on a cluster (`runtime.ray_executor`,
+imported only then). Either way a job is the same pure function of its inputs, so the artifacts and
+the results are the same.
 """
 
 from __future__ import annotations
@@ -14,7 +19,8 @@ import sys
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from typing import Any, Callable, Sequence, TypeVar
+from dataclasses import dataclass
+from typing import Any, Callable, Literal, Sequence, TypeVar
 
 import torch
 import torch.multiprocessing
@@ -23,6 +29,23 @@ J = TypeVar("J")
 R = TypeVar("R")
 
 _CONTEXT: list[Any] = [None]
+
+
+@dataclass(frozen=True)
+class Executor:
+    """Where a run's parallel jobs run: chosen once per run and the same for every batch."""
+
+    kind: Literal["local", "ray"] = "local"
+    """``local``: spawned processes on this machine, ``workers`` of them; ``ray``: one Ray task per job,
+    as many at once as the cluster has CPUs (`runtime.ray_executor`)."""
+    address: str | None = None
+    """The Ray cluster to join (``auto``, ``ray://host:10001``, ``host:6379``); None starts a local one."""
+    gpus_per_job: float = 0.0
+    """The GPU share each Ray task asks for (`runtime.study.plan.make_plan` sets it when the study's
+    device is cuda)."""
+
+
+LOCAL = Executor()
 
 
 def worker_context() -> Any:
@@ -39,7 +62,7 @@ def _exit_with(parent: int) -> None:
     os._exit(1)
 
 
-def _init(context: bytes | Any, import_paths: Sequence[str], worker: bool = False) -> None:
+def init_worker(context: bytes | Any, import_paths: Sequence[str], worker: bool = False) -> None:
     """Set up a worker: one torch thread, ``import_paths`` on ``sys.path`` (for `rule(...)` policies),
     then the context (unpickled only after the paths are there); a worker process also watches its
     parent (`_exit_with`)."""
@@ -53,12 +76,18 @@ def _init(context: bytes | Any, import_paths: Sequence[str], worker: bool = Fals
 
 
 def run_parallel(fn: Callable[[J], R], jobs: Sequence[J], workers: int, on_done: Callable[[J, R], None],
-                 context: Any = None, import_paths: Sequence[str] = ()) -> None:
-    """Call ``fn`` on every job (``workers`` processes; in this process when 1 or one job) and hand
-    each result to ``on_done`` as soon as it is ready (so a killed run keeps every finished job's
-    artifact). ``fn`` must be module-level; it reads ``context`` through `worker_context`."""
+                 context: Any = None, import_paths: Sequence[str] = (), executor: Executor = LOCAL) -> None:
+    """Call ``fn`` on every job (``workers`` processes; in this process when 1 or one job; on Ray, one
+    task per job whatever ``workers``) and hand each result to ``on_done`` as soon as it is ready (so a
+    killed run keeps every finished job's artifact). ``fn`` must be module-level; it reads ``context``
+    through `worker_context`."""
+    if executor.kind == "ray":
+        from runtime.ray_executor import run_on_ray  # Ray is imported only by a run that asks for it
+
+        run_on_ray(fn, jobs, on_done, context, import_paths, executor)
+        return
     if workers <= 1 or len(jobs) <= 1:
-        _init(context, import_paths)  # in this process: the context as it is, on its device
+        init_worker(context, import_paths)  # in this process: the context as it is, on its device
         try:
             for job in jobs:
                 on_done(job, fn(job))
@@ -66,7 +95,7 @@ def run_parallel(fn: Callable[[J], R], jobs: Sequence[J], workers: int, on_done:
             _CONTEXT[0] = None
         return
     spawn = torch.multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=spawn, initializer=_init,
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=spawn, initializer=init_worker,
                              initargs=(pickle.dumps(context), list(import_paths), True)) as pool:
         futures = {pool.submit(fn, job): job for job in jobs}
         for future in as_completed(futures):

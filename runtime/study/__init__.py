@@ -27,6 +27,7 @@ from kprlang import ir
 from runtime.bind import RuleError
 from runtime.budgets import Budget
 from runtime.logs import Stages, log, open_run_log
+from runtime.parallel import LOCAL, Executor
 from runtime.report import write_report
 from runtime.results import Results
 from runtime.stats import summarise
@@ -51,15 +52,15 @@ def _training_figures(meta: dict) -> dict:
 
 def run_study(program: ir.Program, out: str | Path | None = None, budget: str | Budget | None = None,
               seed: int | None = None, device: str = "auto", episodes: int | None = None,
-              progress: bool = True, seeds: tuple[int, ...] | None = None) -> Results:
+              progress: bool = True, seeds: tuple[int, ...] | None = None, executor: Executor = LOCAL) -> Results:
     """Run the study ``program`` describes and write its report; returns the results.
 
     Each study seed is a whole replicate (policies, fusion data and models, evaluation), its artifacts
     keyed by the seed, so a run whose seeds overlap another's reuses them. Results do not depend on the
     thread count: torch runs on one thread here (restored afterwards) and the jobs run in parallel
-    processes of one thread each.
+    processes of one thread each, on this machine or as Ray tasks (``executor``, `runtime.parallel.Executor`).
     """
-    plan = make_plan(program, out, budget, seed, device, episodes, progress, seeds)
+    plan = make_plan(program, out, budget, seed, device, episodes, progress, seeds, executor)
     source = run_source(plan)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -110,4 +111,4 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
         torch.set_num_threads(threads)
 
 
-__all__ = ["RunError", "run_study"]
+__all__ = ["Executor", "RunError", "run_study"]

@@ -131,7 +131,7 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
         # Cheapest first (an attacked target = self cell of a fused method queries every member's network).
         order = sorted(todo.values(), key=lambda c: (plan.budget.attacks.forwards(c.attack), c.target == "self"))
         run_parallel(_evaluate, order, plan.budget.train_workers if plan.device == "cpu" else 1,
-                     evaluated, context, plan.import_paths)
+                     evaluated, context, plan.import_paths, plan.executor)
 
     main_benign = stats[cells[0].artifact.path]["mean"]
     span = main_benign - random_stats.mean

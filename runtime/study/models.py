@@ -237,7 +237,8 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
         context = FitContext(aux_probs=data.aux_probs, z=encoder.z, targets=data.targets,
                              attacked=attacked_states(plan, policies, data, encoder) if any(j.attacked for j in todo)
                              else None)
-        run_parallel(_fit, todo, b.train_workers if device == "cpu" else 1, fitted, context)
+        run_parallel(_fit, todo, b.train_workers if device == "cpu" else 1, fitted, context,
+                     executor=plan.executor)
     for job in fits:
         freeze(job.model.to(device))
     return built.methods, training

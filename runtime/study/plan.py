@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import importlib.util
 import logging
 import os
 import platform
@@ -19,6 +20,7 @@ from runtime.budgets import FAMILIES, Budget
 from runtime.envs import ADAPTERS, EnvAdapter, to_unit_float
 from runtime.envs.base import RunError
 from runtime.envs.user import UserEnvAdapter, budget_family
+from runtime.parallel import LOCAL, Executor
 from runtime.results import RunSource
 from runtime.store import ArtifactStore, derive_seed, stable_hash
 
@@ -30,6 +32,10 @@ MAX_EPISODES = 10_000_000
 MAX_SEED = 2**31 - 2
 MAX_SEEDS = 100
 """Study seeds a run may hold (each is a whole replicate: every policy, fusion model and cell)."""
+
+RAY_GPU_SHARE = 0.25
+"""The GPU share a Ray task asks for when the study's device is cuda: a learner of this runtime's
+networks uses a fraction of a GPU, so four jobs share one."""
 
 
 
@@ -56,6 +62,8 @@ class StudyPlan:
     aux_names: tuple[str, ...]
     """The auxiliary tasks any level uses, in declaration order."""
     progress: bool
+    executor: Executor = LOCAL
+    """Where every parallel job of the run goes (`runtime.parallel.run_parallel`)."""
 
     @property
     def exp(self) -> ir.Experiment:
@@ -172,8 +180,19 @@ def study_seeds(exp: ir.Experiment, budget: Budget, seed: int | None, seeds: tup
     return chosen
 
 
+def _executor(executor: Executor, device: str) -> Executor:
+    """The run's executor, checked: Ray installed where it is asked for, and its tasks asking for a GPU
+    share when the study computes on cuda."""
+    if executor.kind != "ray":
+        return executor
+    if importlib.util.find_spec("ray") is None:
+        raise RunError("--executor ray: Ray is not installed; install it with `pip install 'kprlang[ray]'`")
+    return dataclasses.replace(executor, gpus_per_job=RAY_GPU_SHARE) if device.startswith("cuda") else executor
+
+
 def make_plan(program: ir.Program, out: str | Path | None, budget: str | Budget | None, seed: int | None,
-              device: str, episodes: int | None, progress: bool, seeds: tuple[int, ...] | None = None) -> StudyPlan:
+              device: str, episodes: int | None, progress: bool, seeds: tuple[int, ...] | None = None,
+              executor: Executor = LOCAL) -> StudyPlan:
     exp = program.experiment
     adapter, b = _adapter(program, budget or exp.budget)
     if seed is not None and not 0 <= seed <= MAX_SEED:
@@ -186,7 +205,10 @@ def make_plan(program: ir.Program, out: str | Path | None, budget: str | Budget 
         raise RunError(f"{program.path}: no rule set to evaluate: declare `rules NAME {{ ... }}`")
     n_eval = episodes or b.eval_episodes or exp.episodes or (program.env.vocab or registry.ENVIRONMENTS[program.env.name]).paper_episodes
     run_dir = Path(out) if out is not None else Path("runs") / f"{program.path.stem}-{b.name}"
+    if executor.kind == "ray":  # a task writes its policy there: the same path on every node
+        run_dir = run_dir.resolve()
+    resolved = resolve_device(device)
     aux_names = tuple(t for t in program.tasks if any(t in rs.tasks for rs in levels))
     return StudyPlan(program=program, budget=b, seed=chosen[0], seeds=chosen, run_dir=run_dir, store=ArtifactStore(run_dir),
-                     device=resolve_device(device), adapter=adapter, n_eval=n_eval, levels=levels,
-                     aux_names=aux_names, progress=progress)
+                     device=resolved, adapter=adapter, n_eval=n_eval, levels=levels,
+                     aux_names=aux_names, progress=progress, executor=_executor(executor, resolved))

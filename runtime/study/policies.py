@@ -157,7 +157,7 @@ def _train_missing(plan: StudyPlan, jobs: list[TrainJob]) -> None:
     todo.sort(key=lambda j: j.adversarial is None)  # the longest (~5x a plain policy) first: no idle worker at the end
     with Progress(len(todo), "training policies", plan.progress) as progress:
         run_parallel(_train, todo, plan.budget.train_workers, lambda job, _: progress.update(job.task),
-                     import_paths=plan.import_paths)
+                     import_paths=plan.import_paths, executor=plan.executor)
 
 
 def _train_return(policy: BoundPolicy) -> float:

@@ -1,0 +1,106 @@
+"""The Ray executor (``kprc run --executor ray``): every job of a batch as one Ray task on a cluster.
+
+`runtime.parallel.run_parallel` hands a batch here when the run's `Executor` is ``ray``; this module is
+the only one that imports Ray, and only then. A job runs as it does in a local worker:
+
+* one task per job, ``num_cpus=1`` (and the executor's ``gpus_per_job`` when the study's device is
+  cuda), set up by `runtime.parallel.init_worker` (one torch thread, the import paths on ``sys.path``);
+* the batch's context is put in Ray's object store once (`ray.put`) and unpickled once per worker
+  process, after the import paths are set; the function and the job are unpickled there too, as a
+  spawned local worker does;
+* a worker lost mid-job (killed, out of memory, its node gone) is retried up to `MAX_RETRIES` times;
+  an exception the job raises is not retried: it reaches the caller as it would locally;
+* results reach ``on_done`` in the order they finish (`ray.wait`), in the driver, which writes the
+  evaluated cells and fitted models; a trained policy is written by its task, so the run directory
+  must be reachable at the same path from every node (README, "Running a study on Ray").
+
+The run log gets a line per job naming the artifact it made and the node that ran it.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import socket
+import uuid
+from typing import Any, Callable, Sequence, TypeVar
+
+import ray
+
+from runtime.envs.base import RunError
+from runtime.logs import log
+from runtime.parallel import Executor, init_worker, worker_context
+
+J = TypeVar("J")
+R = TypeVar("R")
+
+MAX_RETRIES = 3
+"""Times a job is retried after losing its worker process (a job's own exception is never retried)."""
+
+_BATCH: dict[str, Any] = {}
+"""In a Ray worker process: the id of the batch whose context it holds, and that context."""
+
+
+@ray.remote(num_cpus=1, max_retries=MAX_RETRIES, retry_exceptions=False)
+def _run_job(batch: str, context: list[ray.ObjectRef], import_paths: list[str], call: bytes) -> tuple[Any, str]:
+    """Ray task: one job of the batch ``batch``; returns its result and the node that computed it.
+    ``context`` holds the reference in a list so that Ray hands it over unresolved: it is fetched and
+    unpickled only when this worker has not seen the batch, and after the import paths are set."""
+    if batch in _BATCH:
+        init_worker(_BATCH[batch], import_paths)
+    else:
+        init_worker(ray.get(context[0]), import_paths)
+        _BATCH.clear()
+        _BATCH[batch] = worker_context()
+    fn, job = pickle.loads(call)
+    node = f"{socket.gethostname()} (Ray node {ray.get_runtime_context().get_node_id()[:12]}, pid {os.getpid()})"
+    return fn(job), node
+
+
+def _label(job: object) -> str:
+    """What the run log calls a job: the file name of the artifact a study's job makes, else its repr."""
+    artifact = getattr(job, "artifact", None)
+    return artifact.path.name if artifact is not None else repr(job)
+
+
+def connect(executor: Executor) -> None:
+    """Join the executor's cluster (start a local one when it names none), once per process; the run log
+    gets the cluster's size and, when Ray serves one, the dashboard's address."""
+    if ray.is_initialized():
+        return
+    try:
+        info = ray.init(address=executor.address)
+    except (ConnectionError, RuntimeError, ValueError) as e:
+        raise RunError(f"--ray-address {executor.address}: cannot join the Ray cluster: {e}") from None
+    resources = ray.cluster_resources()
+    log.info("Ray: %d node(s), %g CPUs, %g GPUs%s", len([n for n in ray.nodes() if n["Alive"]]),
+             resources.get("CPU", 0), resources.get("GPU", 0),
+             f", dashboard http://{info.dashboard_url}" if info.dashboard_url else "")
+
+
+def run_on_ray(fn: Callable[[J], R], jobs: Sequence[J], on_done: Callable[[J, R], None], context: Any,
+               import_paths: Sequence[str], executor: Executor) -> None:
+    """`runtime.parallel.run_parallel` on the executor's Ray cluster: one task per job, each result to
+    ``on_done`` as it finishes; what is still pending when one fails (or the driver is interrupted) is
+    cancelled."""
+    if not jobs:
+        return
+    connect(executor)
+    batch, shared = uuid.uuid4().hex, ray.put(pickle.dumps(context))
+    task = _run_job.options(num_gpus=executor.gpus_per_job) if executor.gpus_per_job else _run_job
+    pending = {task.remote(batch, [shared], list(import_paths), pickle.dumps((fn, job))): job for job in jobs}
+    try:
+        while pending:
+            [ready], _ = ray.wait(list(pending), num_returns=1)
+            job = pending.pop(ready)
+            try:
+                result, node = ray.get(ready)
+            except ray.exceptions.RayTaskError as e:  # the job's own exception, as a local run raises it
+                raise e.cause from e
+            except ray.exceptions.RayError as e:  # its worker or node lost more than MAX_RETRIES times
+                raise RunError(f"{_label(job)}: the Ray task failed {MAX_RETRIES + 1} times: {e}") from None
+            log.info("job %s ran on %s", _label(job), node)
+            on_done(job, result)
+    finally:
+        for ref in pending:
+            ray.cancel(ref)
