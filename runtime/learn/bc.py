@@ -44,7 +44,7 @@ from gymnasium import spaces
 from torch import nn
 
 from runtime.envs import to_unit_float
-from runtime.learn.dqn import Log, MakeEnv
+from runtime.learn.dqn import MakeEnv
 from runtime.policies import build_network
 
 
@@ -183,11 +183,10 @@ def greedy_actor(q_network: nn.Module, space: spaces.Box, device: str = "cpu") -
     return act
 
 
-def pretrain(spec: dict[str, Any], make_env: MakeEnv, config: BCConfig, seed: int, device: str = "cpu",
-             log: Log | None = None) -> tuple[nn.Module, Demonstrations, dict[str, Any]]:
+def pretrain(spec: dict[str, Any], make_env: MakeEnv, config: BCConfig, seed: int, device: str = "cpu"
+             ) -> tuple[nn.Module, Demonstrations, dict[str, Any]]:
     """Record the expert's demonstrations of ``make_env``'s task (their own generator, from ``seed``),
     fit a fresh Q-network of ``spec`` to them with J_BC, then run the DAgger rounds (module docstring).
-    ``log`` receives a row per fitting phase (``bc/loss``, ``bc/accuracy``, ``bc/states``).
 
     Returns the network (eval mode), every labelled state (for the refinement's `DemonstrationLoss`)
     and an info dict: ``accuracy`` (on every labelled state), ``clone_success`` (the fraction of each
@@ -218,9 +217,6 @@ def pretrain(spec: dict[str, Any], make_env: MakeEnv, config: BCConfig, seed: in
             optimizer.step()
         updates += steps
         q_network.eval()
-        if log is not None:
-            log(updates, {"bc/loss": float(loss.detach()), "bc/accuracy": objective.accuracy(q_network),
-                          "bc/states": float(len(demos))})
         return float(loss.detach())
 
     loss = fit(config.updates)
