@@ -118,17 +118,23 @@ def _runtime_options() -> dict:
 CACHE_FORMAT = 1
 """The layout of a cache file (`_cached_lark`); a file of another layout is not read."""
 
+BUILD_OPTIONS = {"parser": "lalr", "lexer": "contextual"}
+"""The options `_lark`'s tables are built with: part of the cache file's name (`_cache_file`), so that
+a parser built with other options is never loaded in their place."""
+
 
 def _cache_file(grammar: str) -> Path | None:
     """Where the parser of ``grammar`` is kept: ``kprlang/`` in the user's cache directory
     (``$XDG_CACHE_HOME``, else ``~/.cache``; ``%LOCALAPPDATA%`` on Windows), named by a digest of the
-    grammar's text, lark's version and the Python that marshals it. None without a home directory."""
+    grammar's text, the build options, lark's version and the Python that marshals it. None without a
+    home directory."""
     root = os.environ.get("XDG_CACHE_HOME") or (os.environ.get("LOCALAPPDATA") if os.name == "nt" else None)
     try:
         base = Path(root) if root else Path.home() / ".cache"
     except RuntimeError:  # no home directory to be found
         return None
-    key = "\0".join((grammar, lark.__version__, sys.implementation.cache_tag, str(marshal.version)))
+    key = "\0".join((grammar, repr(sorted(BUILD_OPTIONS.items())), lark.__version__, sys.implementation.cache_tag,
+                     str(marshal.version)))
     return base / "kprlang" / f"parser-{hashlib.sha256(key.encode()).hexdigest()[:32]}.marshal"
 
 
@@ -152,7 +158,7 @@ def _cached_lark(grammar: str, runtime: dict) -> Lark:
                 return Lark._load_from_dict(stored[3], stored[4], **runtime)
         except Exception:  # noqa: BLE001 - no cache or an unusable one: built below
             pass
-    parser = Lark(grammar, parser="lalr", lexer="contextual", cache=False, **runtime)
+    parser = Lark(grammar, cache=False, **BUILD_OPTIONS, **runtime)
     if path is not None:
         try:
             from kprlang.files import write_bytes_atomic

@@ -52,6 +52,12 @@ def test_the_file_is_named_by_the_grammar_and_lark_version(cache_home, monkeypat
     assert _cache_file(grammar) != first
 
 
+def test_a_parser_built_with_other_options_has_another_file(cache_home, monkeypatch):
+    first = _cache_file(grammar_text())
+    monkeypatch.setattr(parser, "BUILD_OPTIONS", {**parser.BUILD_OPTIONS, "lexer": "basic"})
+    assert _cache_file(grammar_text()) != first
+
+
 @pytest.mark.parametrize("content", [b"", b"garbage", b"\xe9" * 1000, "ok"])
 def test_a_damaged_or_foreign_file_is_rebuilt_and_replaced(cache_home, content):
     grammar = grammar_text()
