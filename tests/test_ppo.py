@@ -4,14 +4,16 @@ small gridworld, exact resume from a checkpoint, adversarial training inside the
 import math
 
 import numpy as np
+import gymnasium
 import pytest
 import torch
 
 from runtime.attacks import AttackSettings
+from runtime.envs import storage_high, to_unit_float
 from runtime.envs.goalgrid import MAIN_REWARD, GoalGridAdapter, GoalGridBatch
 from runtime.evaluate import RandomDecider, run_episodes
 from runtime.learn.adversarial import AdversarialConfig, UnionAdversary
-from runtime.learn.ppo import ActorCritic, PPOConfig, gae, learning_dones, policy_loss, train_ppo, value_loss
+from runtime.learn.ppo import ActorCritic, PPOConfig, gae, learning_dones, minibatch_obs, policy_loss, train_ppo, value_loss
 from runtime.policies import build_network
 
 SIZE = 5
@@ -77,6 +79,21 @@ def test_orthogonal_init_and_the_shared_trunk():
         w = layer.weight.detach().flatten(1)  # (out, in * k * k): rows orthogonal, each of norm `gain`
         assert torch.allclose(w @ w.T, gain**2 * torch.eye(len(w)), atol=1e-4 * max(1.0, gain**2))
         assert not layer.bias.any()
+
+
+def test_minibatch_obs_is_the_stored_rows_divided_once():
+    """The learner's minibatch input: the rows of the uint8 rollout, divided by 255 exactly as
+    `to_unit_float` does (bit for bit), in channels-last layout for a conv net; vectors pass as rows."""
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, size=(64, 4, 12, 12), dtype=np.uint8)
+    space = gymnasium.spaces.Box(0, 255, shape=frames.shape[1:], dtype=np.uint8)
+    idx = rng.permutation(64)[:16]
+    x = minibatch_obs(torch.from_numpy(frames), torch.from_numpy(idx), storage_high(space), True, "cpu")
+    assert x.dtype == torch.float32 and x.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(x, to_unit_float(frames[idx], space))
+    vectors = rng.normal(size=(10, 3)).astype(np.float32)
+    v = minibatch_obs(torch.from_numpy(vectors), torch.tensor([3, 1]), None, True, "cpu")
+    assert torch.equal(v, torch.from_numpy(vectors[[3, 1]]))
 
 
 class SampledPolicy:
