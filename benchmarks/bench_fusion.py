@@ -8,7 +8,9 @@ frames), the state latent from the VAE the study fits (`MLPVAE`, 16-d; Atari: ap
 ``kpr no state`` is the same without the VAE (the ablation). All paths run in the same process, one
 thread, inference mode, interleaved; each figure is the median over repeats of the mean time of a few
 calls, divided by the batch size. Target: KPR / aux <= 1.25 (fusion adds at most 25%). Weights are
-untrained: the cost does not depend on them.
+untrained: the cost does not depend on them. The multiply-accumulates of the aux policies and of the
+VAE's embedding are printed too: their sum over the aux policies' alone bounds the ratio from below
+whatever the kernels (appendix E's image encoder, 32-64-128-256-512 convolutions, is several Nature CNNs).
 
 Run from the repository root: ``python -m benchmarks.bench_fusion [--env roadrunner] [--repeats N]``.
 """
@@ -42,6 +44,27 @@ def time_ms(fn: Callable[[], object], inner: int) -> float:
     for _ in range(inner):
         fn()
     return (time.perf_counter() - start) * 1e3 / inner
+
+
+def macs(fn: Callable[[], object], modules: list[torch.nn.Module]) -> int:
+    """Multiply-accumulates of the convolutions and linear layers inside ``modules`` during one call of
+    ``fn`` (per call, whatever the batch: divide by it)."""
+    total = [0]
+
+    def count(layer: torch.nn.Module, inputs: tuple[Tensor, ...], out: Tensor) -> None:
+        if isinstance(layer, torch.nn.Conv2d):
+            total[0] += out.numel() * (layer.in_channels // layer.groups) * layer.kernel_size[0] * layer.kernel_size[1]
+        elif isinstance(layer, torch.nn.Linear):
+            total[0] += out.numel() * layer.in_features
+
+    hooks = [m.register_forward_hook(count) for module in modules for m in module.modules()
+             if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear))]
+    try:
+        fn()
+    finally:
+        for hook in hooks:
+            hook.remove()
+    return total[0]
 
 
 def main() -> None:
@@ -96,6 +119,11 @@ def main() -> None:
                 "  KPRNet": lambda: net(probs, z),
                 "  vote": lambda: vote(logits.softmax(dim=-1)),
             }
+            if batch == 1:  # the arithmetic floor of the ratio: what the state node adds at best
+                aux_macs, vae_macs = macs(lambda: aux_forward(obs), policies), macs(lambda: vae.embed(obs), [vae])
+                print(f"multiply-accumulates per decision: aux policies {aux_macs / 1e6:.1f}M "
+                      f"({aux_macs / len(policies) / 1e6:.1f}M each), VAE embedding {vae_macs / 1e6:.1f}M: "
+                      f"kpr/aux >= {(aux_macs + vae_macs) / aux_macs:.2f} on arithmetic alone")
             inner = 20 if batch == 1 else 1
             for fn in paths.values():  # warm-up
                 time_ms(fn, 3 * inner)
