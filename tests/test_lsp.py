@@ -411,3 +411,20 @@ def test_without_pygls_a_clear_error(monkeypatch, capsys):
     monkeypatch.delitem(sys.modules, "kprlang.lsp", raising=False)
     assert main(["lsp"]) == 2
     assert "install `kprlang[lsp]`" in capsys.readouterr().err
+
+
+def test_completion_scanner_knows_every_declaration_keyword_of_the_grammar():
+    """The completion scanner starts a declaration at the keywords that open one of the grammar's
+    top-level items (``_item``'s alternatives): a new declaration keyword in grammars/kpr.lark must
+    reach it."""
+    from lark import Lark
+
+    from kprlang.lsp import _DECLARATIONS
+    from kprlang.parser import grammar_text
+
+    lark = Lark(grammar_text(), parser="lalr")
+    terminals = {t.name: t.pattern.value for t in lark.terminals}
+    items = {r.expansion[0].name for r in lark.rules if r.origin.name == "_item"}
+    first = {terminals[r.expansion[0].name] for r in lark.rules
+             if r.origin.name in items and r.expansion and r.expansion[0].name in terminals}
+    assert items and first == set(_DECLARATIONS)
