@@ -420,11 +420,19 @@ def test_a_wrong_result_is_refused_and_the_file_left_untouched(tmp_path, capsys,
 
 # ---- properties: idempotent and program-preserving on generated text --------------------------
 
+NOQA_REFUSAL = "the layout would move code onto or off the line of this `# noqa` comment"
+
+
 def _check_round_trip(text: str) -> None:
+    """Formatting is idempotent and keeps the program and its comments, or refuses for the one
+    documented reason: it would move code onto or off a trailing ``# noqa`` comment's line."""
     try:
         out = format_text(text, "fuzz.kpr")
     except SourceError:
         return  # only text that parses is formatted
+    except FormatError as e:
+        assert e.message.startswith(NOQA_REFUSAL) and "# noqa" in text, e
+        return
     assert format_text(out, "fuzz.kpr") == out
     assert _program(out) == _program(text) and _comments(out) == _comments(text)
 
