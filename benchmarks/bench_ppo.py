@@ -34,7 +34,7 @@ from runtime.learn.ppo import PPOConfig, train_ppo
 
 CLEANRL_SPS = 374.0
 """CleanRL's ``ppo_atari_envpool.py`` on these 2-core machines (agent steps/s, the brief's reference;
-377-379 measured with ``--cleanrl`` on 2026-12-15)."""
+on 2026-12-15 CleanRL measured 377 and 379 run alone, 366 and 383 through ``--cleanrl``)."""
 SCORE = Reward(terms=(RewardTerm(coef=1.0, event=Event(name="score", args={})),))
 """Road Runner's main task: the game's score."""
 
