@@ -324,6 +324,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # `kprc check` and `kprc graph` neither look up nor import the entry points' commands (0.2 s)
     parser = build_parser(plugins=command not in BUILTIN_COMMANDS)
     args = parser.parse_args(argv)
+    _escape_unencodable_output()
     try:
         rc = args.func(args)
         sys.stdout.flush()  # here, not at exit, where a closed pipe would print a traceback-like message
@@ -331,6 +332,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         _stdout_to_devnull()
         return 141
     return rc
+
+
+def _escape_unencodable_output() -> None:
+    """Write the characters the console's encoding cannot show (``PYTHONIOENCODING=ascii``, a latin-1
+    terminal) as backslash escapes instead of failing on them; files are written in UTF-8 regardless."""
+    for stream in (sys.stdout, sys.stderr):
+        if isinstance(stream, io.TextIOWrapper) and stream.errors == "strict":
+            stream.reconfigure(errors="backslashreplace")
 
 
 def _stdout_to_devnull() -> None:

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from kprlang.cli import main
+from kprlang.fmt import format_text
 
 ROOT = Path(__file__).parent.parent
 KNOWLEDGE = sorted(str(p) for p in (ROOT / "knowledge").glob("*.kpr"))
@@ -231,3 +232,28 @@ def test_json_output_is_what_json_dumps_writes():
         assert render_json(diags) == json.dumps([d.to_json() for d in diags], indent=2)
         seen += len(diags)
     assert seen > 40
+
+
+def test_an_ascii_console_gets_backslash_escapes_never_a_traceback(tmp_path):
+    """PYTHONIOENCODING=ascii (a console that cannot show the file's characters): every output format
+    writes what it cannot encode as backslash escapes; `fmt` still writes its files in UTF-8."""
+    bad = tmp_path / "é.kpr"
+    bad.write_text('env goalgrid\nmain TM "Stern – é" { reward = 10 * reach(color=orange) - 1 }\n'
+                   'task T1 "a" { reward = undefiné(shape=star) }\n', encoding="utf-8")
+    messy = tmp_path / "ü.kpr"
+    messy_text = OK.replace('"m"', '"Stern – é"').replace("{ reward", "{   reward")
+    messy.write_text(messy_text, encoding="utf-8")
+    env = {**os.environ, "PYTHONIOENCODING": "ascii"}
+    for argv, rc in ((["check", str(bad)], 1), (["check", "--format", "github", str(bad)], 1),
+                     (["check", "--format", "sarif", str(bad)], 1), (["fmt", str(bad)], 1),
+                     (["fmt", "--diff", str(messy)], 1), (["fmt", "--check", str(messy)], 1), (["fmt", str(messy)], 0)):
+        r = subprocess.run([sys.executable, "-m", "kprlang.cli", *argv], capture_output=True, env=env, timeout=60)
+        out, err = r.stdout.decode("ascii"), r.stderr.decode("ascii")  # nothing but ASCII reaches the console
+        assert r.returncode == rc and "Traceback" not in err, (argv, err)
+        if argv[0] == "check" and argv[1] != "--format":
+            assert "\\xe9.kpr:3:" in out and "undefin\\xe9(" in out
+        if "--diff" in argv:
+            assert '+main TM "Stern \\u2013 \\xe9" { reward' in out
+        if "--check" in argv:
+            assert "would reformat" in out and "\\xfc.kpr" in out
+    assert messy.read_text(encoding="utf-8") == format_text(messy_text, str(messy))
