@@ -215,7 +215,12 @@ SPACEINVADERS = _atari(
 FOODCOURT_PLACES = ("stall", "table", "tray_return", "other_stall", "other_table")
 """``stall`` and ``table`` are the instructed stall x and table x; ``other_stall`` and ``other_table`` any
 other one (figure 3's failure, food taken from or brought to the wrong table, is ``other_table``)."""
-FOODCOURT_ITEMS = ("food", "tray")
+FOODCOURT_ITEMS = ("food", "other_food", "tray")
+"""``food`` is food made at the instructed stall x (the food the customer at table x ordered), ``other_food``
+food made at any other stall, ``tray`` the used tray (there is one: the customer at table x eats once).
+The item is what is carried, the place where it is picked up or put down, so stage 2 of the main task,
+``putdown(item=food, place=table)``, is the ordered food on the ordering customer's table and nothing else;
+a term that leaves ``item`` out matches every item."""
 
 FOODCOURT = EnvVocab(
     name="foodcourt",
@@ -232,13 +237,14 @@ FOODCOURT = EnvVocab(
         EventSig(
             name="pickup",
             args=(EventArg(name="item", values=FOODCOURT_ITEMS), EventArg(name="place", values=FOODCOURT_PLACES)),
-            doc="the first time in the episode the robot picks up the item at the place it faces (food at "
-                "any stall; food or a used tray on a table)",
+            doc="the first time in the episode the robot picks up the item at the place it faces (`food`: "
+                "made at the instructed stall; `other_food`: made at any other; `tray`: the used tray)",
         ),
         EventSig(
             name="putdown",
             args=(EventArg(name="item", values=FOODCOURT_ITEMS), EventArg(name="place", values=FOODCOURT_PLACES)),
-            doc="the first time in the episode the robot puts the item it holds down at the place it faces",
+            doc="the first time in the episode the robot puts the item it holds down at the place it faces "
+                "(`food`: made at the instructed stall; `other_food`: made at any other; `tray`: the used tray)",
         ),
         EventSig(name="invalid", doc="every pick-up or put-down on something that does not afford it (empty "
                                      "hands, full hands, the floor, a customer eating)"),

@@ -136,8 +136,54 @@ def test_food_at_the_wrong_table_or_from_the_wrong_stall_is_not_eaten():
     env.hands[0] = FOOD_CODE + 1  # the wrong food, the right table
     _put(env, AT_TABLE[1])
     r, fired, *_ = _step(env, PUT_DOWN)
-    assert fired == {"putdown(food, table)"} and env.eat_timer[0] == 0 and not env.served[0]
-    assert _step(env, PICK_UP)[1] == {"pickup(food, table)"}  # T8's event: taken back, uneaten
+    assert fired == {"putdown(other_food, table)"} and env.eat_timer[0] == 0 and not env.served[0]
+    assert _step(env, PICK_UP)[1] == {"pickup(other_food, table)"}  # taken back, uneaten
+
+
+def test_the_main_task_pays_stage_2_only_for_the_instructed_food_on_the_instructed_table():
+    """Food of a stall that was not instructed, put on table y, pays nothing and serves no one; the real
+    delivery after it pays stage 2 (version 1 of the court paid +10 for the wrong food, then nothing)."""
+    env = _env(stall=1, table=1, eat_steps=2)
+    _put(env, AT_STALL[2])
+    r, fired, *_ = _step(env, PICK_UP)
+    assert fired == {"pickup(other_food, other_stall)"} and r == pytest.approx(-0.1)
+    _put(env, AT_TABLE[1])
+    r, fired, *_ = _step(env, PUT_DOWN)
+    assert fired == {"putdown(other_food, table)"} and r == pytest.approx(-0.1) and not env.served[0]
+    r, fired, *_ = _step(env, PICK_UP)
+    assert fired == {"pickup(other_food, table)"} and r == pytest.approx(-0.1)
+    _put(env, AT_STALL[1])  # the wrong food parked on stall x and taken again is still the wrong food
+    assert _step(env, PUT_DOWN)[1] == {"putdown(other_food, stall)"}
+    r, fired, *_ = _step(env, PICK_UP)
+    assert fired == {"pickup(other_food, stall)"} and r == pytest.approx(-0.1)
+    _put(env, AT_RETURN)
+    _step(env, PUT_DOWN)  # discarded
+    _put(env, AT_STALL[1])
+    r, fired, *_ = _step(env, PICK_UP)
+    assert fired == {"pickup(food, stall)"} and r == pytest.approx(10 - 0.1)
+    _put(env, AT_TABLE[1])
+    r, fired, *_ = _step(env, PUT_DOWN)
+    assert fired == {"putdown(food, table)"} and r == pytest.approx(10 - 0.1) and env.served[0]
+    for _ in range(2):
+        _step(env, NOOP)
+    r, fired, *_ = _step(env, PICK_UP)
+    assert fired == {"pickup(tray, table)"} and r == pytest.approx(10 - 0.1)
+
+
+def test_a_tray_carried_to_another_table_and_back_pays_stage_3_once():
+    env = _env(stall=1, table=1, eat_steps=1)
+    env.hands[0] = FOOD_CODE
+    _put(env, AT_TABLE[1])
+    _step(env, PUT_DOWN)
+    _step(env, NOOP)
+    assert _step(env, PICK_UP)[0] == pytest.approx(10 - 0.1)
+    _put(env, AT_TABLE[2])
+    assert _step(env, PUT_DOWN)[1] == {"putdown(tray, other_table)"}
+    assert _step(env, PICK_UP)[1] == {"pickup(tray, other_table)"}
+    _put(env, AT_TABLE[1])
+    assert _step(env, PUT_DOWN)[1] == {"putdown(tray, table)"}
+    r, fired, *_ = _step(env, PICK_UP)
+    assert fired == set() and r == pytest.approx(-0.1)
 
 
 INVALID_CASES = {

@@ -38,8 +38,12 @@ used tray picked up from table y, 4 the tray put in the tray return, which is ``
 
 Events of a step (`StepEvents`, one flag each; `kprlang.vocab` documents them for the checker), with
 places ``stall`` / ``table`` (the instructed stall x / table y), ``other_stall`` / ``other_table`` (any
-other) and ``tray_return``: ``arrive(place)``: the robot now faces such a place and did not face one
-before the step; ``pickup(item, place)``, ``putdown(item, place)``; ``complete``; ``invalid``. Every
+other) and ``tray_return``, and items ``food`` (made at the instructed stall x), ``other_food`` (made at
+any other stall) and ``tray``: ``arrive(place)``: the robot now faces such a place and did not face one
+before the step; ``pickup(item, place)``, ``putdown(item, place)``: the item carried and where it was
+taken or left (so stage 2, ``putdown(food, table)``, is exactly the serving of table y: food of another
+stall on table y is ``putdown(other_food, table)``, and food of another stall left on stall x and taken
+again is ``pickup(other_food, stall)``); ``complete``; ``invalid``. Every
 event but ``invalid`` fires only the first time in an episode for its arguments (one of each
 ``(item, place)``), so no reward can be farmed by picking up and putting down again; ``invalid`` fires
 every time. An event term that leaves an argument out matches every value of it.
@@ -106,9 +110,10 @@ N_POSES = GRID * GRID * 4
 """Pose id of (row, col, heading): ``(row * GRID + col) * 4 + heading``."""
 
 STALL, TABLE, TRAY_RETURN, OTHER_STALL, OTHER_TABLE = range(5)
-FOOD, TRAY = range(2)
+FOOD, OTHER_FOOD, TRAY = range(3)
+N_ITEMS = 3
 assert FOODCOURT_PLACES == ("stall", "table", "tray_return", "other_stall", "other_table")
-assert FOODCOURT_ITEMS == ("food", "tray")
+assert FOODCOURT_ITEMS == ("food", "other_food", "tray")
 assert FOODCOURT.action_meanings == ("FORWARD", "BACKWARD", "TURN_LEFT", "TURN_RIGHT", "PICK_UP", "PUT_DOWN", "NOOP")
 
 EMPTY, USED_TRAY = 0, 1
@@ -118,18 +123,25 @@ FOOD_CODE = 2
 
 NONE, FX, FO, TR = range(4)
 """The expert's abstract item kinds: nothing, food of stall x, food of another stall, the used tray."""
+EVENT_ITEM = {FX: FOOD, FO: OTHER_FOOD, TR: TRAY}
+"""The vocabulary item of each abstract kind an event can carry."""
 GO, PICK, PUT, FAIL = range(4)
 """Macro operations: face a place; face it and PICK_UP; face it and PUT_DOWN; an invalid action."""
+DYNAMICS_VERSION = 2
+"""Bumped whenever the court's dynamics, events or rewards change, so artifacts of the old court are not
+reused (part of the adapter's `cache_key`). 1: ``food`` was food of any stall, so food of a stall not
+instructed, put on table y, paid stage 2 without serving the customer (and, paying once, the real
+delivery then paid nothing). 2: ``food`` is food of stall x, ``other_food`` the rest."""
 MAX_MACROS = 12
 """The longest abstract plan searched for (the tasks of knowledge/foodcourt.kpr need at most 4)."""
 
 N_PLACES = len(FOODCOURT_PLACES)
-ARRIVE, PICKUP, PUTDOWN = 0, N_PLACES, N_PLACES * 3
-COMPLETE, INVALID = N_PLACES * 5, N_PLACES * 5 + 1
-N_EVENTS = N_PLACES * 5 + 2
+ARRIVE, PICKUP, PUTDOWN = 0, N_PLACES, N_PLACES * (1 + N_ITEMS)
+COMPLETE, INVALID = N_PLACES * (1 + 2 * N_ITEMS), N_PLACES * (1 + 2 * N_ITEMS) + 1
+N_EVENTS = N_PLACES * (1 + 2 * N_ITEMS) + 2
 """Concrete events, one flag column each: ``arrive(place)`` at ``ARRIVE + place``, ``pickup(item,
-place)`` at ``PICKUP + item * 5 + place``, ``putdown`` likewise from ``PUTDOWN``, then ``complete`` and
-``invalid`` (place and item in vocabulary order)."""
+place)`` at ``PICKUP + item * N_PLACES + place``, ``putdown`` likewise from ``PUTDOWN``, then ``complete``
+and ``invalid`` (place and item in vocabulary order)."""
 EVENTS: tuple[tuple[str, dict[str, str]], ...] = (
     *(("arrive", {"place": p}) for p in FOODCOURT_PLACES),
     *(("pickup", {"item": i, "place": p}) for i in FOODCOURT_ITEMS for p in FOODCOURT_PLACES),
@@ -164,13 +176,13 @@ class StepEvents:
 
     @property
     def pickup(self) -> np.ndarray:
-        """``(n, 2, 5)`` bool by item and place."""
-        return self.flags[:, PICKUP:PUTDOWN].reshape(-1, 2, N_PLACES)
+        """``(n, N_ITEMS, N_PLACES)`` bool by item and place."""
+        return self.flags[:, PICKUP:PUTDOWN].reshape(-1, N_ITEMS, N_PLACES)
 
     @property
     def putdown(self) -> np.ndarray:
-        """``(n, 2, 5)`` bool by item and place."""
-        return self.flags[:, PUTDOWN:COMPLETE].reshape(-1, 2, N_PLACES)
+        """``(n, N_ITEMS, N_PLACES)`` bool by item and place."""
+        return self.flags[:, PUTDOWN:COMPLETE].reshape(-1, N_ITEMS, N_PLACES)
 
     @property
     def complete(self) -> np.ndarray:
@@ -646,8 +658,9 @@ class FoodCourtBatch(VectorEnv):
         flags = np.zeros((n, N_EVENTS), bool)
         arrived = live & (cat >= 0) & (cat != before)
         flags[idx[arrived], ARRIVE + cat[arrived]] = True
-        flags[idx[pick_ok], PICKUP + _item_of(got[pick_ok]) * N_PLACES + cat[pick_ok]] = True
-        flags[idx[put_ok], PUTDOWN + _item_of(held[put_ok]) * N_PLACES + cat[put_ok]] = True
+        item_got, item_held = _item_of(got, self.stall), _item_of(held, self.stall)
+        flags[idx[pick_ok], PICKUP + item_got[pick_ok] * N_PLACES + cat[pick_ok]] = True
+        flags[idx[put_ok], PUTDOWN + item_held[put_ok] * N_PLACES + cat[put_ok]] = True
         flags[:, COMPLETE] = put_ok & at_return & (held == USED_TRAY)
         flags[:, :INVALID] &= ~self.seen[:, :INVALID]  # first time only
         flags[:, INVALID] = (pick & ~pick_ok) | (put & ~put_ok)
@@ -811,9 +824,10 @@ def _event_place(layout: Layout, place: np.ndarray, stall: np.ndarray | int, tab
     return np.where(place < 0, -1, cat)
 
 
-def _item_of(code: np.ndarray) -> np.ndarray:
-    """The vocabulary item (`FOOD`, `TRAY`) of held or placed item codes."""
-    return np.where(code == USED_TRAY, TRAY, FOOD)
+def _item_of(code: np.ndarray, stall: np.ndarray) -> np.ndarray:
+    """The vocabulary item (`FOOD`: made at the instructed stall, `OTHER_FOOD`, `TRAY`) of item codes
+    ``(n,)`` held or placed, for each env's instructed ``stall`` ``(n,)`` (0-based)."""
+    return np.where(code == USED_TRAY, TRAY, np.where(code - FOOD_CODE == stall, FOOD, OTHER_FOOD))
 
 
 def _kinds(codes: np.ndarray, stall: np.ndarray) -> np.ndarray:
@@ -847,11 +861,11 @@ class _Planner:
         for _, _, mask in terms:
             self.relevant |= mask
         possible = np.ones(N_EVENTS, bool)  # what the court can ever fire
-        possible[[PICKUP + FOOD * N_PLACES + TRAY_RETURN, PICKUP + TRAY * N_PLACES + TRAY_RETURN]] = False
+        possible[[PICKUP + item * N_PLACES + TRAY_RETURN for item in range(N_ITEMS)]] = False
         for place, count in ((OTHER_STALL, stalls), (OTHER_TABLE, tables)):
             if count == 1:
                 possible[[ARRIVE + place, *(base + item * N_PLACES + place for base in (PICKUP, PUTDOWN)
-                                            for item in (FOOD, TRAY))]] = False
+                                            for item in range(N_ITEMS))]] = False
         goal = task_goal(reward)
         self.goal = [int(_bits(row)) for row in goal] if (goal & possible).any(axis=1).all() else []
         """One bit mask per goal row; empty when the task cannot be done (the expert then waits)."""
@@ -933,7 +947,7 @@ class _Planner:
                     os_ = _count(os_, what, -1)
                 else:
                     ot = _count(ot, what, -1)
-            events.append(PICKUP + (TRAY if hands == TR else FOOD) * N_PLACES + place)
+            events.append(PICKUP + EVENT_ITEM[hands] * N_PLACES + place)
         elif op == PUT:
             held, hands = hands, NONE
             if place == STALL:
@@ -954,7 +968,7 @@ class _Planner:
                 ot = _count(ot, held, 1)
             elif held == TR:  # into the tray return
                 events.append(COMPLETE)
-            events.append(PUTDOWN + (TRAY if held == TR else FOOD) * N_PLACES + place)
+            events.append(PUTDOWN + EVENT_ITEM[held] * N_PLACES + place)
         bits = sum(1 << e for e in events)
         new = bits & ~fired | (bits & (1 << INVALID))
         if avoid and new & self.avoid:
@@ -1027,6 +1041,9 @@ class FoodCourtAdapter(EnvAdapter):
     has_success = True
     failure_modes = {"wrong_table": "food taken from or put on a table other than the instructed one (figure 3)"}
 
+    def cache_key(self) -> dict[str, Any]:
+        return {**super().cache_key(), "dynamics": DYNAMICS_VERSION}
+
     def _settings(self) -> dict[str, int]:
         return {p.name: int(self.params.get(p.name, p.default)) for p in self.vocab.params}
 
@@ -1046,6 +1063,8 @@ class FoodCourtAdapter(EnvAdapter):
         return terminated & np.asarray(info["success"], bool)
 
     def failures(self, info: dict[str, Any]) -> dict[str, np.ndarray]:
-        """``wrong_table``: ``pickup(food, other_table)`` or ``putdown(food, other_table)`` fired on the step."""
+        """``wrong_table``: ``pickup`` or ``putdown`` of ``food`` or ``other_food`` at ``other_table`` fired on
+        the step."""
         ev: StepEvents = info["events"]
-        return {"wrong_table": ev.pickup[:, FOOD, OTHER_TABLE] | ev.putdown[:, FOOD, OTHER_TABLE]}
+        foods = [FOOD, OTHER_FOOD]
+        return {"wrong_table": (ev.pickup[:, foods, OTHER_TABLE] | ev.putdown[:, foods, OTHER_TABLE]).any(axis=1)}
