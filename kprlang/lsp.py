@@ -21,6 +21,16 @@ what `kprc check` prints:
 * formatting: `kprlang.fmt`'s layout (what `kprc fmt` writes), as one edit of the lines that change;
   none for a text that does not parse, and none, with a message saying why, where the formatter refuses.
 
+A burst of changes is checked once, `CHECK_DELAY` after its last change (a request about the document
+checks its latest text at once). Every request gets a result or an error response: InvalidParams, naming
+the field and its value, for params that do not fit the method's (a negative line, a ``textDocument``
+that is no object), ServerNotInitialized before ``initialize``, InvalidRequest after ``shutdown``; no
+error carries a traceback. The server reads the wire itself (`Frames`, not pygls' reader): a message it
+cannot read (no or a bad ``Content-Length``, one over `MAX_MESSAGE`, a header over `MAX_HEADER`, a body
+that is not JSON, a cut body) gets an error response of id null and a line on standard error, and the
+reading goes on at the next ``Content-Length`` header; input that ends inside a message ends the server
+(status 1) with a line saying so. A ``didChange`` of a document never opened opens it.
+
 Positions: kprlang's spans are 1-based, columns counted in code points; LSP's are 0-based, columns in
 the negotiated encoding (UTF-16 code units unless the client offers another), converted line by line
 with pygls' position codec. Lines end at ``\\n``, ``\\r\\n`` or ``\\r``, as for LSP and the parser
@@ -30,16 +40,27 @@ with pygls' position codec. Lines end at ``\\n``, ``\\r\\n`` or ``\\r``, as for 
 
 from __future__ import annotations
 
+import asyncio
 import importlib.metadata
+import json
+import logging
 import os
 import re
 import sys
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Iterator, Literal
+from typing import Any, Awaitable, BinaryIO, Callable, Generator, Iterator, Literal
+from urllib.parse import unquote
 
+import attrs
+from cattrs.errors import ClassValidationError, IterableValidationError, IterableValidationNote
 from lsprotocol import types
+from pygls.exceptions import (JsonRpcException, JsonRpcInvalidParams, JsonRpcInvalidRequest, JsonRpcParseError,
+                              JsonRpcServerNotInitialized)
+from pygls.io_ import StdoutWriter
 from pygls.lsp.server import LanguageServer
+from pygls.protocol import (JsonRPCNotification, JsonRPCProtocol, JsonRPCRequestMessage, LanguageServerProtocol,
+                            lsp_method)
 from pygls.uris import to_fs_path
 from pygls.workspace import PositionCodec
 
@@ -530,19 +551,296 @@ def format_edits(doc: Document, codec: PositionCodec) -> list[types.TextEdit]:
     return [types.TextEdit(range=types.Range(start=start, end=end), new_text=text)]
 
 
+# ---- the wire: LSP's framing, read by this server -------------------------------------------------
+
+MAX_MESSAGE = 16 * 2**20
+"""The largest message body read (``Content-Length``, in bytes): a longer one is refused, and skipped."""
+
+MAX_HEADER = 4096
+"""The longest header section read (bytes before the blank line that ends it)."""
+
+_CHUNK = 65536
+_CONTENT_LENGTH = re.compile(rb"content-length:", re.IGNORECASE)
+
+
+def _log(message: str) -> None:
+    """A line on the server's standard error (where editors show a server's log)."""
+    print(f"kprc lsp: {message}", file=sys.stderr, flush=True)
+
+
+class _RequestErrors(logging.Filter):
+    """Where pygls answers a request with an error of the request's own (a `JsonRpcException`: the
+    document cannot be read, ...), it logs it with its traceback: the error's message is enough."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        error = record.exc_info[1] if record.exc_info else None
+        if isinstance(error, JsonRpcException):
+            record.msg, record.args = f"{record.getMessage()}: {error.message}", ()
+            record.exc_info = record.exc_text = None
+        return True
+
+
+def content_length(header: bytes) -> int:
+    """The body length that a header section (its lines, without the blank line) gives; raises
+    `JsonRpcParseError` naming the header where there is none, it is no number, or it exceeds
+    `MAX_MESSAGE`."""
+    values = [value.strip() for name, _, value in (line.partition(b":") for line in header.split(b"\r\n"))
+              if name.strip().lower() == b"content-length"]
+    if not values:
+        raise JsonRpcParseError(f"a message header without Content-Length: {_shown(header)}")
+    value = values[-1]
+    if not value.isdigit():
+        raise JsonRpcParseError(f"Content-Length {_shown(value)} is not a number of bytes")
+    if int(value) > MAX_MESSAGE:
+        raise JsonRpcParseError(f"Content-Length {int(value)} is over the maximum message size, {MAX_MESSAGE} bytes")
+    return int(value)
+
+
+def _shown(data: bytes, limit: int = 80) -> str:
+    """Bytes of a broken message, quoted for a log line (their start only)."""
+    text = repr(data[:limit])[2:-1]
+    return f"'{text}...'" if len(data) > limit else f"'{text}'"
+
+
+class Frames:
+    """The messages of a byte stream in LSP's framing (``Content-Length: N``, a blank line, N bytes of
+    JSON). A message that cannot be read (its header, its length, its JSON) is reported, and the reading
+    goes on at the next ``Content-Length`` header, which is where the next message starts when a client
+    sends a wrong length or a cut body."""
+
+    def __init__(self, read: Callable[[], Awaitable[bytes]]) -> None:
+        """``read``: the stream's next bytes (some; none at its end)."""
+        self._read = read
+        self._buffer = bytearray()
+        self._lost = False
+        """Whether the last message could not be read: the next one starts at the next header."""
+
+    async def _more(self) -> bool:
+        """Read more of the stream into the buffer; False at its end."""
+        chunk = await self._read()
+        self._buffer += chunk
+        return bool(chunk)
+
+    async def _skip_to_header(self) -> bool:
+        """Drop the buffer's bytes before the next ``Content-Length``; False where the stream ends first."""
+        while (m := _CONTENT_LENGTH.search(self._buffer)) is None:
+            del self._buffer[:max(0, len(self._buffer) - len("content-length:") + 1)]
+            if not await self._more():
+                return False
+        del self._buffer[:m.start()]
+        self._lost = False
+        return True
+
+    async def next(self) -> Any:
+        """The next message, decoded JSON; None at the end of the stream. Raises `JsonRpcParseError` for
+        one that cannot be read (call again for the next), and `EOFError` where the stream ends inside a
+        message."""
+        if self._lost and not await self._skip_to_header():
+            return None
+        while (end := self._buffer.find(b"\r\n\r\n", 0, MAX_HEADER + 4)) < 0:
+            if len(self._buffer) >= MAX_HEADER + 4:
+                error = JsonRpcParseError(f"a message header over {MAX_HEADER} bytes: {_shown(bytes(self._buffer))}")
+                self._lost = True
+                del self._buffer[:1]  # the next header is after this one's start
+                raise error
+            if not await self._more():
+                if self._buffer.strip():
+                    raise EOFError(f"the input ended inside a message header: {_shown(bytes(self._buffer))}")
+                return None
+        body = end + 4
+        try:
+            length = content_length(bytes(self._buffer[:end]))
+        except JsonRpcParseError:
+            self._lost = True
+            del self._buffer[:body]
+            raise
+        while len(self._buffer) < body + length:
+            if not await self._more():
+                raise EOFError(f"the input ended inside a message ({len(self._buffer) - body} of its {length} bytes)")
+        data = bytes(self._buffer[body:body + length])
+        try:
+            message = json.loads(data)
+        except ValueError as e:  # not JSON, or not UTF-8: keep the body, the next header may be inside it
+            self._lost = True
+            del self._buffer[:body]
+            raise JsonRpcParseError(f"a message that is not JSON ({e}): {_shown(data)}") from None
+        del self._buffer[:body + length]
+        return message
+
+
+def _problems(exc: BaseException, data: Any, path: tuple[str | int, ...] = (), expected: Any = None) -> Iterator[str]:
+    """What does not fit its type in a message (``exc``: cattrs' error structuring ``data``), one line
+    a place: its path in the message (``params.position``), its value and what is wrong; ``expected``:
+    the type of the value at ``path``."""
+    if isinstance(exc, (ClassValidationError, IterableValidationError)):
+        noted, others = exc.group_exceptions()
+        for e, note in noted:
+            step = note.index if isinstance(note, IterableValidationNote) else _camel(note.name)
+            yield from _problems(e, data, (*path, step), note.type)
+        for e in others:
+            yield from _problems(e, data, path, expected)
+        return
+    value, where = data, "the message"
+    for n, step in enumerate(path):
+        if not isinstance(value, dict if isinstance(step, str) else list):
+            yield f"{where}: expected {'an object' if isinstance(step, str) else 'a list'}, got {_json(value)}"
+            return
+        where = (step if n == 0 else f"{where}.{step}") if isinstance(step, str) else f"{where}[{step}]"
+        if isinstance(step, str) and step not in value:
+            yield f"{where}: missing"
+            return
+        value = value[step]
+    if attrs.has(expected) and not isinstance(value, dict):
+        yield f"{where}: expected an object, got {_json(value)}"
+    else:
+        yield f"{where}: {_json(value)}: {exc}"
+
+
+def _camel(name: str) -> str:
+    """A field's name on the wire (lsprotocol's ``text_document`` is ``textDocument``)."""
+    return re.sub(r"_([a-z])", lambda m: m[1].upper(), name.rstrip("_"))
+
+
+def _json(value: Any) -> str:
+    """A JSON value for a message (its start only)."""
+    text = json.dumps(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+class KprProtocol(LanguageServerProtocol):
+    """pygls' protocol, answering what pygls leaves unanswered: every request gets a result or an error
+    response (InvalidParams for params that do not fit the method's, naming what is wrong;
+    ServerNotInitialized before ``initialize``, InvalidRequest after ``shutdown``), and no response
+    carries a traceback."""
+
+    def receive(self, data: Any) -> None:
+        """Handle one decoded message: a request that cannot be handled gets an error response, a
+        notification is ignored (and logged)."""
+        if isinstance(data, dict) and "method" not in data and ("result" in data or "error" in data):
+            self._receive_response(data)
+            return
+        request = not isinstance(data, dict) or "id" in data
+        ident = data.get("id") if isinstance(data, dict) else None
+        if not isinstance(ident, (int, str)) or isinstance(ident, bool):
+            ident = None
+        method = data.get("method") if isinstance(data, dict) else None
+        try:
+            if not isinstance(data, dict) or data.get("jsonrpc") != "2.0" or not isinstance(method, str):
+                raise JsonRpcInvalidRequest(f"not a JSON-RPC 2.0 request or notification: {_json(data)}")
+            if request and ident is None:
+                raise JsonRpcInvalidRequest(f"{method}: its id {_json(data['id'])} is no number or string")
+            if self._workspace is None and method not in (types.INITIALIZE, types.EXIT):  # pygls' initialize makes it
+                raise JsonRpcServerNotInitialized(f"{method}: the server is not initialized yet")
+            if self._shutdown and method != types.EXIT:
+                raise JsonRpcInvalidRequest(f"{method}: the server is shut down (only exit may follow)")
+            kind = self.get_message_type(method) or (JsonRPCRequestMessage if request else JsonRPCNotification)
+            try:
+                message = self._converter.structure(data, kind)
+            except (ClassValidationError, IterableValidationError) as e:
+                raise JsonRpcInvalidParams(f"{method}: " + "; ".join(dict.fromkeys(_problems(e, data)))) from None
+        except JsonRpcException as e:
+            if request:
+                self.reply_error(ident, e)
+                _log(f"request {_json(ident)}: {e.message}")
+            else:
+                _log(f"{e.message} (a notification: ignored)")
+            return
+        self.handle_message(message)
+
+    def _receive_response(self, data: dict) -> None:
+        """A response to a request of the server's, as pygls reads it (logged where it cannot)."""
+        try:
+            message = self.structure_message(data)
+        except JsonRpcException as e:
+            _log(f"a response that does not fit its request's result ({e.message}): ignored")
+            return
+        self.handle_message(message)
+
+    def reply_error(self, ident: int | str | None, error: JsonRpcException) -> None:
+        """An error response (id null where the request's id is not known, as JSON-RPC says)."""
+        self._send_data({"jsonrpc": "2.0", "id": ident, "error": {"code": error.code, "message": error.message}})
+
+    def _send_response(self, msg_id: Any, result: Any = None, error: types.ResponseError | None = None) -> None:
+        """pygls' response, less an error's ``data``: where a handler fails pygls puts its traceback
+        there; it goes to the log (standard error), never to the client."""
+        if error is not None and error.data is not None:
+            error = types.ResponseError(code=error.code, message=error.message)
+        super()._send_response(msg_id, result, error)
+
+    @lsp_method(types.TEXT_DOCUMENT_DID_CHANGE)
+    def lsp_text_document__did_change(self, params: types.DidChangeTextDocumentParams) -> Generator[Any, Any, None]:
+        """pygls' update of the document, which a change opens when the client sent no didOpen (with
+        whole-document sync a change is the whole text)."""
+        uri = params.text_document.uri
+        if unquote(uri) not in self.workspace.text_documents:
+            _log(f"{uri}: changed but never opened: opened with the change's text")
+            self.workspace.put_text_document(types.TextDocumentItem(
+                uri=uri, language_id="kpr", version=params.text_document.version, text=""))
+        return (yield from super().lsp_text_document__did_change(params))
+
+
+async def _serve_stream(protocol: KprProtocol, read: Callable[[], Awaitable[bytes]]) -> None:
+    """Read and handle messages until the stream ends or the client says exit."""
+    frames = Frames(read)
+    while True:
+        try:
+            message = await frames.next()
+        except JsonRpcParseError as e:
+            _log(f"{e.message}; skipped to the next message")
+            protocol.reply_error(None, e)
+            continue
+        except EOFError as e:
+            _log(str(e))
+            return
+        if message is None:
+            return
+        try:
+            protocol.receive(message)
+        except SystemExit:  # pygls' answer to exit, once it has closed the output
+            return
+
+
+async def _serve_stdio(protocol: KprProtocol, stdin: BinaryIO) -> None:
+    """Serve the client on the other end of ``stdin`` (the protocol's writer set already)."""
+    loop = asyncio.get_running_loop()
+    await _serve_stream(protocol, lambda: loop.run_in_executor(None, stdin.read1, _CHUNK))
+
+
+async def _serve_tcp(protocol: KprProtocol, host: str, port: int) -> None:
+    """Serve the first client that connects, until it goes away."""
+    done = asyncio.Event()
+
+    async def connection(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        protocol.set_writer(writer)
+        await _serve_stream(protocol, lambda: reader.read(_CHUNK))
+        done.set()
+
+    async with await asyncio.start_server(connection, host, port):
+        await done.wait()
+
+
 # ---- the server -----------------------------------------------------------------------------------
+
+CHECK_DELAY = 0.05
+"""Seconds without a change after which a changed document is checked (a burst of changes is checked
+once, at its end); a request about the document checks it at once."""
 
 
 class KprLanguageServer(LanguageServer):
     """pygls' server with the analysis of every open document."""
+
+    protocol: KprProtocol
 
     def __init__(self) -> None:
         try:
             version = importlib.metadata.version("kprlang")
         except importlib.metadata.PackageNotFoundError:  # run from a checkout, not installed
             version = "unknown"
-        super().__init__("kprc", version, text_document_sync_kind=types.TextDocumentSyncKind.Full)
+        super().__init__("kprc", version, text_document_sync_kind=types.TextDocumentSyncKind.Full,
+                         protocol_cls=KprProtocol)
         self.documents: dict[str, Document] = {}
+        self.pending: dict[str, asyncio.TimerHandle] = {}
+        """The documents changed since their last check: the timer of their next."""
         self.shut_down = False
         """Whether the client asked for a shutdown (before its exit, as LSP wants)."""
 
@@ -550,8 +848,14 @@ class KprLanguageServer(LanguageServer):
     def codec(self) -> PositionCodec:
         return self.workspace.position_codec
 
+    def _unschedule(self, uri: str) -> None:
+        """Cancel the document's pending check, if any."""
+        if (timer := self.pending.pop(uri, None)) is not None:
+            timer.cancel()
+
     def refresh(self, uri: str) -> None:
         """Analyse the document's current text and publish its diagnostics."""
+        self._unschedule(uri)
         text = self.workspace.get_text_document(uri)
         doc = self.documents[uri] = analyse(text.source, to_fs_path(uri) or uri, self.documents.get(uri))
         caps = self.client_capabilities.text_document
@@ -559,11 +863,28 @@ class KprLanguageServer(LanguageServer):
         self.text_document_publish_diagnostics(types.PublishDiagnosticsParams(
             uri=uri, version=text.version, diagnostics=diagnostics(doc, uri, self.codec, related)))
 
+    def changed(self, uri: str) -> None:
+        """Check the document `CHECK_DELAY` after its last change."""
+        self._unschedule(uri)
+        self.pending[uri] = asyncio.get_running_loop().call_later(CHECK_DELAY, self.refresh, uri)
+
+    def closed(self, uri: str) -> None:
+        """Forget the document; its diagnostics cleared."""
+        self._unschedule(uri)
+        self.documents.pop(uri, None)
+        self.text_document_publish_diagnostics(types.PublishDiagnosticsParams(uri=uri, diagnostics=[]))
+
     def document(self, uri: str) -> Document:
-        """The analysis of an open document (made now for one the client did not open)."""
+        """The analysis of the document's latest text (made now for one the client did not open, from
+        its file; InvalidParams where there is none to read)."""
+        if uri in self.pending:
+            self.refresh(uri)
         if uri not in self.documents:
-            text = self.workspace.get_text_document(uri)
-            self.documents[uri] = analyse(text.source, to_fs_path(uri) or uri)
+            try:
+                source = self.workspace.get_text_document(uri).source
+            except (OSError, UnicodeDecodeError) as e:
+                raise JsonRpcInvalidParams(f"{uri}: not open, and not readable ({e})") from None
+            self.documents[uri] = analyse(source, to_fs_path(uri) or uri)
         return self.documents[uri]
 
     def ref(self, params: types.TextDocumentPositionParams) -> tuple[Document, Ref | None]:
@@ -587,7 +908,7 @@ def make_server() -> KprLanguageServer:
 
     @server.feature(types.TEXT_DOCUMENT_DID_CHANGE)
     def did_change(ls: KprLanguageServer, params: types.DidChangeTextDocumentParams) -> None:
-        ls.refresh(params.text_document.uri)
+        ls.changed(params.text_document.uri)
 
     @server.feature(types.TEXT_DOCUMENT_DID_SAVE)
     def did_save(ls: KprLanguageServer, params: types.DidSaveTextDocumentParams) -> None:
@@ -595,9 +916,7 @@ def make_server() -> KprLanguageServer:
 
     @server.feature(types.TEXT_DOCUMENT_DID_CLOSE)
     def did_close(ls: KprLanguageServer, params: types.DidCloseTextDocumentParams) -> None:
-        ls.documents.pop(params.text_document.uri, None)
-        ls.text_document_publish_diagnostics(
-            types.PublishDiagnosticsParams(uri=params.text_document.uri, diagnostics=[]))
+        ls.closed(params.text_document.uri)
 
     @server.feature(types.TEXT_DOCUMENT_HOVER)
     def hover(ls: KprLanguageServer, params: types.HoverParams) -> types.Hover | None:
@@ -646,13 +965,18 @@ def serve(tcp: tuple[str, int] | None = None) -> int:
     the exit status LSP asks for: 0 after a shutdown request, else 1.
 
     On stdio the protocol gets its own handle on the standard output, and ``sys.stdout`` becomes the
-    standard error: a stray ``print`` cannot corrupt the protocol, and pygls closing its stream at exit
-    leaves ``sys.stdout`` usable."""
+    standard error: a stray ``print`` cannot corrupt the protocol, and closing the protocol's stream at
+    exit leaves ``sys.stdout`` usable."""
     server = make_server()
-    if tcp is not None:
-        server.start_tcp(*tcp)
-    else:
-        protocol_out = os.fdopen(os.dup(sys.stdout.fileno()), "wb")
-        sys.stdout = sys.stderr
-        server.start_io(sys.stdin.buffer, protocol_out)
+    logging.getLogger(JsonRPCProtocol.__module__).addFilter(_RequestErrors())
+    try:
+        if tcp is not None:
+            asyncio.run(_serve_tcp(server.protocol, *tcp))
+        else:
+            protocol_out = os.fdopen(os.dup(sys.stdout.fileno()), "wb")
+            sys.stdout = sys.stderr
+            server.protocol.set_writer(StdoutWriter(protocol_out))
+            asyncio.run(_serve_stdio(server.protocol, sys.stdin.buffer))
+    except (BrokenPipeError, ConnectionResetError):
+        _log("the client went away")
     return 0 if server.shut_down else 1

@@ -8,22 +8,26 @@ error, its diagnostic, hover, definition), as JSON-RPC messages.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import queue
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 pytest.importorskip("pygls")
 
 ROOT = Path(__file__).parent.parent
-TIMEOUT = 20.0
+TIMEOUT = float(os.environ.get("LSP_TIMEOUT", "20"))
 
 
 class Client:
@@ -51,8 +55,11 @@ class Client:
     def send(self, message: dict) -> None:
         message = {"jsonrpc": "2.0", **message}
         self.transcript.append(("client", message))
-        body = json.dumps(message).encode("utf-8")
-        self.writer.write(b"Content-Length: %d\r\n\r\n%s" % (len(body), body))
+        self.send_raw(frame(message))
+
+    def send_raw(self, data: bytes) -> None:
+        """Bytes as they are, in one write (framed or not)."""
+        self.writer.write(data)
         self.writer.flush()
 
     def receive(self, match) -> dict:
@@ -69,12 +76,19 @@ class Client:
                 return message
 
     def request(self, method: str, params) -> dict:
-        self.next_id += 1
-        ident = self.next_id
-        self.send({"id": ident, "method": method, "params": params})
-        response = self.receive(lambda m: m.get("id") == ident and "method" not in m)
+        response = self.response(self.send_request(method, params))
         assert "error" not in response, response["error"]
         return response["result"]
+
+    def send_request(self, method: str, params) -> int:
+        """Send a request; its id."""
+        self.next_id += 1
+        self.send({"id": self.next_id, "method": method, "params": params})
+        return self.next_id
+
+    def response(self, ident: int | None) -> dict:
+        """The response to request ``ident`` (None: an error response to no request)."""
+        return self.receive(lambda m: m.get("id") == ident and "method" not in m)
 
     def notify(self, method: str, params) -> None:
         self.send({"method": method, "params": params})
@@ -107,10 +121,29 @@ class Client:
         return self.request(method, {"textDocument": {"uri": uri}, "position": {"line": line, "character": character}})
 
 
-def _start(*args: str) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
-    return subprocess.Popen([sys.executable, "-m", "kprlang.cli", "lsp", *args], stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=ROOT)
+def frame(message: dict) -> bytes:
+    """A JSON-RPC message with LSP's framing."""
+    body = json.dumps(message).encode("utf-8")
+    return b"Content-Length: %d\r\n\r\n%s" % (len(body), body)
+
+
+class Server(subprocess.Popen):
+    """A `python -m kprlang.cli lsp` process; its standard error goes to a file (no pipe to fill and block
+    it), read back by `log`."""
+
+    def __init__(self, *args: str) -> None:
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+        self.stderr_file = tempfile.TemporaryFile()
+        super().__init__([sys.executable, "-m", "kprlang.cli", "lsp", *args], stdin=subprocess.PIPE,
+                         stdout=subprocess.PIPE, stderr=self.stderr_file, env=env, cwd=ROOT)
+
+    def log(self) -> str:
+        """What the server wrote on its standard error so far."""
+        self.stderr_file.seek(0)
+        return self.stderr_file.read().decode("utf-8", "replace")
+
+
+_start = Server
 
 
 @pytest.fixture(scope="module")
@@ -393,12 +426,13 @@ def test_tcp():
                 conn = socket.create_connection(("127.0.0.1", port), timeout=TIMEOUT)
                 break
             except ConnectionRefusedError:
-                assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read().decode()
+                assert time.monotonic() < deadline and proc.poll() is None, proc.log()
                 time.sleep(0.05)
         with conn:
             client = Client(conn.makefile("rb"), conn.makefile("wb"))
             client.initialize()
             assert [d["code"] for d in client.open(_uri("tcp.kpr"), "env nowhere\n")] == ["E004", "E104"]
+            assert "Traceback" not in _close(proc, client)
     finally:
         proc.kill()
         proc.wait()
@@ -428,3 +462,245 @@ def test_completion_scanner_knows_every_declaration_keyword_of_the_grammar():
     first = {terminals[r.expansion[0].name] for r in lark.rules
              if r.origin.name in items and r.expansion and r.expansion[0].name in terminals}
     assert items and first == set(_DECLARATIONS)
+
+
+# ---- a client's bugs: every request answered, a broken frame skipped, no traceback in any message --------
+
+
+def _no_traceback(client: Client) -> None:
+    """No message from the server carries a Python traceback (pygls puts one in an error's ``data``)."""
+    for who, message in client.transcript:
+        text = json.dumps(message)
+        assert who == "client" or ("traceback" not in text.lower() and 'File \\"' not in text), message
+
+
+def _session() -> tuple[Server, Client]:
+    """A server of its own, initialized."""
+    proc = _start()
+    client = Client(proc.stdout, proc.stdin)
+    client.initialize()
+    return proc, client
+
+
+def _close(proc: Server, client: Client) -> str:
+    """Shut the server down as LSP says (shutdown, exit: status 0); what it wrote on stderr."""
+    try:
+        assert client.request("shutdown", None) is None
+        client.notify("exit", None)
+        assert proc.wait(timeout=TIMEOUT) == 0, proc.log()
+    finally:
+        proc.kill()
+        proc.wait()
+    return proc.log()
+
+
+def _probes(uri: str) -> dict[str, dict]:
+    """Valid params of the requests an editor sends about a document, every one pygls knows (some this
+    server does not offer)."""
+    doc = {"textDocument": {"uri": uri}}
+    at = {**doc, "position": {"line": 1, "character": 5}}
+    return {
+        "textDocument/hover": at,
+        "textDocument/definition": at,
+        "textDocument/references": {**at, "context": {"includeDeclaration": True}},
+        "textDocument/rename": {**at, "newName": "TX"},
+        "textDocument/completion": at,
+        "textDocument/documentSymbol": doc,
+        "textDocument/formatting": {**doc, "options": {"tabSize": 4, "insertSpaces": True}},
+        "textDocument/codeAction": {**doc, "context": {"diagnostics": []},
+                                    "range": {"start": {"line": 1, "character": 0}, "end": {"line": 1, "character": 4}}},
+        "textDocument/semanticTokens/full": doc,
+    }
+
+
+def _negative(params: dict) -> dict | None:
+    """``params`` with its first line number negative (None where it has none)."""
+    text = json.dumps(params)
+    return json.loads(text.replace('"line": 1', '"line": -1', 1)) if '"line": 1' in text else None
+
+
+def test_every_request_gets_a_reply_malformed_params_an_invalid_params_error(server):
+    """Negative positions, a ``textDocument`` that is no object, no params at all, params that are a list:
+    each request gets an error response (InvalidParams, naming what is wrong); valid ones a result, or
+    MethodNotFound for what the server does not offer; the server goes on."""
+    uri = _uri("probed.kpr")
+    server.open(uri, TEXT)
+    sent: dict[int, tuple[str, str]] = {}  # id: the method, what is wrong
+    for method, params in _probes(uri).items():
+        bad = {"valid": params, "negative line": _negative(params), "textDocument 5": {**params, "textDocument": 5},
+               "no params": None, "params a list": []}
+        for what, value in bad.items():
+            if what == "valid" or value is not None or what == "no params":
+                sent[server.send_request(method, value)] = (method, what)
+    replies: dict[int, dict] = {}
+    deadline = time.monotonic() + TIMEOUT
+    while len(replies) < len(sent) and time.monotonic() < deadline:
+        try:
+            message = server.incoming.get(timeout=max(0.0, deadline - time.monotonic()))
+        except queue.Empty:
+            break
+        server.transcript.append(("server", message))
+        if message.get("id") in sent and "method" not in message:
+            replies[message["id"]] = message
+    silent = sorted(sent[i] for i in sent if i not in replies)
+    assert silent == [], f"{len(silent)} of {len(sent)} requests got no reply: {silent}"
+    offered = {"textDocument/hover", "textDocument/definition", "textDocument/completion",
+               "textDocument/documentSymbol", "textDocument/formatting"}
+    for ident, (method, what) in sent.items():
+        reply = replies[ident]
+        if what == "valid":
+            assert ("result" in reply) == (method in offered), reply
+            assert method in offered or reply["error"]["code"] == -32601, reply
+        else:
+            assert reply["error"]["code"] == -32602, (method, what, reply)
+            named = {"negative line": "line", "textDocument 5": "textDocument", "no params": "params",
+                     "params a list": "params"}[what]
+            assert named in reply["error"]["message"], (method, what, reply)
+    assert server.at("textDocument/hover", uri, *_at(TEXT, "TM -> T1", 6))["contents"]["value"].startswith("**task T1")
+    _no_traceback(server)
+
+
+def test_requests_before_initialize_and_after_shutdown_get_an_error():
+    proc = _start()
+    client = Client(proc.stdout, proc.stdin)
+    try:
+        early = client.response(client.send_request("textDocument/documentSymbol", {"textDocument": {"uri": _uri("a.kpr")}}))
+        assert early["error"]["code"] == -32002  # ServerNotInitialized
+        client.initialize()
+        assert client.request("shutdown", None) is None
+        late = client.response(client.send_request("textDocument/documentSymbol", {"textDocument": {"uri": _uri("a.kpr")}}))
+        assert late["error"]["code"] == -32600  # InvalidRequest: shut down
+        client.notify("exit", None)
+        assert proc.wait(timeout=TIMEOUT) == 0
+    finally:
+        proc.kill()
+        proc.wait()
+    _no_traceback(client)
+
+
+_REQUEST = frame({"jsonrpc": "2.0", "id": 99, "method": "textDocument/hover",
+                  "params": {"textDocument": {"uri": _uri("lost.kpr")}, "position": {"line": 0, "character": 0}}})
+_BODY = _REQUEST.split(b"\r\n\r\n", 1)[1]
+
+BROKEN = {
+    "Content-Length not a number": b"Content-Length: abc\r\n\r\n" + _BODY,
+    "no Content-Length": b"Content-Type: application/vscode-jsonrpc; charset=utf-8\r\n\r\n" + _BODY,
+    "body shorter than its length": b"Content-Length: %d\r\n\r\n" % len(_BODY) + _BODY[:len(_BODY) // 2],
+    "length over the maximum": b"Content-Length: 100000000000\r\n\r\n" + _BODY,
+    "header line without end": b"Content-Type: " + b"x" * 200_000,
+    "body not JSON": b"Content-Length: 9\r\n\r\n{not json",
+    "body not an object": b"Content-Length: 2\r\n\r\n[]",
+}
+
+
+@pytest.mark.parametrize("what", BROKEN)
+def test_a_broken_message_gets_an_error_and_the_server_goes_on(what):
+    """The server answers a message it cannot read with an error response of id null (it cannot tell the
+    request's id), says on stderr what was wrong, and reads on from the next header: the next request is
+    answered, shutdown and exit work."""
+    proc, client = _session()
+    uri = _uri("after.kpr")
+    client.notify("textDocument/didOpen", {"textDocument": {"uri": uri, "languageId": "kpr", "version": 1, "text": TEXT}})
+    client.send_raw(BROKEN[what] + frame({"jsonrpc": "2.0", "id": 100, "method": "textDocument/documentSymbol",
+                                          "params": {"textDocument": {"uri": uri}}}))
+    error = client.response(None)["error"]
+    assert error["code"] in (-32700, -32600), error  # ParseError, InvalidRequest
+    assert [s["name"] for s in client.response(100)["result"]][:2] == ["goalgrid", "TM"]
+    err = _close(proc, client)
+    assert "kprc lsp:" in err and "Traceback" not in err, err
+    _no_traceback(client)
+
+
+def test_the_input_ending_inside_a_message_ends_the_server_with_a_message():
+    proc, client = _session()
+    try:
+        client.send_raw(b"Content-Length: 50\r\n\r\n{")
+        proc.stdin.close()
+        proc.wait(timeout=TIMEOUT)
+    finally:
+        proc.kill()
+        proc.wait()
+    err = proc.log()
+    assert proc.returncode == 1 and "ended inside a message" in err and "Traceback" not in err, err
+
+
+def test_a_change_before_the_open_opens_the_document():
+    """A client that sends didChange first: the change is the document's text (its diagnostics published,
+    hover answered); a request about a document neither open nor on disk gets an error, and no traceback
+    goes to the client or the log."""
+    proc, client = _session()
+    uri = _uri("changed-first.kpr")
+    text = TEXT.replace("!T2", "!T2 & T9")
+    (d,) = client.change(uri, text, 3)
+    assert d["message"] == "undefined task 'T9'"
+    hover = client.at("textDocument/hover", uri, *_at(text, "TM -> T1", 6))
+    assert hover["contents"]["value"].startswith("**task T1**")
+    ident = client.send_request("textDocument/hover", {"textDocument": {"uri": _uri("nowhere.kpr")},
+                                                       "position": {"line": 0, "character": 0}})
+    error = client.response(ident)["error"]
+    assert error["code"] == -32602 and "nowhere.kpr" in error["message"] and "data" not in error, error
+    err = _close(proc, client)
+    assert "changed-first.kpr: changed but never opened" in err and "Traceback" not in err, err
+    _no_traceback(client)
+
+
+def test_a_burst_of_changes_is_checked_at_its_end(server):
+    """1,000 changes sent at once: the diagnostics are published a few times, not 1,000, the last for the
+    last version and its text; a request right after a change sees that change's text."""
+    uri = _uri("burst.kpr")
+    server.open(uri, TEXT)
+    texts = [TEXT.replace("!T2", f"!T2 & T{i}") for i in range(3, 1003)]  # each an undefined task of its own
+    server.send_raw(b"".join(
+        frame({"jsonrpc": "2.0", "method": "textDocument/didChange",
+               "params": {"textDocument": {"uri": uri, "version": version}, "contentChanges": [{"text": t}]}})
+        for version, t in enumerate(texts, 2)))
+    published = []
+    while not published or published[-1]["version"] != len(texts) + 1:
+        published.append(server.receive(lambda m: m.get("method") == "textDocument/publishDiagnostics"
+                                        and m["params"]["uri"] == uri)["params"])
+    assert len(published) <= len(texts) // 10, f"{len(published)} publishes for {len(texts)} changes"
+    assert [d["message"].split("\n")[0] for d in published[-1]["diagnostics"]] == ["undefined task 'T1002'"]
+    renamed = TEXT.replace("find the orange object", "the text of the last change")
+    server.notify("textDocument/didChange", {"textDocument": {"uri": uri, "version": len(texts) + 2},
+                                             "contentChanges": [{"text": renamed}]})
+    hover = server.at("textDocument/hover", uri, *_at(renamed, "TM -> T1", 6))
+    assert hover["contents"]["value"].startswith("**task T1**: the text of the last change")
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(1, 300), min_size=1, max_size=20))
+def test_frames_read_the_same_messages_however_the_bytes_arrive(sizes):
+    """`kprlang.lsp.Frames` over a stream of good messages between broken ones, cut into chunks of any
+    sizes: the good messages, in order, and one error for each broken one."""
+    from pygls.exceptions import JsonRpcParseError
+
+    from kprlang.lsp import Frames
+
+    good = [{"jsonrpc": "2.0", "id": i, "method": "m", "params": {"text": "x" * 10 * i}} for i in range(5)]
+    broken = [BROKEN["Content-Length not a number"], BROKEN["body shorter than its length"],
+              b"Content-Type: " + b"x" * 5000, BROKEN["length over the maximum"], BROKEN["body not JSON"]]
+    stream = b"".join(frame(m) + b for m, b in zip(good, broken)) + frame(good[0])
+    chunks, at = [], 0
+    while at < len(stream):
+        size = sizes[len(chunks) % len(sizes)]
+        chunks.append(stream[at:at + size])
+        at += size
+
+    async def read() -> bytes:
+        return chunks.pop(0) if chunks else b""
+
+    async def everything() -> list:
+        frames, out = Frames(read), []
+        while True:
+            try:
+                message = await frames.next()
+            except JsonRpcParseError as e:
+                out.append(("error", e.message))
+                continue
+            if message is None:
+                return out
+            out.append(("message", message))
+
+    out = asyncio.run(everything())
+    assert [m for kind, m in out if kind == "message"] == [*good, good[0]]
+    assert [kind for kind, _ in out].count("error") == len(broken)
