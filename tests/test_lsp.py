@@ -27,7 +27,7 @@ from hypothesis import strategies as st
 pytest.importorskip("pygls")
 
 ROOT = Path(__file__).parent.parent
-TIMEOUT = float(os.environ.get("LSP_TIMEOUT", "20"))
+TIMEOUT = 20.0
 
 
 class Client:
