@@ -114,6 +114,23 @@ def test_state_restores_exactly_with_sticky_actions(name):
         assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) and np.array_equal(a[3], b[3])
 
 
+@pytest.mark.parametrize("name", GAME_NAMES)
+def test_no_game_waits_for_fire_after_a_lost_life(name):
+    """A player who presses FIRE while the game starts and NOOP ever after loses every life: the env
+    presses FIRE after each lost life (without it River Raid's next jet waited for FIRE or a move
+    forever, measured: 8 of 8 such games still on their second jet after 20,000 steps)."""
+    adapter, program = _adapter(name)
+    env = adapter.make(program.main.reward, 2, 0, autoreset=False)
+    env.reset()
+    lives_lost = np.zeros(2)
+    for t in range(1500):  # measured: every game over within 700 steps; truncation comes at 27,000
+        _, _, _, _, info = env.step(np.full(2, 1 if t < 25 else 0))  # River Raid ignores FIRE in its first 80 frames
+        lives_lost += info["life_lost"]
+        if env.done.all():
+            break
+    assert env.done.all() and (lives_lost >= 3).all()
+
+
 def test_same_seed_same_games():
     adapter, program = _adapter("riverraid")
     runs = []

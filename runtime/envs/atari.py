@@ -13,8 +13,17 @@ Mnih et al. (2015) as CleanRL's ``ppo_atari`` applies it:
   resized to ``screen_size`` x ``screen_size`` (84) by area averaging (`area_resize`), rounded to uint8;
 * a stack of the last ``frame_stack`` (4) such frames: observation ``(frame_stack, 84, 84)`` uint8 in
   [0, 255], scaled to [0, 1] once, at the network (`runtime.envs.to_unit_float`);
-* at every reset, 1..``noop_max`` (30) NOOP frames drawn uniformly, then FIRE and action 2 as one agent
-  step each (CleanRL's NoopResetEnv and FireResetEnv); the stack starts as copies of the first frame;
+* at every game start, 1..``noop_max`` (30) NOOP frames drawn uniformly, then the fire reset: FIRE and
+  action 2 as one agent step each (CleanRL's NoopResetEnv and FireResetEnv); the stack starts as copies
+  of the first frame;
+* after every lost life (the game not over) the fire reset again, inside the step that lost it: CleanRL's
+  EpisodicLifeEnv makes each life an episode whose reset presses FIRE. Without it River Raid's next jet
+  waits for FIRE or a move forever (measured: a player who NOOPs after launching the first jet was still on
+  the second after 20,000 steps, 8 games of 8; with it all 8 games ended within 588 steps); Road Runner's
+  pause after a lost life ends on its own, earlier with FIRE (an idle bird: 70-100 steps from one lost life
+  to the next without, 6-36 with); Space Invaders does not wait. At the game start FIRE comes too early
+  for River Raid, which ignores input for its first 80 frames: there the jet waits for the agent's first
+  FIRE or move, as in CleanRL's wrappers;
 * sticky actions (Machado et al., 2018) with ``repeat_action_probability`` (0.25, the ``-v5`` protocol
   the file's ``ALE/...-v5`` id names): at every frame the previous frame's action is played again with
   that probability. CleanRL trains on ``...NoFrameskip-v4`` (no sticky actions); we keep the ``-v5``
@@ -28,10 +37,10 @@ Mnih et al. (2015) as CleanRL's ``ppo_atari`` applies it:
   Rewards are never clipped here (the learner clips where its recipe says so).
 
 Events of a step (`StepEvents`; `kprlang.vocab` documents them for the checker): ``score`` (the game's
-score change over the K frames), ``points(n)`` (how many of the step's K frames scored exactly n: a
-4-frame change of 90 = 30 + 60 in two frames pays both ``points(30)`` and ``points(60)``; a compound
-within one frame is lost, see the vocabulary's doc for its measured frequency), ``life_lost`` (lives
-lost during the step) and the game's RAM events. A task's reward is the compiled sum of its terms over
+score change over the step's K frames, and the fire reset's after a lost life), ``points(n)`` (how many
+of those frames scored exactly n: a 4-frame change of 90 = 30 + 60 in two frames pays both ``points(30)``
+and ``points(60)``; a compound within one frame is lost, see the vocabulary's doc for its measured
+frequency), ``life_lost`` (lives lost during the step) and the game's RAM events. A task's reward is the compiled sum of its terms over
 them (`runtime.rewards`).
 
 Budget note: the paper's "10M frames" per policy are 2.5M agent steps at frame skip 4.
@@ -60,6 +69,11 @@ SCREEN = (210, 160)
 """The ALE screen, rows x columns."""
 RAM_SIZE = 128
 FIRE, NOOP = 1, 0
+FIRE_RESET = (FIRE, 2)
+"""The fire reset's actions, one agent step each (CleanRL's FireResetEnv)."""
+DYNAMICS_VERSION = 2
+"""Bumped whenever the games' stepping changes, so artifacts of the old env are not reused (part of the
+adapter's `cache_key`). 1: FIRE at the game start only (River Raid's next jet waited after a lost life)."""
 
 ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Error)  # no banner from every emulator
 
@@ -95,11 +109,13 @@ class StepEvents:
     every event. Rows of envs that did not play this step (evaluation: episode over) are zero."""
 
     rewards: np.ndarray
-    """``(n, K)`` int64: ``ALEInterface.act``'s score change of each frame."""
+    """``(n, F)`` int64: ``ALEInterface.act``'s score change of each frame. F = K, or 3K on a step where a
+    game lost a life and played the fire reset (its frames follow the step's; other rows are padded with
+    frames that score nothing and repeat the last lives and RAM)."""
     lives: np.ndarray
-    """``(n, K + 1)`` int64: lives before the step and after each frame."""
+    """``(n, F + 1)`` int64: lives before the step and after each frame."""
     ram: np.ndarray | None
-    """``(n, K + 1, 128)`` uint8: the RAM before the step and after each frame; None when no event of
+    """``(n, F + 1, 128)`` uint8: the RAM before the step and after each frame; None when no event of
     the reward reads it."""
 
     @property
@@ -248,6 +264,28 @@ class AtariBatch(VectorEnv):
                 break
         return over
 
+    def _fire_reset(self, idx: np.ndarray, rewards: np.ndarray, lives: np.ndarray, ram: np.ndarray | None,
+                    terminated: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Envs ``idx``, which lost a life on this step, play the fire reset; returns the step's event
+        arrays extended by its frames (padded for the other envs: see `StepEvents`) and sets
+        ``terminated`` where the game ended during it."""
+        k, m = self.frame_skip, len(FIRE_RESET) * self.frame_skip
+        rewards = np.concatenate([rewards, np.zeros((self.num_envs, m), np.int64)], axis=1)
+        lives = np.concatenate([lives, np.repeat(lives[:, -1:], m, axis=1)], axis=1)
+        if ram is not None:
+            ram = np.concatenate([ram, np.repeat(ram[:, -1:], m, axis=1)], axis=1)
+        for i in idx:
+            for j, action in enumerate(FIRE_RESET, start=1):
+                s = j * k  # the block's first column: the state before its first frame
+                block_ram = None if ram is None else ram[i, s:s + k + 1]
+                if self._play(i, action, rewards[i, s:s + k], lives[i, s:s + k + 1], block_ram):
+                    terminated[i] = True
+                    lives[i, s + k + 1:] = lives[i, s + k]  # the frames the game did not play repeat its last state
+                    if ram is not None:
+                        ram[i, s + k + 1:] = ram[i, s + k]
+                    break
+        return rewards, lives, ram
+
     def _frame(self, idx: np.ndarray) -> np.ndarray:
         """``(len(idx), s, s)`` uint8: the max-pooled, resized frame of envs ``idx``."""
         return area_resize(self._screens[idx].max(axis=1), self._rows, self._cols)
@@ -264,7 +302,7 @@ class AtariBatch(VectorEnv):
                 ale.act(self.actions[NOOP])
                 if ale.game_over(with_truncation=False):
                     ale.reset_game()
-            for action in ((FIRE, 2) if self._fire else (NOOP,)):
+            for action in (FIRE_RESET if self._fire else (NOOP,)):
                 if self._play(i, action, scratch_r, scratch_l, None):
                     ale.reset_game()
         self.frames[idx] = self._frame(idx)[:, None]
@@ -292,6 +330,9 @@ class AtariBatch(VectorEnv):
         terminated = np.zeros(n, bool)
         for i in live:
             terminated[i] = self._play(i, int(actions[i]), rewards[i], lives[i], None if ram is None else ram[i])
+        lost = np.flatnonzero((StepEvents(rewards=rewards, lives=lives, ram=None).life_lost > 0) & ~terminated)
+        if self._fire and len(lost):
+            rewards, lives, ram = self._fire_reset(lost, rewards, lives, ram, terminated)
         self.frames[live, :-1] = self.frames[live, 1:]
         self.frames[live, -1] = self._frame(live)
         self.t[live] += 1
@@ -360,7 +401,7 @@ class AtariAdapter(EnvAdapter):
         return np.zeros_like(terminated, dtype=bool)
 
     def cache_key(self) -> dict[str, Any]:
-        return {**super().cache_key(), "ale_py": ale_py.__version__}
+        return {**super().cache_key(), "ale_py": ale_py.__version__, "dynamics": DYNAMICS_VERSION}
 
 
 class RoadRunnerAdapter(AtariAdapter):
