@@ -40,8 +40,8 @@ Events of a step (`StepEvents`; `kprlang.vocab` documents them for the checker):
 score change over the step's K frames, and the fire reset's after a lost life), ``points(n)`` (how many
 of those frames scored exactly n: a 4-frame change of 90 = 30 + 60 in two frames pays both ``points(30)``
 and ``points(60)``; a compound within one frame is lost, see the vocabulary's doc for its measured
-frequency), ``life_lost`` (lives lost during the step) and the game's RAM events. A task's reward is the compiled sum of its terms over
-them (`runtime.rewards`).
+frequency), ``life_lost`` (lives lost during the step) and the game's RAM events. A task's reward is the
+compiled sum of its terms over them (`runtime.rewards`).
 
 Budget note: the paper's "10M frames" per policy are 2.5M agent steps at frame skip 4.
 """
