@@ -13,9 +13,10 @@
 `load_policy` rebuilds the method exactly as the study built it (`runtime.study.policies.train_policies`,
 `runtime.study.data.state_encoder_model`, `runtime.study.models.assemble_methods`), from the run
 directory's artifacts, found by their keys (`runtime.store`), and the ``.kpr`` file the run recorded
-(`runtime.results.RunSource`). It never trains: a missing or unreadable artifact is a
-`MissingArtifactError` naming the file, an unknown method, level, draw or seed an `UnknownPolicyError`
-listing the valid ones, anything else about the run directory a `RunDirError` (their base).
+(`runtime.results.RunSource`). It never trains: a missing or unreadable artifact, or one changed since the
+run published it (its SHA-256, `runtime.store.Artifact.verify`), is a `MissingArtifactError` naming the
+file, an unknown method, level, draw or seed an `UnknownPolicyError` listing the valid ones, anything else
+about the run directory a `RunDirError` (their base).
 
 Like ``kprc run``, loading imports the rule modules (``rule(...)``, ``module(...)``) the ``.kpr`` file
 names: load only runs whose rules you trust. Checkpoints are read with ``weights_only=True``.
@@ -44,7 +45,7 @@ from runtime.envs import EnvAdapter, storage_high, to_unit_float, unit_float
 from runtime.evaluate import Decider
 from runtime.policies import CheckpointError, freeze, load_into, read_checkpoint
 from runtime.results import Results, RunSource
-from runtime.store import Artifact, stable_hash
+from runtime.store import Artifact, DamagedArtifactError, stable_hash
 from runtime.study.data import fusion_data_key, state_encoder_model
 from runtime.study.models import MethodSpec, assemble_methods
 from runtime.study.plan import RunError, StudyPlan, make_plan
@@ -180,8 +181,9 @@ class _Hints:
             if not job.artifact.path.is_file():
                 raise self.missing(job.artifact, what)
             try:
+                job.artifact.verify()
                 read_checkpoint(job.artifact.path)
-            except CheckpointError as e:
+            except (CheckpointError, DamagedArtifactError) as e:
                 raise self.unreadable(job.artifact.path, what, e) from None
 
     def load(self, artifact: Artifact, module: nn.Module, spec: dict, what: str) -> None:
@@ -189,8 +191,9 @@ class _Hints:
         if not artifact.path.is_file():
             raise self.missing(artifact, what)
         try:
+            artifact.verify()
             load_into(artifact.path, module, spec)
-        except CheckpointError as e:
+        except (CheckpointError, DamagedArtifactError) as e:
             raise self.unreadable(artifact.path, what, e) from None
 
 

@@ -84,15 +84,21 @@ def build_network(spec: dict[str, Any]) -> nn.Module:
     raise ValueError(f"unknown network arch {arch!r}; known: 'mlp', 'nature_cnn'")
 
 
-def save_checkpoint(path: str | os.PathLike[str], net: nn.Module, spec: dict[str, Any], meta: dict[str, Any] | None = None) -> None:
-    """Write ``{"format", "spec", "state_dict", "meta"}`` to ``path`` atomically (temp file in the same
-    folder, then `os.replace`): the one checkpoint format of every network the runtime saves, policies
-    and fusion models alike. ``meta`` must hold only plain data (str, numbers, lists, dicts, tensors)."""
+def checkpoint_bytes(net: nn.Module, spec: dict[str, Any], meta: dict[str, Any] | None = None) -> bytes:
+    """``{"format", "spec", "state_dict", "meta"}`` as `torch.save` writes it: the one checkpoint format
+    of every network the runtime saves, policies and fusion models alike (published as artifacts by
+    `runtime.store.Artifact.publish`). ``meta`` must hold only plain data (str, numbers, lists, dicts, tensors)."""
     payload = {"format": FORMAT_VERSION, "spec": spec,
                "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()}, "meta": meta}
     buf = io.BytesIO()
     torch.save(payload, buf)
-    write_bytes_atomic(Path(path), buf.getvalue())
+    return buf.getvalue()
+
+
+def save_checkpoint(path: str | os.PathLike[str], net: nn.Module, spec: dict[str, Any], meta: dict[str, Any] | None = None) -> None:
+    """Write `checkpoint_bytes` to ``path`` atomically (temp file in the same folder, then `os.replace`):
+    a checkpoint file of one's own, for ``checkpoint("x.pt")``."""
+    write_bytes_atomic(Path(path), checkpoint_bytes(net, spec, meta))
 
 
 MAX_INFLATION = 2.0

@@ -10,6 +10,12 @@ Keys are built from plain data only (`canonical`): dataclasses, pydantic models,
 numbers, strings. Anything else is a TypeError rather than a ``repr`` (which could hold a memory address
 and differ between runs). Writes are atomic (`kprlang.files`); an artifact that exists but cannot be
 read back (truncated, damaged) is reported in the run log, set aside as ``*.damaged`` and rebuilt.
+
+Every artifact is published with the SHA-256 of its bytes beside it (`Artifact.publish`:
+``<file>.sha256``, in ``sha256sum``'s format) and checked against it on every load (`Artifact.verify`), so
+a file changed since it was written (edited by hand, a flipped bit in a policy's weights) is one that
+cannot be read back. An artifact written before digests were recorded is accepted when it reads back, and
+its digest recorded then.
 """
 
 from __future__ import annotations
@@ -25,11 +31,17 @@ from typing import Any, Callable, TypeVar
 
 from pydantic import BaseModel
 
+from kprlang.files import write_bytes_atomic, write_text_atomic
+
 FORMAT_VERSION = 2
 """Bumped whenever the layout of an artifact or what a key covers changes: every old key then misses."""
 
 log = logging.getLogger("kprc.store")
 T = TypeVar("T")
+
+
+class DamagedArtifactError(ValueError):
+    """An artifact whose bytes are not the ones published: their SHA-256 is not the one recorded."""
 
 
 def canonical(data: Any) -> Any:
@@ -73,6 +85,45 @@ class Artifact:
     key: str
     path: Path
 
+    @property
+    def digest_path(self) -> Path:
+        """Where the SHA-256 of the artifact's bytes is recorded: ``<file>.sha256``."""
+        return self.path.with_name(self.path.name + ".sha256")
+
+    def publish(self, data: bytes) -> None:
+        """Write ``data`` as the artifact, each file atomically: its digest first, then the file. Renaming
+        the file into place publishes it, so a published file always has its digest beside it (a crash in
+        between leaves a digest without its file, which the next publication replaces)."""
+        self._write_digest(hashlib.sha256(data).hexdigest())
+        write_bytes_atomic(self.path, data)
+
+    def verify(self) -> bool:
+        """Whether the artifact has a recorded digest (False: written before digests were); a
+        `DamagedArtifactError` when its SHA-256 is not the recorded one (the message names the digest's
+        file, its callers the artifact's). Reads the file once."""
+        try:
+            words = self.digest_path.read_text(encoding="ascii", errors="replace").split()
+        except FileNotFoundError:
+            return False
+        recorded = words[0] if words else "(nothing)"
+        actual = self._sha256()
+        if actual != recorded:
+            raise DamagedArtifactError(f"its SHA-256 {actual[:16]} is not the {recorded[:16]} recorded in "
+                                       f"{self.digest_path.name} when it was written: it has changed since")
+        return True
+
+    def record(self) -> None:
+        """Record the SHA-256 of the file as it is now (an artifact written before digests were)."""
+        self._write_digest(self._sha256())
+
+    def _sha256(self) -> str:
+        with self.path.open("rb") as f:
+            return hashlib.file_digest(f, "sha256").hexdigest()
+
+    def _write_digest(self, digest: str) -> None:
+        """``sha256sum``'s line, so ``sha256sum -c *.sha256`` in the artifact's folder checks it too."""
+        write_text_atomic(self.digest_path, f"{digest}  {self.path.name}\n")
+
 
 class ArtifactStore:
     """Hash-keyed artifacts under one run directory (see the module docstring)."""
@@ -86,23 +137,32 @@ class ArtifactStore:
         return Artifact(kind, name, key, self.root / kind / f"{name}-{key}.{suffix}")
 
     def load(self, artifact: Artifact, read: Callable[[Path], T]) -> T | None:
-        """``read(path)`` of a stored artifact; None when it is not there yet, or when it cannot be read
-        back (then it is moved aside to ``<file>.damaged`` and the run log says so)."""
+        """``read(path)`` of a stored artifact whose bytes are the ones published (`Artifact.verify`); None
+        when it is not there yet, or when it has changed since or cannot be read back (then it is moved
+        aside to ``<file>.damaged`` and the run log says so). One written before digests were recorded is
+        accepted when it reads back, and its digest recorded."""
         if not artifact.path.exists():
             return None
         try:
-            return read(artifact.path)
-        except Exception as e:  # a truncated or damaged file: rebuilt, never trusted
+            recorded = artifact.verify()
+            value = read(artifact.path)
+        except Exception as e:  # a truncated, damaged or changed file: rebuilt, never trusted
             damaged = artifact.path.with_name(artifact.path.name + ".damaged")
             os.replace(artifact.path, damaged)
             log.warning("%s cannot be read back (%s); moved to %s and rebuilt", artifact.path, e, damaged.name)
             return None
+        if not recorded:
+            artifact.record()
+            log.info("%s has no digest (written before kprc recorded them): accepted as it reads back, its SHA-256 "
+                     "recorded in %s", artifact.path, artifact.digest_path.name)
+        return value
 
-    def get_or_create(self, artifact: Artifact, build: Callable[[], T], write: Callable[[Path, T], None],
+    def get_or_create(self, artifact: Artifact, build: Callable[[], T], encode: Callable[[T], bytes],
                       read: Callable[[Path], T]) -> T:
-        """The stored artifact if it can be read back, else ``build()``, written atomically by ``write``."""
+        """The stored artifact if it can be read back, else ``build()``, published as ``encode``'s bytes."""
         value = self.load(artifact, read)
         if value is None:
             value = build()
-            write(artifact.path, value)
+            artifact.publish(encode(value))
         return value
+

@@ -232,7 +232,19 @@ def test_a_deleted_or_damaged_artifact_is_a_typed_error_naming_the_file(run, tmp
     with pytest.raises(MissingArtifactError, match="the trained policy 'T6' is missing") as e:
         load_policy(copy, "main")  # every policy of the study is bound, as the study binds them
     assert e.value.path == t6
-    assert not list((copy / "policies").glob("T6-*"))  # nothing was trained
+    assert not list((copy / "policies").glob("T6-*.pt"))  # nothing was trained
+
+
+def test_an_artifact_changed_since_the_run_is_a_typed_error(run, tmp_path):
+    from test_store import flip_a_weight
+
+    copy = _copy(run, tmp_path / "run")
+    for name, kind, method in (("kpr-two", "fusion", "kpr"), ("T3", "policies", "main")):  # every load binds T3
+        path = _artifact(copy, kind, name)
+        flip_a_weight(path)  # still a valid checkpoint, not the one the run wrote
+        with pytest.raises(MissingArtifactError, match="its SHA-256 .* is not the .* recorded") as e:
+            load_policy(copy, method, "two" if method == "kpr" else None)
+        assert e.value.path == path and "rerun `kprc run" in str(e.value) and path.exists()  # never moved aside
 
 
 def test_a_changed_program_is_named_as_the_reason(run, tmp_path):

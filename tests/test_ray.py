@@ -62,7 +62,8 @@ def test_goalgrid_smoke_study_on_ray_gives_the_local_executors_rows(cluster, tmp
     assert json.loads((tmp_path / "ray" / "results.json").read_text())["rows"] == \
         json.loads((tmp_path / "local" / "results.json").read_text())["rows"]
     log = (tmp_path / "ray" / "run.log").read_text()
-    made = sorted(p.name for folder in ("policies", "eval") for p in (tmp_path / "ray" / folder).iterdir())
+    made = sorted(p.name for folder in ("policies", "eval") for p in (tmp_path / "ray" / folder).iterdir()
+                  if p.suffix != ".sha256")  # an artifact's digest is written with it, by the same job
     assert made and all(f"job {name} ran on " in log for name in made)
     assert "ran on" not in (tmp_path / "local" / "run.log").read_text()
 

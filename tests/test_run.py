@@ -317,17 +317,26 @@ def test_a_rule_that_fails_after_its_first_batch_names_task_and_position(tmp_pat
 
 
 def test_damaged_artifacts_are_rebuilt_to_the_same_results(tmp_path):
+    """Truncated files, and files whose content was changed but still parses (an edited cell, a flipped
+    weight): each is set aside as *.damaged, logged and rebuilt."""
+    from test_store import flip_a_weight
+
     program = compile_file(TINY).program
     out = tmp_path / "run"
     fresh = run_study(program, out=out, budget="smoke", progress=False)
-    victims = [sorted((out / "eval").glob("*.json"))[0], sorted((out / "fusion").glob("kpr-*.pt"))[0],
-               sorted((out / "policies").glob("T2-*.pt"))[0]]
-    for path in victims:
+    cells = sorted((out / "eval").glob("*.json"))
+    truncated = [cells[0], sorted((out / "fusion").glob("kpr-*.pt"))[0], sorted((out / "policies").glob("T2-*.pt"))[0]]
+    for path in truncated:
         path.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])  # truncated by a crash elsewhere
+    edited, flipped = cells[1], sorted((out / "policies").glob("T3-*.pt"))[0]
+    edited.write_text(json.dumps({**json.loads(edited.read_text()), "mean": 999.0}))
+    flip_a_weight(flipped)
     again = run_study(program, out=out, budget="smoke", progress=False)
-    assert again.rows == fresh.rows
-    assert all(p.with_name(p.name + ".damaged").exists() and p.exists() for p in victims)
-    assert "cannot be read back" in (out / "run.log").read_text()
+    assert again.rows == fresh.rows and all(r["mean_return"] != 999.0 for r in _rows(out))
+    assert all(p.with_name(p.name + ".damaged").exists() and p.exists() for p in [*truncated, edited, flipped])
+    log = (out / "run.log").read_text()
+    assert "cannot be read back" in log and f"{edited} cannot be read back (its SHA-256" in log
+    assert f"{flipped} cannot be read back (its SHA-256" in log
 
 
 def test_ensemble_members_never_share_the_main_tasks_seed_option(tmp_path):

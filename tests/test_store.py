@@ -1,14 +1,17 @@
-"""The artifact store's keys and damaged-artifact handling, and progress off a terminal."""
+"""The artifact store's keys, damaged-artifact handling (unreadable, or not the bytes published), and
+progress off a terminal."""
 
 import dataclasses
 import json
+import logging
 from pathlib import Path
 
 import pytest
+import torch
 
-from kprlang.files import write_text_atomic
 from runtime.logs import Progress
-from runtime.store import FORMAT_VERSION, ArtifactStore, canonical, stable_hash
+from runtime.policies import build_network, checkpoint_bytes, read_checkpoint
+from runtime.store import FORMAT_VERSION, ArtifactStore, DamagedArtifactError, canonical, stable_hash
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,14 +48,70 @@ def test_a_damaged_artifact_is_set_aside_and_rebuilt(tmp_path, caplog):
         built.append(1)
         return {"mean": 2.0}
 
-    def write(path, value):
-        write_text_atomic(path, json.dumps(value))
+    def encode(value):
+        return json.dumps(value).encode()
 
-    value = store.get_or_create(art, build, write, lambda p: json.loads(p.read_text()))
+    value = store.get_or_create(art, build, encode, lambda p: json.loads(p.read_text()))
     assert value == {"mean": 2.0} and built == [1]
     assert art.path.with_name(art.path.name + ".damaged").exists() and "cannot be read back" in caplog.text
-    assert store.get_or_create(art, build, write, lambda p: json.loads(p.read_text())) == {"mean": 2.0}
+    assert store.get_or_create(art, build, encode, lambda p: json.loads(p.read_text())) == {"mean": 2.0}
     assert built == [1]  # read back, not rebuilt
+
+
+def _read_cell(path: Path) -> dict:
+    return json.loads(path.read_text())
+
+
+def test_an_edited_artifact_that_still_parses_is_set_aside(tmp_path, caplog):
+    store = ArtifactStore(tmp_path)
+    art = store.artifact("eval", "cell", [1], suffix="json")
+    art.publish(b'{"mean": 1.5, "stderr": 0.1}')
+    assert store.load(art, _read_cell) == {"mean": 1.5, "stderr": 0.1}
+    art.path.write_text('{"mean": 999, "stderr": 0.1}')  # edited by hand: valid JSON, wrong content
+    assert store.load(art, _read_cell) is None
+    damaged = art.path.with_name(art.path.name + ".damaged")
+    assert not art.path.exists() and damaged.read_text() == '{"mean": 999, "stderr": 0.1}'
+    assert f"{art.path} cannot be read back" in caplog.text and "SHA-256" in caplog.text
+    art.publish(b'{"mean": 1.5, "stderr": 0.1}')  # rebuilt: its own digest replaces the old one
+    assert store.load(art, _read_cell) == {"mean": 1.5, "stderr": 0.1}
+
+
+def flip_a_weight(path: Path) -> None:
+    """Flip the lowest bit of the first weight of a checkpoint's first tensor, inside the file: the
+    archive, its spec and every weight stay valid (the value changes in its last mantissa bit)."""
+    first = next(iter(read_checkpoint(path)["state_dict"].values()))
+    data = bytearray(path.read_bytes())
+    at = bytes(data).find(first.numpy().tobytes())
+    assert at > 0
+    data[at] ^= 1
+    path.write_bytes(bytes(data))
+    assert not torch.equal(next(iter(read_checkpoint(path)["state_dict"].values())), first)  # still reads
+
+
+def test_a_flipped_byte_inside_a_policys_tensors_is_detected(tmp_path, caplog):
+    store = ArtifactStore(tmp_path)
+    art = store.artifact("policies", "TM", [1])
+    spec = {"arch": "mlp", "in_shape": [3, 5, 5], "hidden": [8], "n_actions": 4}
+    art.publish(checkpoint_bytes(build_network(spec), spec, {"task": "TM"}))
+    assert store.load(art, read_checkpoint)["spec"] == spec
+    flip_a_weight(art.path)
+    with pytest.raises(DamagedArtifactError, match=f"its SHA-256 .* is not the .* recorded in {art.digest_path.name}"):
+        art.verify()
+    assert store.load(art, read_checkpoint) is None
+    assert art.path.with_name(art.path.name + ".damaged").exists() and "SHA-256" in caplog.text
+
+
+def test_an_artifact_from_before_digests_is_accepted_and_its_digest_recorded(tmp_path, caplog):
+    caplog.set_level(logging.INFO, logger="kprc")
+    store = ArtifactStore(tmp_path)
+    art = store.artifact("eval", "cell", [2], suffix="json")
+    art.path.parent.mkdir(parents=True)
+    art.path.write_text('{"mean": 3.0}')  # written by a kprc run that recorded no digests
+    assert not art.verify()  # nothing recorded: nothing to compare
+    assert store.load(art, _read_cell) == {"mean": 3.0}
+    assert art.verify() and "no digest" in caplog.text  # recorded on that first load
+    art.path.write_text('{"mean": 4.0}')
+    assert store.load(art, _read_cell) is None
 
 
 def test_progress_off_a_terminal_is_one_line_per_job(capsys):

@@ -35,7 +35,7 @@ from runtime.envs import storage_high, to_unit_float, unit_float
 from runtime.fusion.vae import CHUNK, MLPVAE, VAE, ConvVAE, VAEConfig, fit_vae
 from runtime.logs import Progress
 from runtime.methods import aux_distributions
-from runtime.policies import freeze, load_into, save_checkpoint
+from runtime.policies import checkpoint_bytes, freeze, load_into
 from runtime.store import Artifact
 from runtime.study.plan import StudyPlan
 from runtime.study.policies import Policies
@@ -189,7 +189,7 @@ def fit_state_encoder(plan: StudyPlan, data: FusionData) -> StateEncoder:
             return fit_vae(vae, data.obs, config, unit=data.unit,
                            progress=lambda epoch, loss: progress.update(f"held-out loss {loss:.2f}"))
 
-    info = plan.store.get_or_create(artifact, build, lambda path, meta: save_checkpoint(path, vae, spec, meta),
+    info = plan.store.get_or_create(artifact, build, lambda meta: checkpoint_bytes(vae, spec, meta),
                                     lambda path: load_into(path, vae, spec))
     log.info("state VAE: %d epochs; held-out reconstruction %.2f nats against %.2f for the mean image, KL %.2f, "
              "%d of %d units active", info["epochs"], info["recon"], info["mean_image"], info["kl"],

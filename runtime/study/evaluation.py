@@ -16,7 +16,6 @@ from dataclasses import dataclass
 import torch
 
 from kprlang import ir
-from kprlang.files import write_text_atomic
 from runtime.attacks import AttackSettings, make_attack
 from runtime.envs import EnvAdapter
 from runtime.evaluate import RandomDecider, run_episodes
@@ -121,7 +120,7 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
 
     with Progress(len(todo), "evaluating", plan.progress) as progress:
         def evaluated(cell: EvalCell, result: dict) -> None:
-            write_text_atomic(cell.artifact.path, json.dumps(result))
+            cell.artifact.publish(json.dumps(result).encode())
             stats[cell.artifact.path] = result
             progress.update(f"{methods[cell.method].decider.name} {cell.attack} {cell.eps:g} {cell.target or ''}".strip())
 

@@ -25,7 +25,7 @@ from runtime.logs import Progress
 from runtime.evaluate import Decider
 from runtime.methods import EnsembleMethod, KPRMethod, MLPFusionMethod, PolicyMethod
 from runtime.parallel import run_parallel, worker_context
-from runtime.policies import build_network, freeze, load_into, save_checkpoint
+from runtime.policies import build_network, checkpoint_bytes, freeze, load_into
 from runtime.store import Artifact, stable_hash
 from runtime.study.data import FusionData, StateEncoder, attack_spec, attacked_states
 from runtime.study.plan import StudyPlan
@@ -218,7 +218,7 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
 
         training["distillation"] = plan.store.get_or_create(
             student.artifact, build_student,
-            lambda path, meta: save_checkpoint(path, student.student, student.spec, meta),
+            lambda meta: checkpoint_bytes(student.student, student.spec, meta),
             lambda path: load_into(path, student.student, student.spec))
         freeze(student.student)
 
@@ -231,7 +231,7 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
         def fitted(job: FitJob, result: tuple[dict, dict]) -> None:
             state_dict, training[job.name] = result
             job.model.load_state_dict(state_dict)
-            save_checkpoint(job.artifact.path, job.model, job.spec, training[job.name])
+            job.artifact.publish(checkpoint_bytes(job.model, job.spec, training[job.name]))
             progress.update(job.name)
 
         context = FitContext(aux_probs=data.aux_probs, z=encoder.z, targets=data.targets,

@@ -24,7 +24,7 @@ from runtime.learn.dqn import DQNConfig, train_dqn
 from runtime.learn.ppo import PPOConfig, train_ppo
 from runtime.logs import MetricRows, Progress
 from runtime.parallel import run_parallel
-from runtime.policies import read_checkpoint, save_checkpoint
+from runtime.policies import checkpoint_bytes, read_checkpoint
 from runtime.store import Artifact
 from runtime.study.plan import RunError, StudyPlan
 
@@ -120,7 +120,7 @@ def train_job(plan: StudyPlan, task: ir.Task, member: int = 0, adversarial: floa
 
 
 def _train(job: TrainJob) -> None:
-    """Worker: train one policy; write its training curve, then its checkpoint (atomically). PPO resumes
+    """Worker: train one policy; write its training curve, then publish its checkpoint. PPO resumes
     from its resume file where a killed run left one, and deletes it once the policy is written."""
     adversary = UnionAdversary(job.adversarial, job.device) if job.adversarial is not None else None
     curve = MetricRows()
@@ -147,7 +147,7 @@ def _train(job: TrainJob) -> None:
         meta["adversarial"] = {"eps": job.adversarial.eps, "attacks": list(job.adversarial.attacks),
                                "clean_weight": job.adversarial.clean_weight, "minibatches": adversary.counts}
     curve.write(job.curve_path)
-    save_checkpoint(job.artifact.path, net, info["spec"], meta)
+    job.artifact.publish(checkpoint_bytes(net, info["spec"], meta))
     job.resume_path.unlink(missing_ok=True)
 
 
