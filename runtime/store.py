@@ -16,18 +16,24 @@ Every artifact is published with the SHA-256 of its bytes beside it (`Artifact.p
 a file changed since it was written (edited by hand, a flipped bit in a policy's weights) is one that
 cannot be read back. An artifact written before digests were recorded is accepted when it reads back, and
 its digest recorded then.
+
+A run directory is held by one run at a time (`ArtifactStore.lock`): a second run on it waits for the
+first, then finds its artifacts.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import hashlib
 import json
 import logging
 import math
 import os
+import time
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable, TypeVar
+from typing import Any, Callable, Iterator, TypeVar
 
 from pydantic import BaseModel
 
@@ -35,6 +41,9 @@ from kprlang.files import write_bytes_atomic, write_text_atomic
 
 FORMAT_VERSION = 2
 """Bumped whenever the layout of an artifact or what a key covers changes: every old key then misses."""
+
+LOCK_FILE = "run.lock"
+"""The run directory's lock file (`ArtifactStore.lock`); it holds the pid of the run that last held it."""
 
 log = logging.getLogger("kprc.store")
 T = TypeVar("T")
@@ -166,3 +175,30 @@ class ArtifactStore:
             artifact.publish(encode(value))
         return value
 
+    @contextmanager
+    def lock(self, waiting: Callable[[str], None]) -> Iterator[str | None]:
+        """Hold the run directory for this process: ``fcntl.flock`` on `LOCK_FILE`, which the system
+        releases when the process ends however it ends (no stale lock). While another process holds it,
+        ``waiting(sentence)`` says so and this waits. Yields None, or what the run log says of the wait."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        path = self.root / LOCK_FILE
+        with path.open("a+", encoding="utf-8") as f:
+
+            def holder() -> str:
+                """The pid the lock file holds: its holder's, or once this holds it, its last holder's."""
+                f.seek(0)
+                return f"pid {f.read().strip() or '?'}"
+
+            waited = None
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                waiting(f"{self.root} is in use by another run ({holder()}, {path}): waiting for it to finish")
+                start = time.monotonic()
+                fcntl.flock(f, fcntl.LOCK_EX)
+                waited = (f"waited {time.monotonic() - start:.1f} s for another run ({holder()}) on this run "
+                          "directory to finish; what it made is reused")
+            f.truncate(0)
+            f.write(f"{os.getpid()}\n")
+            f.flush()
+            yield waited

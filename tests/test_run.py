@@ -339,6 +339,36 @@ def test_damaged_artifacts_are_rebuilt_to_the_same_results(tmp_path):
     assert f"{flipped} cannot be read back (its SHA-256" in log
 
 
+def test_two_runs_on_one_directory_do_the_work_once(tmp_path):
+    """Both `kprc run` start while the run directory is held (here by the test): the first to get it
+    trains, the other waits for it, says so, and reuses every artifact; run.log is one run after the other."""
+    from runtime.store import ArtifactStore
+
+    (tmp_path / "small.kpr").write_text(TINY.read_text().replace(
+        "methods = [main, ensemble, distillation, adversarial, mlp_fusion, kpr]", "methods = [main, kpr]"))
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "kprlang.cli", "run", str(tmp_path / "small.kpr"), "--budget", "smoke",
+           "--no-progress", "--out", str(out)]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    with ArtifactStore(out).lock(lambda _: None):
+        runs = [subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+                for _ in range(2)]
+        firsts = [p.stderr.readline() for p in runs]  # each is waiting before it logs anything
+    errs = [first + p.communicate(timeout=900)[1] for first, p in zip(firsts, runs)]
+    assert [p.returncode for p in runs] == [0, 0], errs
+    assert all(f"kprc run: {out} is in use by another run" in first and "waiting" in first for first in firsts), firsts
+    log = (out / "run.log").read_text().splitlines()
+    starts = [i for i, line in enumerate(log) if "kprc: kprc run " in line]
+    assert len(starts) == 2 and all("waited" in log[i + 1] for i in starts)
+    assert f"(pid {os.getpid()})" in log[starts[0] + 1]  # the first waited for this test
+    assert any(f"(pid {p.pid})" in log[starts[1] + 1] for p in runs)  # the second for the first
+    first, second = log[starts[0]:starts[1]], log[starts[1]:]
+    assert [sum("stage report: done" in line for line in run) for run in (first, second)] == [1, 1]  # not interleaved
+    trained = [line for line in first if "training policies" in line]
+    assert len(trained) == len(list((out / "policies").glob("*.pt"))) == 4  # each policy trained once
+    assert not any("training policies" in line for line in second)
+
+
 def test_ensemble_members_never_share_the_main_tasks_seed_option(tmp_path):
     from runtime.study.plan import make_plan
     from runtime.study.policies import train_job

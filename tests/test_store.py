@@ -1,9 +1,10 @@
-"""The artifact store's keys, damaged-artifact handling (unreadable, or not the bytes published), and
-progress off a terminal."""
+"""The artifact store's keys, damaged-artifact handling (unreadable, or not the bytes published), the run
+directory's lock, and progress off a terminal."""
 
 import dataclasses
 import json
 import logging
+import threading
 from pathlib import Path
 
 import pytest
@@ -112,6 +113,31 @@ def test_an_artifact_from_before_digests_is_accepted_and_its_digest_recorded(tmp
     assert art.verify() and "no digest" in caplog.text  # recorded on that first load
     art.path.write_text('{"mean": 4.0}')
     assert store.load(art, _read_cell) is None
+
+
+def test_a_run_directory_is_held_by_one_run_at_a_time(tmp_path):
+    store = ArtifactStore(tmp_path / "run")
+    said: list[str] = []
+    blocked = threading.Event()
+    order: list[str] = []
+
+    def waiting(sentence: str) -> None:
+        said.append(sentence)
+        blocked.set()
+
+    with store.lock(waiting) as waited:
+        assert waited is None and said == []
+
+        def second() -> None:
+            with store.lock(waiting) as waited:
+                order.append(f"second, {waited}")
+
+        thread = threading.Thread(target=second)
+        thread.start()
+        assert blocked.wait(timeout=60) and "is in use by another run" in said[0] and "waiting for it" in said[0]
+        order.append("first done")  # the second is waiting for the lock meanwhile
+    thread.join()
+    assert order[0] == "first done" and order[1].startswith("second, waited") and len(said) == 1
 
 
 def test_progress_off_a_terminal_is_one_line_per_job(capsys):

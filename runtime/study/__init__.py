@@ -7,10 +7,12 @@ stored under the run directory by `runtime.store` with a key that covers all its
 a resumed run recomputes only what changed or was not finished. The run directory::
 
     RUN/run.log                               stages, timings, artifacts built or reused, warnings
+    RUN/run.lock                              held by the run in progress (`runtime.store.ArtifactStore.lock`)
     RUN/policies/<policy>-<key>.pt            trained policies (state dict + network spec + meta)
     RUN/logs/<policy>-<key>.csv               their training curves (CleanRL's metric names)
     RUN/fusion/<model>-<key>.pt               VAE, KPR, MLP fusion and distilled networks
     RUN/eval/cell-<key>.json                  one evaluated (method, condition)
+    RUN/<kind>/<file>.sha256                  each artifact's SHA-256, checked on every load
     RUN/results.json, results.csv, report.md, figures/
 
 results.json also records what the run was made from (`runtime.results.RunSource`: the .kpr file's
@@ -19,6 +21,7 @@ absolute path and digest, the budget's hash), so `runtime.api.load_policy` can r
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import torch
@@ -50,6 +53,11 @@ def _training_figures(meta: dict) -> dict:
     return figures
 
 
+def _say(sentence: str) -> None:
+    """A line on the console, whatever the progress setting (a run waiting for another's run directory)."""
+    print(f"kprc run: {sentence}", file=sys.stderr, flush=True)
+
+
 def run_study(program: ir.Program, out: str | Path | None = None, budget: str | Budget | None = None,
               seed: int | None = None, device: str = "auto", episodes: int | None = None,
               progress: bool = True, seeds: tuple[int, ...] | None = None, executor: Executor = LOCAL) -> Results:
@@ -59,6 +67,8 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
     keyed by the seed, so a run whose seeds overlap another's reuses them. Results do not depend on the
     thread count: torch runs on one thread here (restored afterwards) and the jobs run in parallel
     processes of one thread each, on this machine or as Ray tasks (``executor``, `runtime.parallel.Executor`).
+    A run holds its run directory (`runtime.store.ArtifactStore.lock`): another run on it waits, then reuses
+    what this one made.
     """
     plan = make_plan(program, out, budget, seed, device, episodes, progress, seeds, executor)
     source = run_source(plan)
@@ -66,9 +76,11 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
     torch.set_num_threads(1)
     stages = Stages()
     try:
-        with open_run_log(plan.run_dir):
+        with open_run_log(plan.run_dir), plan.store.lock(_say) as waited:
             log.info("kprc run %s: budget %s, seeds %s, device %s, %d evaluation episodes per cell",
                      program.path, plan.budget.name, ", ".join(map(str, plan.seeds)), plan.device, plan.n_eval)
+            if waited is not None:
+                log.info(waited)
             for note in plan.notes():
                 log.warning(note)
             rows, random_returns, training, curves, mains = [], [], {}, {}, []
