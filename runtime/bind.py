@@ -14,7 +14,10 @@
   (`runtime.ecosystem.make_module`); the ``nn.Module`` it returns maps ``(B, *obs_shape)`` float32 in
   [0, 1] to ``(B, |A|)`` logits, and attacks differentiate through it.
 
-Every failure is a `BindError` that names the task and its position in the .kpr file.
+Every failure is a `BindError` that names the task and its position in the .kpr file. Every call of a
+rule's or a module's code (its import, the factory, each batch it is called on) runs under the run's time
+limit (`runtime.usercode`, ``kprc run --call-timeout``); one that runs past it is a `BindError` while
+binding, a `RuleError` later.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from kprlang import ir
 from runtime.ecosystem import ModuleError, load_policy_file, make_module, module_digest
 from runtime.policies import CheckpointError, freeze, load_checkpoint
 from runtime.store import stable_hash
+from runtime.usercode import DEFAULT_CALL_TIMEOUT, CallTimeout, call_limited, timed_out
 
 if TYPE_CHECKING:
     from runtime.study.policies import TrainJob
@@ -71,26 +75,30 @@ class BoundPolicy:
 
 
 class RuleError(Exception):
-    """A rule-based policy that failed or returned something that is not action probabilities, on any
-    call of the run; the message names the task, its position in the .kpr file and the rule."""
+    """A rule-based policy that failed or returned something that is not action probabilities, or a rule
+    or module policy whose call ran past the time limit, on any call of the run; the message names the
+    task, its position in the .kpr file and the rule or module."""
 
 
 class RulePolicy(nn.Module):
     """A hand-written callable as a module: logits ``log p`` of the probabilities it returns, computed
     outside autograd (a constant for every attack). Every call's output is checked: shape
     ``(B, n_actions)``, finite, non-negative; anything else (an exception, even `SystemExit`, raised by
-    the rule included) is a `RuleError` naming ``where``."""
+    the rule included, or a call that runs past ``limit`` seconds) is a `RuleError` naming ``where``."""
 
-    def __init__(self, fn: Callable[[np.ndarray], np.ndarray], n_actions: int, where: str):
+    def __init__(self, fn: Callable[[np.ndarray], np.ndarray], n_actions: int, where: str,
+                 limit: float | None = DEFAULT_CALL_TIMEOUT):
         super().__init__()
-        self.fn, self.n_actions, self.where = fn, n_actions, where
+        self.fn, self.n_actions, self.where, self.limit = fn, n_actions, where, limit
 
     def probabilities(self, obs: np.ndarray) -> np.ndarray:
         """``obs`` float32 ``(B, *obs_shape)`` -> the rule's checked probabilities ``(B, n_actions)``."""
         try:
-            out = np.asarray(self.fn(obs), dtype=np.float64)
+            out = np.asarray(call_limited(self.limit, self.fn, obs), dtype=np.float64)
         except KeyboardInterrupt:
             raise
+        except CallTimeout as e:
+            raise RuleError(f"{self.where} {timed_out(self.limit, e, len(obs))}") from None
         except BaseException as e:  # the user's code, SystemExit included: report, do not crash
             raise RuleError(f"{self.where} failed on a batch of {len(obs)} observations: {e!r}") from None
         if out.shape != (len(obs), self.n_actions):
@@ -105,21 +113,39 @@ class RulePolicy(nn.Module):
         return torch.from_numpy(np.log(np.clip(probs, 1e-8, None))).to(obs.device)
 
 
+class LimitedModule(nn.Module):
+    """A `module(...)` policy's network with each call under a time limit of ``limit`` seconds: one that
+    runs past it is a `RuleError` naming ``where``."""
+
+    def __init__(self, net: nn.Module, where: str, limit: float | None):
+        super().__init__()
+        self.net, self.where, self.limit = net, where, limit
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        try:
+            return call_limited(self.limit, self.net, obs)
+        except CallTimeout as e:
+            raise RuleError(f"{self.where} {timed_out(self.limit, e, len(obs))}") from None
+
+
 # ---- binding --------------------------------------------------------------------------------------
 
 
-def _import(program: ir.Program, src: ir.RuleSource | ir.ModuleSource, at: str) -> Callable:
-    """The callable ``src`` names, imported with the .kpr file's folder on the import path."""
+def _import(program: ir.Program, src: ir.RuleSource | ir.ModuleSource, at: str, limit: float | None) -> Callable:
+    """The callable ``src`` names, imported with the .kpr file's folder on the import path, in at most
+    ``limit`` seconds."""
     what = "rule" if isinstance(src, ir.RuleSource) else "module factory"
     folder = str(program.path.resolve().parent)
     if folder not in sys.path:
         sys.path.append(folder)
     try:
-        module = importlib.import_module(src.module)
+        module = call_limited(limit, importlib.import_module, src.module)
     except ImportError as e:
         raise BindError(f"{at}: cannot import {what} module '{src.module}': {e}") from None
     except KeyboardInterrupt:
         raise
+    except CallTimeout as e:
+        raise BindError(f"{at}: importing {what} module '{src.module}' {timed_out(limit, e)}") from None
     except BaseException as e:  # the module's own code failed while importing
         raise BindError(f"{at}: importing {what} module '{src.module}' failed: {e!r}") from None
     fn = getattr(module, src.function, None)
@@ -150,16 +176,17 @@ def observation_space(program: ir.Program, probe: np.ndarray) -> spaces.Box:
 
 
 def bind(program: ir.Program, task: ir.Task, job: TrainJob | None, probe: np.ndarray,
-         space: spaces.Box | None = None) -> BoundPolicy:
+         space: spaces.Box | None = None, call_timeout: float | None = DEFAULT_CALL_TIMEOUT) -> BoundPolicy:
     """The resolved policy of ``task`` (its training ``job`` must have run), checked on ``probe``
     observations ``(B, *obs_shape)`` float32 in [0, 1]. ``space``: the env's observation space, for a
-    checkpoint in another library's format (default: `observation_space`)."""
+    checkpoint in another library's format (default: `observation_space`). ``call_timeout``: the seconds
+    each call of a rule's or a module's code may take (None or 0: no limit)."""
     src = task.policy
     at = f"{where(program, task.span)}: task {task.name}"
     n_actions = program.env.n_actions
     if isinstance(src, ir.RuleSource):
-        fn = _import(program, src, at)
-        net = RulePolicy(fn, n_actions, f"{at}: rule '{src.module}:{src.function}'")
+        fn = _import(program, src, at, call_timeout)
+        net = RulePolicy(fn, n_actions, f"{at}: rule '{src.module}:{src.function}'", call_timeout)
         try:
             net.probabilities(probe.copy())
         except RuleError as e:
@@ -167,12 +194,13 @@ def bind(program: ir.Program, task: ir.Task, job: TrainJob | None, probe: np.nda
         return BoundPolicy(task.name, net, "rule", stable_hash(["rule", src.module, src.function]))
     if isinstance(src, ir.ModuleSource):
         ref = f"{src.module}:{src.function}"
-        fn = _import(program, src, at)
+        fn = _import(program, src, at, call_timeout)
         try:
-            net = make_module(fn, ref, tuple(probe.shape[1:]), n_actions, probe)
+            net = make_module(fn, ref, tuple(probe.shape[1:]), n_actions, probe, call_timeout)
         except ModuleError as e:
             raise BindError(f"{at}: {e}") from None
-        return BoundPolicy(task.name, net, "module", stable_hash(["module", module_digest(ref, net)]))
+        return BoundPolicy(task.name, LimitedModule(net, f"{at}: module '{ref}'", call_timeout), "module",
+                           stable_hash(["module", module_digest(ref, net)]))
     if isinstance(src, ir.CheckpointSource):
         path = src.path
         try:

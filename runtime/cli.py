@@ -10,6 +10,7 @@ from pathlib import Path
 
 from kprlang.compiler import compile_file
 from kprlang.diagnostics import render_text
+from runtime.usercode import DEFAULT_CALL_TIMEOUT
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -32,7 +33,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         run_study(result.program, out=args.out, budget=args.budget, seed=args.seed, device=args.device,
                   episodes=args.episodes, progress=not args.no_progress, seeds=args.seeds,
-                  executor=Executor(kind=args.executor, address=args.ray_address))
+                  executor=Executor(kind=args.executor, address=args.ray_address), call_timeout=args.call_timeout)
     except RunError as e:
         print(f"kprc run: {e}", file=sys.stderr)
         return 1
@@ -106,6 +107,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     u.add_argument("--ray-address", metavar="ADDR", default=None,
                    help="with --executor ray: the cluster to join (auto, ray://HOST:10001, HOST:6379; default: "
                    "start a local one)")
+    u.add_argument("--call-timeout", type=float, default=DEFAULT_CALL_TIMEOUT, metavar="SECONDS",
+                   help="the longest one call of a rule(...) or module(...) policy may take, then the run ends "
+                   f"naming it (default: {DEFAULT_CALL_TIMEOUT:g}; 0: no limit)")
     u.set_defaults(func=cmd_run)
 
     t = sub.add_parser("table", help="the paper's table 1 over finished runs (one per game)",

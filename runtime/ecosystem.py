@@ -44,6 +44,7 @@ from kprlang import registry
 from runtime.envs.base import storage_high
 from runtime.policies import (CheckpointError, check_tensors, freeze, is_checkpoint_payload, network_from_payload,
                               read_torch_file)
+from runtime.usercode import CallTimeout, call_limited, timed_out
 
 MAX_DATA_BYTES = 64 * 2**20
 """The most an SB3 zip's ``data`` JSON may unpack to (its largest fields are the last observations and
@@ -561,12 +562,13 @@ def _load(path: Path, space: spaces.Box, n_actions: int, arch: str | None) -> Lo
 
 
 def make_module(factory: Callable[..., Any], ref: str, obs_shape: tuple[int, ...], n_actions: int,
-                probe: np.ndarray) -> nn.Module:
+                probe: np.ndarray, limit: float | None = None) -> nn.Module:
     """The ``nn.Module`` that ``factory`` (named ``ref``, ``"pkg.mod:make"``) builds: called as
     ``factory(obs_shape, n_actions)`` when its signature takes two positional arguments, else as
     ``factory()``. The module must map ``(B, *obs_shape)`` float32 in [0, 1] to ``(B, n_actions)``
     logits, differentiably in its input (attacks take its gradient); this is checked on ``probe``
-    observations ``(B, *obs_shape)``. It is returned on the CPU, in eval mode, its parameters frozen."""
+    observations ``(B, *obs_shape)``. It is returned on the CPU, in eval mode, its parameters frozen. The
+    factory's call and the module's on ``probe`` each take at most ``limit`` seconds (`runtime.usercode`)."""
     try:
         signature: inspect.Signature | None = inspect.signature(factory)
     except (TypeError, ValueError):  # a builtin or C callable: no signature to read
@@ -583,9 +585,11 @@ def make_module(factory: Callable[..., Any], ref: str, obs_shape: tuple[int, ...
                 raise ModuleError(f"module factory '{ref}' takes neither no argument nor (obs_shape, n_actions): "
                                   f"its signature is {signature}") from None
     try:
-        net = factory(*args)
+        net = call_limited(limit, factory, *args)
     except KeyboardInterrupt:
         raise
+    except CallTimeout as e:
+        raise ModuleError(f"module factory '{ref}' {timed_out(limit, e)}") from None
     except BaseException as e:  # the user's code, SystemExit included: report, do not crash
         raise ModuleError(f"module factory '{ref}' failed: {e!r}") from None
     if not isinstance(net, nn.Module):
@@ -597,9 +601,11 @@ def make_module(factory: Callable[..., Any], ref: str, obs_shape: tuple[int, ...
             p.requires_grad_(False)
         x = torch.from_numpy(np.ascontiguousarray(probe, dtype=np.float32)).requires_grad_(True)
         with torch.enable_grad():
-            out = net(x)
+            out = call_limited(limit, net, x)
     except KeyboardInterrupt:
         raise
+    except CallTimeout as e:
+        raise ModuleError(f"module '{ref}' {timed_out(limit, e, len(probe))}") from None
     except BaseException as e:
         raise ModuleError(f"module '{ref}' failed on a batch of {len(probe)} observations {list(probe.shape)}: "
                           f"{e!r}") from None

@@ -39,6 +39,7 @@ from runtime.study.evaluation import evaluate
 from runtime.study.models import build_methods
 from runtime.study.plan import RunError, describe_machine, make_plan, run_source
 from runtime.study.policies import train_policies
+from runtime.usercode import DEFAULT_CALL_TIMEOUT
 
 
 def _training_figures(meta: dict) -> dict:
@@ -60,17 +61,20 @@ def _say(sentence: str) -> None:
 
 def run_study(program: ir.Program, out: str | Path | None = None, budget: str | Budget | None = None,
               seed: int | None = None, device: str = "auto", episodes: int | None = None,
-              progress: bool = True, seeds: tuple[int, ...] | None = None, executor: Executor = LOCAL) -> Results:
+              progress: bool = True, seeds: tuple[int, ...] | None = None, executor: Executor = LOCAL,
+              call_timeout: float | None = DEFAULT_CALL_TIMEOUT) -> Results:
     """Run the study ``program`` describes and write its report; returns the results.
 
     Each study seed is a whole replicate (policies, fusion data and models, evaluation), its artifacts
     keyed by the seed, so a run whose seeds overlap another's reuses them. Results do not depend on the
     thread count: torch runs on one thread here (restored afterwards) and the jobs run in parallel
     processes of one thread each, on this machine or as Ray tasks (``executor``, `runtime.parallel.Executor`).
+    ``call_timeout``: the seconds each call of a `rule(...)` or `module(...)` policy may take (None or 0: no
+    limit); one that runs past it ends the run with a `RunError` (`runtime.usercode`).
     A run holds its run directory (`runtime.store.ArtifactStore.lock`): another run on it waits, then reuses
     what this one made.
     """
-    plan = make_plan(program, out, budget, seed, device, episodes, progress, seeds, executor)
+    plan = make_plan(program, out, budget, seed, device, episodes, progress, seeds, executor, call_timeout)
     source = run_source(plan)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

@@ -23,6 +23,7 @@ from runtime.envs.user import UserEnvAdapter, budget_family
 from runtime.parallel import LOCAL, Executor
 from runtime.results import RunSource
 from runtime.store import ArtifactStore, derive_seed, stable_hash
+from runtime.usercode import DEFAULT_CALL_TIMEOUT, MAX_CALL_TIMEOUT
 
 log = logging.getLogger("kprc.study")
 
@@ -64,6 +65,9 @@ class StudyPlan:
     progress: bool
     executor: Executor = LOCAL
     """Where every parallel job of the run goes (`runtime.parallel.run_parallel`)."""
+    call_timeout: float | None = DEFAULT_CALL_TIMEOUT
+    """The seconds each call of a `rule(...)` or `module(...)` policy may take (`runtime.usercode`; None or
+    0: no limit). Not part of any key: a run either ends with the same artifacts or stops."""
 
     @property
     def exp(self) -> ir.Experiment:
@@ -192,7 +196,7 @@ def _executor(executor: Executor, device: str) -> Executor:
 
 def make_plan(program: ir.Program, out: str | Path | None, budget: str | Budget | None, seed: int | None,
               device: str, episodes: int | None, progress: bool, seeds: tuple[int, ...] | None = None,
-              executor: Executor = LOCAL) -> StudyPlan:
+              executor: Executor = LOCAL, call_timeout: float | None = DEFAULT_CALL_TIMEOUT) -> StudyPlan:
     exp = program.experiment
     adapter, b = _adapter(program, budget or exp.budget)
     if seed is not None and not 0 <= seed <= MAX_SEED:
@@ -200,6 +204,8 @@ def make_plan(program: ir.Program, out: str | Path | None, budget: str | Budget 
     chosen = study_seeds(exp, b, seed, seeds)
     if episodes is not None and not 1 <= episodes <= MAX_EPISODES:
         raise RunError(f"--episodes must be in [1, {MAX_EPISODES}], got {episodes}")
+    if call_timeout is not None and not 0 <= call_timeout <= MAX_CALL_TIMEOUT:
+        raise RunError(f"--call-timeout must be in [0, {MAX_CALL_TIMEOUT}] seconds (0: no limit), got {call_timeout}")
     levels = tuple(d for name in exp.levels for d in program.rule_sets[name].drawn())
     if not levels:
         raise RunError(f"{program.path}: no rule set to evaluate: declare `rules NAME {{ ... }}`")
@@ -211,4 +217,5 @@ def make_plan(program: ir.Program, out: str | Path | None, budget: str | Budget 
     aux_names = tuple(t for t in program.tasks if any(t in rs.tasks for rs in levels))
     return StudyPlan(program=program, budget=b, seed=chosen[0], seeds=chosen, run_dir=run_dir, store=ArtifactStore(run_dir),
                      device=resolved, adapter=adapter, n_eval=n_eval, levels=levels,
-                     aux_names=aux_names, progress=progress, executor=_executor(executor, resolved))
+                     aux_names=aux_names, progress=progress, executor=_executor(executor, resolved),
+                     call_timeout=call_timeout)

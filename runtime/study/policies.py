@@ -186,7 +186,8 @@ def train_policies(plan: StudyPlan, ensure: Callable[[StudyPlan, list[TrainJob]]
     adversarial_job = train_job(plan, trained_main, adversarial=exp.eps) if wants_adversarial and not select else None
     probe = plan.probe()
     try:  # checkpoints and rules first: a bad one is reported before any training
-        given = {t.name: bind(program, t, None, probe) for t in tasks if t.name not in jobs}
+        given = {t.name: bind(program, t, None, probe, call_timeout=plan.call_timeout)
+                 for t in tasks if t.name not in jobs}
     except BindError as e:
         raise RunError(str(e)) from None
 
