@@ -24,6 +24,13 @@ env's own reward is ignored. A report that breaks the convention (no ``info["eve
 event or argument, a missing argument, a value of the wrong type or outside the declared ones, a flag
 with a magnitude) stops the run with an `EnvReportError` naming the env, the event and the step.
 
+Faults. What the env's ``reset`` and ``step`` raise, a ``reset`` that returns no ``(obs, info)`` pair, an
+info that is no dict, and an observation that is not an array of the observation space's shape, holds no
+numbers or holds a NaN or an infinity stop the run the same way, when first seen: the message names the
+.kpr file's env declaration, the env and its entry, the value, and where (the batch step, the instance,
+its reset or episode step). They cost a shape, a dtype and a finiteness test of each observation
+(`UserEnvAdapter.observe`), where it enters the batch.
+
 Observations. The study's networks, state encoder and attacks work on observations in [0, 1] (an
 attack's eps is in those units). An integer Box (image frames) is stored as it is and divided by its
 upper bound at the network (`runtime.envs.base.to_unit_float`); a float Box is mapped into [0, 1] here,
@@ -54,6 +61,7 @@ from kprlang import ir
 from kprlang.vocab import EnvVocab, EventSig
 from runtime.envs.base import EnvAdapter, RunError
 from runtime.rewards import CompiledReward, compile_reward
+from runtime.usercode import raised_at
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 """The colour codes gymnasium's logger wraps its warnings in."""
@@ -64,6 +72,8 @@ DEFAULT_MAX_STEPS = 1000
 Occurrence = tuple[str, dict[str, Any], float]
 """One event of one step, checked: its name, its arguments, its value."""
 
+_RETURNS = {"reset": ("observation", "info"), "step": ("observation", "reward", "terminated", "truncated", "info")}
+"""What gymnasium's ``reset`` and ``step`` return."""
 
 def to_unit_box(obs: np.ndarray, space: spaces.Box) -> np.ndarray:
     """A float observation of ``space`` in [0, 1] (float32): ``(x - low) / (high - low)`` where both
@@ -167,6 +177,13 @@ def _checked_value(item: Mapping[str, Any], sig: EventSig, vocab: EnvVocab, wher
     return float(v)
 
 
+def _show(value: Any) -> str:
+    """``value`` for a message, on one line, long arrays elided."""
+    text = np.array2string(value, threshold=12, edgeitems=3) if isinstance(value, np.ndarray) else repr(value)
+    text = " ".join(text.split())
+    return text if len(text) <= 200 else text[:200] + "..."
+
+
 def _reader(name: str):
     """The reward reader of event ``name`` over a step's checked occurrences, one list per env."""
     def value(report: Sequence[list[Occurrence]], **args: Any) -> np.ndarray:
@@ -214,10 +231,27 @@ class UserEnvBatch(VectorEnv):
         """The seed of the next episode's reset."""
         return int(self.rng.integers(2**31 - 1))
 
+    def _call(self, method: str, i: int, where: str, *args: Any, **kwargs: Any) -> tuple:
+        """Instance ``i``'s ``method`` (``reset`` or ``step``) called: its result, a tuple of the gymnasium
+        API's length; whatever it raises, or another result, is an `EnvReportError` at ``where``."""
+        try:
+            out = getattr(self.envs[i], method)(*args, **kwargs)
+        except KeyboardInterrupt:
+            raise
+        except BaseException as e:  # noqa: BLE001 - the user's code, SystemExit included: report, do not crash
+            raise self.adapter.fault(where, f"{method} of {self.adapter.entry_point} raised {type(e).__name__}: "
+                                     f"{e} (at {raised_at(e)})") from None
+        names = _RETURNS[method]
+        if not isinstance(out, tuple) or len(out) != len(names):
+            raise self.adapter.fault(where, f"{method} of {self.adapter.entry_point} returned {_show(out)}, not a "
+                                     f"tuple ({', '.join(names)})")
+        return out
+
     def _start(self, i: int) -> None:
         """Begin a new episode in instance ``i``."""
-        obs, _ = self.envs[i].reset(seed=self._seed())
-        self._obs[i] = self.adapter.from_native(obs)
+        where = f"batch step {self.steps}, env {i}, reset"
+        obs, _ = self._call("reset", i, where, seed=self._seed())
+        self._obs[i] = self.adapter.observe(obs, where, "reset")
         self.t[i] = 0
         self.done[i] = False
 
@@ -241,11 +275,17 @@ class UserEnvBatch(VectorEnv):
         for i in range(n):
             if self.done[i]:
                 continue
-            obs, _, term, trunc, info = self.envs[i].step(int(actions[i]))
             self.t[i] += 1
             where = f"batch step {self.steps}, env {i}, episode step {self.t[i]}"
-            report[i] = parse_events(info, self.vocab, where)
-            self._obs[i] = self.adapter.from_native(obs)
+            obs, _, term, trunc, info = self._call("step", i, where, int(actions[i]))
+            self._obs[i] = self.adapter.observe(obs, where, "step")
+            if not isinstance(info, Mapping):
+                raise self.adapter.fault(where, f"step of {self.adapter.entry_point} returned info {_show(info)}, "
+                                         "not a dict")
+            try:
+                report[i] = parse_events(info, self.vocab, where)
+            except EnvReportError as e:
+                raise self.adapter.fault(None, str(e)) from None
             terminated[i], truncated[i] = bool(term), bool(trunc) and not term
         live = ~self.done
         event_reward = np.where(live, self.reward_fn(report) - self.reward_fn.constant, 0.0).astype(np.float32)
@@ -271,11 +311,13 @@ class UserEnvAdapter(EnvAdapter):
 
     has_success = False
 
-    def __init__(self, params: dict[str, Any], vocab: EnvVocab, base_dir: Path) -> None:
+    def __init__(self, params: dict[str, Any], vocab: EnvVocab, base_dir: Path, declared_at: str | None = None) -> None:
         super().__init__(params)
         self.vocab = vocab  # type: ignore[misc]  # per instance here, a ClassVar of the built-in adapters
         self.base_dir = base_dir
         """Where an ``entry`` module is looked for first: the .kpr file's folder."""
+        self.declared_at = declared_at
+        """``file:line:col`` of the env in the .kpr file, for messages (not part of any key)."""
         kind = vocab.observation or "vector"
         self.entry_point = vocab.entry or vocab.gym_id  # type: ignore[misc]
         self.state_encoder = "conv" if kind == "image" else "mlp"  # type: ignore[misc]
@@ -291,7 +333,9 @@ class UserEnvAdapter(EnvAdapter):
         v = program.env.vocab
         if v is None:
             raise EnvReportError(f"env {program.env.name} is built in, not a user env")
-        return cls(dict(program.env.params if params is None else params), v, program.path.resolve().parent)
+        span = program.env.span
+        return cls(dict(program.env.params if params is None else params), v, program.path.resolve().parent,
+                   f"{program.path}:{span.line}:{span.col}")
 
     def make_one(self) -> gymnasium.Env:
         """One instance (see the module docstring); `EnvReportError` when it cannot be made."""
@@ -344,6 +388,31 @@ class UserEnvAdapter(EnvAdapter):
         """A float observation (or batch) mapped into [0, 1] (`to_unit_box`); integer ones as they are."""
         native = self.native_observation_space
         return obs if np.issubdtype(native.dtype, np.integer) else to_unit_box(obs, native)
+
+    def fault(self, where: str | None, what: str) -> EnvReportError:
+        """The error of a fault of the env: ``what``, at ``where`` (None: ``what`` names the env and the
+        step already), after the env's position in the .kpr file."""
+        text = what if where is None else f"env {self.vocab.name}, {where}: {what}"
+        return EnvReportError(text if self.declared_at is None else f"{self.declared_at}: {text}")
+
+    def observe(self, obs: Any, where: str, method: str) -> np.ndarray:
+        """An observation ``method`` (``reset`` or ``step``) of the env returned, checked (an array of the
+        observation space's shape, of numbers, finite: else an `EnvReportError` at ``where`` naming it)
+        and stored (`from_native`)."""
+        said = f"{method} of {self.entry_point} returned the observation"
+        try:
+            x = np.asarray(obs)
+        except (ValueError, TypeError) as e:  # a ragged sequence
+            raise self.fault(where, f"{said} {_show(obs)}, not an array ({e})") from None
+        shape = self.native_observation_space.shape
+        if x.dtype.kind not in "biuf":
+            raise self.fault(where, f"{said} {_show(x)} of dtype {x.dtype}, not numbers")
+        if x.shape != shape:
+            raise self.fault(where, f"{said} {_show(x)} of shape {x.shape}; its observation space's is {shape}")
+        if x.dtype.kind == "f" and not np.isfinite(x).all():
+            at = tuple(int(j) for j in np.argwhere(~np.isfinite(x))[0])
+            raise self.fault(where, f"{said} {_show(x)}, not finite ({x[at]} at index {at})")
+        return self.from_native(x)
 
     @property
     def max_episode_steps(self) -> int:
