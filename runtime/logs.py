@@ -15,7 +15,7 @@ import io
 import logging
 import sys
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Iterator
 
@@ -26,12 +26,23 @@ from kprlang.files import write_text_atomic
 log = logging.getLogger("kprc")
 
 
+class _RunLogHandler(logging.FileHandler):
+    """``RUN/run.log``'s handler: a record that cannot be written (a full disk) stops the run with an
+    OSError naming run.log, rather than logging's own traceback on stderr and a log with holes."""
+
+    def handleError(self, record: logging.LogRecord) -> None:
+        e = sys.exc_info()[1]
+        if isinstance(e, OSError) and e.errno is not None:
+            raise OSError(e.errno, e.strerror, self.baseFilename) from None
+        super().handleError(record)
+
+
 @contextmanager
 def open_run_log(run_dir: Path) -> Iterator[None]:
     """Send the ``kprc`` logger to ``run_dir/run.log`` (appended) and its warnings to stderr, for the
-    duration of a run."""
+    duration of a run; the log ends with why a run stopped (Ctrl-C, an error) when it did."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    handler = logging.FileHandler(run_dir / "run.log", encoding="utf-8")
+    handler = _RunLogHandler(run_dir / "run.log", encoding="utf-8")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)-7s %(name)s: %(message)s"))
     console = logging.StreamHandler(sys.stderr)  # warnings reach the user too
     console.setLevel(logging.WARNING)
@@ -43,12 +54,33 @@ def open_run_log(run_dir: Path) -> Iterator[None]:
     log.propagate = False
     try:
         yield
+    except BaseException as e:
+        with suppress(OSError):  # run.log cannot be written (what stopped the run, then): the error says so
+            if isinstance(e, KeyboardInterrupt):
+                log.info("interrupted (Ctrl-C): what is finished is kept; the same command resumes")
+            else:
+                log.info("stopped: %s", e)
+        raise
     finally:
         for h in (handler, console):
             log.removeHandler(h)
         log.setLevel(level)
         log.propagate = propagate
-        handler.close()
+        with suppress(OSError):  # every record was flushed as written: nothing is left to say
+            handler.close()
+
+
+def stopped_by(e: OSError, run_dir: Path) -> str:
+    """The line that says why a run stopped on ``e``: its run directory cannot be made (a file in the
+    way, a read-only file system) or a file in it cannot be written (a full disk), naming the path."""
+    blocker = next((p for p in (run_dir, *run_dir.parents) if p.exists() and not p.is_dir()), None)
+    if blocker is not None:
+        return f"--out {run_dir}{' is' if blocker == run_dir else f': {blocker} is'} a file, not a directory"
+    path = e.filename if e.filename is not None else run_dir
+    if not run_dir.is_dir():
+        return f"{path}: cannot make the run directory {run_dir} ({e.strerror or e})"
+    return (f"{path}: {e.strerror or e}; what the run finished is kept: rerun the same command to resume once "
+            "this is fixed")
 
 
 class Stages:

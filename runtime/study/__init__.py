@@ -29,7 +29,7 @@ import torch
 from kprlang import ir
 from runtime.bind import RuleError
 from runtime.budgets import Budget
-from runtime.logs import Stages, log, open_run_log
+from runtime.logs import Stages, log, open_run_log, stopped_by
 from runtime.parallel import LOCAL, Executor
 from runtime.report import write_report
 from runtime.results import Results
@@ -123,6 +123,8 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
             return results
     except RuleError as e:  # a rule-based policy failed mid-run (in this process or a worker)
         raise RunError(str(e)) from None
+    except OSError as e:  # the run directory cannot be made or written: a file in the way, a full disk
+        raise RunError(stopped_by(e, plan.run_dir)) from None
     finally:
         torch.set_num_threads(threads)
 

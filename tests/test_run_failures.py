@@ -1,0 +1,129 @@
+"""`kprc run` stopped by its run directory (a file in the way, a read-only file system, a full
+disk): one line on stderr naming the path and the cause, never a traceback, and nothing written
+before lost."""
+
+import errno
+import logging
+import os
+from pathlib import Path
+
+from kprlang.cli import main as kprc
+
+RULES = """import numpy as np
+
+def up(obs):
+    p = np.full((len(obs), 4), 0.1)
+    p[:, 0] = 0.7
+    return p
+
+def right(obs):
+    p = np.full((len(obs), 4), 0.1)
+    p[:, 3] = 0.7
+    return p
+"""
+
+STUDY = """env goalgrid "kpr/GoalGrid-v0" { size = 5, max_steps = 12 }
+
+main TM "find the orange star T" {
+    reward = 10 * reach(color=orange, shape=star, letter=T) - 1
+    policy = rule("failrules:right")
+}
+task T2 "find the orange object" { reward = 10 * reach(color=orange) - 1  policy = rule("failrules:up") }
+task T3 "find the star object"   { reward = 10 * reach(shape=star) - 1  policy = rule("failrules:right") }
+
+rules one { r1: TM -> T2 & T3 }
+
+experiment {
+    levels = [one]
+    attacks = [square]
+    methods = [main, kpr]
+}
+"""
+"""A study with nothing to train (its policies are rules): it reaches the fusion stage in seconds, and
+its two fusion models are fitted in worker processes."""
+
+
+def _study(tmp_path: Path) -> Path:
+    (tmp_path / "failrules.py").write_text(RULES)
+    path = tmp_path / "study.kpr"
+    path.write_text(STUDY)
+    return path
+
+
+def _run(tmp_path: Path, out: Path, capsys) -> tuple[int, str]:
+    rc = kprc(["run", str(_study(tmp_path)), "--budget", "smoke", "--out", str(out), "--no-progress"])
+    return rc, capsys.readouterr().err
+
+
+def _one_line(err: str) -> str:
+    assert "Traceback" not in err and "Logging error" not in err, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def test_out_naming_a_file_or_a_path_under_a_file(tmp_path, capsys):
+    afile = tmp_path / "notes.txt"
+    afile.write_text("mine\n")
+    for out in (afile, afile / "run"):
+        rc, err = _run(tmp_path, out, capsys)
+        assert rc == 1
+        blocker = "" if out == afile else f": {afile}"
+        assert _one_line(err) == f"kprc run: --out {out}{blocker} is a file, not a directory"
+        assert afile.read_text() == "mine\n"
+
+
+def test_a_read_only_file_system(tmp_path, capsys, monkeypatch):
+    mount = tmp_path / "ro"  # as if a read-only file system were mounted there
+    mount.mkdir()
+    out = mount / "runs" / "study"
+    real_mkdir = os.mkdir
+
+    def read_only(path, *args, **kwargs):
+        if Path(path).parent.is_dir() and Path(path).is_relative_to(mount):  # else ENOENT, as the system says
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), os.fspath(path))
+        return real_mkdir(path, *args, **kwargs)
+
+    monkeypatch.setattr(os, "mkdir", read_only)
+    rc, err = _run(tmp_path, out, capsys)
+    assert rc == 1
+    assert _one_line(err) == f"kprc run: {mount / 'runs'}: cannot make the run directory {out} (Read-only file system)"
+
+
+def test_a_full_disk_under_the_run_log(tmp_path, capsys, monkeypatch):
+    """run.log cannot be appended to: the run stops naming it, without logging's own traceback, and
+    what the log said before is still there."""
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "run.log").write_text("an earlier run\n")
+    real_flush = logging.StreamHandler.flush
+
+    def full(handler):
+        if isinstance(handler, logging.FileHandler) and Path(handler.baseFilename).is_relative_to(out):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # as a write's error: no file named
+        real_flush(handler)
+
+    monkeypatch.setattr(logging.StreamHandler, "flush", full)
+    rc, err = _run(tmp_path, out, capsys)
+    assert rc == 1
+    assert _one_line(err).startswith(f"kprc run: {out / 'run.log'}: No space left on device; ")
+    assert (out / "run.log").read_text().startswith("an earlier run\n")
+
+
+def test_a_full_disk_under_an_artifact(tmp_path, capsys, monkeypatch):
+    """The first artifact the run writes (the state VAE's) meets a full disk: one line naming it, no
+    temporary file left behind, the run log kept, and it says why the run stopped."""
+    out = tmp_path / "run"
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", full)
+    rc, err = _run(tmp_path, out, capsys)
+    assert rc == 1
+    line = _one_line(err)
+    assert line.startswith(f"kprc run: {out / 'fusion' / 'vae-'}") and ": No space left on device; " in line
+    assert "rerun the same command to resume" in line
+    assert not [p for p in out.rglob("*") if p.name.endswith(".tmp")]
+    log = (out / "run.log").read_text()
+    assert "stage fusion: start" in log and "stopped: " in log and "No space left on device" in log
