@@ -15,12 +15,14 @@ from __future__ import annotations
 
 import os
 import pickle
+import signal
 import sys
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, Callable, Literal, Sequence, TypeVar
+from typing import Any, Callable, Iterator, Literal, Sequence, TypeVar
 
 import torch
 import torch.multiprocessing
@@ -67,6 +69,8 @@ def init_worker(context: bytes | Any, import_paths: Sequence[str], worker: bool 
     then the context (unpickled only after the paths are there); a worker process also watches its
     parent (`_exit_with`)."""
     if worker:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle (`_sigint_held`)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
         threading.Thread(target=_exit_with, args=(os.getppid(),), daemon=True).start()
     torch.set_num_threads(1)
     for folder in import_paths:
@@ -95,8 +99,30 @@ def run_parallel(fn: Callable[[J], R], jobs: Sequence[J], workers: int, on_done:
             _CONTEXT[0] = None
         return
     spawn = torch.multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=spawn, initializer=init_worker,
-                             initargs=(pickle.dumps(context), list(import_paths), True)) as pool:
-        futures = {pool.submit(fn, job): job for job in jobs}
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=spawn, initializer=init_worker,
+                               initargs=(pickle.dumps(context), list(import_paths), True))
+    try:
+        with _sigint_held():  # the workers start in the first submits (as many as there are workers)
+            futures = {pool.submit(fn, job): job for job in jobs}
         for future in as_completed(futures):
             on_done(futures[future], future.result())
+    except BaseException:  # Ctrl-C, a failed job: the other jobs' work would be thrown away; end it now
+        for process in list((pool._processes or {}).values()):  # no public way before Python 3.14
+            process.terminate()
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+@contextmanager
+def _sigint_held() -> Iterator[None]:
+    """SIGINT blocked in this thread while it starts workers, which inherit it blocked (from their first
+    instruction: a Ctrl-C while one imports torch does nothing there) until `init_worker` ignores it.
+    So Ctrl-C, which a terminal sends to every process of the run, interrupts the run alone, which ends
+    its workers (`run_parallel`): no worker prints a KeyboardInterrupt traceback. One pressed meanwhile
+    is kept from the workers, not lost: it interrupts this process."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)

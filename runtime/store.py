@@ -164,6 +164,7 @@ class ArtifactStore:
             artifact.record()
             log.info("%s has no digest (written before kprc recorded them): accepted as it reads back, its SHA-256 "
                      "recorded in %s", artifact.path, artifact.digest_path.name)
+        log.info("reused %s/%s", artifact.kind, artifact.path.name)
         return value
 
     def get_or_create(self, artifact: Artifact, build: Callable[[], T], encode: Callable[[T], bytes],

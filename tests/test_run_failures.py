@@ -1,11 +1,17 @@
-"""`kprc run` stopped by its run directory (a file in the way, a read-only file system, a full
-disk): one line on stderr naming the path and the cause, never a traceback, and nothing written
-before lost."""
+"""`kprc run` stopped by its run directory (a file in the way, a read-only file system, a full disk) or by
+Ctrl-C: one line on stderr naming the path and the cause, never a traceback (not even a worker's), and
+nothing written before lost."""
 
 import errno
 import logging
 import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
+
+import pytest
 
 from kprlang.cli import main as kprc
 
@@ -127,3 +133,59 @@ def test_a_full_disk_under_an_artifact(tmp_path, capsys, monkeypatch):
     assert not [p for p in out.rglob("*") if p.name.endswith(".tmp")]
     log = (out / "run.log").read_text()
     assert "stage fusion: start" in log and "stopped: " in log and "No space left on device" in log
+
+
+def _worker_importing_torch(pid: int) -> bool:
+    """Whether a multiprocessing worker among the children of ``pid`` (not its resource tracker) is
+    importing torch (has mapped libtorch, and is still starting: Python code runs for a while after)."""
+    try:
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except OSError:
+        return False
+    for child in children:
+        try:
+            if b"spawn_main" in Path(f"/proc/{child}/cmdline").read_bytes() and \
+                    "libtorch" in Path(f"/proc/{child}/maps").read_text():
+                return True
+        except OSError:
+            pass
+    return False
+
+
+def _interrupt(cmd: list[str], run_log: Path, ready) -> tuple[int, str, str]:
+    """Start ``cmd`` in a process group of its own, press Ctrl-C (SIGINT to the whole group, as a
+    terminal does) once ``ready(pid, new_log)`` holds; its exit status, stderr and what it added to
+    run.log."""
+    before = run_log.read_text() if run_log.exists() else ""
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"})
+    try:
+        deadline = time.monotonic() + 240
+        while not ready(proc.pid, run_log.read_text()[len(before):] if run_log.exists() else ""):
+            assert proc.poll() is None and time.monotonic() < deadline, "the run ended before it was interrupted"
+            time.sleep(0.02)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    return proc.returncode, err, run_log.read_text()[len(before):]
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="finds the workers through /proc")
+def test_ctrl_c_while_workers_start_ends_the_run_in_one_line_and_a_resume_says_what_it_reuses(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "kprlang.cli", "run", str(_study(tmp_path)), "--budget", "smoke", "--out", str(out),
+           "--no-progress"]
+    # Ctrl-C as the fusion models' workers start (importing torch: where a worker printed its traceback)
+    rc, err, log = _interrupt(cmd, out / "run.log", lambda pid, log: "state VAE:" in log and _worker_importing_torch(pid))
+    assert rc == 130
+    assert _one_line(err) == "kprc run: interrupted; rerun the same command to resume from the cached artifacts"
+    assert "interrupted" in log.splitlines()[-1]
+    vae = [p.name for p in (out / "fusion").glob("vae-*.pt")]
+    assert vae
+    # the resume says which artifacts it reuses (Ctrl-C again once it has: in this process, no worker)
+    rc, err, log = _interrupt(cmd, out / "run.log", lambda pid, log: f"reused fusion/{vae[0]}" in log)
+    assert rc == 130 and "Traceback" not in err
+    assert "interrupted" in log.splitlines()[-1]
