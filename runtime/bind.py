@@ -5,7 +5,7 @@
 * ``checkpoint("path")`` / ``checkpoint("path", arch = NAME)``: the file read by its content
   (`runtime.ecosystem.load_policy_file`): our checkpoint, a Stable-Baselines3 zip, or a bare state dict
   of the named architecture (CleanRL's), loaded without running pickled code and checked to fit the env;
-* ``rule("module:function")``: import the callable (the .kpr file's folder is on the import path) and
+* ``rule("module:function")``: import the callable (the .kpr file's folder is first on the import path) and
   check its output on real observations. It receives a float32 numpy batch ``(B, *obs_shape)`` and
   returns action probabilities ``(B, |A|)``; it is not differentiable, so attacks treat it as a
   constant;
@@ -136,8 +136,8 @@ def _import(program: ir.Program, src: ir.RuleSource | ir.ModuleSource, at: str, 
     ``limit`` seconds."""
     what = "rule" if isinstance(src, ir.RuleSource) else "module factory"
     folder = str(program.path.resolve().parent)
-    if folder not in sys.path:
-        sys.path.append(folder)
+    if folder not in sys.path:  # first, as a user env's entry module: the module of this name there wins
+        sys.path.insert(0, folder)
     try:
         module = call_limited(limit, importlib.import_module, src.module)
     except ImportError as e:

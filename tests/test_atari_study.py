@@ -5,20 +5,13 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import pytest
 
-from kprlang.cli import main as kprc
-
-ROOT = Path(__file__).parent.parent
-
 
 @pytest.mark.parametrize("game", ["roadrunner", "riverraid", "spaceinvaders"])
-def test_atari_smoke_study(game, tmp_path):
-    out = tmp_path / "run"
-    assert kprc(["run", str(ROOT / "knowledge" / f"{game}.kpr"), "--budget", "smoke", "--out", str(out),
-                 "--no-progress"]) == 0
+def test_atari_smoke_study(game, smoke_run):
+    out = smoke_run(f"knowledge/{game}.kpr")
     results = json.loads((out / "results.json").read_text())
     rows = results["rows"]
     assert {r["method"] for r in rows} == {"main", "ensemble", "distillation", "adversarial", "mlp_fusion", "kpr",

@@ -6,19 +6,12 @@ report."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import torch
 
-from kprlang.cli import main as kprc
 
-ROOT = Path(__file__).parent.parent
-
-
-def test_foodcourt_smoke_study(tmp_path):
-    out = tmp_path / "run"
-    assert kprc(["run", str(ROOT / "knowledge" / "foodcourt.kpr"), "--budget", "smoke", "--out", str(out),
-                 "--no-progress"]) == 0
+def test_foodcourt_smoke_study(smoke_run):
+    out = smoke_run("knowledge/foodcourt.kpr")
     results = json.loads((out / "results.json").read_text())
     rows = results["rows"]
     assert {r["method"] for r in rows} == {"main", "ensemble", "distillation", "adversarial", "mlp_fusion", "kpr",

@@ -26,16 +26,11 @@ def _rows(run_dir: Path) -> list[dict]:
     return json.loads((run_dir / "results.json").read_text())["rows"]
 
 
-def test_goalgrid_smoke_study_writes_every_artifact(tmp_path):
-    """The shipped gridworld study end to end, its grid cut to target = main and two eps values (the
-    297-cell grid is for the cpu budget; every attack x target runs on tests/data/tiny.kpr below)."""
-    text = (ROOT / "knowledge" / "goalgrid.kpr").read_text()
-    cut = text.replace("targets = [main, self]", "targets = [main]").replace(
-        "eps_sweep = [0.005, 0.01, 0.02, 0.05]", "eps_sweep = [0.01, 0.02]")
-    assert cut.count("\n") == text.count("\n") and cut != text
-    (tmp_path / "goalgrid.kpr").write_text(cut)
-    out = tmp_path / "run"
-    assert kprc(["run", str(tmp_path / "goalgrid.kpr"), "--budget", "smoke", "--out", str(out), "--no-progress"]) == 0
+def test_goalgrid_smoke_study_writes_every_artifact(smoke_run):
+    """The shipped gridworld study end to end, its grid cut to target = main and two eps values
+    (conftest.SMOKE_CUTS: the 297-cell grid is for the cpu budget; every attack x target runs on
+    tests/data/tiny.kpr below)."""
+    out = smoke_run("knowledge/goalgrid.kpr")
     rows = _rows(out)
     methods = {(r["method"], r["level"]) for r in rows}
     assert methods == {("main", None), ("ensemble", None), ("distillation", None), ("adversarial", None),

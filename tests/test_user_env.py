@@ -351,11 +351,8 @@ def test_cartpole_example_checks_without_torch():
     assert r.returncode == 0, r.stdout + r.stderr
 
 
-def test_cartpole_example_runs_end_to_end_at_smoke_budget(tmp_path):
-    out = tmp_path / "run"
-    r = subprocess.run([sys.executable, "-m", "kprlang.cli", "run", str(CARTPOLE), "--budget", "smoke", "--out", str(out),
-                        "--no-progress"], capture_output=True, text=True, cwd=tmp_path, timeout=600)
-    assert r.returncode == 0, r.stdout + r.stderr
+def test_cartpole_example_runs_end_to_end_at_smoke_budget(smoke_run):
+    out = smoke_run("examples/cartpole/cartpole.kpr")  # from the repository root: its env module is not there
     report = (out / "report.md").read_text()
     assert "Environment `cartpole`, budget `smoke`" in report and "| KPR (high) |" in report and "| PGD |" in report
     log = (out / "run.log").read_text()

@@ -455,8 +455,14 @@ class UserEnvAdapter(EnvAdapter):
         return hashlib.sha256(origin.read_bytes()).hexdigest() if origin is not None and origin.is_file() else None
 
     def cache_key(self) -> dict[str, Any]:
-        """The built-in key, plus the whole vocabulary and the env module's digest (`entry_digest`)."""
-        return {**super().cache_key(), "vocab": self.vocab.model_dump(mode="json"), "entry_source": self.entry_digest()}
+        """The built-in key, plus the vocabulary but its descriptions, and the env module's digest
+        (`entry_digest`). A description changes no result, and a declared env's names the path the .kpr
+        file was compiled from as it was spelled (``declared in examples/x.kpr``): with it, the same file
+        run from another folder, or loaded by `runtime.api.load_policy` (which compiles the absolute
+        path the run recorded), had other keys and found nothing of the run."""
+        described = {"__all__": {"doc"}}
+        vocab = self.vocab.model_dump(mode="json", exclude={"doc": True, "events": described, "params": described})
+        return {**super().cache_key(), "vocab": vocab, "entry_source": self.entry_digest()}
 
     def notes(self) -> list[str]:
         """What `check_env` says, computed once."""

@@ -1,0 +1,51 @@
+"""Fixtures shared by the test files: the smoke study of each shipped ``.kpr`` file, run once a session
+and read by every test about it (tests/test_run.py, test_user_env.py, test_foodcourt_study.py,
+test_atari_study.py, test_api_shipped.py)."""
+
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+from typing import Callable
+
+import pytest
+
+from kprlang.cli import main as kprc
+
+ROOT = Path(__file__).parent.parent
+
+SHIPPED = tuple(sorted(str(p.relative_to(ROOT)) for folder in ("knowledge", "examples")
+                       for p in (ROOT / folder).rglob("*.kpr")))
+"""Every ``.kpr`` file the repository ships, relative to its root."""
+
+SMOKE_CUTS = {"knowledge/goalgrid.kpr": (("targets = [main, self]", "targets = [main]"),
+                                         ("eps_sweep = [0.005, 0.01, 0.02, 0.05]", "eps_sweep = [0.01, 0.02]"))}
+"""What the smoke run of a shipped file changes in it, for CI time: the gridworld's attacks computed on
+the main policy only (its 297-cell grid is for the cpu budget; every attack x target runs on
+tests/data/tiny.kpr in test_run.py). No cut changes a policy or a method."""
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str], Path]:
+    """``smoke_run("knowledge/x.kpr")``: the run directory of ``kprc run knowledge/x.kpr --budget smoke``,
+    made once a session as a user types it: from the repository root, the path relative (a file with
+    `SMOKE_CUTS`: cut, from the folder it is written to). Tests read it and never change it."""
+    runs: dict[str, Path] = {}
+
+    def run(relative: str) -> Path:
+        if relative not in runs:
+            out = tmp_path_factory.mktemp("smoke") / "run"
+            folder, path = ROOT, relative
+            if relative in SMOKE_CUTS:
+                text = (ROOT / relative).read_text()
+                for old, new in SMOKE_CUTS[relative]:
+                    assert text.count(old) == 1, f"{relative} no longer has {old!r}: update SMOKE_CUTS"
+                    text = text.replace(old, new)
+                folder, path = out.parent, Path(relative).name
+                (folder / path).write_text(text)
+            with contextlib.chdir(folder):
+                assert kprc(["run", path, "--budget", "smoke", "--out", str(out), "--no-progress"]) == 0
+            runs[relative] = out
+        return runs[relative]
+
+    return run
