@@ -4,7 +4,9 @@
   everything the weights depend on: env, reward, learner, hyper-parameters, seed);
 * ``checkpoint("path")`` / ``checkpoint("path", arch = NAME)``: the file read by its content
   (`runtime.ecosystem.load_policy_file`): our checkpoint, a Stable-Baselines3 zip, or a bare state dict
-  of the named architecture (CleanRL's), loaded without running pickled code and checked to fit the env;
+  of the named architecture (CleanRL's), loaded without running pickled code and checked to fit the env
+  (a user env's float observations, which the study stores mapped into [0, 1], are mapped back to the
+  env's own for another library's network: `native_observation_space`);
 * ``rule("module:function")``: import the callable (the .kpr file's folder is first on the import path) and
   check its output on real observations. It receives a float32 numpy batch ``(B, *obs_shape)`` and
   returns action probabilities ``(B, |A|)``; it is not differentiable, so attacks treat it as a
@@ -175,6 +177,19 @@ def observation_space(program: ir.Program, probe: np.ndarray) -> spaces.Box:
     return spaces.Box(float(np.min(space.low)), float(np.max(space.high)), shape=shape, dtype=space.dtype)
 
 
+def native_observation_space(program: ir.Program) -> spaces.Box | None:
+    """A user env's own float observation space, which the runtime stores mapped into [0, 1]
+    (`runtime.envs.user.to_unit_box`) and a policy trained elsewhere saw as it is (what
+    `runtime.ecosystem.load_policy_file` maps back to); None for every other env, whose observations the
+    runtime stores as they are."""
+    if program.env.vocab is None:
+        return None
+    from runtime.envs.user import UserEnvAdapter
+
+    native = UserEnvAdapter.for_program(program).native_observation_space
+    return None if np.issubdtype(native.dtype, np.integer) else native
+
+
 def bind(program: ir.Program, task: ir.Task, job: TrainJob | None, probe: np.ndarray,
          space: spaces.Box | None = None, call_timeout: float | None = DEFAULT_CALL_TIMEOUT) -> BoundPolicy:
     """The resolved policy of ``task`` (its training ``job`` must have run), checked on ``probe``
@@ -204,7 +219,8 @@ def bind(program: ir.Program, task: ir.Task, job: TrainJob | None, probe: np.nda
     if isinstance(src, ir.CheckpointSource):
         path = src.path
         try:
-            loaded = load_policy_file(path, space or observation_space(program, probe), n_actions, src.arch)
+            loaded = load_policy_file(path, space or observation_space(program, probe), n_actions, src.arch,
+                                      native_observation_space(program))
         except CheckpointError as e:
             raise BindError(f"{at}: {e} (env {program.env.name})") from None
         freeze(loaded.net)

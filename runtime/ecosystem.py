@@ -2,10 +2,11 @@
 
 Every network built here maps what the runtime feeds each policy, a float32 batch ``(B, *obs_shape)``
 in [0, 1] (`runtime.envs.base.to_unit_float`: integer observations divided by the space's upper bound,
-float ones as they are), to logits ``(B, |A|)``, differentiably in that input. Its first module,
-`Preprocess`, turns the unit floats back into what the network was trained on (the raw observation,
-the raw observation / 255, channel-first images), so a recycled policy decides on the env's
-observation exactly as it did where it was trained.
+float ones as they are stored: a user env's mapped into [0, 1] by `runtime.envs.user.to_unit_box`), to
+logits ``(B, |A|)``, differentiably in that input. Its first module, `Preprocess`, turns the unit floats
+back into what the network was trained on (the raw observation, the raw observation / 255,
+channel-first images), so a recycled policy decides on the env's observation exactly as it did where it
+was trained.
 
 * `read_sb3_zip`: a Stable-Baselines3 model (``model.save("x.zip")``): DQN (its Q-network's Q-values)
   or PPO / A2C (the ``action_net`` logits of the actor's features), with the standard MlpPolicy or
@@ -42,6 +43,7 @@ from torch import nn
 
 from kprlang import registry
 from runtime.envs.base import storage_high
+from runtime.envs.user import unit_box_affine
 from runtime.policies import (CheckpointError, check_tensors, freeze, is_checkpoint_payload, network_from_payload,
                               read_torch_file)
 from runtime.usercode import CallTimeout, call_limited, timed_out
@@ -52,6 +54,10 @@ the episode buffer, base64: a few MiB for Atari)."""
 
 MAX_POLICY_BYTES = 2**31
 """The most an SB3 zip's ``policy.pth`` may unpack to."""
+
+LOGIT_CLAMP = (float(torch.finfo(torch.float32).tiny), 1.0 - float(torch.finfo(torch.float32).eps) / 2)
+"""Where `Preprocess` clamps a stored logistic before its logit: the smallest normal float32 and the
+largest float32 below 1 (the logistic of any x above about 16.6 is stored as 1.0)."""
 
 MAX_RATIO = 20
 """A compressed member may unpack to at most this many times its stored size (+ 1 MiB): weights barely
@@ -82,22 +88,38 @@ class Loaded:
 
 
 class Preprocess(nn.Module):
-    """Unit-float observations ``(B, *obs_shape)`` -> the network's input: the axes permuted (``permute``,
-    of the observation's axes: ``(2, 0, 1)`` makes an image stored ``(H, W, C)`` the ``(C, H, W)`` that
-    SB3's ``VecTransposeImage`` gave its policy), then multiplied by ``scale`` (1: the network takes unit
-    floats; 255 for a uint8 space: the raw values; 1 again for SB3's image normalisation, raw / 255)."""
+    """Unit-float observations ``(B, *obs_shape)`` -> the network's input: mapped back to the env's own
+    float observations where the runtime stores them mapped into [0, 1] (``native``, the env's space:
+    `runtime.envs.user.to_unit_box` inverted), the axes permuted (``permute``, of the observation's
+    axes: ``(2, 0, 1)`` makes an image stored ``(H, W, C)`` the ``(C, H, W)`` that SB3's
+    ``VecTransposeImage`` gave its policy), then multiplied by ``scale`` (1: the network takes unit
+    floats; 255 for a uint8 space: the raw values; 1 again for SB3's image normalisation, raw / 255).
 
-    def __init__(self, permute: tuple[int, ...] | None, scale: float):
+    The inverse is exact up to float32 rounding where both bounds are finite (``low + u * (high -
+    low)``); elsewhere it is the logit of the stored float32 logistic, whose rounding grows with ``x``
+    (relative error 1e-7 at ``|x| <= 3``, 5e-5 at 10, 2e-3 at 15): the stored value is clamped into
+    (0, 1) first (`LOGIT_CLAMP`), so a component above about 16.6, stored as 1, is seen as 16.6."""
+
+    def __init__(self, permute: tuple[int, ...] | None, scale: float, native: spaces.Box | None = None):
         super().__init__()
         self.permute, self.scale = permute, float(scale)
+        self.unbox = native is not None
+        if native is not None:
+            finite, low, span = unit_box_affine(native)
+            self.register_buffer("finite", torch.from_numpy(finite))
+            self.register_buffer("low", torch.from_numpy(low).to(torch.float32))
+            self.register_buffer("span", torch.from_numpy(span).to(torch.float32))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.unbox:
+            u = x.clamp(*LOGIT_CLAMP)  # both branches are computed: a finite logit keeps the gradient finite
+            x = torch.where(self.finite, self.low + x * self.span, torch.log(u) - torch.log1p(-u))
         if self.permute is not None:
             x = x.permute(0, *(1 + d for d in self.permute))
         return x if self.scale == 1.0 else x * self.scale
 
     def extra_repr(self) -> str:
-        return f"permute={self.permute}, scale={self.scale:g}"
+        return f"unbox={self.unbox}, permute={self.permute}, scale={self.scale:g}"
 
 
 class Recycled(nn.Module):
@@ -143,12 +165,12 @@ def _tensor(path: Path, state: dict[str, Any], key: str, dims: int) -> torch.Ten
 
 
 def rebuild(path: Path, state: dict[str, Any], plan: Plan, in_shape: tuple[int, ...], n_actions: int,
-            permute: tuple[int, ...] | None, scale: float) -> Recycled:
+            permute: tuple[int, ...] | None, scale: float, native: spaces.Box | None = None) -> Recycled:
     """The network ``plan`` reads from ``state``, for observations the network sees as ``in_shape``
-    (after ``permute``) and ``n_actions`` logits. Every tensor's shape is checked against the previous
-    layer's output, the first against the observation and the last against the action count (a
-    `CheckpointError` naming the file and the tensor), and every tensor of ``state`` must be read or
-    ``ignored``."""
+    (after ``permute``) and ``n_actions`` logits, behind ``Preprocess(permute, scale, native)``. Every
+    tensor's shape is checked against the previous layer's output, the first against the observation
+    and the last against the action count (a `CheckpointError` naming the file and the tensor), and
+    every tensor of ``state`` must be read or ``ignored``."""
     layers: list[nn.Module] = []
     weights: dict[str, torch.Tensor] = {}
     used: set[str] = set()
@@ -209,7 +231,7 @@ def rebuild(path: Path, state: dict[str, Any], plan: Plan, in_shape: tuple[int, 
                               f"{left[:4]}{' ...' if len(left) > 4 else ''}")
     body = nn.Sequential(*layers)
     body.load_state_dict({k: v.detach().to(torch.float32).clone() for k, v in weights.items()}, assign=True)
-    net = Recycled(Preprocess(permute, scale), body)
+    net = Recycled(Preprocess(permute, scale, native), body)
     with torch.no_grad():
         out = net(torch.zeros(1, *(_unpermuted(in_shape, permute))))
     assert out.shape == (1, n_actions), out.shape  # every shape was checked above
@@ -286,11 +308,12 @@ ARCH_LAYOUTS: dict[str, Callable[[dict[str, Any]], Plan | None]] = {
 says them in words): the Plan of the first that fits the state dict's keys, or None."""
 
 
-def read_state_dict(path: Path, state: dict[str, Any], arch: str, space: spaces.Box, n_actions: int) -> Loaded:
+def read_state_dict(path: Path, state: dict[str, Any], arch: str, space: spaces.Box, n_actions: int,
+                    native: spaces.Box | None = None) -> Loaded:
     """A bare state dict (``{name: tensor}``, as ``torch.save(model.state_dict())`` writes it) read as
     ``arch``. Shapes: the network takes ``(B, *space.shape)`` unit floats and gives ``(B, n_actions)``;
     CleanRL's networks take the raw observation (its Atari ones divide frames by 255 inside), which
-    `Preprocess` restores."""
+    `Preprocess` restores (``native``: see `load_policy_file`)."""
     if arch not in ARCH_LAYOUTS:
         raise CheckpointError(f"checkpoint {path}: unknown architecture {arch!r}; known: {', '.join(ARCH_LAYOUTS)}")
     plan = ARCH_LAYOUTS[arch](state)
@@ -299,7 +322,8 @@ def read_state_dict(path: Path, state: dict[str, Any], arch: str, space: spaces.
         found = sorted(state)[:6]
         raise CheckpointError(f"checkpoint {path} is not a {arch} state dict: its tensors {found} fit none of its "
                               f"layouts ({layouts})")
-    net = rebuild(path, state, plan, tuple(space.shape), n_actions, None, _scale(plan.input, space))
+    net = rebuild(path, state, plan, tuple(space.shape), n_actions, None, _scale(plan.input, space),
+                  None if plan.input == "unit" else native)
     return Loaded(net, "state_dict", meta={"format": "state_dict", "arch": arch, "layout": plan.layout})
 
 
@@ -442,7 +466,7 @@ def _sb3_observation(path: Path, data: dict[str, Any], space: spaces.Box) -> tup
     return permute, image
 
 
-def read_sb3_zip(path: Path, space: spaces.Box, n_actions: int) -> Loaded:
+def read_sb3_zip(path: Path, space: spaces.Box, n_actions: int, native: spaces.Box | None = None) -> Loaded:
     """A Stable-Baselines3 ``.zip`` (DQN, PPO or A2C; MlpPolicy or CnnPolicy; Discrete actions) as a
     network ``(B, *space.shape)`` unit floats -> ``(B, n_actions)`` logits: the Q-values of a DQN, the
     ``action_net`` logits of an actor-critic (what ``predict(deterministic=True)`` takes the argmax of).
@@ -451,7 +475,7 @@ def read_sb3_zip(path: Path, space: spaces.Box, n_actions: int) -> Loaded:
     ``policy_kwargs``: ``net_arch``, ``activation_fn``, ``normalize_images``, the features extractor),
     never a cloudpickle blob; ``policy.pth`` with ``weights_only=True``. The input is what SB3's
     ``preprocess_obs`` made of the raw observation (``/ 255`` for a normalised image) after its
-    ``VecTransposeImage`` (channel-last images made channel-first)."""
+    ``VecTransposeImage`` (channel-last images made channel-first); ``native``: see `load_policy_file`."""
     with zipfile.ZipFile(path) as archive:
         raw_data = _read_member(path, archive, "data", MAX_DATA_BYTES)
         raw_policy = _read_member(path, archive, "policy.pth", MAX_POLICY_BYTES)
@@ -479,7 +503,7 @@ def read_sb3_zip(path: Path, space: spaces.Box, n_actions: int) -> Loaded:
     kwargs = _plain(data.get("policy_kwargs") or {})
     if not isinstance(kwargs, dict):
         raise CheckpointError(f"checkpoint {path}: policy_kwargs {kwargs!r} is not a dict")
-    permute, image = _sb3_observation(path, data, space)
+    permute, image = _sb3_observation(path, data, space if native is None else native)
     normalize = kwargs.get("normalize_images", True)
     if not isinstance(normalize, bool):
         raise CheckpointError(f"checkpoint {path}: normalize_images is {normalize!r}, not true or false")
@@ -491,7 +515,7 @@ def read_sb3_zip(path: Path, space: spaces.Box, n_actions: int) -> Loaded:
     plan, family = _sb3_policy_plan(path, state, kwargs)
     scale = (storage_high(space) or 1.0) / (255.0 if image and normalize else 1.0)
     shape = tuple(space.shape) if permute is None else tuple(space.shape[d] for d in permute)
-    net = rebuild(path, state, plan, shape, n_actions, permute, scale)
+    net = rebuild(path, state, plan, shape, n_actions, permute, scale, native)
     return Loaded(net, "sb3", meta={"format": "stable-baselines3", "sb3_version": version, "algorithm": family,
                                     "layout": plan.layout, "normalize_images": bool(image and normalize)})
 
@@ -504,16 +528,20 @@ def _is_state_dict(payload: Any) -> bool:
         isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in payload.items())
 
 
-def load_policy_file(path: str | Path, space: spaces.Box, n_actions: int, arch: str | None = None) -> Loaded:
+def load_policy_file(path: str | Path, space: spaces.Box, n_actions: int, arch: str | None = None,
+                     native: spaces.Box | None = None) -> Loaded:
     """The policy in ``path``, whatever it is (read from its content, never its suffix): our checkpoint
     (`runtime.policies`), a Stable-Baselines3 zip (`read_sb3_zip`), or a bare state dict read as
-    ``arch`` (`read_state_dict`). ``space``: the env's observation space (its shape, dtype and bounds:
-    what the runtime's unit floats are made of); the network, on the CPU, in eval mode, its parameters
-    frozen, maps ``(B, *space.shape)`` unit floats to ``(B, n_actions)`` logits. A `CheckpointError`
-    naming the file for everything that does not fit."""
+    ``arch`` (`read_state_dict`). ``space``: the observation space as the runtime stores it (its shape,
+    dtype and bounds: what the runtime's unit floats are made of); ``native``: the env's own float
+    space where the runtime stores it mapped into [0, 1] (a user env's, `runtime.envs.user.to_unit_box`),
+    which a network trained elsewhere (SB3's, CleanRL's) was trained on: `Preprocess` maps the unit
+    floats back to it. The network, on the CPU, in eval mode, its parameters frozen, maps
+    ``(B, *space.shape)`` unit floats to ``(B, n_actions)`` logits. A `CheckpointError` naming the file
+    for everything that does not fit."""
     path = Path(path)
     try:
-        loaded = _load(path, space, n_actions, arch)
+        loaded = _load(path, space, n_actions, arch, native)
         freeze(loaded.net)
         return loaded
     except CheckpointError:
@@ -523,7 +551,7 @@ def load_policy_file(path: str | Path, space: spaces.Box, n_actions: int, arch: 
         raise CheckpointError(f"checkpoint {path} cannot be read: {e!r}"[:2000]) from None
 
 
-def _load(path: Path, space: spaces.Box, n_actions: int, arch: str | None) -> Loaded:
+def _load(path: Path, space: spaces.Box, n_actions: int, arch: str | None, native: spaces.Box | None) -> Loaded:
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     if zipfile.is_zipfile(path):
@@ -533,7 +561,7 @@ def _load(path: Path, space: spaces.Box, n_actions: int, arch: str | None) -> Lo
             if arch is not None:
                 raise CheckpointError(f"checkpoint {path} is a Stable-Baselines3 model, which carries its own "
                                       f"architecture: drop arch = {arch}")
-            return read_sb3_zip(path, space, n_actions)
+            return read_sb3_zip(path, space, n_actions, native)
         if not any(n == "data.pkl" or n.endswith("/data.pkl") for n in names):
             raise CheckpointError(f"checkpoint {path} is a zip archive, but neither a Stable-Baselines3 model "
                                   f"(members 'data' and 'policy.pth') nor a torch.save file; it holds "
@@ -553,7 +581,7 @@ def _load(path: Path, space: spaces.Box, n_actions: int, arch: str | None) -> Lo
                                   f"architecture: name it, as in checkpoint(\"{path.name}\", arch = nature_cnn); "
                                   f"known: {', '.join(registry.NETWORK_ARCHS)}")
         check_tensors(path, payload)
-        return read_state_dict(path, payload, arch, space, n_actions)
+        return read_state_dict(path, payload, arch, space, n_actions, native)
     raise CheckpointError(f"checkpoint {path} holds a {type(payload).__name__}: neither a kprc checkpoint "
                           "({'spec', 'state_dict', 'meta'}) nor a state dict of tensors")
 

@@ -75,14 +75,22 @@ Occurrence = tuple[str, dict[str, Any], float]
 _RETURNS = {"reset": ("observation", "info"), "step": ("observation", "reward", "terminated", "truncated", "info")}
 """What gymnasium's ``reset`` and ``step`` return."""
 
-def to_unit_box(obs: np.ndarray, space: spaces.Box) -> np.ndarray:
-    """A float observation of ``space`` in [0, 1] (float32): ``(x - low) / (high - low)`` where both
-    bounds are finite, ``1 / (1 + exp(-x))`` where they are not."""
+
+def unit_box_affine(space: spaces.Box) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where `to_unit_box` maps the components of ``space`` affinely (both bounds finite, ``high > low``;
+    the logistic function elsewhere), and there their ``low`` and ``high - low`` (0 and 1 elsewhere),
+    float64: what `runtime.ecosystem.Preprocess` inverts for a policy trained on the raw observations."""
     low, high = space.low.astype(np.float64), space.high.astype(np.float64)
     finite = np.isfinite(low) & np.isfinite(high) & (high > low)
+    return finite, np.where(finite, low, 0.0), np.where(finite, high - low, 1.0)
+
+
+def to_unit_box(obs: np.ndarray, space: spaces.Box) -> np.ndarray:
+    """A float observation of ``space`` in [0, 1] (float32): ``(x - low) / (high - low)`` where both
+    bounds are finite, ``1 / (1 + exp(-x))`` where they are not (`unit_box_affine`)."""
+    finite, low, span = unit_box_affine(space)
     x = np.asarray(obs, np.float64)
-    span = np.where(finite, high - low, 1.0)
-    affine = (x - np.where(finite, low, 0.0)) / span
+    affine = (x - low) / span
     logistic = 0.5 * (1.0 + np.tanh(0.5 * x))  # 1 / (1 + exp(-x)), without overflow
     return np.clip(np.where(finite, affine, logistic), 0.0, 1.0).astype(np.float32)
 
