@@ -96,9 +96,15 @@ class StudyPlan:
         return notes
 
     def probe(self) -> np.ndarray:
-        """8 real observations ``(8, *obs_shape)`` float32 in [0, 1], to check policies on."""
-        env = self.adapter.make(self.program.main.reward, 8, self.seed_of("probe"), autoreset=False)
-        return to_unit_float(env.reset()[0], env.single_observation_space).numpy()
+        """8 real observations ``(8, *obs_shape)`` float32 in [0, 1], to check policies on: the first of 8
+        episodes of one env (made once, and closed: an Atari env takes 0.2 s to make, and `load_policy`
+        binds every policy again for each method it loads)."""
+        env = self.adapter.make(self.program.main.reward, 1, self.seed_of("probe"), autoreset=False)
+        try:
+            obs = np.concatenate([env.reset(seed=self.seed_of("probe", i))[0] for i in range(8)])
+            return to_unit_float(obs, env.single_observation_space).numpy()
+        finally:
+            env.close()
 
 
 def run_source(plan: StudyPlan) -> RunSource:
