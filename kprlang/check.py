@@ -415,6 +415,11 @@ class _Checker:
                 if v in values[:j]:
                     self.report("E107", f"'{key}' lists {item.value} twice", item.span)
                     return None
+            if len(values) < p.min_items:
+                self.report("E107", f"'{key}' needs at least {p.min_items} value{'s' if p.min_items > 1 else ''}",
+                            node.span, f"choose from {', '.join(map(str, p.values))}, or leave '{key}' out for "
+                            "its default" if p.values else f"leave '{key}' out for its default")
+                return None
             return tuple(values)
         if isinstance(node, ast.ListValue):
             self.report("E107", f"'{key}' takes one value, not a list", node.span)
@@ -926,7 +931,7 @@ DECLARATION_SETTINGS: tuple[vocab.Param, ...] = (
     vocab.Param(name="eps", type="float", default=0.01, min=0.0, max=1.0, doc="the attacks' default radius"),
     vocab.Param(name="eps_sweep", type="float", min=0.0, max=1.0, is_list=True,
                 doc="the default sweep (default: eps/2, eps, 2 eps, 5 eps)"),
-    vocab.Param(name="attacks", type="choice", values=tuple(registry.ATTACKS), is_list=True,
+    vocab.Param(name="attacks", type="choice", values=tuple(registry.ATTACKS), is_list=True, min_items=1,
                 doc="the default attacks (default: all)"),
     vocab.Param(name="episodes", type="int", default=100, min=1, max=10**7,
                 doc="evaluation episodes of the `paper` budget"),

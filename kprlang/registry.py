@@ -273,9 +273,9 @@ def experiment_params(env: EnvVocab) -> tuple[Param, ...]:
     return (
         Param(name="eps", type="float", default=env.eps, min=0.0, max=1.0, doc="L-inf radius of the attacks"),
         Param(name="eps_sweep", type="float", default=env.eps_sweep, min=0.0, max=1.0, is_list=True),
-        Param(name="attacks", type="choice", values=tuple(ATTACKS), default=env.attacks, is_list=True),
-        Param(name="methods", type="choice", values=METHOD_NAMES, default=DEFAULT_METHODS, is_list=True),
-        Param(name="targets", type="choice", values=tuple(TARGETS), default=("main",), is_list=True),
+        Param(name="attacks", type="choice", values=tuple(ATTACKS), default=env.attacks, is_list=True, min_items=1),
+        Param(name="methods", type="choice", values=METHOD_NAMES, default=DEFAULT_METHODS, is_list=True, min_items=1),
+        Param(name="targets", type="choice", values=tuple(TARGETS), default=("main",), is_list=True, min_items=1),
         Param(name="episodes", type="int", default=None, min=1, max=10**7, doc="evaluation episodes per condition"),
         Param(name="budget", type="choice", values=tuple(BUDGETS), default="cpu"),
         Param(name="seed", type="int", default=0, min=0, max=2**31 - 2),

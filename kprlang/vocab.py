@@ -30,6 +30,8 @@ class Param(_Frozen):
     min: float | None = None
     max: float | None = None
     is_list: bool = False
+    min_items: int = 0
+    """For a list setting: the fewest values it may hold (``attacks = []`` would leave a study nothing to run)."""
     doc: str = ""
 
 
