@@ -190,6 +190,15 @@ def native_observation_space(program: ir.Program) -> spaces.Box | None:
     return None if np.issubdtype(native.dtype, np.integer) else native
 
 
+def _source_digest(module: str) -> str | None:
+    """The SHA-256 of an imported module's source file (None without one), part of a rule's key, so an
+    edited rule is evaluated again rather than its old cells reused. Only that file: a helper module it
+    imports is not followed."""
+    origin = getattr(sys.modules.get(module), "__file__", None)
+    path = Path(origin) if origin else None
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path is not None and path.is_file() else None
+
+
 def bind(program: ir.Program, task: ir.Task, job: TrainJob | None, probe: np.ndarray,
          space: spaces.Box | None = None, call_timeout: float | None = DEFAULT_CALL_TIMEOUT) -> BoundPolicy:
     """The resolved policy of ``task`` (its training ``job`` must have run), checked on ``probe``
@@ -206,7 +215,8 @@ def bind(program: ir.Program, task: ir.Task, job: TrainJob | None, probe: np.nda
             net.probabilities(probe.copy())
         except RuleError as e:
             raise BindError(str(e)) from None
-        return BoundPolicy(task.name, net, "rule", stable_hash(["rule", src.module, src.function]))
+        return BoundPolicy(task.name, net, "rule", stable_hash(["rule", src.module, src.function,
+                                                               _source_digest(src.module)]))
     if isinstance(src, ir.ModuleSource):
         ref = f"{src.module}:{src.function}"
         fn = _import(program, src, at, call_timeout)

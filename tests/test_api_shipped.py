@@ -73,3 +73,24 @@ def test_a_rule_module_is_imported_from_the_kpr_files_folder_before_the_rest_of_
         assert bound.net.probabilities(np.zeros((2, 13, 5, 5), np.float32)).argmax(axis=1).tolist() == [0, 0]
     finally:
         sys.modules.pop("shadowed_rules", None)
+
+
+def test_an_edited_rule_module_gets_a_new_key(tmp_path, monkeypatch):
+    """A rule's key holds its module's source digest: an edited rule is evaluated again (its old
+    evaluation cells were reused, and `load_policy` used the new rule beside the old results)."""
+    rules = tmp_path / "edited_rules.py"
+    text = (ROOT / "tests" / "data" / "tiny.kpr").read_text().replace(
+        "{ reward = 10 * reach(color=orange) - 1 }",
+        '{\n    reward = 10 * reach(color=orange) - 1\n    policy = rule("edited_rules:act")\n}')
+    program = compile_text(text, str(tmp_path / "study.kpr")).program
+    probe = np.zeros((2, 13, 5, 5), np.float32)
+
+    def key(action: int) -> str:
+        rules.write_text(f"import numpy as np\n\ndef act(obs):\n    return np.eye(4)[np.full(len(obs), {action})]\n")
+        monkeypatch.delitem(sys.modules, "edited_rules", raising=False)  # a new run imports it afresh
+        return bind(program, program.tasks["T2"], None, probe).key
+
+    try:
+        assert key(0) == key(0) != key(3)
+    finally:
+        sys.modules.pop("edited_rules", None)
