@@ -331,6 +331,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:
         _stdout_to_devnull()
         return 141
+    except OSError as e:  # a file that cannot be read or written: one line naming it, never a traceback
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"kprc {args.command}: {where}{e.strerror or e}", file=sys.stderr)
+        return 1
     return rc
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import tempfile
 from pathlib import Path
@@ -10,8 +11,13 @@ from pathlib import Path
 def write_bytes_atomic(path: Path, data: bytes, mode: int = 0o644) -> None:
     """Write ``data`` to ``path`` through a temporary file in its directory, renamed over it; the
     file gets permissions ``mode``. An OSError once the folder exists names ``path`` (not the temporary
-    file, nor no file at all as a write's error does on a full disk)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+    file, nor no file at all as a write's error does on a full disk); a folder on the way that is a file
+    is a NotADirectoryError naming it (mkdir says only "File exists")."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        blocking = next(p for p in (path.parent, *path.parent.parents) if p.exists())
+        raise NotADirectoryError(errno.ENOTDIR, "is a file, not a directory", os.fspath(blocking)) from None
     tmp = None
     try:
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")

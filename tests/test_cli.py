@@ -257,3 +257,26 @@ def test_an_ascii_console_gets_backslash_escapes_never_a_traceback(tmp_path):
         if "--check" in argv:
             assert "would reformat" in out and "\\xfc.kpr" in out
     assert messy.read_text(encoding="utf-8") == format_text(messy_text, str(messy))
+
+
+def test_an_output_path_that_cannot_be_written_is_one_line_naming_it(tmp_path, capsys, monkeypatch):
+    """`graph -o`, `fmt` and the plugin commands' outputs: exit 1 and the path with its cause, no
+    traceback (a folder on the way that is a file was a FileExistsError naming only the folder)."""
+    blocker = tmp_path / "notes"
+    blocker.write_text("a file, not a folder\n")
+    (tmp_path / "a.kpr").write_text(OK + "rules h { r1: TM -> T1 }\n")
+    assert main(["graph", str(tmp_path / "a.kpr"), "-o", str(blocker / "g.dot")]) == 1
+    err = capsys.readouterr().err
+    assert err == f"kprc graph: {blocker}: is a file, not a directory\n"
+    assert blocker.read_text() == "a file, not a folder\n"
+
+    messy = tmp_path / "messy.kpr"
+    messy.write_text(OK.replace("main TM", "main   TM"))
+
+    def refuse(path, *args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr("kprlang.files.write_bytes_atomic", refuse)
+    assert main(["fmt", str(messy)]) == 1
+    assert capsys.readouterr().err == f"kprc fmt: {messy}: Permission denied\n"
+    assert "main   TM" in messy.read_text()
