@@ -3,7 +3,10 @@ cores while every result stays a pure function of its job.
 
 What every job of a batch shares (the fusion data, the evaluated deciders) is the batch's *context*, a
 typed object (`runtime.study.models.FitContext`, `runtime.study.evaluation.EvalContext`): sent once per
-worker, not once per job, and read there with `worker_context`.
+worker, not once per job, and read there with `worker_context`. Contexts, jobs and results cross between
+processes as plain pickled bytes (`_pickled_call`), tensors copied: torch's own reductions would share
+them through file descriptors handed over by a socket server thread in the sending process, whose
+handshake with a worker ended by Ctrl-C printed a ConnectionResetError traceback.
 
 Where the jobs run is the run's `Executor`, chosen once (`StudyPlan.executor`, ``kprc run --executor``):
 the local pool below (the default), or one Ray task per job on a cluster (`runtime.ray_executor`,
@@ -13,6 +16,7 @@ the results are the same.
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import pickle
 import signal
@@ -25,7 +29,6 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Literal, Sequence, TypeVar
 
 import torch
-import torch.multiprocessing
 
 J = TypeVar("J")
 R = TypeVar("R")
@@ -79,6 +82,11 @@ def init_worker(context: bytes | Any, import_paths: Sequence[str], worker: bool 
     _CONTEXT[0] = pickle.loads(context) if isinstance(context, bytes) else context
 
 
+def _pickled_call(fn: Callable[[J], R], job: bytes) -> bytes:
+    """Worker: ``fn`` on the unpickled ``job``; its result pickled (`run_parallel` unpickles it)."""
+    return pickle.dumps(fn(pickle.loads(job)))
+
+
 def run_parallel(fn: Callable[[J], R], jobs: Sequence[J], workers: int, on_done: Callable[[J, R], None],
                  context: Any = None, import_paths: Sequence[str] = (), executor: Executor = LOCAL) -> None:
     """Call ``fn`` on every job (``workers`` processes; in this process when 1 or one job; on Ray, one
@@ -98,14 +106,14 @@ def run_parallel(fn: Callable[[J], R], jobs: Sequence[J], workers: int, on_done:
         finally:
             _CONTEXT[0] = None
         return
-    spawn = torch.multiprocessing.get_context("spawn")
+    spawn = multiprocessing.get_context("spawn")
     pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=spawn, initializer=init_worker,
                                initargs=(pickle.dumps(context), list(import_paths), True))
     try:
         with _sigint_held():  # the workers start in the first submits (as many as there are workers)
-            futures = {pool.submit(fn, job): job for job in jobs}
+            futures = {pool.submit(_pickled_call, fn, pickle.dumps(job)): job for job in jobs}
         for future in as_completed(futures):
-            on_done(futures[future], future.result())
+            on_done(futures[future], pickle.loads(future.result()))
     except BaseException:  # Ctrl-C, a failed job: the other jobs' work would be thrown away; end it now
         for process in list((pool._processes or {}).values()):  # no public way before Python 3.14
             process.terminate()

@@ -48,3 +48,33 @@ def test_workers_exit_when_the_parent_is_killed(tmp_path: Path):
     while time.time() < deadline and any(_alive(w) for w in workers):
         time.sleep(0.2)
     assert not any(_alive(w) for w in workers)
+
+
+TENSORS = """
+import sys, threading
+import torch
+from runtime.parallel import run_parallel
+
+def scaled(job):
+    weights, factor = job
+    return {"w": weights * factor}
+
+if __name__ == "__main__":
+    got = {}
+    run_parallel(scaled, [(torch.ones(1000), 2.0), (torch.ones(1000), 3.0)], 2, lambda j, r: got.update({j[1]: r}))
+    assert got[2.0]["w"].sum().item() == 2000.0 and got[3.0]["w"].sum().item() == 3000.0, got
+    servers = [t.name for t in threading.enumerate() if "_serve" in t.name]
+    print("servers:", servers)
+"""
+
+
+def test_tensors_cross_to_and_from_workers_as_copies_without_a_descriptor_server(tmp_path: Path):
+    """Jobs and results holding tensors arrive whole, and no process of the run serves file descriptors:
+    torch's sharing reductions start a socket server thread whose handshake with a worker ended by
+    Ctrl-C printed a ConnectionResetError traceback on the run's console."""
+    script = tmp_path / "tensors.py"
+    script.write_text(TENSORS)
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parent.parent)}
+    done = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr
+    assert "servers: []" in done.stdout

@@ -152,12 +152,21 @@ def _worker_importing_torch(pid: int) -> bool:
     return False
 
 
+def _as_from_a_terminal() -> None:
+    """In the child before exec: SIGINT at its default disposition, as a command typed at a terminal has
+    it. A shell without job control starts a background command (`pytest &`, a CI runner) with SIGINT
+    ignored, which its children inherit; Python then installs no KeyboardInterrupt handler and the
+    run, rightly, ignores Ctrl-C (a clean CI run saw exit 0 here)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _interrupt(cmd: list[str], run_log: Path, ready) -> tuple[int, str, str]:
-    """Start ``cmd`` in a process group of its own, press Ctrl-C (SIGINT to the whole group, as a
-    terminal does) once ``ready(pid, new_log)`` holds; its exit status, stderr and what it added to
-    run.log."""
+    """Start ``cmd`` in a process group of its own, as from a terminal (`_as_from_a_terminal`), press
+    Ctrl-C (SIGINT to the whole group, as a terminal does) once ``ready(pid, new_log)`` holds; its exit
+    status, stderr and what it added to run.log."""
     before = run_log.read_text() if run_log.exists() else ""
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=_as_from_a_terminal,
                             env={**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"})
     try:
         deadline = time.monotonic() + 240
@@ -173,9 +182,6 @@ def _interrupt(cmd: list[str], run_log: Path, ready) -> tuple[int, str, str]:
     return proc.returncode, err, run_log.read_text()[len(before):]
 
 
-@pytest.mark.skip(reason="on a clean CI run (quiet 2-core machine) the first Ctrl-C gave exit 0, not 130: the "
-                         "signal was lost in the worker-start window or landed after the tiny study ended; "
-                         "to be made deterministic (issue 25 item 6, see the stop note)")
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="finds the workers through /proc")
 def test_ctrl_c_while_workers_start_ends_the_run_in_one_line_and_a_resume_says_what_it_reuses(tmp_path):
     out = tmp_path / "run"
@@ -183,7 +189,7 @@ def test_ctrl_c_while_workers_start_ends_the_run_in_one_line_and_a_resume_says_w
            "--no-progress"]
     # Ctrl-C as the fusion models' workers start (importing torch: where a worker printed its traceback)
     rc, err, log = _interrupt(cmd, out / "run.log", lambda pid, log: "state VAE:" in log and _worker_importing_torch(pid))
-    assert rc == 130
+    assert rc == 130, err
     assert _one_line(err) == "kprc run: interrupted; rerun the same command to resume from the cached artifacts"
     assert "interrupted" in log.splitlines()[-1]
     vae = [p.name for p in (out / "fusion").glob("vae-*.pt")]
