@@ -23,7 +23,9 @@ from pathlib import Path
 from typing import Collection, Sequence
 
 from kprlang.compiler import Compiled, compile_file, full_collections_paused
-from kprlang.diagnostics import RULES, render_github, render_json, render_text, selected_codes, unmatched_selectors
+from kprlang.diagnostics import (RULES, render_github, render_json, render_text, selected_codes, suppressed,
+                                 unmatched_selectors)
+from kprlang.formulas import RunReadError, formula_diagnostics, read_run, stale_formulas
 
 ALL_CODES = frozenset(RULES)
 
@@ -98,8 +100,36 @@ def cmd_check(args: argparse.Namespace) -> int:
     with full_collections_paused():
         compiled = [_compile(f) for f in args.files]
         results = [r for r in compiled if r is not None]
+        if args.run is not None:
+            try:
+                results = _with_run(results, args.run, ignore)
+            except RunReadError as e:
+                print(f"kprc check: --run {args.run}: {e}", file=sys.stderr)
+                return 2
         _print_diagnostics(results, args.format, shown)
         return _exit_code(results, args.strict, shown, failed=len(results) < len(compiled))
+
+
+def _with_run(results: list[Compiled], run_dir: str, ignore: Sequence[str]) -> list[Compiled]:
+    """``results`` with the formula diagnostics (W301-W303, `kprlang.formulas`) of the finished run in
+    ``run_dir`` added to the file it ran, suppressed like any warning; the formulas edited since the run
+    are named on stderr. A RunReadError when the run cannot be read or ran none of the files."""
+    run = read_run(run_dir)
+    ran = [r for r in results if Path(r.path).resolve() == run.program]
+    if not ran:
+        raise RunReadError(f"it is a run of {run.program}, not of {', '.join(r.path for r in results)}")
+    out = []
+    for r in results:
+        if r not in ran or r.program is None or r.tree is None:
+            out.append(r)
+            continue
+        if stale := stale_formulas(run.formulas, r.program):
+            print(f"kprc check: {r.path}: {', '.join(stale)} changed since the run in {run_dir}: not reported "
+                  "(rerun `kprc run` for their figures)", file=sys.stderr)
+        found = suppressed(formula_diagnostics(run.formulas, r.program), r.tree.comments, ignore, report_unused=False)
+        diags = sorted((*r.diagnostics, *found), key=lambda d: (d.span.line, d.span.col, d.code))
+        out.append(r.model_copy(update={"diagnostics": tuple(diags)}))
+    return out
 
 
 def cmd_rules(args: argparse.Namespace) -> int:
@@ -260,6 +290,9 @@ def build_parser(plugins: bool = True) -> argparse.ArgumentParser:
     c.add_argument("--format", choices=("text", "json", "github", "sarif"), default="text",
                    help="text (default), json, github (GitHub Actions annotations) or sarif (SARIF 2.1.0)")
     c.add_argument("--strict", action="store_true", help="exit 1 on warnings too")
+    c.add_argument("--run", metavar="DIR",
+                   help="also report what each formula did in the finished run in DIR (the --out of `kprc run` "
+                   "on this file): W301-W303 at the formulas, from its results.json")
     c.add_argument("--select", metavar="CODES",
                    help="show only these codes: comma-separated codes or prefixes, e.g. W2 or E1,W204 (default: ALL)")
     c.add_argument("--ignore", metavar="CODES",

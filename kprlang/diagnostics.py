@@ -87,6 +87,13 @@ RULES: dict[str, Rule] = {
         Rule(code="W207", name="constant-reward", summary="a reward has no event: every policy is equally good"),
         Rule(code="W208", name="empty-rule-set", summary="a rule set holds no formula"),
         Rule(code="W209", name="unused-noqa", summary="a noqa comment silences nothing"),
+        # Reported from a finished run (`kprlang.formulas`, ``kprc check --run DIR``), not from the text alone
+        Rule(code="W301", name="formula-disagrees-with-main",
+             summary="in a run, the formula's policy mostly disagrees with the main policy on held-out states"),
+        Rule(code="W302", name="formula-never-kept",
+             summary="in a run, the vote almost never keeps the formula's policy"),
+        Rule(code="W303", name="formula-hurts-under-attack",
+             summary="in a run, leaving the formula out of the vote raises its agreement under attack"),
     )
 }
 
@@ -252,8 +259,13 @@ def _codes(text: str) -> list[str]:
     return list(dict.fromkeys(c.strip().upper() for c in text.split(",")))
 
 
+RUN_CODES = frozenset(c for c in RULES if c.startswith("W3"))
+"""The codes a finished run reports (`kprlang.formulas`): a noqa naming one is never unused (W209), since
+the text alone cannot tell whether the run flags its line."""
+
+
 def suppressed(
-    diags: Iterable[Diagnostic], comments: Iterable[Comment], ignore: Iterable[str] = ()
+    diags: Iterable[Diagnostic], comments: Iterable[Comment], ignore: Iterable[str] = (), report_unused: bool = True
 ) -> list[Diagnostic]:
     """Drop the warnings the user silenced and report the ``# noqa`` comments that silence nothing
     (W209); errors are never suppressed. Only real comments count (``comments``, as the lexer found
@@ -267,7 +279,8 @@ def suppressed(
     A noqa code is used when a warning of that code starts on its line, whether or not an allow or
     ``ignore`` silences it too (so W209 does not depend on the command line); a bare ``# noqa`` when
     any warning starts there. W209 is silenced like any warning: ``--ignore W209``, ``# kprc: allow
-    W209``, or W209 named in the noqa comment itself.
+    W209``, or W209 named in the noqa comment itself. A run's codes (`RUN_CODES`) are never unused;
+    ``report_unused`` False: no W209 at all (a second pass over a run's diagnostics).
     """
     diags = list(diags)
     file_wide = {c.upper() for c in ignore}
@@ -287,11 +300,13 @@ def suppressed(
         line = comment.span.line
         per_line[line] = codes
         here = warned.get(line, set())
+        if not report_unused:
+            continue
         if codes is None:
             if not here:
                 diags.append(_unused_noqa(comment, m[0], [], partial=False))
         else:
-            named = [c for c in codes if c != "W209"]
+            named = [c for c in codes if c != "W209" and c not in RUN_CODES]
             if unused := [c for c in named if c not in here]:
                 diags.append(_unused_noqa(comment, m[0], unused, partial=len(unused) < len(named)))
 

@@ -347,6 +347,37 @@ EXPLANATIONS: dict[str, Explanation] = {
         example=_HEAD + "rules high { r1: TM -> T1 }  # noqa: W204\n",
         fixed=_HEAD + _R1,
     ),
+    # A finished run's codes (`kprlang.formulas`): no file alone triggers them, so no example; their golden
+    # cases pair a file with a run directory's results.json (tests/golden/W30x.kpr, W30x.run/).
+    "W301": Explanation(
+        why="KPR fits each formula's graph policy to take the main policy's action (eq. 7). A formula whose "
+            "policy does so on fewer than half of the held-out states (the fusion data's episodes it was "
+            "not fitted on) names tasks whose policies do not tell what the main task does: it adds a "
+            "confident wrong voter, or a fit that only memorised its training states.",
+        fix="Check that the formula holds whenever the main task does (its auxiliary tasks are true on the "
+            "way to the main goal), and that those tasks' policies were trained well (the report's training "
+            "table); otherwise leave the formula out of the level. The report's \"Your formulas\" table gives "
+            "its train and held-out agreement: a large gap is overfitting (more fusion episodes help).",
+    ),
+    "W302": Explanation(
+        why="The vote (eq. 8) keeps only the most confident formula policies (the 3 of lowest entropy). One "
+            "that is kept on under 2% of the held-out states, clean and under every attack, changes almost "
+            "no decision: it costs fitting and evaluation time and makes the rule set look larger than the "
+            "knowledge that acts.",
+        fix="Leave the formula out, or make it more specific (a conjunction of the tasks it names is more "
+            "decisive than a disjunction). Silence it with `# noqa: W302` on the formula's line when you "
+            "keep it on purpose.",
+    ),
+    "W303": Explanation(
+        why="Under attack the vote should hold the main policy's clean action. When leaving one formula out "
+            "of the vote raises the vote's agreement with that action on the attacked held-out states by "
+            "more than 2 points and two standard errors, that formula's policy is moved by the attack (its "
+            "auxiliary policies are fooled with the main one) and pulls the vote with it. The figure is at "
+            "the level of states, with the network as fitted (not refitted without the formula).",
+        fix="Run the level without the formula and compare the attacked returns in the report; prefer "
+            "formulas over tasks whose policies differ from the main policy's (other features, other "
+            "networks), which a perturbation crafted against the main policy moves less.",
+    ),
 }
 
 

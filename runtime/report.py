@@ -27,7 +27,9 @@ from typing import Callable
 import numpy as np
 
 from kprlang import ir, registry
+from kprlang.diagnostics import render_text
 from kprlang.files import write_bytes_atomic, write_text_atomic
+from kprlang.formulas import formula_diagnostics, formulas_table
 from runtime.envs import ADAPTERS
 from runtime.logs import read_metrics
 from runtime import stats
@@ -289,14 +291,42 @@ def _markdown(results: Results, program: ir.Program) -> str:
         for attack in exp.attacks:
             parts += ["", f"## {attack_name(attack)}, target = {target}", "", f"Target {target}: {registry.TARGETS[target]}.", "",
                       _table(results, target, attack)]
-    parts += ["", "## Training", "", "| artifact | figures |", "|---|---|"]
+    if results.formulas:
+        parts += ["", "## Your formulas", "", _formulas_note(results, program.experiment.eps), "", formulas_table(results.formulas)]
+        diagnostics = formula_diagnostics(results.formulas, program)
+        if diagnostics:
+            source = _source_of(program)
+            parts += ["", "What `kprc check --run` reports on them (`kprc explain CODE` says more):", "", "```",
+                      *(render_text(d, source) for d in diagnostics), "```"]
+        else:
+            parts += ["", "No formula was flagged (W301-W303)."]
+    parts += ["", "## Training", "", "Agreement: the fraction of states where a fitted model decides as the main "
+              "policy, on the states it was fitted on (train) and on the fusion data's held-out episodes.", "",
+              "| artifact | figures |", "|---|---|"]
     for name, info in results.training.items():
         parts.append(f"| {name} | " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
-                                                for k, v in info.items()) + " |")
+                                                for k, v in info.items() if not isinstance(v, (dict, list))) + " |")
     parts += ["", "## Wall time of this invocation", "", "| stage | seconds |", "|---|---|"]
     parts += [f"| {k} | {v:.1f} |" for k, v in results.timings.items()]
     parts += ["", "Figures: " + ", ".join(f"`figures/{p}`" for p in _figure_names(results, program)), ""]
     return "\n".join(parts)
+
+
+def _formulas_note(results: Results, eps: float) -> str:
+    states = sorted({f.states for f in results.formulas})
+    return (f"Each fitted KPR network on {'/'.join(map(str, states))} states of the fusion data's held-out episodes "
+            "(never fitted on), averaged over seeds and a sampled level's draws: how often each formula's policy takes "
+            "the main policy's action (agreement), how often the vote keeps it, and under each attack (against the "
+            f"main policy, eps {eps:g}) how often it is kept, how often its action "
+            "flips, and how many points of the vote's agreement leaving it out of the vote adds (negative: it helps). "
+            "State-level figures (`kprlang.formulas`): no episode is played per formula.")
+
+
+def _source_of(program: ir.Program) -> str | None:
+    try:
+        return Path(program.path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError, TypeError):
+        return None
 
 
 def _figure_names(results: Results, program: ir.Program) -> list[str]:

@@ -7,6 +7,8 @@ from typing import Annotated
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict
 
+from kprlang.formulas import LevelFigures
+
 MaybeNan = Annotated[float, BeforeValidator(lambda v: math.nan if v is None else v)]
 """A float that JSON writes as null when it is NaN (an undefined normalised return) and reads back as NaN."""
 
@@ -130,6 +132,9 @@ class Results(BaseModel):
     one, and why, per study seed."""
     source: RunSource | None = None
     """What the run was made from (None in a results.json written before it was recorded)."""
+    formulas: tuple[LevelFigures, ...] = ()
+    """What each formula of each fitted KPR network did on held-out states (`kprlang.formulas`; none in a
+    results.json written before they were measured)."""
     machine: dict[str, str]
     """Where the numbers were computed (`runtime.study.plan.describe_machine`): trained weights, and so
     every row, are bit-reproducible on one machine but may differ in the last bits between CPUs whose

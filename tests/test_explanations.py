@@ -19,7 +19,8 @@ def test_every_code_is_explained():
     assert set(EXPLANATIONS) == set(RULES)
     # no short file shows these: an unreadable file, and files past the size limits (their golden cases
     # make them: tests/golden/E002.kpr, E005.kpr, E006.kpr)
-    assert sorted(set(RULES) - set(WITH_EXAMPLE)) == ["E002", "E005", "E006"]
+    # nor these: a finished run reports them (their golden cases pair a file with a run's results.json)
+    assert sorted(set(RULES) - set(WITH_EXAMPLE)) == ["E002", "E005", "E006", "W301", "W302", "W303"]
     assert all((GOLDEN / f"{c}.kpr").exists() for c in ("E002", "E005", "E006"))
 
 

@@ -18,10 +18,13 @@ CASES = sorted(GOLDEN.glob("*.kpr"))
 
 
 def _check_output(case: Path, capsys, fmt: str = "text") -> tuple[int, str]:
+    """`kprc check` on ``case``; with the finished run ``<case>.run/`` beside it (a run's codes, W30x:
+    its results.json, hand-written), ``--run`` that directory."""
     cwd = os.getcwd()
     os.chdir(GOLDEN)  # paths in the output are relative, as a user would type them
+    run = ["--run", case.with_suffix(".run").name] if case.with_suffix(".run").is_dir() else []
     try:
-        rc = main(["check", "--format", fmt, case.name])
+        rc = main(["check", "--format", fmt, *run, case.name])
     finally:
         os.chdir(cwd)
     return rc, capsys.readouterr().out

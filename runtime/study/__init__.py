@@ -1,6 +1,7 @@
 """`kprc run`: the study a checked program describes, as its list of stages.
 
-    plan -> (per seed) policies -> fusion data -> state encoder -> fusion models -> evaluation -> report
+    plan -> (per seed) policies -> fusion data -> state encoder -> fusion models -> formula figures
+         -> evaluation -> report
 
 Each stage is a module of this package with typed inputs and outputs; every artifact a stage makes is
 stored under the run directory by `runtime.store` with a key that covers all its inputs, so a rerun or
@@ -11,6 +12,7 @@ a resumed run recomputes only what changed or was not finished. The run director
     RUN/policies/<policy>-<key>.pt            trained policies (state dict + network spec + meta)
     RUN/logs/<policy>-<key>.csv               their training curves (CleanRL's metric names)
     RUN/fusion/<model>-<key>.pt               VAE, KPR, MLP fusion and distilled networks
+    RUN/fusion/formulas-<key>.json            what each formula of a KPR network does (`runtime.study.formulas`)
     RUN/eval/cell-<key>.json                  one evaluated (method, condition)
     RUN/<kind>/<file>.sha256                  each artifact's SHA-256, checked on every load
     RUN/results.json, results.csv, report.md, figures/
@@ -36,6 +38,7 @@ from runtime.results import Results
 from runtime.stats import summarise
 from runtime.study.data import collect, fit_state_encoder
 from runtime.study.evaluation import evaluate
+from runtime.study.formulas import diagnose_formulas
 from runtime.study.models import build_methods
 from runtime.study.plan import RunError, describe_machine, make_plan, run_source
 from runtime.study.policies import train_policies
@@ -87,7 +90,7 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
                 log.info(waited)
             for note in plan.notes():
                 log.warning(note)
-            rows, random_returns, training, curves, mains = [], [], {}, {}, []
+            rows, random_returns, training, curves, mains, formulas = [], [], {}, {}, [], []
             for s in plan.seeds:
                 replicate = plan.at(s)
                 tag = "" if len(plan.seeds) == 1 else f" (seed {s})"
@@ -100,6 +103,8 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
                     data = collect(replicate, policies)
                     encoder = fit_state_encoder(replicate, data)
                     methods, fitted = build_methods(replicate, policies, data, encoder)
+                with stages.stage("formulas" + tag):
+                    formulas += diagnose_formulas(replicate, policies, data, methods, fitted)
                 with stages.stage("evaluation" + tag):
                     seed_rows, random_return = evaluate(replicate, methods)
                 rows += seed_rows
@@ -116,7 +121,7 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
                               ensemble_size=plan.budget.ensemble_size,
                               random_return=sum(random_returns) / len(random_returns), rows=tuple(rows),
                               summary=summary, aggregates=aggregates, timings=stages.timings, training=training,
-                              main_policy=tuple(mains), source=source,
+                              main_policy=tuple(mains), source=source, formulas=tuple(formulas),
                               machine=describe_machine())
             with stages.stage("report"):
                 write_report(results, program, plan.run_dir, curves)

@@ -10,6 +10,12 @@ distributions on them. How the episodes are driven is the experiment's ``fusion_
 * ``noise``: the argmax on the observation plus uniform noise of L-inf radius ``eps`` (the study's attack
   radius), clipped to [0, 1].
 
+Every fifth episode (`held_out_episodes`) is held out: the fusion models and the distilled student are
+fitted on the other episodes' states, and their agreement with the main policy on the held-out ones
+is what the run reports (a state seen in training is not a test of it; one episode's states are close
+to one another, so the split is by episode). The state VAE reads every state: it fits observations
+alone, never the labels.
+
 The noise only steers the episodes: the state stored (and labelled, and fed to the VAE and the auxiliary
 policies) is the clean observation the env produced. The mode decides which states the fusion models
 see, not how their inputs are perturbed; training on perturbed inputs is the ``kpr_at`` method's
@@ -26,6 +32,7 @@ import logging
 from dataclasses import dataclass
 from typing import Iterator, Sequence
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -58,6 +65,22 @@ AT_ATTACK = "pgd"
 main policy has no gradient, and is attacked by ``square`` instead."""
 
 
+HELD_OUT_EVERY = 5
+"""Every fifth fusion-data episode is held out (`held_out_episodes`)."""
+
+
+def held_out_episodes(n_episodes: int) -> list[int]:
+    """The held-out episodes' indices among ``n_episodes``: every `HELD_OUT_EVERY`-th (4, 9, ...); the
+    last one when there are fewer (a smoke run's 2); none for a single episode."""
+    if n_episodes < 2:
+        return []
+    return list(range(HELD_OUT_EVERY - 1, n_episodes, HELD_OUT_EVERY)) or [n_episodes - 1]
+
+
+SPLIT = {"held_out": f"every {HELD_OUT_EVERY}th episode"}
+"""How the fusion data are split (part of the key of every model fitted on the training part)."""
+
+
 @dataclass(frozen=True)
 class FusionData:
     obs: Tensor
@@ -69,6 +92,8 @@ class FusionData:
     """``(N,)`` the main policy's argmax (eq. 7's label)."""
     aux_probs: Tensor
     """``(N, n_aux, |A|)`` in the plan's ``aux_names`` order."""
+    episode: Tensor
+    """``(N,)`` long: the episode each state comes from (0 .. ``fusion_episodes - 1``)."""
     key: list
     """What the data are a function of (part of every fusion model's key)."""
     info: dict
@@ -78,6 +103,12 @@ class FusionData:
         """Stored observations (default: all of them) as float32 in [0, 1], exactly as the evaluation
         feeds them (`runtime.envs.unit_float`)."""
         return unit_float(self.obs if x is None else x, self.high)
+
+    @property
+    def held_out(self) -> Tensor:
+        """``(N,)`` bool: the states of the held-out episodes (`held_out_episodes`)."""
+        episodes = held_out_episodes(int(self.info["episodes"]))
+        return torch.isin(self.episode, torch.tensor(episodes, dtype=torch.long, device=self.episode.device))
 
     def chunks(self) -> Iterator[Tensor]:
         """`unit` of consecutive slices of `CHUNK` states (whole-set passes that fit in memory)."""
@@ -110,11 +141,12 @@ def collect(plan: StudyPlan, policies: Policies) -> FusionData:
     generator = torch.Generator().manual_seed(plan.seed_of("fusion-data", mode))
     high = storage_high(env.single_observation_space)
     obs, _ = env.reset()
-    states = []
+    states, episodes = [], []
     with torch.no_grad():
         while not env.done.all():
             x = to_unit_float(obs, env.single_observation_space)
             states.append(torch.from_numpy(obs[~env.done]))  # stored as the env stores them
+            episodes.append(torch.from_numpy(np.flatnonzero(~env.done)))
             if mode == "noise":
                 noise = torch.rand(x.shape, generator=generator, dtype=x.dtype)
                 actions = main((x + (2 * noise - 1) * eps).clamp(0.0, 1.0)).argmax(dim=1)
@@ -126,18 +158,22 @@ def collect(plan: StudyPlan, policies: Policies) -> FusionData:
                 actions = torch.where(explore, random, actions)
             obs, *_ = env.step(actions.numpy())
         stored = torch.cat(states).to(plan.device)
+        episode = torch.cat(episodes).long().to(plan.device)
     with torch.no_grad():
         main = main.to(plan.device)
         aux = [policies.aux[n].net.to(plan.device) for n in plan.aux_names]
         targets = torch.cat([main(c).argmax(dim=1) for c in _chunks(stored, high)])  # eq. 7's label: clean greedy
         aux_probs = torch.cat([aux_distributions(aux, c) for c in _chunks(stored, high)])
+    held_out = held_out_episodes(plan.budget.fusion_episodes)
     info = {"mode": mode, "episodes": plan.budget.fusion_episodes, "states": len(stored),
-            "distinct_states": len(torch.unique(stored.flatten(1), dim=0))}
+            "distinct_states": len(torch.unique(stored.flatten(1), dim=0)), "held_out_episodes": len(held_out),
+            "held_out_states": int(torch.isin(episode, torch.tensor(held_out, dtype=torch.long)).sum())}
     how = _HOW[mode] + (f" of radius {eps:g}" if mode == "noise" else "")
-    log.info("fusion data (%s): %d states (%d distinct) of %d main-policy episodes", how, len(stored),
-             info["distinct_states"], plan.budget.fusion_episodes)
-    return FusionData(obs=stored, high=high, targets=targets, aux_probs=aux_probs, key=fusion_data_key(plan, policies),
-                      info=info)
+    log.info("fusion data (%s): %d states (%d distinct) of %d main-policy episodes; %d episodes (%d states) "
+             "held out", how, len(stored), info["distinct_states"], plan.budget.fusion_episodes,
+             info["held_out_episodes"], info["held_out_states"])
+    return FusionData(obs=stored, high=high, targets=targets, aux_probs=aux_probs, episode=episode,
+                      key=fusion_data_key(plan, policies), info=info)
 
 
 def fusion_data_key(plan: StudyPlan, policies: Policies) -> list:
@@ -233,5 +269,5 @@ def attacked_states(plan: StudyPlan, policies: Policies, data: FusionData, encod
     return aux_probs, z
 
 
-__all__ = ["AT_ATTACK", "EPSILON", "EncoderJob", "FusionData", "StateEncoder", "attack_spec", "attacked_states",
+__all__ = ["AT_ATTACK", "EPSILON", "HELD_OUT_EVERY", "SPLIT", "held_out_episodes", "EncoderJob", "FusionData", "StateEncoder", "attack_spec", "attacked_states",
            "collect", "fit_state_encoder", "fusion_data_key", "state_encoder_model"]

@@ -20,6 +20,7 @@ from kprlang import ir, registry
 from runtime.fusion.kpr import KPRNet, fusion_loss
 from runtime.fusion.mlp import MLPFusion
 from runtime.fusion.train import FusionConfig, fit_fusion
+from runtime.fusion.vote import vote
 from runtime.learn.distill import TEMPERATURE, DistillConfig, distill
 from runtime.logs import Progress
 from runtime.evaluate import Decider
@@ -27,7 +28,7 @@ from runtime.methods import EnsembleMethod, KPRMethod, MLPFusionMethod, PolicyMe
 from runtime.parallel import run_parallel, worker_context
 from runtime.policies import build_network, checkpoint_bytes, freeze, load_into
 from runtime.store import Artifact, stable_hash
-from runtime.study.data import FusionData, StateEncoder, attack_spec, attacked_states
+from runtime.study.data import SPLIT, FusionData, StateEncoder, attack_spec, attacked_states
 from runtime.study.plan import StudyPlan
 from runtime.study.policies import Policies
 
@@ -75,22 +76,56 @@ class FitContext:
     aux_probs: Tensor
     z: Tensor | None
     targets: Tensor
+    held_out: Tensor
+    """``(N,)`` bool: the held-out episodes' states (`FusionData.held_out`), never fitted on."""
     attacked: tuple[Tensor, Tensor] | None = None
     """The attacked states' aux distributions and latents (`attacked_states`), where a job needs them."""
 
 
+def agreement(model: nn.Module, aux_probs: Tensor, z: Tensor | None, targets: Tensor) -> dict[str, Any]:
+    """A fitted fusion model's agreement with the main policy's action ``targets`` ``(B,)``: the fraction
+    of the states where its decision is the main policy's; for a KPR network (logits ``(B, F, A)``) its
+    vote's (eq. 8), with each formula policy's own (its argmax) as ``formulas``. NaN on no state."""
+    if len(targets) == 0:
+        return {"agreement": float("nan"), **({"formulas": []} if isinstance(model, KPRNet) else {})}
+    with torch.no_grad():
+        logits = torch.cat([model(aux_probs[i:i + 4096], None if z is None else z[i:i + 4096])
+                            for i in range(0, len(targets), 4096)])
+    if logits.dim() == 2:
+        return {"agreement": float((logits.argmax(dim=1) == targets).float().mean())}
+    decided = vote(F.softmax(logits, dim=-1))[1]
+    per_formula = (logits.argmax(dim=-1) == targets.unsqueeze(1)).float().mean(dim=0)
+    return {"agreement": float((decided == targets).float().mean()), "formulas": per_formula.tolist()}
+
+
 def _fit(job: FitJob) -> tuple[dict, dict]:
-    """Worker: fit one fusion model; returns its state dict and training figures."""
+    """Worker: fit one fusion model on the training episodes' states (`FitContext.held_out` left out);
+    returns its state dict and its figures: the training loss and (state, formula) accuracy, and its
+    agreement with the main policy on the training and on the held-out states (`agreement`)."""
     data: FitContext = worker_context()
     device = data.targets.device
     model = job.model.to(device)
     idx = torch.tensor(job.aux_index, device=device)
-    aux_probs, z, targets = data.aux_probs, data.z, data.targets
-    if job.attacked:
+    aux_probs, z = data.aux_probs[:, idx], data.z if job.use_z else None
+    train = ~data.held_out
+
+    def part(mask: Tensor) -> tuple[Tensor, Tensor | None, Tensor]:
+        return aux_probs[mask], None if z is None else z[mask], data.targets[mask]
+
+    fit_aux, fit_z, fit_targets = part(train)
+    if job.attacked:  # the attacked copies of the training states, with their clean labels
         adv_aux, adv_z = data.attacked
-        aux_probs, z, targets = torch.cat([aux_probs, adv_aux]), torch.cat([z, adv_z]), targets.repeat(2)
-    result = fit_fusion(model, aux_probs[:, idx], z if job.use_z else None, targets, job.config, job.loss)
-    return {k: v.cpu() for k, v in model.state_dict().items()}, {"loss": result.loss, "accuracy": result.accuracy}
+        fit_aux = torch.cat([fit_aux, adv_aux[train][:, idx]])
+        fit_z = None if fit_z is None else torch.cat([fit_z, adv_z[train]])
+        fit_targets = fit_targets.repeat(2)
+    result = fit_fusion(model, fit_aux, fit_z, fit_targets, job.config, job.loss)
+    model.eval()
+    seen, held = agreement(model, *part(train)), agreement(model, *part(data.held_out))
+    info = {"loss": result.loss, "accuracy": result.accuracy, "train_agreement": seen["agreement"],
+            "held_out_agreement": held["agreement"]}
+    if "formulas" in seen:
+        info["formula_agreement"] = {"train": seen["formulas"], "held_out": held["formulas"]}
+    return {k: v.cpu() for k, v in model.state_dict().items()}, info
 
 
 @dataclass(frozen=True)
@@ -144,7 +179,7 @@ def assemble_methods(plan: StudyPlan, policies: Policies, data_key: list, obs_sh
         config = dataclasses.replace(b.fusion, seed=plan.seed_of(name, "fit"))
         job = FitJob(name=name, model=make(**spec), spec=spec, aux_index=[aux_names.index(t) for t in tasks],
                      use_z=use_z, loss=loss, config=config,
-                     artifact=plan.store.artifact("fusion", name, [data_key, spec, config, *inputs]),
+                     artifact=plan.store.artifact("fusion", name, [data_key, spec, config, SPLIT, *inputs]),
                      attacked=attacked)
         fits.append(job)
         return job
@@ -165,7 +200,7 @@ def assemble_methods(plan: StudyPlan, policies: Policies, data_key: list, obs_sh
         spec = policies.main.spec or b.preset(learner).network_spec(tuple(obs_shape), n_actions)
         config = DistillConfig(temperature=TEMPERATURE[learner], epochs=b.fusion.epochs, batch_size=b.fusion.batch_size,
                                lr=b.fusion.lr, seed=plan.seed_of("distillation"))
-        artifact = plan.store.artifact("fusion", "distillation", [data_key, spec, config])
+        artifact = plan.store.artifact("fusion", "distillation", [data_key, spec, config, SPLIT])
         distillation = DistillJob(student=build_network(spec).to(device), spec=spec, config=config, artifact=artifact)
         methods.append(MethodSpec("distillation", None, PolicyMethod("distillation", distillation.student),
                                   artifact.path.stem))
@@ -200,6 +235,12 @@ def assemble_methods(plan: StudyPlan, policies: Policies, data_key: list, obs_sh
     return MethodAssembly(methods=methods, fits=fits, distillation=distillation)
 
 
+def _chunks_of(data: FusionData, mask: Tensor):
+    """`FusionData.unit` of the states ``mask`` selects, a few thousand at a time."""
+    chosen = data.obs[mask]
+    return (data.unit(chosen[i:i + 4096]) for i in range(0, len(chosen), 4096))
+
+
 def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder: StateEncoder
                   ) -> tuple[list[MethodSpec], dict[str, dict]]:
     """The methods the file asks for, in report order (`assemble_methods`), every fitted model loaded
@@ -212,9 +253,15 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
         student = built.distillation
 
         def build_student() -> dict:
-            trained, info = distill(policies.main.net, student.spec, data.obs, student.config, unit=data.unit)
+            held_out = data.held_out
+            trained, info = distill(policies.main.net, student.spec, data.obs[~held_out], student.config,
+                                    unit=data.unit)
             student.student.load_state_dict(trained.state_dict())
-            return info
+            with torch.no_grad():
+                decided = torch.cat([trained(c).argmax(dim=1) for c in _chunks_of(data, held_out)]) \
+                    if held_out.any() else data.targets[:0]
+            agree = float((decided == data.targets[held_out]).float().mean()) if held_out.any() else float("nan")
+            return {**info, "train_agreement": info["accuracy"], "held_out_agreement": agree}
 
         training["distillation"] = plan.store.get_or_create(
             student.artifact, build_student,
@@ -234,7 +281,7 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
             job.artifact.publish(checkpoint_bytes(job.model, job.spec, training[job.name]))
             progress.update(job.name)
 
-        context = FitContext(aux_probs=data.aux_probs, z=encoder.z, targets=data.targets,
+        context = FitContext(aux_probs=data.aux_probs, z=encoder.z, targets=data.targets, held_out=data.held_out,
                              attacked=attacked_states(plan, policies, data, encoder) if any(j.attacked for j in todo)
                              else None)
         run_parallel(_fit, todo, b.train_workers if device == "cpu" else 1, fitted, context,

@@ -1,0 +1,228 @@
+"""What each formula did in a finished run, told to its author: the run's figures per formula and the
+diagnostics drawn from them (codes W301-W303, at the formula's ``file:line:col``).
+
+`kprc run` measures, for every fitted KPR network (per knowledge level, per study seed), on the fusion
+data's held-out episodes (`runtime.study.formulas`) and writes them to results.json as `LevelFigures`;
+`formula_diagnostics` turns them into `Diagnostic` objects, which report.md lists ("Your formulas") and
+``kprc check --run DIR FILE`` prints beside the compiler's, in every output format. This module reads
+no torch: the figures are plain numbers.
+
+The figures, all fractions of the held-out states (clean unless said):
+
+* ``agreement``: the formula policy's argmax equals the main policy's action (eq. 7's label);
+* ``kept``: the vote (eq. 8) keeps the formula among its ``k`` lowest-entropy outputs;
+* ``kept_attacked[a]``, ``flips[a]``: kept, and its argmax changed, once attack ``a`` has perturbed the
+  states against the main policy (``target = main``, the study's eps);
+* ``without[a]``: the vote's agreement with the main policy's clean action on the attacked states when
+  this formula is left out of the vote, minus the vote's with every formula (the network is not refitted:
+  the other formulas' outputs do not depend on this one's, their graphs are pooled apart); ``without_se[a]``
+  its standard error over states (paired).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, TypeAdapter, ValidationError
+
+from kprlang import ir
+from kprlang.diagnostics import Diagnostic
+
+DISAGREES_BELOW = 0.5
+"""W301: a formula policy that takes the main policy's action on fewer held-out states than this."""
+NEVER_KEPT_BELOW = 0.02
+"""W302: a formula the vote keeps on fewer held-out states than this, clean and under every attack."""
+HURTS_ABOVE = 0.02
+"""W303: leaving the formula out of the vote raises its attacked agreement by more than this, and by more
+than two standard errors."""
+
+
+class FormulaFigures(BaseModel):
+    """One formula of a fitted KPR network: its figures on the held-out states (module docstring)."""
+
+    model_config = ConfigDict(frozen=True)
+
+    name: str
+    text: str
+    train_agreement: float
+    agreement: float
+    kept: float
+    kept_attacked: dict[str, float]
+    flips: dict[str, float]
+    without: dict[str, float]
+    without_se: dict[str, float]
+
+
+class LevelFigures(BaseModel):
+    """One fitted KPR network (a knowledge level, a draw of a sampled level, a study seed) on ``states``
+    held-out states: the vote's figures and each formula's (`FormulaFigures`)."""
+
+    model_config = ConfigDict(frozen=True)
+
+    method: str
+    """The `kprlang.registry.METHODS` key of the network measured (``kpr``: the paper's)."""
+    level: str
+    draw: int | None = None
+    seed: int
+    states: int
+    vote_train_agreement: float
+    vote_agreement: float
+    vote_agreement_attacked: dict[str, float]
+    """The vote's agreement with the main policy's clean action on the attacked states."""
+    main_flips: dict[str, float]
+    """How often the attack changed the main policy's own action (what the formulas are up against)."""
+    formulas: tuple[FormulaFigures, ...]
+
+
+class RunFigures(BaseModel):
+    """What ``kprc check --run DIR`` reads of a finished run: which file it ran, and its `LevelFigures`."""
+
+    model_config = ConfigDict(frozen=True)
+
+    program: Path
+    """The .kpr file the run was made from, absolute (results.json records it so; a relative path there
+    is taken relative to the run directory)."""
+    formulas: tuple[LevelFigures, ...]
+
+
+class RunReadError(Exception):
+    """A run directory whose figures cannot be read: its message names the path and the cause."""
+
+
+def read_run(run_dir: str | Path) -> RunFigures:
+    """The figures of the run in ``run_dir`` (its results.json, as `kprc run` writes it)."""
+    path = Path(run_dir) / "results.json"
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise RunReadError(f"{path} does not exist: is {run_dir} the --out of a finished `kprc run`?") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise RunReadError(f"{path} cannot be read: {e}") from None
+    try:
+        source = (data.get("source") or {}).get("program") or data["program"]
+        figures = TypeAdapter(tuple[LevelFigures, ...]).validate_python(data.get("formulas", ()))
+    except (AttributeError, KeyError, TypeError, ValidationError) as e:
+        raise RunReadError(f"{path} is not a kprc run's results ({type(e).__name__}: {str(e).splitlines()[0]})") from None
+    program = Path(source)
+    return RunFigures(program=(program if program.is_absolute() else Path(run_dir) / program).resolve(),
+                      formulas=figures)
+
+
+def _mean(values: Iterable[float]) -> float:
+    values = list(values)
+    return sum(values) / len(values)
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.0f}%"
+
+
+def formula_diagnostics(figures: Sequence[LevelFigures], program: ir.Program) -> list[Diagnostic]:
+    """W301-W303 for the formulas of ``program`` that ``figures`` measured, at each formula's span in
+    ``program``. A formula is matched by its level's name, its own name and its text: one edited since
+    the run is not reported (`stale_formulas` names them). Figures of the same formula across seeds
+    and draws are averaged; a level measured by several KPR networks is reported from its first (the
+    paper's ``kpr`` comes first)."""
+    chosen: dict[str, str] = {}
+    for f in figures:
+        chosen.setdefault(f.level, f.method)
+    per_formula: dict[tuple[str, str], list[FormulaFigures]] = {}
+    for level in figures:
+        if chosen[level.level] != level.method:
+            continue
+        for ff in level.formulas:
+            per_formula.setdefault((level.level, ff.name), []).append(ff)
+    out = []
+    for (level, name), runs in per_formula.items():
+        formula = _formula(program, level, name)
+        if formula is None or formula.text != runs[0].text:
+            continue
+        out += _diagnose(formula, level, runs)
+    return sorted(out, key=lambda d: (d.span.line, d.span.col, d.code))
+
+
+def stale_formulas(figures: Sequence[LevelFigures], program: ir.Program) -> list[str]:
+    """``level.name`` of every measured formula that ``program`` no longer holds as it was run."""
+    stale = []
+    for level in figures:
+        for ff in level.formulas:
+            formula = _formula(program, level.level, ff.name)
+            label = f"{level.level}.{ff.name}"
+            if (formula is None or formula.text != ff.text) and label not in stale:
+                stale.append(label)
+    return stale
+
+
+def _formula(program: ir.Program, level: str, name: str) -> ir.Formula | None:
+    rs = program.rule_sets.get(level)
+    return next((f for f in rs.formulas if f.name == name), None) if rs is not None else None
+
+
+def _diagnose(formula: ir.Formula, level: str, runs: list[FormulaFigures]) -> list[Diagnostic]:
+    where = f"level {level}" + (f", {len(runs)} fitted networks" if len(runs) > 1 else "")
+    attacks = list(runs[0].flips)
+    agreement = _mean(r.agreement for r in runs)
+    out = []
+    if agreement < DISAGREES_BELOW:
+        out.append(Diagnostic(
+            code="W301", span=formula.span,
+            message=f"formula {formula.name}'s policy takes the main policy's action on {_pct(agreement)} of the "
+                    f"held-out states ({where})",
+            hint="the tasks it names do not tell what the main task does here: check that it holds whenever the "
+                 "main task does, or leave it out (`kprc explain W301`)"))
+    kept = _mean(r.kept for r in runs)
+    kept_attacked = {a: _mean(r.kept_attacked[a] for r in runs) for a in attacks}
+    if kept < NEVER_KEPT_BELOW and all(v < NEVER_KEPT_BELOW for v in kept_attacked.values()):
+        out.append(Diagnostic(
+            code="W302", span=formula.span,
+            message=f"the vote keeps formula {formula.name} on {_pct(kept)} of the held-out states "
+                    f"(under attack: {', '.join(f'{a} {_pct(v)}' for a, v in kept_attacked.items()) or 'none run'}; "
+                    f"{where})",
+            hint="its policy is never among the most confident: it costs fitting time and changes no decision"))
+    gains = {a: (_mean(r.without[a] for r in runs), _mean(r.without_se[a] for r in runs)) for a in attacks}
+    hurt = {a: g for a, (g, se) in gains.items() if g > HURTS_ABOVE and g > 2 * se}
+    if hurt:
+        out.append(Diagnostic(
+            code="W303", span=formula.span,
+            message=f"leaving formula {formula.name} out of the vote raises its agreement with the main policy "
+                    f"under attack: {', '.join(f'{a} +{100 * g:.1f} points' for a, g in hurt.items())} ({where})",
+            hint="under attack its policy pulls the vote away from the main task's action: it may hold only "
+                 "where the attacked auxiliary policies are wrong; try the level without it"))
+    return out
+
+
+def formulas_table(figures: Sequence[LevelFigures]) -> str:
+    """Markdown: one row per (level, formula), averaged over seeds and draws, of the first network
+    measured per level (as `formula_diagnostics` reports it)."""
+    if not figures:
+        return ""
+    attacks = list(figures[0].main_flips)
+    chosen: dict[str, str] = {}
+    for f in figures:
+        chosen.setdefault(f.level, f.method)
+    head = ["level", "formula", "agreement (train)", "agreement (held out)", "kept"]
+    head += [f"{a}: kept / flips / without" for a in attacks]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    levels = [f for f in figures if chosen[f.level] == f.method]
+    for level in dict.fromkeys(f.level for f in levels):
+        mine = [f for f in levels if f.level == level]
+        cells = [f"**{level}**", "vote", _pct(_mean(f.vote_train_agreement for f in mine)),
+                 _pct(_mean(f.vote_agreement for f in mine)), ""]
+        cells += [f"agreement {_pct(_mean(f.vote_agreement_attacked[a] for f in mine))} (main flips "
+                  f"{_pct(_mean(f.main_flips[a] for f in mine))})" for a in attacks]
+        lines.append("| " + " | ".join(cells) + " |")
+        names = dict.fromkeys(ff.name for f in mine for ff in f.formulas)
+        for name in names:
+            runs = [ff for f in mine for ff in f.formulas if ff.name == name]
+            cells = ["", f"{name}: `{runs[0].text}`", _pct(_mean(r.train_agreement for r in runs)),
+                     _pct(_mean(r.agreement for r in runs)), _pct(_mean(r.kept for r in runs))]
+            cells += [f"{_pct(_mean(r.kept_attacked[a] for r in runs))} / {_pct(_mean(r.flips[a] for r in runs))} / "
+                      f"{100 * _mean(r.without[a] for r in runs):+.1f}" for a in attacks]
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+__all__ = ["DISAGREES_BELOW", "HURTS_ABOVE", "NEVER_KEPT_BELOW", "FormulaFigures", "LevelFigures", "RunFigures",
+           "RunReadError", "formula_diagnostics", "formulas_table", "read_run", "stale_formulas"]
