@@ -21,7 +21,7 @@ import logging
 import torch
 from torch import Tensor
 
-from kprlang import registry
+from kprlang import ir, registry
 from kprlang.formulas import FormulaFigures, LevelFigures
 from runtime.attacks import make_attack
 from runtime.bind import RulePolicy
@@ -115,9 +115,24 @@ def diagnose_formulas(plan: StudyPlan, policies: Policies, data: FusionData, met
     main = policies.main.net.to(plan.device)
     attacks = [a for a in plan.exp.attacks if not (registry.ATTACKS[a].gradient and isinstance(main, RulePolicy))]
     levels = {rs.ident: rs for rs in plan.levels}
+    targets = data.targets[chosen]
+    prepared: list[tuple[Tensor, dict[str, tuple[Tensor, float]]]] = []
+
+    def states() -> tuple[Tensor, dict[str, tuple[Tensor, float]]]:
+        """The clean states and each attack's perturbed copies with the main policy's flip rate, made
+        once for every network (and only when one is not stored)."""
+        if not prepared:
+            x = data.unit(data.obs[chosen])
+            attacked = {}
+            for a in attacks:
+                g = torch.Generator(device=plan.device).manual_seed(plan.seed_of("formula-figures", a))
+                x_adv = make_attack(a, plan.exp.eps, g, plan.budget.attacks)(main, x)
+                with torch.no_grad():
+                    attacked[a] = (x_adv, float((main(x_adv).argmax(dim=1) != main(x).argmax(dim=1)).float().mean()))
+            prepared.append((x, attacked))
+        return prepared[0]
+
     out: list[LevelFigures] = []
-    x, targets = None, data.targets[chosen]
-    attacked: dict[str, tuple[Tensor, float]] | None = None
     for m in measured:
         rs = levels[f"{m.level}-{m.draw}" if m.draw is not None else m.level]
         fitted = training[m.key.rsplit("-", 1)[0]]  # the key is the artifact's stem, `<name>-<hash>`
@@ -126,19 +141,9 @@ def diagnose_formulas(plan: StudyPlan, policies: Policies, data: FusionData, met
                plan.seed_of("formula-figures")]
         artifact = plan.store.artifact("fusion", "formulas", key, suffix="json")
 
-        def build() -> LevelFigures:
-            nonlocal x, attacked
-            if x is None:  # the attacked states, made once for every network
-                x = data.unit(data.obs[chosen])
-                attacked = {}
-                for a in attacks:
-                    g = torch.Generator(device=plan.device).manual_seed(plan.seed_of("formula-figures", a))
-                    x_adv = make_attack(a, plan.exp.eps, g, plan.budget.attacks)(main, x)
-                    with torch.no_grad():
-                        flips = float((main(x_adv).argmax(dim=1) != main(x).argmax(dim=1)).float().mean())
-                    attacked[a] = (x_adv, flips)
-            return measure(m, [(f.name, f.text) for f in rs.formulas], plan.seed, x, targets, attacked,
-                           fit)
+        def build(m: MethodSpec = m, rs: ir.RuleSet = rs, fit: dict = fit) -> LevelFigures:
+            x, attacked = states()
+            return measure(m, [(f.name, f.text) for f in rs.formulas], plan.seed, x, targets, attacked, fit)
 
         figures = plan.store.get_or_create(artifact, build, lambda f: f.model_dump_json().encode(),
                                            lambda path: LevelFigures.model_validate(json.loads(path.read_text())))
