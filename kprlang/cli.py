@@ -23,9 +23,8 @@ from pathlib import Path
 from typing import Collection, Sequence
 
 from kprlang.compiler import Compiled, compile_file, full_collections_paused
-from kprlang.diagnostics import (RULES, render_github, render_json, render_text, selected_codes, suppressed,
-                                 unmatched_selectors)
-from kprlang.formulas import RunReadError, formula_diagnostics, read_run, stale_formulas
+from kprlang.diagnostics import RULES, render_github, render_json, render_text, selected_codes, unmatched_selectors
+from kprlang.formulas import RunReadError, read_run, with_run
 
 ALL_CODES = frozenset(RULES)
 
@@ -111,24 +110,19 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def _with_run(results: list[Compiled], run_dir: str, ignore: Sequence[str]) -> list[Compiled]:
-    """``results`` with the formula diagnostics (W301-W303, `kprlang.formulas`) of the finished run in
-    ``run_dir`` added to the file it ran, suppressed like any warning; the formulas edited since the run
-    are named on stderr. A RunReadError when the run cannot be read or ran none of the files."""
+    """``results`` with the formula diagnostics (W301-W303, `kprlang.formulas.with_run`) of the finished
+    run in ``run_dir`` added to the file it ran; the formulas edited since the run are named on stderr.
+    A RunReadError when the run cannot be read or ran none of the files."""
     run = read_run(run_dir)
-    ran = [r for r in results if Path(r.path).resolve() == run.program]
-    if not ran:
+    if not any(Path(r.path).resolve() == run.program for r in results):
         raise RunReadError(f"it is a run of {run.program}, not of {', '.join(r.path for r in results)}")
     out = []
     for r in results:
-        if r not in ran or r.program is None or r.tree is None:
-            out.append(r)
-            continue
-        if stale := stale_formulas(run.formulas, r.program):
+        checked, stale = with_run(r, run, ignore)
+        if stale:
             print(f"kprc check: {r.path}: {', '.join(stale)} changed since the run in {run_dir}: not reported "
                   "(rerun `kprc run` for their figures)", file=sys.stderr)
-        found = suppressed(formula_diagnostics(run.formulas, r.program), r.tree.comments, ignore, report_unused=False)
-        diags = sorted((*r.diagnostics, *found), key=lambda d: (d.span.line, d.span.col, d.code))
-        out.append(r.model_copy(update={"diagnostics": tuple(diags)}))
+        out.append(checked)
     return out
 
 
@@ -265,7 +259,13 @@ def cmd_lsp(args: argparse.Namespace) -> int:
             raise
         print(f"kprc lsp: the language server needs pygls ({e}); install `kprlang[lsp]`", file=sys.stderr)
         return 2
-    return lsp.serve((args.host, args.port) if args.tcp else None)
+    if args.run is not None:
+        try:
+            read_run(args.run)
+        except RunReadError as e:
+            print(f"kprc lsp: --run {args.run}: {e}", file=sys.stderr)
+            return 2
+    return lsp.serve((args.host, args.port) if args.tcp else None, args.run)
 
 
 BUILTIN_COMMANDS = ("check", "rules", "explain", "graph", "fmt", "lsp")
@@ -342,6 +342,8 @@ def build_parser(plugins: bool = True) -> argparse.ArgumentParser:
     s.add_argument("--tcp", action="store_true", help="listen on TCP instead of stdio")
     s.add_argument("--host", default="127.0.0.1", help="TCP address (default: 127.0.0.1)")
     s.add_argument("--port", type=int, default=2087, help="TCP port (default: 2087)")
+    s.add_argument("--run", metavar="DIR", help="also show what each formula did in the finished run in DIR "
+                   "(W301-W303 on the file it ran, as `kprc check --run`)")
     s.set_defaults(func=cmd_lsp)
 
     if plugins:

@@ -28,7 +28,8 @@ from pathlib import Path
 from pydantic import BaseModel, ConfigDict, TypeAdapter, ValidationError
 
 from kprlang import ir
-from kprlang.diagnostics import Diagnostic
+from kprlang.compiler import Compiled
+from kprlang.diagnostics import Diagnostic, suppressed
 
 DISAGREES_BELOW = 0.5
 """W301: a formula policy that takes the main policy's action on fewer held-out states than this."""
@@ -108,6 +109,18 @@ def read_run(run_dir: str | Path) -> RunFigures:
     program = Path(source)
     return RunFigures(program=(program if program.is_absolute() else Path(run_dir) / program).resolve(),
                       formulas=figures)
+
+
+def with_run(compiled: Compiled, run: RunFigures, ignore: Iterable[str] = ()) -> tuple[Compiled, list[str]]:
+    """``compiled`` with the run's formula diagnostics added when it is the file the run ran (suppressed
+    like any warning: ``# noqa``, ``# kprc: allow``, ``ignore``), and the formulas edited since the run
+    (`stale_formulas`); ``compiled`` as it is, and no name, for another file or one with errors."""
+    if compiled.program is None or compiled.tree is None or Path(compiled.path).resolve() != run.program:
+        return compiled, []
+    found = suppressed(formula_diagnostics(run.formulas, compiled.program), compiled.tree.comments, ignore,
+                       report_unused=False)
+    diags = sorted((*compiled.diagnostics, *found), key=lambda d: (d.span.line, d.span.col, d.code))
+    return compiled.model_copy(update={"diagnostics": tuple(diags)}), stale_formulas(run.formulas, compiled.program)
 
 
 def _mean(values: Iterable[float]) -> float:
@@ -225,4 +238,4 @@ def formulas_table(figures: Sequence[LevelFigures]) -> str:
 
 
 __all__ = ["DISAGREES_BELOW", "HURTS_ABOVE", "NEVER_KEPT_BELOW", "FormulaFigures", "LevelFigures", "RunFigures",
-           "RunReadError", "formula_diagnostics", "formulas_table", "read_run", "stale_formulas"]
+           "RunReadError", "formula_diagnostics", "formulas_table", "read_run", "stale_formulas", "with_run"]

@@ -36,6 +36,9 @@ the negotiated encoding (UTF-16 code units unless the client offers another), co
 with pygls' position codec. Lines end at ``\\n``, ``\\r\\n`` or ``\\r``, as for LSP and the parser
 (`compile_text` normalises them). Documents are synchronised whole (``TextDocumentSyncKind.Full``): a
 .kpr file is small, and it keeps this server's lines the client's.
+
+``kprc lsp --run DIR``: the file that the finished run in DIR ran also gets the run's formula
+diagnostics (W301-W303, `kprlang.formulas`), read again from its results.json whenever that changes.
 """
 
 from __future__ import annotations
@@ -49,6 +52,7 @@ import re
 import sys
 from dataclasses import dataclass, field
 from functools import cached_property
+from pathlib import Path
 from typing import Any, Awaitable, BinaryIO, Callable, Generator, Iterator, Literal
 from urllib.parse import unquote
 
@@ -70,6 +74,7 @@ from kprlang.check import vocabulary
 from kprlang.compiler import Compiled, compile_text
 from kprlang.diagnostics import Diagnostic
 from kprlang.fmt import FormatError, format_text
+from kprlang.formulas import RunFigures, RunReadError, read_run, with_run
 from kprlang.lower import walk
 from kprlang.vocab import EnvVocab, EventArg, EventSig
 
@@ -831,7 +836,7 @@ class KprLanguageServer(LanguageServer):
 
     protocol: KprProtocol
 
-    def __init__(self) -> None:
+    def __init__(self, run_dir: str | None = None) -> None:
         try:
             version = importlib.metadata.version("kprlang")
         except importlib.metadata.PackageNotFoundError:  # run from a checkout, not installed
@@ -843,6 +848,28 @@ class KprLanguageServer(LanguageServer):
         """The documents changed since their last check: the timer of their next."""
         self.shut_down = False
         """Whether the client asked for a shutdown (before its exit, as LSP wants)."""
+        self.run_dir = run_dir
+        """``kprc lsp --run DIR``: the finished run whose formula diagnostics (W301-W303) join the file's."""
+        self._run: tuple[float, RunFigures | None] | None = None
+
+    def run_figures(self) -> RunFigures | None:
+        """The run's figures, read again when its results.json has changed (a rerun finished); None
+        without a run, or while it cannot be read (said once in the server's log)."""
+        if self.run_dir is None:
+            return None
+        path = Path(self.run_dir) / "results.json"
+        try:
+            mtime = path.stat().st_mtime
+        except OSError:
+            mtime = -1.0
+        if self._run is None or self._run[0] != mtime:
+            try:
+                figures = read_run(self.run_dir)
+            except RunReadError as e:
+                _log(f"--run {self.run_dir}: {e}")
+                figures = None
+            self._run = (mtime, figures)
+        return self._run[1]
 
     @property
     def codec(self) -> PositionCodec:
@@ -857,7 +884,10 @@ class KprLanguageServer(LanguageServer):
         """Analyse the document's current text and publish its diagnostics."""
         self._unschedule(uri)
         text = self.workspace.get_text_document(uri)
-        doc = self.documents[uri] = analyse(text.source, to_fs_path(uri) or uri, self.documents.get(uri))
+        doc = analyse(text.source, to_fs_path(uri) or uri, self.documents.get(uri))
+        if (run := self.run_figures()) is not None:
+            doc = Document(compiled=with_run(doc.compiled, run)[0], known=doc.known)
+        self.documents[uri] = doc
         caps = self.client_capabilities.text_document
         related = bool(caps and caps.publish_diagnostics and caps.publish_diagnostics.related_information)
         self.text_document_publish_diagnostics(types.PublishDiagnosticsParams(
@@ -894,9 +924,10 @@ class KprLanguageServer(LanguageServer):
         return doc, ref_at(doc.tree, *_point(doc, params.position, self.codec))
 
 
-def make_server() -> KprLanguageServer:
-    """The server with its features registered."""
-    server = KprLanguageServer()
+def make_server(run_dir: str | None = None) -> KprLanguageServer:
+    """The server with its features registered; ``run_dir``: a finished run whose formula diagnostics
+    the documents of the file it ran also get (`kprlang.formulas.with_run`)."""
+    server = KprLanguageServer(run_dir)
 
     @server.feature(types.SHUTDOWN)
     def shutdown(ls: KprLanguageServer, params: None) -> None:
@@ -960,14 +991,14 @@ def make_server() -> KprLanguageServer:
     return server
 
 
-def serve(tcp: tuple[str, int] | None = None) -> int:
+def serve(tcp: tuple[str, int] | None = None, run_dir: str | None = None) -> int:
     """Run the server on stdio, or on TCP at ``(host, port)``, until the client says exit (or goes away);
     the exit status LSP asks for: 0 after a shutdown request, else 1.
 
     On stdio the protocol gets its own handle on the standard output, and ``sys.stdout`` becomes the
     standard error: a stray ``print`` cannot corrupt the protocol, and closing the protocol's stream at
     exit leaves ``sys.stdout`` usable."""
-    server = make_server()
+    server = make_server(run_dir)
     logging.getLogger(JsonRPCProtocol.__module__).addFilter(_RequestErrors())
     try:
         if tcp is not None:

@@ -12,6 +12,7 @@ import asyncio
 import json
 import os
 import queue
+import shutil
 import socket
 import subprocess
 import sys
@@ -704,3 +705,32 @@ def test_frames_read_the_same_messages_however_the_bytes_arrive(sizes):
     out = asyncio.run(everything())
     assert [m for kind, m in out if kind == "message"] == [*good, good[0]]
     assert [kind for kind, _ in out].count("error") == len(broken)
+
+
+def test_a_finished_runs_formula_diagnostics_on_the_file_it_ran(tmp_path):
+    """``kprc lsp --run DIR``: the run's W30x join the compiler's on the file it ran, follow the edits
+    (a formula changed since the run: no longer reported), and a rerun's results are read again."""
+    golden = ROOT / "tests" / "golden"
+    shutil.copytree(golden / "W302.run", tmp_path / "W302.run")
+    source = (golden / "W302.kpr").read_text()
+    (tmp_path / "W302.kpr").write_text(source)
+    proc = _start("--run", str(tmp_path / "W302.run"))
+    client = Client(proc.stdout, proc.stdin)
+    try:
+        client.initialize(related=False)
+        uri = (tmp_path / "W302.kpr").as_uri()
+        (d,) = client.open(uri, source)
+        assert d["code"] == "W302" and d["range"] == _range(_at(source, "r3: TM"), 17)
+        assert client.change(uri, source.replace("T2 | T3", "T2"), 2) == []
+        figures = json.loads((tmp_path / "W302.run" / "results.json").read_text())
+        figures["formulas"][0]["formulas"][2]["agreement"] = 0.1  # a rerun: r3 now disagrees too
+        (tmp_path / "W302.run" / "results.json").write_text(json.dumps(figures))
+        assert sorted(d["code"] for d in client.change(uri, source, 3)) == ["W301", "W302"]
+    finally:
+        _close(proc, client)
+
+
+def test_lsp_run_of_no_run_exits_2_naming_it(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "kprlang.cli", "lsp", "--run", str(tmp_path)], capture_output=True,
+                          text=True, timeout=TIMEOUT, cwd=ROOT, check=False)
+    assert done.returncode == 2 and done.stderr.startswith(f"kprc lsp: --run {tmp_path}: ")
