@@ -134,10 +134,10 @@ def _pct(x: float) -> str:
 
 def formula_diagnostics(figures: Sequence[LevelFigures], program: ir.Program) -> list[Diagnostic]:
     """W301-W303 for the formulas of ``program`` that ``figures`` measured, at each formula's span in
-    ``program``. A formula is matched by its level's name, its own name and its text: one edited since
-    the run is not reported (`stale_formulas` names them). Figures of the same formula across seeds
-    and draws are averaged; a level measured by several KPR networks is reported from its first (the
-    paper's ``kpr`` comes first)."""
+    ``program``: one diagnostic per formula and code, naming every level where it holds. A formula is
+    matched by its level's name, its own name and its text: one edited since the run is not reported
+    (`stale_formulas` names them). Figures of the same formula across seeds and draws are averaged; a
+    level measured by several KPR networks is reported from its first (the paper's ``kpr`` comes first)."""
     chosen: dict[str, str] = {}
     for f in figures:
         chosen.setdefault(f.level, f.method)
@@ -147,13 +147,56 @@ def formula_diagnostics(figures: Sequence[LevelFigures], program: ir.Program) ->
             continue
         for ff in level.formulas:
             per_formula.setdefault((level.level, ff.name), []).append(ff)
-    out = []
+    found: dict[tuple[int, int, str], tuple[ir.Formula, list[str]]] = {}
     for (level, name), runs in per_formula.items():
         formula = _formula(program, level, name)
         if formula is None or formula.text != runs[0].text:
             continue
-        out += _diagnose(formula, level, runs)
+        where = f"{level}" + (f" ({len(runs)} fitted networks)" if len(runs) > 1 else "")
+        for code, figure in _findings(runs).items():
+            found.setdefault((formula.span.line, formula.span.col, code), (formula, []))[1].append(f"{figure} in {where}")
+    out = [_diagnostic(code, formula, levels) for (_, _, code), (formula, levels) in found.items()]
     return sorted(out, key=lambda d: (d.span.line, d.span.col, d.code))
+
+
+def _findings(runs: list[FormulaFigures]) -> dict[str, str]:
+    """The codes one level's figures of a formula (over seeds and draws) raise, each with its figure."""
+    attacks = list(runs[0].flips)
+    out = {}
+    agreement = _mean(r.agreement for r in runs)
+    if agreement < DISAGREES_BELOW:
+        out["W301"] = _pct(agreement)
+    kept = _mean(r.kept for r in runs)
+    kept_attacked = max((_mean(r.kept_attacked[a] for r in runs) for a in attacks), default=0.0)
+    if kept < NEVER_KEPT_BELOW and kept_attacked < NEVER_KEPT_BELOW:
+        out["W302"] = f"{_pct(kept)} (under attack at most {_pct(kept_attacked)})"
+    gains = {a: (_mean(r.without[a] for r in runs), _mean(r.without_se[a] for r in runs)) for a in attacks}
+    hurt = {a: g for a, (g, se) in gains.items() if g > HURTS_ABOVE and g > 2 * se}
+    if hurt:
+        out["W303"] = ", ".join(f"{a} +{100 * g:.1f} points" for a, g in hurt.items())
+    return out
+
+
+def _diagnostic(code: str, formula: ir.Formula, levels: list[str]) -> Diagnostic:
+    """The diagnostic ``code`` at ``formula``; ``levels``: "<figure> in <level>" for each level where it holds."""
+    listed = "; ".join(levels)
+    if code == "W301":
+        return Diagnostic(
+            code=code, span=formula.span,
+            message=f"formula {formula.name}'s policy takes the main policy's action on few held-out states: {listed}",
+            hint="the tasks it names do not tell what the main task does here: check that it holds whenever the "
+                 "main task does, or leave it out (`kprc explain W301`)")
+    if code == "W302":
+        return Diagnostic(
+            code=code, span=formula.span,
+            message=f"the vote almost never keeps formula {formula.name} on the held-out states: {listed}",
+            hint="its policy is never among the most confident: it costs fitting time and changes no decision")
+    return Diagnostic(
+        code=code, span=formula.span,
+        message=f"leaving formula {formula.name} out of the vote raises the vote's agreement with the main policy "
+                f"under attack: {listed}",
+        hint="under attack its policy pulls the vote away from the main task's action: it may hold only where "
+             "the attacked auxiliary policies are wrong; try the level without it")
 
 
 def stale_formulas(figures: Sequence[LevelFigures], program: ir.Program) -> list[str]:
@@ -171,39 +214,6 @@ def stale_formulas(figures: Sequence[LevelFigures], program: ir.Program) -> list
 def _formula(program: ir.Program, level: str, name: str) -> ir.Formula | None:
     rs = program.rule_sets.get(level)
     return next((f for f in rs.formulas if f.name == name), None) if rs is not None else None
-
-
-def _diagnose(formula: ir.Formula, level: str, runs: list[FormulaFigures]) -> list[Diagnostic]:
-    where = f"level {level}" + (f", {len(runs)} fitted networks" if len(runs) > 1 else "")
-    attacks = list(runs[0].flips)
-    agreement = _mean(r.agreement for r in runs)
-    out = []
-    if agreement < DISAGREES_BELOW:
-        out.append(Diagnostic(
-            code="W301", span=formula.span,
-            message=f"formula {formula.name}'s policy takes the main policy's action on {_pct(agreement)} of the "
-                    f"held-out states ({where})",
-            hint="the tasks it names do not tell what the main task does here: check that it holds whenever the "
-                 "main task does, or leave it out (`kprc explain W301`)"))
-    kept = _mean(r.kept for r in runs)
-    kept_attacked = {a: _mean(r.kept_attacked[a] for r in runs) for a in attacks}
-    if kept < NEVER_KEPT_BELOW and all(v < NEVER_KEPT_BELOW for v in kept_attacked.values()):
-        out.append(Diagnostic(
-            code="W302", span=formula.span,
-            message=f"the vote keeps formula {formula.name} on {_pct(kept)} of the held-out states "
-                    f"(under attack: {', '.join(f'{a} {_pct(v)}' for a, v in kept_attacked.items()) or 'none run'}; "
-                    f"{where})",
-            hint="its policy is never among the most confident: it costs fitting time and changes no decision"))
-    gains = {a: (_mean(r.without[a] for r in runs), _mean(r.without_se[a] for r in runs)) for a in attacks}
-    hurt = {a: g for a, (g, se) in gains.items() if g > HURTS_ABOVE and g > 2 * se}
-    if hurt:
-        out.append(Diagnostic(
-            code="W303", span=formula.span,
-            message=f"leaving formula {formula.name} out of the vote raises its agreement with the main policy "
-                    f"under attack: {', '.join(f'{a} +{100 * g:.1f} points' for a, g in hurt.items())} ({where})",
-            hint="under attack its policy pulls the vote away from the main task's action: it may hold only "
-                 "where the attacked auxiliary policies are wrong; try the level without it"))
-    return out
 
 
 def formulas_table(figures: Sequence[LevelFigures]) -> str:

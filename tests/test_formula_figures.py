@@ -121,3 +121,11 @@ def test_a_smoke_run_measures_every_kpr_network_and_reports_the_formulas(smoke_r
     assert kprc(["check", "--format", "json", "--run", str(out), str(program)]) == 0
     found = json.loads(capsys.readouterr().out)
     assert {d["code"] for d in found} <= {"W301", "W302", "W303"}
+
+
+def test_a_formula_flagged_in_several_levels_gets_one_diagnostic_naming_each():
+    program = compile_text(SOURCE + "rules low = high[r2, r3]\n", "f.kpr").program
+    low = _level(agreement=0.2).model_copy(update={"level": "low"})
+    (d,) = formula_diagnostics([low, _level(agreement=0.4)], program)
+    assert (d.code, d.span.line, d.span.col) == ("W301", 11, 5)
+    assert d.message.endswith("few held-out states: 20% in low; 40% in high")
