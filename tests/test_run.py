@@ -234,7 +234,7 @@ def test_the_runtime_implements_every_name_the_registry_declares():
 
 def test_artifact_keys_cover_their_inputs(tmp_path):
     """Changing a formula refits only the fusion models that read it (no policy is touched); changing
-    PGD's step count re-evaluates only the PGD cells."""
+    PGD's step count re-evaluates only the PGD cells (and measures the formulas again under PGD)."""
     import dataclasses
 
     from runtime.attacks import AttackSettings
@@ -254,15 +254,20 @@ def test_artifact_keys_cover_their_inputs(tmp_path):
     changed = run(base.replace("r2: TM -> T3 & T6", "r2: TM -> T3 & !T2"))
     new = {p for p in changed if first.get(p) != changed[p]}
     assert {p.parent.name for p in new} == {"fusion", "eval"}
-    assert {p.name.rsplit("-", 1)[0] for p in new if p.parent.name == "fusion"} == {"kpr-two", "kpr-two-no-state"}
+    fitted = [p.name.rsplit("-", 1)[0] for p in new if p.parent.name == "fusion"]
+    # the two refitted networks, and their formula figures (`runtime.study.formulas`), measured again
+    assert sorted(fitted) == ["formulas", "formulas", "kpr-two", "kpr-two-no-state"]
     assert all(changed[p] == first[p] for p in first if p.parent.name == "policies")
 
     steps = dataclasses.replace(BUDGETS["smoke"], attacks=AttackSettings(pgd_steps=3))
     again = run(base.replace("r2: TM -> T3 & T6", "r2: TM -> T3 & !T2"), steps)
     new = {p for p in again if changed.get(p) != again[p]}
     rows = json.loads((out / "results.json").read_text())["rows"]
-    assert new and all(p.parent.name == "eval" for p in new)
-    assert len(new) == sum(r["attack"] == "pgd" for r in rows)  # one cell per PGD row, nothing else
+    cells = [p for p in new if p.parent.name == "eval"]
+    figures = [p for p in new if p.name.startswith("formulas-")]  # every network's: they hold PGD's figures
+    assert len(cells) + len(figures) == len(new)
+    assert len(cells) == sum(r["attack"] == "pgd" for r in rows)  # one cell per PGD row, nothing else
+    assert len(figures) == len(json.loads((out / "results.json").read_text())["formulas"])
 
 
 # ---- hostile inputs: a clear RunError naming file, task and value; nothing computed is lost ----------
