@@ -110,9 +110,10 @@ class FusionData:
         episodes = held_out_episodes(int(self.info["episodes"]))
         return torch.isin(self.episode, torch.tensor(episodes, dtype=torch.long, device=self.episode.device))
 
-    def chunks(self) -> Iterator[Tensor]:
-        """`unit` of consecutive slices of `CHUNK` states (whole-set passes that fit in memory)."""
-        return _chunks(self.obs, self.high)
+    def chunks(self, mask: Tensor | None = None) -> Iterator[Tensor]:
+        """`unit` of consecutive slices of `CHUNK` states (whole-set passes that fit in memory); of the
+        states ``mask`` ``(N,)`` bool selects, when given."""
+        return _chunks(self.obs if mask is None else self.obs[mask], self.high)
 
 
 def _chunks(stored: Tensor, high: float | None) -> Iterator[Tensor]:

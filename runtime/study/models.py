@@ -235,12 +235,6 @@ def assemble_methods(plan: StudyPlan, policies: Policies, data_key: list, obs_sh
     return MethodAssembly(methods=methods, fits=fits, distillation=distillation)
 
 
-def _chunks_of(data: FusionData, mask: Tensor):
-    """`FusionData.unit` of the states ``mask`` selects, a few thousand at a time."""
-    chosen = data.obs[mask]
-    return (data.unit(chosen[i:i + 4096]) for i in range(0, len(chosen), 4096))
-
-
 def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder: StateEncoder
                   ) -> tuple[list[MethodSpec], dict[str, dict]]:
     """The methods the file asks for, in report order (`assemble_methods`), every fitted model loaded
@@ -257,10 +251,11 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
             trained, info = distill(policies.main.net, student.spec, data.obs[~held_out], student.config,
                                     unit=data.unit)
             student.student.load_state_dict(trained.state_dict())
-            with torch.no_grad():
-                decided = torch.cat([trained(c).argmax(dim=1) for c in _chunks_of(data, held_out)]) \
-                    if held_out.any() else data.targets[:0]
-            agree = float((decided == data.targets[held_out]).float().mean()) if held_out.any() else float("nan")
+            agree = float("nan")  # no held-out episode (a single fusion-data episode)
+            if held_out.any():
+                with torch.no_grad():
+                    decided = torch.cat([trained(c).argmax(dim=1) for c in data.chunks(held_out)])
+                agree = float((decided == data.targets[held_out]).float().mean())
             return {**info, "train_agreement": info["accuracy"], "held_out_agreement": agree}
 
         training["distillation"] = plan.store.get_or_create(
