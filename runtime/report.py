@@ -301,7 +301,8 @@ def _markdown(results: Results, program: ir.Program) -> str:
         else:
             parts += ["", "No formula was flagged (W301-W303)."]
     parts += ["", "## Training", "", "Agreement: the fraction of states where a fitted model decides as the main "
-              "policy, on the states it was fitted on (train) and on the fusion data's held-out episodes.", "",
+              "policy, on the states it was fitted on (train) and on the fusion data's held-out episodes; a fusion "
+              "model's `accuracy` and `loss` are on its training states (per state and formula for KPR).", "",
               "| artifact | figures |", "|---|---|"]
     for name, info in results.training.items():
         parts.append(f"| {name} | " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"

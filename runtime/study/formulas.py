@@ -38,9 +38,6 @@ STATES = 512
 """At most this many held-out states are measured (a seeded subset): an attack on each costs what an
 evaluation step does."""
 
-KPR_METHODS = ("kpr", "kpr_at", "kpr_no_state")
-"""The methods whose networks are measured, in this order per level."""
-
 
 def _kept(probs: Tensor, k: int) -> Tensor:
     """``(B, F)`` bool: the formulas the vote of eq. 8 keeps (its ``k`` lowest entropies, ties to the lower
@@ -102,9 +99,10 @@ def measure(method: MethodSpec, formulas: list[tuple[str, str]], seed: int, x: T
 
 def diagnose_formulas(plan: StudyPlan, policies: Policies, data: FusionData, methods: list[MethodSpec],
                       training: dict[str, dict]) -> list[LevelFigures]:
-    """`LevelFigures` of every KPR network of ``methods`` (`KPR_METHODS`), loaded where stored.
+    """`LevelFigures` of every KPR network of ``methods`` (each whose decider is a `KPRMethod`: the paper's
+    ``kpr``, ``kpr_no_state``, ``kpr_at``), in method order, loaded where stored.
     ``training``: the fitted models' figures (`runtime.study.models.build_methods`), by model name."""
-    measured = [m for m in methods if m.method in KPR_METHODS]
+    measured = [m for m in methods if isinstance(m.decider, KPRMethod)]
     if not measured or not bool(data.held_out.any()):
         if measured:
             log.info("formula figures: no held-out episode (a single fusion-data episode): none measured")
@@ -153,4 +151,4 @@ def diagnose_formulas(plan: StudyPlan, policies: Policies, data: FusionData, met
     return out
 
 
-__all__ = ["KPR_METHODS", "STATES", "diagnose_formulas", "measure"]
+__all__ = ["STATES", "diagnose_formulas", "measure"]
