@@ -157,7 +157,8 @@ class Method(_Frozen):
     """Not one of the paper's methods: run only where `experiment { methods = [...] }` lists it."""
 
     def label_for(self, level: str | None, ensemble_size: int) -> str:
-        return self.label.format(level=level, ensemble_size=ensemble_size)
+        text = self.label.format(level=level, ensemble_size=ensemble_size)
+        return f"{text} [beyond the paper]" if self.beyond_paper else text
 
 
 METHODS: dict[str, Method] = {
@@ -177,12 +178,18 @@ METHODS: dict[str, Method] = {
                selected_by="kpr"),
         Method(name="kpr_at", label="KPR ({level}, adversarially trained fusion)", reads=("aux", "state"),
                gradient_path=("aux", "state"), selected_by="kpr_at", per_level=True, beyond_paper=True),
+        Method(name="kpr_members", label="KPR ({level}, the ensemble as TM's leaf)", reads=("main", "ensemble", "aux"),
+               gradient_path=("main", "ensemble", "aux"), selected_by="kpr_members", per_level=True,
+               beyond_paper=True),
     )
 }
 """Every row a study can hold, in report order. The distilled student is its own network: its gradient
 path is its own weights, not an input. ``kpr_at`` is KPR's network (same graphs, state node and
 initialisation) fitted on the fusion data plus those states attacked against the main policy (PGD at the
-study's eps), each labelled with the clean state's action; its own row, beside KPR's."""
+study's eps), each labelled with the clean state's action; its own row, beside KPR's. ``kpr_members`` is KPR's network without
+the state node whose main task node is a leaf carrying the ensemble's mean action distribution (the
+main policy and its other seeds), dropped for the learned embedding on half the training states.
+A ``beyond_paper`` method's label says so in every table and figure."""
 
 METHOD_NAMES: tuple[str, ...] = tuple(dict.fromkeys(m.selected_by for m in METHODS.values()))
 """What `experiment { methods = [...] }` may list."""

@@ -205,10 +205,10 @@ def load_policy(run_dir: str | Path, method: str = "kpr", level: str | None = No
     Args:
         run_dir: the run directory (``kprc run --out``).
         method: a method as the run's results name it: ``main``, ``ensemble``, ``distillation``,
-            ``adversarial``, ``mlp_fusion``, ``kpr``, ``kpr_no_state``, ``kpr_at`` (those the study ran;
-            `list_policies` lists them).
-        level: the knowledge level (rule set) of ``kpr`` / ``kpr_at``; None: the experiment's last level
-            (the one every condition evaluates; ``mlp_fusion`` and ``kpr_no_state`` have only that one).
+            ``adversarial``, ``mlp_fusion``, ``kpr``, ``kpr_no_state``, ``kpr_at``, ``kpr_members`` (those the
+            study ran; `list_policies` lists them).
+        level: the knowledge level (rule set) of ``kpr`` / ``kpr_at`` / ``kpr_members``; None: the experiment's
+            last level (the one every condition evaluates; ``mlp_fusion`` and ``kpr_no_state`` have only that one).
             Methods without a level take None.
         draw: the draw of a sampled level (``rules low = sample(...)``); required for those, else None.
         seed: the study seed (replicate); None: the run's first.

@@ -7,9 +7,10 @@ differentiable path (what an adaptive, ``target = self`` attack differentiates):
 * `EnsembleMethod` (5 main policies of different seeds): majority vote of their argmax actions; ties
   go to the higher mean probability, then the lower action index. Its logits: the members' mean logits;
 * `MLPFusionMethod`: the auxiliary policies' distributions through `MLPFusion`;
-* `KPRMethod`: the auxiliary policies' distributions (and the frozen VAE latent) through `KPRNet`, then
+* `KPRMethod`: its leaves' distributions (and the frozen VAE latent) through `KPRNet`, then
   the vote of eq. 8 (`runtime.fusion.vote.vote`). Its logits replace the non-differentiable vote by the
-  mean log-probability of the formulas the vote keeps.
+  mean log-probability of the formulas the vote keeps. Its leaves are the auxiliary policies, and for a
+  network with a main leaf (``kpr_members``) first the ensemble as one policy (`MeanPolicy`).
 """
 
 from __future__ import annotations
@@ -59,6 +60,18 @@ class EnsembleMethod:
         return mean_prob.masked_fill(~best, -1.0).argmax(dim=1)
 
 
+class MeanPolicy(nn.Module):
+    """Several policies as one leaf: ``log(mean_m softmax(logits_m(obs)))``, whose softmax is the members'
+    mean action distribution ``(B, |A|)`` (differentiable through every member)."""
+
+    def __init__(self, members: Sequence[nn.Module]) -> None:
+        super().__init__()
+        self.members = nn.ModuleList(members)
+
+    def forward(self, obs: Tensor) -> Tensor:
+        return torch.stack([F.softmax(m(obs), dim=-1) for m in self.members]).mean(dim=0).clamp_min(1e-12).log()
+
+
 @dataclass
 class MLPFusionMethod:
     name: str
@@ -77,7 +90,8 @@ class MLPFusionMethod:
 class KPRMethod:
     name: str
     aux: Sequence[nn.Module]
-    """The auxiliary policies in the order of the KPRNet's ``task_names[1:]``."""
+    """The leaves' policies in the order of the KPRNet's inputs: ``task_names[1:]``, after the main
+    leaf's (a `MeanPolicy` of the ensemble) where the network has one."""
     fusion: nn.Module
     encoder: nn.Module | None
     """The frozen VAE (its ``embed``), or None for the no-state-node ablation."""

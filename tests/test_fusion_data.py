@@ -53,7 +53,9 @@ experiment {{
     fusion_data = {fusion_data}
 }}
 """
-    result = compile_text(text, str(folder / f"study-{fusion_data}.kpr"))
+    path = folder / f"study-{fusion_data}.kpr"
+    path.write_text(text)  # what a finished run's policies are rebuilt from (`runtime.api.load_policy`)
+    result = compile_text(text, str(path))
     assert result.program is not None, [d.message for d in result.diagnostics]
     return result.program
 
@@ -97,7 +99,7 @@ def test_kpr_at_is_its_own_row_beside_kpr_with_its_own_key(tmp_path):
     levels = {(r.method, r.level) for r in results.rows}
     assert {("kpr", "one"), ("kpr", "two"), ("kpr_at", "one"), ("kpr_at", "two")} <= levels
     report = (out / "report.md").read_text()
-    assert "| KPR (two) |" in report and "| KPR (two, adversarially trained fusion) |" in report
+    assert "| KPR (two) |" in report and "| KPR (two, adversarially trained fusion) [beyond the paper] |" in report
     assert results.training["fusion_data"]["mode"] == "greedy"
     assert {"kpr-two", "kpr_at-two"} <= results.training.keys()
     fitted = {p.name.rsplit("-", 1)[0]: p.name for p in (out / "fusion").glob("kpr*.pt")}

@@ -334,6 +334,34 @@ def test_kprnet_main_leaf_reads_no_distribution() -> None:
     assert torch.all(fa[:, 1, 5:] == 0)  # padding slots of the 5-node formula
 
 
+def test_kprnet_main_leaf_reads_the_first_distribution_and_drops_it_only_while_training() -> None:
+    net = KPRNet(4, TASKS, kpr_graphs(), latent_dim=None, use_state_node=False, main_leaf=True, leaf_dropout=0.5,
+                 seed=2)
+    leaves = torch.rand(64, 4, 4).softmax(-1)  # TM's distribution first, then T1..T3's
+    packed = pack_graphs([drop_state_node(g) for g in kpr_graphs()], TASKS)
+    is_main = packed.task_index == 0
+    net.eval()
+    x = net.node_features(leaves, None)
+    # TM is node 1 of formula 0, T1 node 3: each carries [its distribution ; its one-hot]
+    torch.testing.assert_close(x[:, 0, 1], torch.cat([leaves[:, 0], torch.eye(4)[0].expand(64, -1)], dim=-1))
+    torch.testing.assert_close(x[:, 0, 3], torch.cat([leaves[:, 1], torch.eye(4)[1].expand(64, -1)], dim=-1))
+    net.train()
+    main_rows = net.node_features(leaves, None)[:, is_main]  # (64, 3 formulas' TM nodes, C0)
+    dropped = (main_rows == net.main_embedding).all(dim=-1)
+    assert torch.equal(dropped, dropped[:, :1].expand_as(dropped))  # one draw per state, for every formula
+    assert 16 < int(dropped[:, 0].sum()) < 48  # about half of 64 states (binomial sd 4)
+    kept = ~dropped[:, 0]
+    torch.testing.assert_close(main_rows[kept, 0, :4], leaves[kept, 0])
+    again = KPRNet(4, TASKS, kpr_graphs(), latent_dim=None, use_state_node=False, main_leaf=True, leaf_dropout=0.5,
+                   seed=2).train()
+    assert torch.equal((again.node_features(leaves, None)[:, is_main] == again.main_embedding).all(-1), dropped)
+    assert net(leaves).shape == (64, 3, 4)
+    with pytest.raises(ValueError, match=r"\(B, 4, 4\)"):
+        net(leaves[:, 1:])  # no distribution for the main leaf
+    with pytest.raises(ValueError, match="main_leaf"):
+        KPRNet(4, TASKS, kpr_graphs(), latent_dim=8, leaf_dropout=0.5)
+
+
 def test_kprnet_operator_vectors_are_saved_and_seeded() -> None:
     net = KPRNet(4, TASKS, kpr_graphs(), latent_dim=8, seed=3)
     state = net.state_dict()

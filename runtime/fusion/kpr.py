@@ -23,7 +23,11 @@ class KPRNet(nn.Module):
       its task identifier;
     * the main task leaf ``task_names[0]``: a learned embedding of width ``C0``, initialised to
       ``[uniform ; one_hot(main)]``. It reads no input: the training target (eq. 7) is the main
-      policy's argmax, and feeding its distribution in would let the GNN copy it (DESIGN.md section 3);
+      policy's argmax, and feeding its distribution in would let the GNN copy it (DESIGN.md section 3).
+      Beyond the paper, ``main_leaf=True`` makes it a leaf like the others, ``[p_TM(a|s) ; one_hot(main)]``
+      with ``p_TM`` the first of the input distributions (``kpr_members`` gives it the ensemble's mean
+      distribution), replaced by the learned embedding on a random ``leaf_dropout`` fraction of the
+      states while training, so that the network also learns to decide without it;
     * an operator node: a fixed random vector per operator (uniform in ``[0, 1)``, drawn from ``seed``,
       a buffer, so it is saved in the state dict);
     * the state node: a learned linear projection of the VAE latent ``z_s``. With
@@ -44,10 +48,15 @@ class KPRNet(nn.Module):
         seeds_k: seeds of the first pooling (:math:`h_k`); 3 is GMT's pooling ratio 0.25 of a formula
             of about 12 nodes.
         heads: attention heads (GMT's default 4); must divide ``hidden[-1]``.
-        seed: seeds the operator vectors and the parameter initialisation (the global RNG is untouched).
+        main_leaf: the main task's node carries the first input distribution (beyond the paper).
+        leaf_dropout: with ``main_leaf``, the probability that a training state's main leaf is the
+            learned embedding instead (drawn per state from its own generator, seeded by ``seed``).
+        seed: seeds the operator vectors, the parameter initialisation and the leaf dropout (the global
+            RNG is untouched).
 
     Shapes:
-        aux_probs: ``(B, n_aux, |A|)``, ``n_aux = len(task_names) - 1``;
+        aux_probs: ``(B, n_aux, |A|)``, ``n_aux = len(task_names) - 1``; with ``main_leaf``
+            ``(B, n_aux + 1, |A|)``, the main task's distribution first, then ``task_names[1:]``'s;
         z: ``(B, latent_dim)``, or None without a state node;
         output: ``(B, F, |A|)`` logits, one policy per formula, differentiable w.r.t. both inputs.
     """
@@ -62,6 +71,8 @@ class KPRNet(nn.Module):
         hidden: Sequence[int] = (64, 32, 64),
         seeds_k: int = 3,
         heads: int = 4,
+        main_leaf: bool = False,
+        leaf_dropout: float = 0.0,
         seed: int = 0,
     ) -> None:
         super().__init__()
@@ -71,9 +82,14 @@ class KPRNet(nn.Module):
             raise ValueError(f"task_names needs the main task and at least one auxiliary task, got {list(task_names)}")
         if use_state_node and latent_dim is None:
             raise ValueError("latent_dim is required when use_state_node is True")
+        if not 0.0 <= leaf_dropout < 1.0 or (leaf_dropout and not main_leaf):
+            raise ValueError(f"leaf_dropout must be in [0, 1) and needs main_leaf=True, got {leaf_dropout}")
         self.n_actions = n_actions
         self.task_names = tuple(task_names)
         self.n_aux = len(task_names) - 1
+        self.main_leaf = main_leaf
+        self.leaf_dropout = leaf_dropout
+        self.n_inputs = self.n_aux + int(main_leaf)
         self.latent_dim = latent_dim
         self.use_state_node = use_state_node
         in_channels = n_actions + len(task_names)
@@ -88,7 +104,9 @@ class KPRNet(nn.Module):
         self.register_buffer("adj", batch.adj, persistent=False)
         self.register_buffer("mask", batch.mask, persistent=False)
         self.register_buffer("node_source", self._node_sources(batch).flatten(), persistent=False)
-        self.register_buffer("aux_one_hot", torch.eye(len(task_names))[1:], persistent=False)
+        self.register_buffer("aux_one_hot", torch.eye(len(task_names))[int(not main_leaf):], persistent=False)
+        self._dropout_seed = seed
+        self._dropout_generator: torch.Generator | None = None
 
         generator = torch.Generator().manual_seed(seed)
         self.register_buffer("op_features", torch.rand(len(OPERATORS), in_channels, generator=generator))
@@ -104,13 +122,14 @@ class KPRNet(nn.Module):
 
     def _node_sources(self, batch: GraphBatch) -> Tensor:
         """``(F, N)``: for each node slot, its row in the per-state feature table of `node_features`:
-        ``[aux_1 .. aux_n, main, op_1 .. op_5, state (with a state node), zero (padding)]``."""
-        op_row = self.n_aux + 1
+        ``[aux_1 .. aux_n, main, op_1 .. op_5, state (with a state node), zero (padding)]``; with a main
+        leaf ``[main leaf, aux_1 .. aux_n, main embedding, ...]``."""
+        op_row = self.n_inputs + 1
         state_row = op_row + len(OPERATORS)
         source = torch.full_like(batch.kind, state_row + int(self.use_state_node))
         is_task = batch.kind == KIND_TASK
         task = batch.task_index[is_task]
-        source[is_task] = torch.where(task == 0, self.n_aux, task - 1)
+        source[is_task] = task if self.main_leaf else torch.where(task == 0, self.n_aux, task - 1)
         is_op = batch.kind == KIND_OP
         source[is_op] = op_row + batch.op_index[is_op]
         source[batch.kind == KIND_STATE] = state_row
@@ -135,22 +154,29 @@ class KPRNet(nn.Module):
     def node_features(self, aux_probs: Tensor, z: Tensor | None) -> Tensor:
         """The input node features ``(B, F, N, C0)`` (see the class docstring; padding slots are zero)."""
         b = aux_probs.shape[0]
-        rows = [
-            torch.cat([aux_probs, self.aux_one_hot.expand(b, -1, -1)], dim=-1),
-            self.main_embedding.expand(b, -1, -1),
-            self.op_features.expand(b, -1, -1),
-        ]
+        leaves = torch.cat([aux_probs, self.aux_one_hot.expand(b, -1, -1)], dim=-1)
+        embedding = self.main_embedding.expand(b, -1, -1)
+        if self.main_leaf and self.training and self.leaf_dropout > 0:
+            dropped = torch.rand(b, 1, 1, generator=self._generator(aux_probs.device), device=aux_probs.device)
+            leaves = torch.cat([torch.where(dropped < self.leaf_dropout, embedding, leaves[:, :1]), leaves[:, 1:]], 1)
+        rows = [leaves, embedding, self.op_features.expand(b, -1, -1)]
         if self.state_proj is not None:
             if z is None:
                 raise ValueError("this KPRNet has a state node: pass the VAE latent z (B, latent_dim)")
             rows.append(self.state_proj(z).unsqueeze(1))
         rows.append(aux_probs.new_zeros(b, 1, rows[0].shape[-1]))
-        table = torch.cat(rows, dim=1)  # (B, n_aux + 7 (+ 1 with a state node), C0)
+        table = torch.cat(rows, dim=1)  # (B, n_inputs + 7 (+ 1 with a state node), C0)
         return table.index_select(1, self.node_source).unflatten(1, self.mask.shape)
 
+    def _generator(self, device: torch.device) -> torch.Generator:
+        """The leaf dropout's generator, on the inputs' device, seeded once from ``seed``."""
+        if self._dropout_generator is None or self._dropout_generator.device != device:
+            self._dropout_generator = torch.Generator(device=device).manual_seed(self._dropout_seed)
+        return self._dropout_generator
+
     def forward(self, aux_probs: Tensor, z: Tensor | None = None) -> Tensor:
-        if aux_probs.dim() != 3 or aux_probs.shape[1:] != (self.n_aux, self.n_actions):
-            raise ValueError(f"aux_probs must be (B, {self.n_aux}, {self.n_actions}), got {tuple(aux_probs.shape)}")
+        if aux_probs.dim() != 3 or aux_probs.shape[1:] != (self.n_inputs, self.n_actions):
+            raise ValueError(f"aux_probs must be (B, {self.n_inputs}, {self.n_actions}), got {tuple(aux_probs.shape)}")
         if self.state_proj is not None and z is not None and z.shape != (aux_probs.shape[0], self.latent_dim):
             raise ValueError(f"z must be ({aux_probs.shape[0]}, {self.latent_dim}), got {tuple(z.shape)}")
         x = self.node_features(aux_probs, z)

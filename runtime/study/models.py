@@ -1,9 +1,11 @@
 """Stage 4: the compared methods (paper section 4), each a `MethodSpec`, with the fusion models they
 need fitted on the fusion data: one KPR network per knowledge level (eq. 7), the no-state-node
 ablation on the last level, the MLP fusion baseline on the last level's auxiliary tasks, the
-distilled student (Rusu et al. 2016) of the main policy, and ``kpr_at``: per level, KPR's network fitted
-on the fusion data plus their states attacked against the main policy (`runtime.study.data.attacked_states`),
-labelled with the clean action. Fusion fits run in parallel processes.
+distilled student (Rusu et al. 2016) of the main policy, and beyond the paper ``kpr_at``: per level, KPR's
+network fitted on the fusion data plus their states attacked against the main policy
+(`runtime.study.data.attacked_states`), labelled with the clean action; ``kpr_members``: per level, KPR's
+network without the state node whose main task node carries the ensemble's mean distribution
+(`MEMBERS_DROPOUT`). Fusion fits run in parallel processes.
 """
 
 from __future__ import annotations
@@ -24,13 +26,18 @@ from runtime.fusion.vote import vote
 from runtime.learn.distill import TEMPERATURE, DistillConfig, distill
 from runtime.logs import Progress
 from runtime.evaluate import Decider
-from runtime.methods import EnsembleMethod, KPRMethod, MLPFusionMethod, PolicyMethod
+from runtime.methods import EnsembleMethod, KPRMethod, MeanPolicy, MLPFusionMethod, PolicyMethod, aux_distributions
 from runtime.parallel import run_parallel, worker_context
 from runtime.policies import build_network, checkpoint_bytes, freeze, load_into
 from runtime.store import Artifact, stable_hash
 from runtime.study.data import SPLIT, FusionData, StateEncoder, attack_spec, attacked_states
 from runtime.study.plan import StudyPlan
 from runtime.study.policies import Policies
+
+
+MEMBERS_DROPOUT = 0.5
+"""``kpr_members``: the fraction of training states whose main leaf (the ensemble's mean distribution) is
+replaced by KPR's learned embedding, so that the network learns to decide from the auxiliary leaves too."""
 
 
 @dataclass(frozen=True)
@@ -59,7 +66,7 @@ class FitJob:
     spec: dict[str, Any]
     """The model's constructor settings (saved as its checkpoint's spec, part of its key)."""
     aux_index: list[int]
-    """Columns of the fusion data's aux distributions this model reads, in its own task order."""
+    """Columns of the fit's leaf table (`FitContext.aux_probs`) this model reads, in its own input order."""
     use_z: bool
     loss: Callable[[Tensor, Tensor], Tensor]
     """``loss(logits, targets)``: `fusion_loss` (eq. 7) for KPR, cross-entropy for MLP fusion."""
@@ -74,6 +81,8 @@ class FitContext:
     """What every fit of a batch reads (sent once per worker process)."""
 
     aux_probs: Tensor
+    """``(N, n_aux (+ 1), |A|)``: the fusion data's aux distributions (`StudyPlan.aux_names` order), then,
+    where a ``kpr_members`` fit needs it, the ensemble's mean distribution (column ``n_aux``)."""
     z: Tensor | None
     targets: Tensor
     held_out: Tensor
@@ -147,7 +156,8 @@ class MethodAssembly:
 
     methods: list[MethodSpec]
     fits: list[FitJob]
-    """The fusion models (MLP fusion, KPR per level, the no-state ablation, ``kpr_at``), in method order."""
+    """The fusion models (MLP fusion, KPR per level, the no-state ablation, ``kpr_at``, ``kpr_members``), in
+    method order."""
     distillation: DistillJob | None
 
     def fit_of(self, method: MethodSpec) -> FitJob | None:
@@ -175,9 +185,10 @@ def assemble_methods(plan: StudyPlan, policies: Policies, data_key: list, obs_sh
     fits: list[FitJob] = []
 
     def fit_job(name: str, make: Callable[..., nn.Module], spec: dict[str, Any], tasks: list[str], use_z: bool,
-                loss: Callable, inputs: list, attacked: bool = False) -> FitJob:
+                loss: Callable, inputs: list, attacked: bool = False, ensemble_leaf: bool = False) -> FitJob:
         config = dataclasses.replace(b.fusion, seed=plan.seed_of(name, "fit"))
-        job = FitJob(name=name, model=make(**spec), spec=spec, aux_index=[aux_names.index(t) for t in tasks],
+        columns = [len(aux_names)] * ensemble_leaf + [aux_names.index(t) for t in tasks]
+        job = FitJob(name=name, model=make(**spec), spec=spec, aux_index=columns,
                      use_z=use_z, loss=loss, config=config,
                      artifact=plan.store.artifact("fusion", name, [data_key, spec, config, SPLIT, *inputs]),
                      attacked=attacked)
@@ -185,10 +196,10 @@ def assemble_methods(plan: StudyPlan, policies: Policies, data_key: list, obs_sh
         return job
 
     methods = [MethodSpec("main", None, PolicyMethod("main", main_net), policies.main.key)]
+    seeds = [main_net, *(m.net.to(device) for m in policies.members)]
+    seeds_key = stable_hash([policies.main.key, *(m.key for m in policies.members)])
     if "ensemble" in exp.methods:
-        nets = [main_net, *(m.net.to(device) for m in policies.members)]
-        methods.append(MethodSpec("ensemble", None, EnsembleMethod("ensemble", nets),
-                                  stable_hash([policies.main.key, *(m.key for m in policies.members)])))
+        methods.append(MethodSpec("ensemble", None, EnsembleMethod("ensemble", seeds), seeds_key))
     if "adversarial" in exp.methods:
         methods.append(MethodSpec("adversarial", None, PolicyMethod("adversarial", policies.adversarial.net.to(device)),
                                   policies.adversarial.key))
@@ -216,21 +227,28 @@ def assemble_methods(plan: StudyPlan, policies: Policies, data_key: list, obs_sh
         if "kpr" in exp.methods else []
     if "kpr_at" in exp.methods:
         kpr_models += [("kpr_at", rs, True) for rs in plan.levels]
+    if "kpr_members" in exp.methods:
+        kpr_models += [("kpr_members", rs, False) for rs in plan.levels]
+    ensemble_leaf = MeanPolicy(seeds)
     for method, rs, use_state in kpr_models:
-        attacked = method == "kpr_at"
-        name = {"kpr": f"kpr-{rs.ident}", "kpr_no_state": f"kpr-{rs.ident}-no-state", "kpr_at": f"kpr_at-{rs.ident}"}[method]
+        attacked, members = method == "kpr_at", method == "kpr_members"
+        name = {"kpr": f"kpr-{rs.ident}", "kpr_no_state": f"kpr-{rs.ident}-no-state", "kpr_at": f"kpr_at-{rs.ident}",
+                "kpr_members": f"kpr_members-{rs.ident}"}[method]
         tasks = list(rs.tasks)
         graphs = [f.graph for f in rs.formulas]
         spec = {"n_actions": n_actions, "task_names": [plan.program.main.name, *tasks],
                 "formulas": [f.text for f in rs.formulas], "latent_dim": b.latent_dim if use_state else None,
                 "use_state_node": use_state, "hidden": list(b.kpr_hidden), "seeds_k": b.kpr_seeds,
                 "heads": b.kpr_heads,
+                **({"main_leaf": True, "leaf_dropout": MEMBERS_DROPOUT} if members else {}),
                 # kpr_at starts from KPR's initialisation: its attacked training states are all that differs
                 "seed": plan.seed_of(f"kpr-{rs.ident}" if attacked else name)}
         job = fit_job(name, lambda formulas, **kw: KPRNet(graphs=graphs, **kw), spec, tasks, use_state,
                       fusion_loss, [[policies.aux[t].key for t in tasks], vae_key if use_state else None,
-                                    *([attack_spec(plan, policies)] if attacked else [])], attacked)
-        decider = KPRMethod(name, [aux[t] for t in tasks], job.model, vae if use_state else None)
+                                    *([attack_spec(plan, policies)] if attacked else []),
+                                    *([seeds_key] if members else [])], attacked, ensemble_leaf=members)
+        leaves = [ensemble_leaf] * members + [aux[t] for t in tasks]
+        decider = KPRMethod(name, leaves, job.model, vae if use_state else None)
         methods.append(MethodSpec(method, rs.name, decider, job.artifact.path.stem, draw=rs.draw))
     return MethodAssembly(methods=methods, fits=fits, distillation=distillation)
 
@@ -276,7 +294,13 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
             job.artifact.publish(checkpoint_bytes(job.model, job.spec, training[job.name]))
             progress.update(job.name)
 
-        context = FitContext(aux_probs=data.aux_probs, z=encoder.z, targets=data.targets, held_out=data.held_out,
+        aux_probs = data.aux_probs
+        if any(len(plan.aux_names) in j.aux_index for j in todo):  # the ensemble's mean as one more column
+            leaf = next(m.decider.aux[0] for m in built.methods if m.method == "kpr_members")
+            with torch.no_grad():
+                mean = torch.cat([aux_distributions([leaf], c) for c in data.chunks()])
+            aux_probs = torch.cat([aux_probs, mean], dim=1)
+        context = FitContext(aux_probs=aux_probs, z=encoder.z, targets=data.targets, held_out=data.held_out,
                              attacked=attacked_states(plan, policies, data, encoder) if any(j.attacked for j in todo)
                              else None)
         run_parallel(_fit, todo, b.train_workers if device == "cpu" else 1, fitted, context,

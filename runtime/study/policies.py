@@ -1,9 +1,9 @@
 """Stage 1: every policy the study reads, trained where the file says ``train(...)`` (in parallel
 processes, each a pure function of its job) and bound (`runtime.bind`) to a network.
 
-What is trained: the main task; ``ensemble_size - 1`` more seeds of it for the ensemble; its
-adversarially trained copy (`runtime.learn.adversarial`, at the study's eps); every auxiliary task the
-knowledge levels use. The ensemble's seeds and the adversarial copy learn the main task's reward with
+What is trained: the main task; ``ensemble_size - 1`` more seeds of it for the methods that read the
+ensemble (the ensemble, ``kpr_members``); its adversarially trained copy (`runtime.learn.adversarial`, at
+the study's eps); every auxiliary task the knowledge levels use. The ensemble's seeds and the adversarial copy learn the main task's reward with
 the main task's learner options when it is trained (else the env's default learner), but never its
 ``seed`` option: each member draws its own seed, so the ensemble is never 5 copies of one policy.
 """
@@ -15,7 +15,7 @@ import math
 from dataclasses import dataclass
 from typing import Callable
 
-from kprlang import ir
+from kprlang import ir, registry
 from runtime.bind import BindError, BoundPolicy, bind
 from runtime.envs import EnvAdapter
 from runtime.learn.adversarial import AdversarialConfig, UnionAdversary
@@ -180,7 +180,7 @@ def train_policies(plan: StudyPlan, ensure: Callable[[StudyPlan, list[TrainJob]]
     trained_main = main_task if isinstance(main_task.policy, ir.TrainSource) else main_task.model_copy(
         update={"policy": ir.TrainSource(learner=program.env.default_learner)})
     member_jobs = [train_job(plan, trained_main, member) for member in range(1, plan.budget.ensemble_size)] \
-        if "ensemble" in exp.methods else []
+        if any("ensemble" in m.reads for m in registry.METHODS.values() if m.selected_by in exp.methods) else []
     select = plan.budget.select_main and main_task.name in jobs and bool(member_jobs)
     wants_adversarial = "adversarial" in exp.methods
     adversarial_job = train_job(plan, trained_main, adversarial=exp.eps) if wants_adversarial and not select else None
