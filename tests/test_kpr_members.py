@@ -3,6 +3,7 @@ mean action distribution, on tests/test_fusion_data.py's small gridworld of seed
 
 import torch
 
+from benchmarks import surrogate_check
 from runtime.api import load_policy
 from runtime.methods import MeanPolicy
 from runtime.study import models, run_study
@@ -20,7 +21,7 @@ def test_mean_policy_is_the_members_mean_distribution_and_differentiable():
     assert x.grad is not None and all(m.weight.grad is not None for m in members)
 
 
-def test_kpr_members_is_its_own_row_keyed_by_the_ensemble_and_its_dropout(tmp_path, monkeypatch):
+def test_kpr_members_is_its_own_row_keyed_by_the_ensemble_and_its_dropout(tmp_path, monkeypatch, capsys):
     program = _program(tmp_path, "greedy", "main, kpr_members")
     out = tmp_path / "run"
     results = run_study(program, out=out, budget="smoke", episodes=8, progress=False)
@@ -37,6 +38,10 @@ def test_kpr_members_is_its_own_row_keyed_by_the_ensemble_and_its_dropout(tmp_pa
     assert isinstance(leaves[0], MeanPolicy) and len(leaves[0].members) == results.ensemble_size
     obs = torch.zeros(3, 13, 5, 5)
     assert policy.act(obs).shape == (3,)
+    surrogate_check.main([str(out), "--method", "kpr_members", "--level", "two", "--episodes", "4"])
+    printed = capsys.readouterr().out
+    for victim in ("self", "main", "leaves", "formulas"):
+        assert f"fgsm {victim:>9}: " in printed
 
     monkeypatch.setattr(models, "MEMBERS_DROPOUT", 0.25)
     run_study(program, out=out, budget="smoke", episodes=8, progress=False)
