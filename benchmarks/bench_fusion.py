@@ -5,7 +5,8 @@ A study's own setting (``--env``, default goalgrid): the last knowledge level of
 network its learner builds (goalgrid: the cpu budget's DQN MLP; Atari: PPO's Nature CNN on 4x84x84
 frames), the state latent from the VAE the study fits (`MLPVAE`, 16-d; Atari: appendix E's `ConvVAE`,
 32-d). A KPR decision is: the aux forwards, their softmax, the VAE embedding, `KPRNet` and the eq. 8 vote;
-``kpr no state`` is the same without the VAE (the ablation). All paths run in the same process, one
+``kpr no state`` is the same without the VAE (the ablation); ``kpr members`` (beyond the paper) adds the
+ensemble's 5 main-task networks as TM's leaf and has no VAE (`runtime.methods.MeanPolicy`). All paths run in the same process, one
 thread, inference mode, interleaved; each figure is the median over repeats of the mean time of a few
 calls, divided by the batch size. Target: KPR / aux <= 1.25 (fusion adds at most 25%). Weights are
 untrained: the cost does not depend on them. The multiply-accumulates of the aux policies and of the
@@ -27,13 +28,16 @@ import torch
 from torch import Tensor
 
 from kprlang import compile_file
-from runtime.fusion.kpr import KPRNet
+from runtime.budgets import BUDGETS
 from runtime.envs import ADAPTERS
+from runtime.fusion.kpr import KPRNet
 from runtime.fusion.vae import ConvVAE, MLPVAE
 from runtime.fusion.vote import vote
 from runtime.learn.dqn import DQNConfig
 from runtime.learn.ppo import PPOConfig
+from runtime.methods import MeanPolicy
 from runtime.policies import build_network
+from runtime.study.models import MEMBERS_DROPOUT
 
 KNOWLEDGE = Path(__file__).parent.parent / "knowledge"
 TARGET_RATIO = 1.25
@@ -90,6 +94,9 @@ def main() -> None:
     net = KPRNet(program.env.n_actions, [program.main.name, *level.tasks], graphs, latent_dim=latent).eval()
     no_state = KPRNet(program.env.n_actions, [program.main.name, *level.tasks], graphs, latent_dim=None,
                       use_state_node=False).eval()
+    with_members = KPRNet(program.env.n_actions, [program.main.name, *level.tasks], graphs, latent_dim=None,
+                          use_state_node=False, main_leaf=True, leaf_dropout=MEMBERS_DROPOUT).eval()
+    ensemble = MeanPolicy([build_network(spec).eval() for _ in range(BUDGETS["cpu"].ensemble_size)])
     sizes = sorted(g.number_of_nodes() for g in graphs)
     print(f"{args.env} level {level.name}: {len(policies)} aux policies {spec}; {len(graphs)} formulas of "
           f"{sizes[0]}-{sizes[-1]} nodes; {type(vae).__name__} latent {latent}")
@@ -105,6 +112,10 @@ def main() -> None:
         probs = torch.stack(aux_forward(obs), dim=1).softmax(dim=-1)
         return vote(no_state(probs, None).softmax(dim=-1))[1]
 
+    def kpr_members(obs: Tensor) -> Tensor:
+        probs = torch.stack([ensemble(obs), *aux_forward(obs)], dim=1).softmax(dim=-1)
+        return vote(with_members(probs, None).softmax(dim=-1))[1]
+
     with torch.inference_mode():
         for batch in (int(b) for b in args.batches.split(",")):
             obs = torch.rand(batch, *obs_shape) if conv else (torch.rand(batch, *obs_shape) < 0.1).float()
@@ -115,6 +126,7 @@ def main() -> None:
                 "aux": lambda: aux_forward(obs),
                 "kpr": lambda: kpr_decision(obs),
                 "kpr no state": lambda: kpr_no_state(obs),
+                "kpr members": lambda: kpr_members(obs),
                 "  vae embed": lambda: vae.embed(obs),
                 "  KPRNet": lambda: net(probs, z),
                 "  vote": lambda: vote(logits.softmax(dim=-1)),
@@ -135,7 +147,7 @@ def main() -> None:
             print(f"batch {batch}: ms per decision")
             for name, ms in per.items():
                 print(f"  {name:<12} {ms:.5f}")
-            for name in ("kpr", "kpr no state"):
+            for name in ("kpr", "kpr no state", "kpr members"):
                 ratio = per[name] / per["aux"]
                 verdict = "meets" if ratio <= TARGET_RATIO else "misses"
                 print(f"  ratio {name}/aux = {ratio:.2f} ({verdict} the target <= {TARGET_RATIO})")
