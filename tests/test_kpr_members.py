@@ -31,6 +31,7 @@ def test_kpr_members_is_its_own_row_keyed_by_the_ensemble_and_its_dropout(tmp_pa
     assert len(list((out / "policies").glob("TM-seed*.pt"))) == results.ensemble_size - 1  # trained for it
     info = results.training["kpr_members-two"]
     assert 0.0 <= info["held_out_agreement"] <= 1.0 and len(info["formula_agreement"]["held_out"]) == 2
+    assert info["seconds"] > 0  # the fit's wall time, for its cost beside KPR's
     first = {p.name for p in (out / "fusion").glob("kpr_members-*.pt")}
     assert len(first) == 2
     policy = load_policy(out, "kpr_members", "two")  # rebuilt from the artifacts: the ensemble leaf included

@@ -11,6 +11,7 @@ network without the state node whose main task node carries the ensemble's mean 
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -109,8 +110,9 @@ def agreement(model: nn.Module, aux_probs: Tensor, z: Tensor | None, targets: Te
 
 def _fit(job: FitJob) -> tuple[dict, dict]:
     """Worker: fit one fusion model on the training episodes' states (`FitContext.held_out` left out);
-    returns its state dict and its figures: the training loss and (state, formula) accuracy, and its
-    agreement with the main policy on the training and on the held-out states (`agreement`)."""
+    returns its state dict and its figures: the training loss and (state, formula) accuracy, its
+    agreement with the main policy on the training and on the held-out states (`agreement`), and the
+    fit's wall time in seconds."""
     data: FitContext = worker_context()
     device = data.targets.device
     model = job.model.to(device)
@@ -127,11 +129,13 @@ def _fit(job: FitJob) -> tuple[dict, dict]:
         fit_aux = torch.cat([fit_aux, adv_aux[train][:, idx]])
         fit_z = None if fit_z is None else torch.cat([fit_z, adv_z[train]])
         fit_targets = fit_targets.repeat(2)
+    start = time.perf_counter()
     result = fit_fusion(model, fit_aux, fit_z, fit_targets, job.config, job.loss)
+    seconds = time.perf_counter() - start
     model.eval()
     seen, held = agreement(model, *part(train)), agreement(model, *part(data.held_out))
     info = {"loss": result.loss, "accuracy": result.accuracy, "train_agreement": seen["agreement"],
-            "held_out_agreement": held["agreement"]}
+            "held_out_agreement": held["agreement"], "seconds": seconds}
     if "formulas" in seen:
         info["formula_agreement"] = {"train": seen["formulas"], "held_out": held["formulas"]}
     return {k: v.cpu() for k, v in model.state_dict().items()}, info
