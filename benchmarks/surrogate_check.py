@@ -16,6 +16,10 @@ perturbed observation:
   the ensemble, the sum of its members';
 * ``formulas``: for a KPR network, the mean log-probability of all its formulas (not only the kept 3).
 
+``--leaf-only`` (a control for a KPR network with a main leaf, ``kpr_members``): decide by the argmax of
+that leaf alone (the ensemble's mean distribution, a soft-vote ensemble), with the same victims, so that
+what the formulas add to it is measured on the same episodes and attack draws.
+
 Printed per (attack, victim): mean return (standard error), success rate, the fraction of decisions
 changed. A method's robust figure is the lowest of its rows.
 """
@@ -31,7 +35,7 @@ from kprlang import compile_file
 from runtime.api import load_policy
 from runtime.attacks import make_attack
 from runtime.evaluate import run_episodes
-from runtime.methods import EnsembleMethod, KPRMethod, aux_distributions
+from runtime.methods import EnsembleMethod, KPRMethod, PolicyMethod, aux_distributions
 from runtime.results import Results
 from runtime.store import derive_seed
 from runtime.study.plan import make_plan
@@ -44,6 +48,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--level", default=None)
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--attacks", default="fgsm,pgd")
+    ap.add_argument("--leaf-only", action="store_true", help="decide by the main leaf alone (a control)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     results = Results.model_validate_json((args.run_dir / "results.json").read_text())
@@ -56,13 +61,21 @@ def main(argv: list[str] | None = None) -> None:
         victims["ensemble"] = load_policy(args.run_dir, "ensemble").decider.logits
     except Exception as e:  # the run has no ensemble row
         print(f"(no ensemble victim: {e})")
-    if isinstance(decider, KPRMethod):
+    if args.leaf_only:
+        if not (isinstance(decider, KPRMethod) and decider.fusion.main_leaf):
+            raise SystemExit(f"--leaf-only needs a KPR network with a main leaf (kpr_members), not {args.method}")
+        leaf = decider.aux[0]
+        decider = PolicyMethod("main leaf", leaf)
+        victims["self"] = decider.logits
+        victims["leaves"] = lambda x: aux_distributions(leaf.members, x).clamp_min(1e-12).log().sum(dim=1)
+    elif isinstance(decider, KPRMethod):
         victims["leaves"] = lambda x: aux_distributions(decider.aux, x).clamp_min(1e-12).log().sum(dim=1)
         victims["formulas"] = lambda x: decider.formula_probs(x).clamp_min(1e-12).log().mean(dim=1)
-    if isinstance(decider, EnsembleMethod):
+    elif isinstance(decider, EnsembleMethod):
         victims["leaves"] = lambda x: aux_distributions(decider.members, x).clamp_min(1e-12).log().sum(dim=1)
     eps, eval_seed = program.experiment.eps, plan.seed_of("eval")
-    print(f"{args.run_dir}: {policy!r}, eps {eps}, {args.episodes} episodes (eval seed {eval_seed})")
+    print(f"{args.run_dir}: {policy!r}{' (its main leaf alone)' * args.leaf_only}, eps {eps}, {args.episodes} "
+          f"episodes (eval seed {eval_seed})")
     benign = run_episodes(decider, plan.adapter.make(program.main.reward, args.episodes, eval_seed, autoreset=False),
                           plan.adapter.success)
     print(f"{'benign':>6} {'':>9}: {benign.mean:7.2f} ({benign.stderr:.2f})  success {benign.success.mean():.2f}")
