@@ -2,12 +2,13 @@
 paths (surrogates) and compare, on the run's own evaluation episodes.
 
     python -m benchmarks.surrogate_check RUN_DIR [--method kpr_members] [--level high] [--episodes 200]
+                                          [--seed S] [--leaf-only]
 
 A defence whose ``target = self`` figure is high only because its own gradient is a poor guide (a
 non-differentiable vote, saturated softmaxes) falls under an attack computed on another path. For the
-chosen method of a finished run (seed: the run's first), FGSM and PGD at the study's eps (the budget's
-attack settings, the study's attack seeds) are computed on each victim and the method decides on the
-perturbed observation:
+chosen method of a finished run (``--seed``: one of its study seeds, default the first), FGSM and PGD at
+the study's eps (the budget's attack settings, the study's attack seeds) are computed on each victim and
+the method decides on the perturbed observation:
 
 * ``self``: the method's own path (`runtime.methods` ``logits``), what the study's ``target = self`` uses;
 * ``main``: the main policy (the study's ``target = main``);
@@ -48,17 +49,19 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--level", default=None)
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--attacks", default="fgsm,pgd")
+    ap.add_argument("--seed", type=int, default=None, help="the study seed (default: the run's first)")
     ap.add_argument("--leaf-only", action="store_true", help="decide by the main leaf alone (a control)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     results = Results.model_validate_json((args.run_dir / "results.json").read_text())
     program = compile_file(results.source.program).program
-    plan = make_plan(program, args.run_dir, results.budget, None, "cpu", args.episodes, False, results.seeds[:1])
-    policy = load_policy(args.run_dir, args.method, args.level)
+    seed = results.seeds[0] if args.seed is None else args.seed
+    plan = make_plan(program, args.run_dir, results.budget, None, "cpu", args.episodes, False, (seed,))
+    policy = load_policy(args.run_dir, args.method, args.level, seed=seed)
     decider = policy.decider
-    victims = {"self": decider.logits, "main": load_policy(args.run_dir, "main").decider.logits}
+    victims = {"self": decider.logits, "main": load_policy(args.run_dir, "main", seed=seed).decider.logits}
     try:
-        victims["ensemble"] = load_policy(args.run_dir, "ensemble").decider.logits
+        victims["ensemble"] = load_policy(args.run_dir, "ensemble", seed=seed).decider.logits
     except Exception as e:  # the run has no ensemble row
         print(f"(no ensemble victim: {e})")
     if args.leaf_only:

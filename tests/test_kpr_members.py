@@ -43,7 +43,8 @@ def test_kpr_members_is_its_own_row_keyed_by_the_ensemble_and_its_dropout(tmp_pa
     printed = capsys.readouterr().out
     for victim in ("self", "main", "leaves", "formulas"):
         assert f"fgsm {victim:>9}: " in printed
-    surrogate_check.main([str(out), "--method", "kpr_members", "--level", "two", "--episodes", "4", "--leaf-only"])
+    surrogate_check.main([str(out), "--method", "kpr_members", "--level", "two", "--episodes", "4", "--leaf-only",
+                          "--seed", str(results.seeds[0])])
     printed = capsys.readouterr().out
     assert "(its main leaf alone)" in printed and "fgsm    leaves: " in printed and "formulas" not in printed
 
