@@ -33,7 +33,7 @@ from pathlib import Path
 import torch
 
 from kprlang import compile_file
-from runtime.api import load_policy
+from runtime.api import RunDirError, list_policies, load_policy
 from runtime.attacks import make_attack
 from runtime.evaluate import run_episodes
 from runtime.methods import EnsembleMethod, KPRMethod, PolicyMethod, aux_distributions
@@ -52,18 +52,25 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=None, help="the study seed (default: the run's first)")
     ap.add_argument("--leaf-only", action="store_true", help="decide by the main leaf alone (a control)")
     args = ap.parse_args(argv)
+    try:
+        check(args)
+    except RunDirError as e:  # a wrong run directory, method, level or seed: said, not a traceback
+        raise SystemExit(f"surrogate_check: {e}") from None
+
+
+def check(args: argparse.Namespace) -> None:
+    """Print the benign row, then one row per (attack, victim), for the method ``args`` names."""
     torch.set_num_threads(1)
+    refs = list_policies(args.run_dir)  # a finished run, or a RunDirError saying why not
+    policy = load_policy(args.run_dir, args.method, args.level, seed=args.seed)
+    seed = policy.seed
     results = Results.model_validate_json((args.run_dir / "results.json").read_text())
     program = compile_file(results.source.program).program
-    seed = results.seeds[0] if args.seed is None else args.seed
     plan = make_plan(program, args.run_dir, results.budget, None, "cpu", args.episodes, False, (seed,))
-    policy = load_policy(args.run_dir, args.method, args.level, seed=seed)
     decider = policy.decider
     victims = {"self": decider.logits, "main": load_policy(args.run_dir, "main", seed=seed).decider.logits}
-    try:
+    if any(ref.method == "ensemble" for ref in refs):
         victims["ensemble"] = load_policy(args.run_dir, "ensemble", seed=seed).decider.logits
-    except Exception as e:  # the run has no ensemble row
-        print(f"(no ensemble victim: {e})")
     if args.leaf_only:
         if not (isinstance(decider, KPRMethod) and decider.fusion.main_leaf):
             raise SystemExit(f"--leaf-only needs a KPR network with a main leaf (kpr_members), not {args.method}")

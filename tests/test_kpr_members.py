@@ -1,6 +1,7 @@
 """``kpr_members`` (beyond the paper): KPR's network whose main task node is a leaf carrying the ensemble's
 mean action distribution, on tests/test_fusion_data.py's small gridworld of seeded random policies."""
 
+import pytest
 import torch
 
 from benchmarks import surrogate_check
@@ -47,6 +48,8 @@ def test_kpr_members_is_its_own_row_keyed_by_the_ensemble_and_its_dropout(tmp_pa
                           "--seed", str(results.seeds[0])])
     printed = capsys.readouterr().out
     assert "(its main leaf alone)" in printed and "fgsm    leaves: " in printed and "formulas" not in printed
+    with pytest.raises(SystemExit, match="surrogate_check: .*kpr_tree"):  # said, not a traceback
+        surrogate_check.main([str(out), "--method", "kpr_tree"])
 
     monkeypatch.setattr(models, "MEMBERS_DROPOUT", 0.25)
     run_study(program, out=out, budget="smoke", episodes=8, progress=False)
