@@ -186,10 +186,10 @@ METHODS: dict[str, Method] = {
 """Every row a study can hold, in report order. The distilled student is its own network: its gradient
 path is its own weights, not an input. ``kpr_at`` is KPR's network (same graphs, state node and
 initialisation) fitted on the fusion data plus those states attacked against the main policy (PGD at the
-study's eps), each labelled with the clean state's action; its own row, beside KPR's. ``kpr_members`` is KPR's network without
-the state node whose main task node is a leaf carrying the ensemble's mean action distribution (the
-main policy and its other seeds), dropped for the learned embedding on half the training states.
-A ``beyond_paper`` method's label says so in every table and figure."""
+study's eps), each labelled with the clean state's action; its own row, beside KPR's. ``kpr_members`` is
+KPR's network without the state node whose main task node is a leaf carrying the ensemble's mean action
+distribution (the main policy and its other seeds), dropped for the learned embedding on half the
+training states. A ``beyond_paper`` method's label says so in every table and figure."""
 
 METHOD_NAMES: tuple[str, ...] = tuple(dict.fromkeys(m.selected_by for m in METHODS.values()))
 """What `experiment { methods = [...] }` may list."""

@@ -3,9 +3,10 @@ processes, each a pure function of its job) and bound (`runtime.bind`) to a netw
 
 What is trained: the main task; ``ensemble_size - 1`` more seeds of it for the methods that read the
 ensemble (the ensemble, ``kpr_members``); its adversarially trained copy (`runtime.learn.adversarial`, at
-the study's eps); every auxiliary task the knowledge levels use. The ensemble's seeds and the adversarial copy learn the main task's reward with
-the main task's learner options when it is trained (else the env's default learner), but never its
-``seed`` option: each member draws its own seed, so the ensemble is never 5 copies of one policy.
+the study's eps); every auxiliary task the knowledge levels use. The ensemble's seeds and the adversarial
+copy learn the main task's reward with the main task's learner options when it is trained (else the
+env's default learner), but never its ``seed`` option: each member draws its own seed, so the ensemble
+is never 5 copies of one policy.
 """
 
 from __future__ import annotations
