@@ -2,8 +2,9 @@
 
 * ``RUN/run.log`` (`open_run_log`): stages, their wall times, every artifact built or reused, warnings;
   Python's `logging` under the ``kprc`` logger, appended to across resumed runs.
-* Progress (`Progress`): a tqdm bar on a terminal; when stderr is not a terminal (a CI log, a file), one
-  plain line per finished job instead of a wall of carriage returns.
+* Progress (`Progress`): a tqdm bar on a terminal; when stderr is not a terminal (a CI log, a file) or is
+  one that reports no window size (a serial console, ``docker exec`` without ``-t``'s size), one plain
+  line per finished job instead of a wall of carriage returns or an invisible bar.
 * Training curves (`MetricRows`): one CSV per trained policy under ``RUN/logs/``, a row per logging
   step with CleanRL's metric names (``charts/episodic_return``, ``losses/td_loss``, ``charts/SPS`` ...).
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 import csv
 import io
 import logging
+import os
 import sys
 import time
 from contextlib import contextmanager, suppress
@@ -98,14 +100,24 @@ class Stages:
         log.info("stage %s: done in %.1f s", name, self.timings[name])
 
 
+def has_window(stream: object) -> bool:
+    """Whether ``stream`` is a terminal that reports its window's size. A terminal of 0 columns or 0 rows
+    (a serial console, a pseudo-terminal nobody sized) would draw a tqdm bar invisibly."""
+    try:
+        size = os.get_terminal_size(stream.fileno())  # type: ignore[attr-defined]
+    except (AttributeError, OSError, ValueError):
+        return False
+    return stream.isatty() and size.columns > 0 and size.lines > 0  # type: ignore[attr-defined]
+
+
 class Progress:
-    """Jobs done out of ``total``: a bar on a terminal, else a line per job on stderr (``enabled``
-    False: nothing on the console; the run log records every job either way)."""
+    """Jobs done out of ``total``: a bar on a terminal that has a size, else a line per job on stderr
+    (``enabled`` False: nothing on the console; the run log records every job either way)."""
 
     def __init__(self, total: int, desc: str, enabled: bool) -> None:
         self.total, self.desc, self.done = total, desc, 0
         self.console = enabled and total > 0
-        self.bar = tqdm(total=total, desc=desc, dynamic_ncols=True) if self.console and sys.stderr.isatty() else None
+        self.bar = tqdm(total=total, desc=desc, dynamic_ncols=True) if self.console and has_window(sys.stderr) else None
 
     def update(self, what: str) -> None:
         self.done += 1

@@ -1,10 +1,12 @@
 """The artifact store's keys, damaged-artifact handling (unreadable, or not the bytes published), the run
-directory's lock, and progress off a terminal."""
+directory's lock, and progress off a terminal or on one without a size."""
 
 import dataclasses
 import json
 import logging
+import sys
 import threading
+from contextlib import suppress
 from pathlib import Path
 
 import pytest
@@ -148,3 +150,32 @@ def test_progress_off_a_terminal_is_one_line_per_job(capsys):
     with Progress(2, "quiet", enabled=False) as progress:
         progress.update("TM")
     assert capsys.readouterr().err == ""
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="a pseudo-terminal")
+@pytest.mark.parametrize(("rows", "columns", "bar"), [(0, 0, False), (0, 60, False), (24, 60, True)])
+def test_progress_on_a_terminal_without_a_size_is_one_line_per_job(rows, columns, bar):
+    import fcntl
+    import os
+    import pty
+    import struct
+    import subprocess
+    import termios
+
+    leader, follower = pty.openpty()
+    fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", rows, columns, 0, 0))
+    code = ("from runtime.logs import Progress\n"
+            "with Progress(2, 'training policies', enabled=True) as p:\n    p.update('TM'); p.update('T1')\n")
+    done = subprocess.run([sys.executable, "-c", code], stderr=follower, stdout=subprocess.DEVNULL, timeout=60)
+    os.close(follower)
+    out = b""
+    with suppress(OSError):  # the follower is closed: reading past the end raises EIO on Linux
+        while chunk := os.read(leader, 4096):
+            out += chunk
+    os.close(leader)
+    text = out.decode()
+    assert done.returncode == 0
+    if bar:
+        assert "\r" in text and "2/2" in text and "training policies 1/2: TM" not in text
+    else:
+        assert text.split() == "training policies 1/2: TM training policies 2/2: T1".split()
