@@ -166,7 +166,8 @@ def test_progress_on_a_terminal_without_a_size_is_one_line_per_job(rows, columns
     fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", rows, columns, 0, 0))
     code = ("from runtime.logs import Progress\n"
             "with Progress(2, 'training policies', enabled=True) as p:\n    p.update('TM'); p.update('T1')\n")
-    done = subprocess.run([sys.executable, "-c", code], stderr=follower, stdout=subprocess.DEVNULL, timeout=60)
+    done = subprocess.run([sys.executable, "-c", code], stderr=follower, stdout=subprocess.DEVNULL,
+                          timeout=60, check=False)
     os.close(follower)
     out = b""
     with suppress(OSError):  # the follower is closed: reading past the end raises EIO on Linux
@@ -178,4 +179,4 @@ def test_progress_on_a_terminal_without_a_size_is_one_line_per_job(rows, columns
     if bar:
         assert "\r" in text and "2/2" in text and "training policies 1/2: TM" not in text
     else:
-        assert text.split() == "training policies 1/2: TM training policies 2/2: T1".split()
+        assert text.splitlines() == ["training policies 1/2: TM", "training policies 2/2: T1"]
