@@ -448,7 +448,8 @@ class _Checker:
         if v.kind == "number":
             return bad(f"'{key}' takes a name, not the number {v.value}")
         if p.type == "choice" and v.value not in p.values:
-            return bad(f"'{v.value}' is not a valid {key} value", _did_you_mean(str(v.value), map(str, p.values), "valid values"))
+            hint = p.not_values.get(str(v.value)) or _did_you_mean(str(v.value), map(str, p.values), "valid values")
+            return bad(f"'{v.value}' is not a valid {key} value", hint)
         return str(v.value)
 
     # ---- tasks -------------------------------------------------------------------------------

@@ -197,6 +197,12 @@ training states. A ``beyond_paper`` method's label says so in every table and fi
 METHOD_NAMES: tuple[str, ...] = tuple(dict.fromkeys(m.selected_by for m in METHODS.values()))
 """What `experiment { methods = [...] }` may list."""
 
+METHOD_ROWS: dict[str, str] = {
+    m.name: f"'{m.name}' is a row that '{m.selected_by}' runs beside its own: list '{m.selected_by}'"
+    for m in METHODS.values() if m.name != m.selected_by}
+"""Rows a study holds that no name turns on alone (KPR's no-state ablation runs wherever ``kpr`` is
+listed): the hint a file that lists one gets."""
+
 DEFAULT_METHODS: tuple[str, ...] = tuple(dict.fromkeys(m.selected_by for m in METHODS.values() if not m.beyond_paper))
 """What a study runs where the file lists no methods: the paper's."""
 
@@ -289,7 +295,8 @@ def experiment_params(env: EnvVocab) -> tuple[Param, ...]:
         Param(name="eps", type="float", default=env.eps, min=0.0, max=1.0, doc="L-inf radius of the attacks"),
         Param(name="eps_sweep", type="float", default=env.eps_sweep, min=0.0, max=1.0, is_list=True),
         Param(name="attacks", type="choice", values=tuple(ATTACKS), default=env.attacks, is_list=True, min_items=1),
-        Param(name="methods", type="choice", values=METHOD_NAMES, default=DEFAULT_METHODS, is_list=True, min_items=1),
+        Param(name="methods", type="choice", values=METHOD_NAMES, default=DEFAULT_METHODS, is_list=True, min_items=1,
+              not_values=METHOD_ROWS),
         Param(name="targets", type="choice", values=tuple(TARGETS), default=("main",), is_list=True, min_items=1),
         Param(name="episodes", type="int", default=None, min=1, max=10**7, doc="evaluation episodes per condition"),
         Param(name="budget", type="choice", values=tuple(BUDGETS), default="cpu"),

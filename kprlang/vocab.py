@@ -32,6 +32,9 @@ class Param(_Frozen):
     is_list: bool = False
     min_items: int = 0
     """For a list setting: the fewest values it may hold (``attacks = []`` would leave a study nothing to run)."""
+    not_values: dict[str, str] = {}
+    """Names a user may reach for that are not ``values``, each with the hint that says what to write
+    instead (``kpr_no_state`` is a row ``kpr`` runs, not a name to list)."""
     doc: str = ""
 
 

@@ -327,7 +327,9 @@ def _markdown(results: Results, program: ir.Program) -> str:
     for name, info in results.training.items():
         parts.append(f"| {name} | " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
                                                 for k, v in info.items() if not isinstance(v, (dict, list))) + " |")
-    parts += ["", "## Wall time of this invocation", "", "| stage | seconds |", "|---|---|"]
+    parts += ["", "## Wall time of this invocation", "",
+              "`report` is drawing the figures; writing the files after it takes a fraction of a second.", "",
+              "| stage | seconds |", "|---|---|"]
     parts += [f"| {k} | {v:.1f} |" for k, v in results.timings.items()]
     parts += ["", "Figures: " + ", ".join(f"`figures/{p}`" for p in _figure_names(results, program)), ""]
     return "\n".join(parts)
@@ -561,16 +563,22 @@ def _figures(results: Results, program: ir.Program) -> dict[str, bytes]:
     return out
 
 
-def write_report(results: Results, program: ir.Program, run_dir: Path, curves: dict[str, Path]) -> None:
-    """Everything of the module docstring; ``curves``: each trained policy's metrics CSV."""
-    write_text_atomic(run_dir / "results.json", results.model_dump_json(indent=2) + "\n")
-    write_text_atomic(run_dir / "results.csv", _csv(results))
+def draw_figures(results: Results, program: ir.Program, curves: dict[str, Path]) -> dict[str, bytes]:
+    """Every figure of the module docstring as PNG bytes by file name; ``curves``: each trained
+    policy's metrics CSV. The bulk of the report stage's time (matplotlib)."""
     figures = _figures(results, program)
     frame_skip = int(program.env.params.get("frame_skip", 1))
     for name, curve in curves.items():
         figures[f"learning_curve_{name}.png"] = _learning_curve(name, curve, frame_skip)
     if curves:
         figures["learning_curves.png"] = _learning_curves(curves, frame_skip, _caption(results))
+    return figures
+
+
+def write_report(results: Results, program: ir.Program, run_dir: Path, figures: dict[str, bytes]) -> None:
+    """results.json, results.csv, the figures (from `draw_figures`), report.md and report.html."""
+    write_text_atomic(run_dir / "results.json", results.model_dump_json(indent=2) + "\n")
+    write_text_atomic(run_dir / "results.csv", _csv(results))
     for name, data in figures.items():
         write_bytes_atomic(run_dir / "figures" / name, data)
     markdown = _markdown(results, program)

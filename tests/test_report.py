@@ -63,7 +63,7 @@ def test_report_of_an_experiment_without_target_main_uses_its_own_target(tmp_pat
     """Figure 4 and the levels table read `target = main` where the experiment has it, else its first
     target (a study of `targets = [self]` alone once ended in a StopIteration from the figures)."""
     from kprlang.compiler import compile_text
-    from runtime.report import write_report
+    from runtime.report import draw_figures, write_report
 
     program = compile_text(
         'env goalgrid\nmain TM "m" { reward = 10 * reach(color=orange) - 1 }\n'
@@ -75,7 +75,7 @@ def test_report_of_an_experiment_without_target_main_uses_its_own_target(tmp_pat
     results = Results(program=str(program.path), env="goalgrid", budget="smoke", seed=0, seeds=(0,), device="cpu",
                       episodes=2, ensemble_size=5, random_return=0.0, rows=tuple(rows), summary=summary,
                       aggregates=aggregates, timings={}, training={}, machine={})
-    write_report(results, program, tmp_path, {})
+    write_report(results, program, tmp_path, draw_figures(results, program, {}))
     report = (tmp_path / "report.md").read_text()
     assert "with target = self." in report
     assert (tmp_path / "figures" / "fig4_de.png").stat().st_size > 0

@@ -101,6 +101,9 @@ def test_rerun_reuses_artifacts_and_a_killed_run_resumes_to_the_same_results(tmp
     assert [r.model_dump() for r in results.rows] == _rows(fresh)
     assert {p: p.stat().st_mtime for p in mtimes} == mtimes  # nothing retrained
     assert results.timings["policies"] < 5
+    assert list(results.timings) == ["policies", "fusion", "formulas", "evaluation", "report"]
+    assert json.loads((fresh / "results.json").read_text())["timings"] == results.timings  # the report's own too
+    assert f"| report | {results.timings['report']:.1f} |" in (fresh / "report.md").read_text()
     assert results.built == {}
     again = subprocess.run(cmd + [str(fresh)], check=True, env=env, capture_output=True, text=True).stdout.splitlines()
     assert again[1] == "kprc run: everything reused: nothing trained, fitted or evaluated (the run directory had it all)"

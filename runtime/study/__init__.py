@@ -34,7 +34,7 @@ from runtime.bind import RuleError
 from runtime.budgets import Budget
 from runtime.logs import Stages, log, open_run_log, stopped_by
 from runtime.parallel import LOCAL, Executor
-from runtime.report import write_report
+from runtime.report import draw_figures, write_report
 from runtime.results import Results
 from runtime.stats import summarise
 from runtime.study.data import collect, fit_state_encoder
@@ -129,7 +129,9 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
                               machine=describe_machine(), recycled=recycled,
                               built=plan.store.made_since(start))
             with stages.stage("report"):
-                write_report(results, program, plan.run_dir, curves)
+                figures = draw_figures(results, program, curves)
+            results = results.model_copy(update={"timings": dict(stages.timings)})  # the report's own, too
+            write_report(results, program, plan.run_dir, figures)
             return results
     except RuleError as e:  # a rule-based policy failed mid-run (in this process or a worker)
         raise RunError(str(e)) from None
