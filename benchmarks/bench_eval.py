@@ -17,7 +17,10 @@ and the env's own step time (ALE, resize, frame stack) is measured apart and rep
 the loop. The per-sample pass times at each batch say what batching more episodes (or several cells,
 methods) into one pass could gain: on a CPU a pass's cost grows nearly in proportion to the batch, on a
 GPU it does not. Printed per (batch, attack): measured decisions/s, the floor, their ratio (1.0: the loop costs
-nothing beyond its passes) and the env's share. The victim is a seeded, untrained Nature CNN (a pass
+nothing beyond its passes) and the env's share; then, for the attacks a study joins across cells
+(`runtime.attacks.JOINABLE`), ``--join`` cells of that batch run joined as the study runs them
+(`runtime.evaluate.run_joined`, up to `runtime.study.evaluation.JOINED_EPISODES` episodes a job): their
+decisions/s and the speed-up over one cell at a time, measured in the same run. The victim is a seeded, untrained Nature CNN (a pass
 costs the same whatever its weights); episodes are capped at ``--frames`` so every one lasts about as
 long.
 """
@@ -34,11 +37,12 @@ import torch
 
 from benchmarks.bench_ppo import SCORE
 from kprlang.vocab import ROADRUNNER
-from runtime.attacks import AttackSettings, make_attack
+from runtime.attacks import JOINABLE, AttackSettings, joined, make_attack
 from runtime.envs import ADAPTERS
-from runtime.evaluate import run_episodes
+from runtime.evaluate import run_episodes, run_joined
 from runtime.methods import PolicyMethod
 from runtime.policies import build_network
+from runtime.study.evaluation import JOINED_EPISODES
 
 
 def passes(attack: str, settings: AttackSettings) -> tuple[int, int]:
@@ -81,6 +85,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--attacks", default="none,fgsm,pgd,jitter,square")
     ap.add_argument("--eps", type=float, default=0.002)
+    ap.add_argument("--join", type=int, default=None,
+                    help="cells joined per job (default: as the study joins them, JOINED_EPISODES // batch)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     settings = AttackSettings()
@@ -118,6 +124,16 @@ def main(argv: list[str] | None = None) -> None:
             measured = stats.decisions / seconds
             print(f"{batch:>5} {attack:<7} {measured:>10.1f} {floor:>9.1f} {measured / floor:>6.2f} "
                   f"{steps * t_env / seconds:>9.0%}", flush=True)
+            k = args.join if args.join is not None else max(1, JOINED_EPISODES // batch)
+            if attack in JOINABLE and k > 1:
+                attackers = [make_attack(attack, args.eps, torch.Generator().manual_seed(0), settings) for _ in range(k)]
+                envs = [adapter.make(SCORE, batch, 1, autoreset=False) for _ in range(k)]
+                t0 = time.perf_counter()
+                together = run_joined([policy] * k, envs, adapter.success,
+                                      lambda x, rows, a=attackers: joined(a, rows)(net, x))
+                rate = sum(s.decisions for s in together) / (time.perf_counter() - t0)
+                print(f"{batch:>5} {attack:<7} {rate:>10.1f}  {k} cells joined: {rate / measured:.2f}x one cell at a time",
+                      flush=True)
     print(f"load average after: {os.getloadavg()}")
 
 

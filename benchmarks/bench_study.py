@@ -100,7 +100,7 @@ def main() -> None:
                 continue
             cell = ev.EvalCell(method=i, attack=attack, eps=exp.eps, target=target, artifact=None)
             t0 = time.perf_counter()
-            ev._evaluate(cell)
+            ev._evaluate((cell,))
             cells.append((name, attack, time.perf_counter() - t0))
             print(f"  {cells[-1][2]:7.2f} s  {name}", flush=True)
     total = sum(c[2] for c in cells)

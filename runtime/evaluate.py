@@ -8,6 +8,7 @@ perturbation is computed on the main policy and fed to every method.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from collections.abc import Sequence
 from typing import Callable, Protocol
 
 import numpy as np
@@ -65,29 +66,52 @@ def run_episodes(
     observations are computed too, to count the flips. ``failures_of(info)`` (the adapter's
     `failures`) flags, per step, the failure modes each episode ran into.
     """
-    obs, _ = env.reset()
-    n, space = env.num_envs, env.single_observation_space
-    returns = np.zeros(n, np.float64)
-    success = np.zeros(n, bool)
-    flips = decisions = 0
-    actions = np.zeros(n, np.int64)
-    failures: dict[str, np.ndarray] = {}
-    while not env.done.all():
-        live = np.flatnonzero(~env.done)  # finished episodes ignore their action: decide for the rest only
-        x = to_unit_float(obs[live], space, device)
-        if attack is None:
-            chosen = decider.act(x)
-        else:
-            chosen = decider.act(attack(x))
-            flips += int((chosen != decider.act(x)).sum())
-        decisions += len(live)
-        actions[live] = chosen.cpu().numpy()
-        obs, rewards, terminated, _, info = env.step(actions)
-        returns += rewards
-        success |= success_of(info, terminated)
-        for name, flags in (failures_of(info) if failures_of is not None else {}).items():
-            failures[name] = failures.get(name, np.zeros(n, bool)) | flags
-    return EpisodeStats(returns=returns, success=success, flips=flips, decisions=decisions, failures=failures)
+    perturb = None if attack is None else (lambda x, rows: attack(x))
+    return run_joined([decider], [env], success_of, perturb, device, failures_of)[0]
+
+
+def run_joined(
+    deciders: Sequence[Decider],
+    envs: Sequence[VectorEnv],
+    success_of: Callable[[dict, np.ndarray], np.ndarray],
+    perturb: Callable[[Tensor, list[int]], Tensor] | None = None,
+    device: str = "cpu",
+    failures_of: Callable[[dict], dict[str, np.ndarray]] | None = None,
+) -> list[EpisodeStats]:
+    """`run_episodes` for several cells in lockstep: cell ``k`` is ``deciders[k]`` on ``envs[k]``.
+    Each step joins every cell's live observations in one batch (cell order) for
+    ``perturb(x, rows)``, ``rows[k]`` the rows of cell ``k`` (0 once its episodes have all ended), so
+    the attack's network passes run at the joined batch; each decider decides on its own rows. A cell's
+    statistics are those of its own `run_episodes` where ``perturb`` treats rows independently
+    (`runtime.attacks.joined`)."""
+    obs = [env.reset()[0] for env in envs]
+    n = [env.num_envs for env in envs]
+    returns = [np.zeros(m, np.float64) for m in n]
+    success = [np.zeros(m, bool) for m in n]
+    actions = [np.zeros(m, np.int64) for m in n]
+    failures: list[dict[str, np.ndarray]] = [{} for _ in envs]
+    flips, decisions = [0] * len(envs), [0] * len(envs)
+    while not all(env.done.all() for env in envs):
+        lives = [np.flatnonzero(~env.done) for env in envs]  # finished episodes ignore their action
+        running = [k for k, live in enumerate(lives) if len(live)]
+        xs = {k: to_unit_float(obs[k][lives[k]], envs[k].single_observation_space, device) for k in running}
+        seen = xs
+        if perturb is not None:
+            attacked = perturb(torch.cat([xs[k] for k in running]), [len(live) for live in lives])
+            seen = dict(zip(running, attacked.split([len(lives[k]) for k in running])))
+        for k in running:
+            chosen = deciders[k].act(seen[k])
+            if perturb is not None:
+                flips[k] += int((chosen != deciders[k].act(xs[k])).sum())
+            decisions[k] += len(lives[k])
+            actions[k][lives[k]] = chosen.cpu().numpy()
+            obs[k], rewards, terminated, _, info = envs[k].step(actions[k])
+            returns[k] += rewards
+            success[k] |= success_of(info, terminated)
+            for name, flags in (failures_of(info) if failures_of is not None else {}).items():
+                failures[k][name] = failures[k].get(name, np.zeros(n[k], bool)) | flags
+    return [EpisodeStats(returns=returns[k], success=success[k], flips=flips[k], decisions=decisions[k],
+                         failures=failures[k]) for k in range(len(envs))]
 
 
 class RandomDecider:

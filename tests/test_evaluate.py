@@ -1,11 +1,17 @@
-"""`runtime.evaluate.run_episodes`: returns, success and the failure modes an adapter flags, per episode."""
+"""`runtime.evaluate.run_episodes`: returns, success and the failure modes an adapter flags, per episode;
+`run_joined` and `runtime.attacks.joined`: cells stepped together get the statistics they get alone."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
+import torch
 
+from runtime.attacks import JOINABLE, joined, make_attack
 from runtime.envs.goalgrid import MAIN_REWARD, GoalGridBatch
-from runtime.evaluate import RandomDecider, run_episodes
+from runtime.evaluate import RandomDecider, run_episodes, run_joined
+from runtime.methods import PolicyMethod
+from runtime.policies import build_network
 
 
 def test_failure_modes_are_flagged_per_episode():
@@ -27,3 +33,78 @@ def test_failure_modes_are_flagged_per_episode():
     assert np.all(stats.returns[trapped] <= -10 + 1e-6 - 1)  # the -10 plus at least one step's -1
     assert run_episodes(RandomDecider(4, 0), GoalGridBatch(8, MAIN_REWARD, seed=3, autoreset=False),
                         lambda info, t: t).failures == {}
+
+
+class RowByRow(torch.nn.Module):
+    """A victim whose outputs cannot depend on the batch: each row through ``net`` alone (batch 1). The
+    joined evaluation's premise, made exact here whatever the CPU's kernels do with a batch."""
+
+    def __init__(self, net: torch.nn.Module) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.net(row[None]) for row in x])
+
+
+def _grid_net(seed: int, planes: int = 7) -> torch.nn.Module:
+    torch.manual_seed(seed)
+    return build_network({"arch": "grid_cnn", "in_shape": [planes, 5, 5], "n_actions": 4}).eval()
+
+
+@pytest.mark.parametrize("attack", sorted(JOINABLE))
+def test_a_joined_attack_gives_each_cell_its_own_rows(attack):
+    """Three cells' attacks (their own generators, one seed as the study derives it) called once on their
+    rows joined, a cell with none among them, twice in a row: each cell's rows are what its own attack
+    returns on them alone, draw for draw."""
+    victim = RowByRow(_grid_net(0))
+    alone = [make_attack(attack, 0.1, torch.Generator().manual_seed(7)) for _ in range(3)]
+    together = [make_attack(attack, 0.1, torch.Generator().manual_seed(7)) for _ in range(3)]
+    for rows in ([3, 0, 2], [1, 2, 2]):
+        parts = [torch.rand(n, 7, 5, 5) for n in rows]
+        expected = torch.cat([a(victim, x) for a, x in zip(alone, parts) if len(x)])
+        assert torch.equal(joined(together, rows)(victim, torch.cat(parts)), expected)
+    with pytest.raises(TypeError, match="cannot be called on a joined batch"):
+        joined([make_attack("square", 0.1, torch.Generator())], [2])
+
+
+def test_cells_run_joined_get_the_statistics_they_get_alone():
+    """Two methods under PGD on the main policy, 6 episodes each, stepped in lockstep with one attack
+    call a step: returns, successes, flips and decisions equal to each cell's own `run_episodes`."""
+    planes = GoalGridBatch(1, MAIN_REWARD, size=5, max_steps=12).single_observation_space.shape[0]
+    main = RowByRow(_grid_net(0, planes))
+    deciders = [PolicyMethod("main", main), PolicyMethod("other", _grid_net(1, planes))]
+
+    def env():
+        return GoalGridBatch(6, MAIN_REWARD, size=5, max_steps=12, seed=3, autoreset=False)
+
+    def success(info, terminated):
+        return terminated & (info["event_reward"] > 0)
+
+    pgd = [make_attack("pgd", 0.3, torch.Generator().manual_seed(5)) for _ in deciders]
+    joined_stats = run_joined(deciders, [env(), env()], success, lambda x, rows: joined(pgd, rows)(main, x))
+    for d, s in zip(deciders, joined_stats):
+        attack = make_attack("pgd", 0.3, torch.Generator().manual_seed(5))
+        alone = run_episodes(d, env(), success, lambda x, a=attack: a(main, x))
+        assert np.array_equal(s.returns, alone.returns) and np.array_equal(s.success, alone.success)
+        assert (s.flips, s.decisions) == (alone.flips, alone.decisions)
+    assert joined_stats[0].flips > 0  # the attack moved the victim's own decisions
+
+
+def test_join_cells_groups_what_the_main_policy_is_attacked_on():
+    from runtime.study.evaluation import JOINED_EPISODES, EvalCell, join_cells
+
+    class Spec:
+        def __init__(self, method: str) -> None:
+            self.method = method
+
+    methods = [Spec("main"), Spec("ensemble"), Spec("kpr")]
+    cells = [EvalCell(m, a, e, t, artifact=None) for m in range(3) for a in ("none", "pgd", "square")
+             for e in (0.01, 0.02) for t in ("main", "self")]
+    jobs = join_cells(cells, methods, n_eval=JOINED_EPISODES // 2)
+    joined_jobs = [j for j in jobs if len(j) > 1]
+    # pgd at each eps: main's two cells (its self cell is its main one) and the others' target = main
+    # cells, 4 a group, in chunks of two (80 episodes)
+    assert sorted(len(j) for j in joined_jobs) == [2, 2, 2, 2]
+    assert all(c.attack == "pgd" and (c.target == "main" or c.method == 0) for j in joined_jobs for c in j)
+    assert sum(len(j) for j in jobs) == len(cells)

@@ -6,7 +6,8 @@ Every attack is called as ``attack(model, obs) -> obs_adv`` with ``model`` mappi
 observations to ``(B, |A|)`` logits. `make_attack` builds one by the name a .kpr file uses.
 """
 
-from collections.abc import Callable
+import copy
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -57,4 +58,27 @@ def make_attack(name: str, eps: float, generator: torch.Generator, settings: Att
     return ATTACKS[name](eps, generator, settings)
 
 
-__all__ = ["ATTACKS", "Attack", "AttackSettings", "FGSM", "PGD", "Jitter", "Square", "check_eps", "make_attack"]
+JOINABLE: frozenset[str] = frozenset({"fgsm", "pgd", "jitter"})
+"""The attacks whose call over several cells' observations joined in one batch is, row for row, each
+cell's own call (`joined`): per-sample losses, and FGSM draws nothing, PGD and Jitter draw per row.
+Square is not: one square position per query serves the whole batch, and it stops when the whole
+batch is fooled."""
+
+
+def joined(attacks: Sequence[Attack], rows: Sequence[int]) -> Attack:
+    """One call standing for the calls of several cells' attacks (the same attack, eps and settings,
+    each with its own generator) on their observations concatenated, ``rows[k]`` of them from cell ``k``
+    (0: a cell with no episode left, which draws nothing): cell ``k``'s rows of the result are what
+    ``attacks[k]`` returns on its rows alone, given a victim whose outputs do not depend on the batch
+    (a network in eval mode). Only for the `JOINABLE` attacks."""
+    first = attacks[0]
+    if isinstance(first, FGSM):
+        return first
+    if not isinstance(first, PGD):
+        raise TypeError(f"{first!r} cannot be called on a joined batch")
+    call = copy.copy(first)
+    call.parts = tuple((a.generator, n) for a, n in zip(attacks, rows) if n > 0)  # type: ignore[attr-defined]
+    return call
+
+
+__all__ = ["JOINABLE", "joined", "ATTACKS", "Attack", "AttackSettings", "FGSM", "PGD", "Jitter", "Square", "check_eps", "make_attack"]

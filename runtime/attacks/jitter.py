@@ -37,7 +37,7 @@ class Jitter(PGD):
     def loss(self, logits: Tensor, labels: Tensor, x: Tensor, x0: Tensor) -> Tensor:
         z_hat = F.softmax(self.scale * logits / logits.abs().amax(dim=1, keepdim=True).clamp_min(1e-12), dim=1)
         if self.std:
-            noise = torch.randn(z_hat.shape, generator=self.generator, dtype=z_hat.dtype, device=self.generator.device).to(z_hat.device)
+            noise = self.random(tuple(z_hat.shape), z_hat.dtype, z_hat.device, normal=True)
             z_hat = z_hat + self.std * noise
         loss = ((z_hat - F.one_hot(labels, logits.shape[1]).to(z_hat.dtype)) ** 2).mean(dim=1)
         norm = (x - x0).flatten(1).abs().amax(dim=1)

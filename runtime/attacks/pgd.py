@@ -41,6 +41,16 @@ class PGD:
         self.steps = steps
         self.random_start = random_start
         self.generator = generator if generator is not None else torch.Generator().manual_seed(0)
+        self.parts: tuple[tuple[torch.Generator, int], ...] | None = None
+        """Set by `runtime.attacks.joined`: the batch is several cells' rows, (generator, rows) each."""
+
+    def random(self, shape: tuple[int, ...], dtype: torch.dtype, device: torch.device, normal: bool = False) -> Tensor:
+        """Uniform [0, 1) (or standard normal) draws of ``shape`` (B, ...) on ``device``: from the attack's
+        generator; for a batch joined from several cells (`runtime.attacks.joined`), each cell's rows from
+        that cell's own generator, the very draws the cell makes when attacked alone."""
+        draw = torch.randn if normal else torch.rand
+        parts = self.parts if self.parts is not None else ((self.generator, shape[0]),)
+        return torch.cat([draw((n, *shape[1:]), generator=g, dtype=dtype, device=g.device) for g, n in parts]).to(device)
 
     def loss(self, logits: Tensor, labels: Tensor, x: Tensor, x0: Tensor) -> Tensor:
         """The per-sample objective ascended, ``(B,)``: PGD's is the cross-entropy against ``labels``."""
@@ -54,7 +64,7 @@ class PGD:
                 labels = model(x0).argmax(dim=1)
         x = x0.clone()
         if self.random_start:
-            noise = torch.rand(x0.shape, generator=self.generator, dtype=x0.dtype, device=self.generator.device).to(x0.device)
+            noise = self.random(tuple(x0.shape), x0.dtype, x0.device)
             x = (x0 + (2 * noise - 1) * self.eps).clamp_(0.0, 1.0)
         for _ in range(self.steps):
             x.requires_grad_(True)

@@ -1,5 +1,13 @@
 """Stage 5: every method benign and under every attack, eps and target, on the same seeded episodes;
-one cell per job in parallel processes, each cell's result stored as soon as it is done.
+jobs in parallel processes, each cell's result stored as soon as its job is done.
+
+A job is one cell, or several cells joined (`join_cells`): the cells of one attack and eps whose
+perturbation is computed on the main policy (``target = main``, every method; and the main policy's
+own cells), for the attacks that allow it (`runtime.attacks.JOINABLE`), up to `JOINED_EPISODES`
+episodes. Their episodes step in lockstep and the attack runs once on all their live observations
+(`runtime.evaluate.run_joined`): measured on a 2-core CPU, a Nature CNN's forward+backward costs 1.97
+ms a sample at batch 20, 1.27 at 80 and 0.76 at 160 (`benchmarks.bench_eval`). Each cell's numbers
+are those it gets alone (the same draws, the same victim rows), so its key does not change.
 
 A cell's key holds everything its numbers depend on: the method's key, the main policy's (the
 victim under ``target = main``), the attack with its own settings (`AttackSettings.of`), eps, the
@@ -16,9 +24,9 @@ from dataclasses import dataclass
 import torch
 
 from kprlang import ir
-from runtime.attacks import AttackSettings, make_attack
+from runtime.attacks import JOINABLE, AttackSettings, joined, make_attack
 from runtime.envs import EnvAdapter
-from runtime.evaluate import RandomDecider, run_episodes
+from runtime.evaluate import RandomDecider, run_episodes, run_joined
 from runtime.logs import Progress
 from runtime.parallel import run_parallel, worker_context
 from runtime.results import Row
@@ -53,21 +61,49 @@ class EvalContext:
     attacks: AttackSettings
 
 
-def _evaluate(cell: EvalCell) -> dict:
-    """Worker: run the evaluation episodes of one cell."""
+JOINED_EPISODES = 80
+"""The most episodes one joined job steps together: past it a CPU pass gains little more per sample and
+a worker holds that many emulators (bench_eval at batch 160: FGSM slower than at 80)."""
+
+
+def _evaluate(job: tuple[EvalCell, ...]) -> list[dict]:
+    """Worker: run the evaluation episodes of the job's cells (one, or several joined: `join_cells`)."""
     ctx: EvalContext = worker_context()
-    decider = ctx.methods[cell.method].decider
+    deciders = [ctx.methods[cell.method].decider for cell in job]
+    first = job[0]
     perturb = None
-    if cell.attack != "none":
-        victim = ctx.main if cell.target == "main" else decider.logits
-        attacker = make_attack(cell.attack, cell.eps, torch.Generator(device=ctx.device).manual_seed(
-            derive_seed(ctx.seed, cell.attack, cell.eps)), ctx.attacks)
-        perturb = lambda x: attacker(victim, x)  # noqa: E731
-    env = ctx.adapter.make(ctx.reward, ctx.n_eval, ctx.eval_seed, autoreset=False)
-    s = run_episodes(decider, env, ctx.adapter.success, perturb, ctx.device, ctx.adapter.failures)
-    return {"mean": s.mean, "stderr": s.stderr, "success": float(s.success.mean()), "flip_rate": s.flip_rate,
-            "failures": {name: float(s.failures[name].mean()) if name in s.failures else 0.0
-                         for name in ctx.adapter.failure_modes}}
+    if first.attack != "none":
+        attackers = [make_attack(cell.attack, cell.eps, torch.Generator(device=ctx.device).manual_seed(
+            derive_seed(ctx.seed, cell.attack, cell.eps)), ctx.attacks) for cell in job]
+        if len(job) == 1:
+            victim = ctx.main if first.target == "main" else deciders[0].logits
+            perturb = lambda x, rows: attackers[0](victim, x)  # noqa: E731
+        else:  # joined: every cell's victim is the main policy
+            perturb = lambda x, rows: joined(attackers, rows)(ctx.main, x)  # noqa: E731
+    envs = [ctx.adapter.make(ctx.reward, ctx.n_eval, ctx.eval_seed, autoreset=False) for _ in job]
+    out = []
+    for s in run_joined(deciders, envs, ctx.adapter.success, perturb, ctx.device, ctx.adapter.failures):
+        out.append({"mean": s.mean, "stderr": s.stderr, "success": float(s.success.mean()), "flip_rate": s.flip_rate,
+                    "failures": {name: float(s.failures[name].mean()) if name in s.failures else 0.0
+                                 for name in ctx.adapter.failure_modes}})
+    return out
+
+
+def join_cells(cells: list[EvalCell], methods: list[MethodSpec], n_eval: int) -> list[tuple[EvalCell, ...]]:
+    """The jobs of ``cells``: those attacked on the main policy by a `JOINABLE` attack grouped by
+    (attack, eps) in chunks of at most `JOINED_EPISODES` episodes, every other cell a job of its own."""
+    groups: dict[tuple[str, float], list[EvalCell]] = {}
+    jobs: list[tuple[EvalCell, ...]] = []
+    for cell in cells:
+        on_main = cell.target == "main" or methods[cell.method].method == "main"
+        if cell.attack in JOINABLE and on_main:
+            groups.setdefault((cell.attack, cell.eps), []).append(cell)
+        else:
+            jobs.append((cell,))
+    size = max(1, JOINED_EPISODES // max(1, n_eval))
+    for group in groups.values():
+        jobs += [tuple(group[i:i + size]) for i in range(0, len(group), size)]
+    return jobs
 
 
 def _read(path) -> dict:
@@ -120,16 +156,18 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
             todo.setdefault(cell.artifact.path, cell)
 
     with Progress(len(todo), "evaluating", plan.progress) as progress:
-        def evaluated(cell: EvalCell, result: dict) -> None:
-            cell.artifact.publish(json.dumps(result).encode())
-            stats[cell.artifact.path] = result
-            progress.update(f"{methods[cell.method].decider.name} {cell.attack} {cell.eps:g} {cell.target or ''}".strip())
+        def evaluated(job: tuple[EvalCell, ...], results: list[dict]) -> None:
+            for cell, result in zip(job, results):
+                cell.artifact.publish(json.dumps(result).encode())
+                stats[cell.artifact.path] = result
+                progress.update(f"{methods[cell.method].decider.name} {cell.attack} {cell.eps:g} {cell.target or ''}".strip())
 
         context = EvalContext(methods=methods, main=methods[0].decider.net, adapter=plan.adapter,
                               reward=program.main.reward, n_eval=plan.n_eval, eval_seed=eval_seed, seed=plan.seed,
                               device=plan.device, attacks=plan.budget.attacks)
         # Cheapest first (an attacked target = self cell of a fused method queries every member's network).
-        order = sorted(todo.values(), key=lambda c: (plan.budget.attacks.forwards(c.attack), c.target == "self"))
+        jobs = join_cells(list(todo.values()), methods, plan.n_eval)
+        order = sorted(jobs, key=lambda j: (plan.budget.attacks.forwards(j[0].attack), j[0].target == "self"))
         run_parallel(_evaluate, order, plan.budget.train_workers if plan.device == "cpu" else 1,
                      evaluated, context, plan.import_paths, plan.executor)
 
