@@ -94,14 +94,14 @@ class _Checker:
         self.formula_names: dict[str, Iterable[str]] = {}
         """Every formula name a rule set declares, including those with errors (for subsets)."""
         self.logic_left = FILE_BUDGET
+        """What the per-formula logic lints may still spend (bit operations)."""
         self.suggest_left = SUGGESTION_BUDGET
         self.runnable = registry.runnable_envs()
         self.suggested: dict[tuple[str, str, int], str] = {}
         self.by_name: dict[str, dict[str, ir.Formula]] = {}
+        """A rule set's formulas by name, built once (subsets of it look them up)."""
         self.broken_events: set[str] = set()
         """Events a declared env declares with an error: their uses are not reported as unknown."""
-        """A rule set's formulas by name, built once (subsets of it look them up)."""
-        """What the per-formula logic lints may still spend (bit operations)."""
 
     # ---- reporting ---------------------------------------------------------------------------
 

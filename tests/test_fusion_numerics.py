@@ -12,7 +12,7 @@ from torch.nn import functional as F
 
 from kprlang.ast import Op, Span, Var
 from kprlang.lower import to_graph
-from runtime.fusion.gcn import DenseGCNConv
+from runtime.fusion.gcn import NormalisedGCNConv
 from runtime.fusion.gmt import GraphMultisetPooling, MultiheadAttentionBlock
 from runtime.fusion.graphs import KIND_OP, KIND_PAD, KIND_STATE, KIND_TASK, drop_state_node, pack_graphs
 from runtime.fusion.kpr import KPRNet, fusion_loss
@@ -61,7 +61,7 @@ def test_gcn_matches_hand_computed_path_graph() -> None:
     packed = pack_graphs([path_graph()], ["TM", "T1", "T2", "T3"])
     torch.testing.assert_close(packed.adj[0], a_hat)
 
-    conv = DenseGCNConv(2, 1)
+    conv = NormalisedGCNConv(2, 1)
     with torch.no_grad():
         conv.weight.copy_(torch.tensor([[1.0], [2.0]]))
         conv.bias.fill_(0.5)
@@ -82,7 +82,7 @@ def test_gcn_padding_stays_zero_and_is_ignored() -> None:
     small = formula_graph(("implies", "TM", "T1"))
     big = formula_graph(("implies", "TM", ("and", "T1", "T2", "T3")))
     packed = pack_graphs([small, big], ["TM", "T1", "T2", "T3"])
-    conv = DenseGCNConv(5, 7)
+    conv = NormalisedGCNConv(5, 7)
     with torch.no_grad():
         conv.bias.uniform_(1.0, 2.0)
     x = torch.randn(3, 2, packed.num_nodes, 5)
@@ -104,7 +104,7 @@ def test_gcn_matches_torch_geometric() -> None:
     reference = tg.GCNConv(6, 4)
     with torch.no_grad():
         reference.bias.uniform_(-1.0, 1.0)
-    ours = DenseGCNConv(6, 4)
+    ours = NormalisedGCNConv(6, 4)
     with torch.no_grad():
         ours.weight.copy_(reference.lin.weight.t())
         ours.bias.copy_(reference.bias)

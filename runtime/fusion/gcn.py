@@ -8,7 +8,7 @@ import torch
 from torch import Tensor, nn
 
 
-class DenseGCNConv(nn.Module):
+class NormalisedGCNConv(nn.Module):
     """The GCN layer of Kipf & Welling (2017), eq. 4 of the paper, on dense padded graphs:
 
     .. math::
@@ -16,7 +16,8 @@ class DenseGCNConv(nn.Module):
 
     i.e. :math:`x'_v = \\sum_{u \\in \\mathcal{N}(v) \\cup \\{v\\}} \\frac{1}{\\sqrt{D(v)}\\sqrt{D(u)}} W^\\top x_u`.
 
-    Unlike `torch_geometric.nn.DenseGCNConv`, the adjacency is taken already normalised (it is fixed
+    Unlike PyG's `torch_geometric.nn.DenseGCNConv` (whose name this class does not take, its contract
+    being another), the adjacency is taken already normalised (it is fixed
     per formula, see `runtime.fusion.graphs.pack_graphs`), so nothing is recomputed per call. The
     weight has the layout of PyG's dense layers, ``(in_channels, out_channels)``; PyG's `GCNConv`
     stores its transpose in ``lin.weight``.

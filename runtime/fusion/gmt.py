@@ -18,7 +18,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from runtime.fusion.gcn import DenseGCNConv
+from runtime.fusion.gcn import NormalisedGCNConv
 
 
 class MultiheadAttentionBlock(nn.Module):
@@ -95,18 +95,18 @@ class GraphAttentionPooling(nn.Module):
     .. math::
         h_k(X) = \\mathrm{MAB}\\big(Z, \\; \\hat{A} X W^K + b^K, \\; \\hat{A} X W^V + b^V\\big).
 
-    :math:`g^K` and :math:`g^V` are held as one `DenseGCNConv` of width ``2d`` whose output halves are
+    :math:`g^K` and :math:`g^V` are held as one `NormalisedGCNConv` of width ``2d`` whose output halves are
     the keys and the values (the same two layers, propagating :math:`\\hat{A} X` once).
 
     Shapes:
-        x: ``(*, N, d)``; adj: ``(*, N, N)`` broadcastable (normalised, see `DenseGCNConv`);
+        x: ``(*, N, d)``; adj: ``(*, N, N)`` broadcastable (normalised, see `NormalisedGCNConv`);
         mask: ``(*, N)`` bool or None; output: ``(*, k, d)``.
     """
 
     def __init__(self, dim: int, num_seeds: int, heads: int, layer_norm: bool = False) -> None:
         super().__init__()
         self.seeds = nn.Parameter(torch.empty(num_seeds, dim))
-        self.gcn_kv = DenseGCNConv(dim, 2 * dim)
+        self.gcn_kv = NormalisedGCNConv(dim, 2 * dim)
         self.mab = MultiheadAttentionBlock(dim, heads, layer_norm)
         self.reset_parameters()
 

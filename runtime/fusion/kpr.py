@@ -9,7 +9,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from runtime.fusion.gcn import DenseGCNConv
+from runtime.fusion.gcn import NormalisedGCNConv
 from runtime.fusion.gmt import GraphMultisetPooling
 from runtime.fusion.graphs import KIND_OP, KIND_STATE, KIND_TASK, OPERATORS, GraphBatch, drop_state_node, pack_graphs
 
@@ -34,7 +34,7 @@ class KPRNet(nn.Module):
       ``use_state_node=False`` the state node is removed from every graph before packing (so the
       normalisation of eq. 4 is that of the smaller graph) and ``z`` is ignored.
 
-    Then three `DenseGCNConv` layers (eq. 4, widths ``hidden``) with ReLU, `GraphMultisetPooling`
+    Then three `NormalisedGCNConv` layers (eq. 4, widths ``hidden``) with ReLU, `GraphMultisetPooling`
     (eq. 3, 5, 6) to one vector per graph, and ``Linear(d, 64) -> ReLU -> Linear(64, |A|)`` to logits.
     All formulas are padded to one size and batched with the states: one batched matmul per layer.
 
@@ -115,7 +115,7 @@ class KPRNet(nn.Module):
             self.main_embedding = nn.Parameter(torch.empty(1, in_channels))
             self.state_proj = nn.Linear(latent_dim, in_channels) if use_state_node else None
             widths = (in_channels, *hidden)
-            self.convs = nn.ModuleList(DenseGCNConv(widths[i], widths[i + 1]) for i in range(3))
+            self.convs = nn.ModuleList(NormalisedGCNConv(widths[i], widths[i + 1]) for i in range(3))
             self.pool = GraphMultisetPooling(hidden[-1], seeds_k, heads)
             self.head = nn.Sequential(nn.Linear(hidden[-1], 64), nn.ReLU(), nn.Linear(64, n_actions))
             self.reset_parameters()
