@@ -48,7 +48,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     program = compile_file(ROOT / "knowledge" / "foodcourt.kpr").program
-    plan = make_plan(program, "/tmp/bench_foodcourt", args.budget, args.seed, "cpu", None, False)
+    plan = make_plan(program, out="/tmp/bench_foodcourt", budget=args.budget, seed=args.seed)
     job = train_job(plan, program.main)
     adapter, config, bc = plan.adapter, job.config, job.bc
     make_env = lambda n, rng: adapter.make(job.reward, n, rng)  # noqa: E731

@@ -26,7 +26,7 @@ from kprlang import compile_file
 from runtime.envs import MAIN_REWARD, GoalGridAdapter
 from runtime.learn.adversarial import AdversarialConfig, UnionAdversary
 from runtime.learn.dqn import train_dqn
-from runtime.parallel import _init
+from runtime.parallel import init_worker
 from runtime.study import evaluation as ev
 from runtime.study.data import collect, fit_state_encoder
 from runtime.study.models import build_methods
@@ -66,7 +66,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     program = compile_file(str(KPR_FILE)).program
-    plan = make_plan(program, args.run, args.budget, None, "cpu", args.episodes, False)
+    plan = make_plan(program, out=args.run, budget=args.budget, episodes=args.episodes)
     b, workers = plan.budget, plan.budget.train_workers
     print(f"budget {b.name}: {plan.n_eval} episodes per cell, {workers} workers, one torch thread per process")
 
@@ -85,7 +85,7 @@ def main() -> None:
     encoder = fit_state_encoder(plan, data)
     methods, _ = build_methods(plan, policies, data, encoder)
     print(f"policies and fusion models ready in {time.perf_counter() - t0:.1f} s (reused where stored)")
-    _init(ev.EvalContext(methods=methods, main=methods[0].decider.net, adapter=plan.adapter,
+    init_worker(ev.EvalContext(methods=methods, main=methods[0].decider.net, adapter=plan.adapter,
                          reward=program.main.reward, n_eval=plan.n_eval, eval_seed=plan.seed_of("eval"),
                          seed=plan.seed, device="cpu", attacks=b.attacks), [])
     exp = plan.exp

@@ -79,7 +79,7 @@ def smoke_study(path: Path, device: str, out: Path) -> dict[str, Any]:
 def same_computation(path: Path, run_dir: Path, device: str, episodes: int) -> dict[str, Any]:
     """Step 2: the run's main policy on the CPU and on ``device``, on the same episodes and attack draws."""
     program = compile_file(path).program
-    plan = make_plan(program, run_dir, "smoke", None, "cpu", None, False)
+    plan = make_plan(program, out=run_dir, budget="smoke")
     adapter, reward, eps = plan.adapter, program.main.reward, program.experiment.eps
     figures: dict[str, Any] = {}
     policies = {d: load_policy(run_dir, "main", device=d) for d in ("cpu", device)}

@@ -66,7 +66,7 @@ def check(args: argparse.Namespace) -> None:
     seed = policy.seed
     results = Results.model_validate_json((args.run_dir / "results.json").read_text())
     program = compile_file(results.source.program).program
-    plan = make_plan(program, args.run_dir, results.budget, None, "cpu", args.episodes, False, (seed,))
+    plan = make_plan(program, out=args.run_dir, budget=results.budget, episodes=args.episodes, seeds=(seed,))
     decider = policy.decider
     victims = {"self": decider.logits, "main": load_policy(args.run_dir, "main", seed=seed).decider.logits}
     if any(ref.method == "ensemble" for ref in refs):

@@ -43,34 +43,14 @@ from kprlang.compiler import compile_file
 from runtime.budgets import Budget
 from runtime.envs import EnvAdapter, storage_high, to_unit_float, unit_float
 from runtime.evaluate import Decider
-from runtime.policies import CheckpointError, freeze, load_into, read_checkpoint
+from runtime.errors import CheckpointError, DamagedArtifactError, MissingArtifactError, RunDirError, RunError, UnknownPolicyError
+from runtime.policies import freeze, load_into, read_checkpoint
 from runtime.results import Results, RunSource
-from runtime.store import Artifact, DamagedArtifactError, stable_hash
+from runtime.store import Artifact, stable_hash
 from runtime.study.data import fusion_data_key, state_encoder_model
 from runtime.study.models import MethodSpec, assemble_methods
-from runtime.study.plan import RunError, StudyPlan, make_plan
+from runtime.study.plan import StudyPlan, make_plan
 from runtime.study.policies import TrainJob, train_policies
-
-
-class RunDirError(Exception):
-    """A run directory that cannot give the policy asked for; the message says why and what to do."""
-
-
-class MissingArtifactError(RunDirError):
-    """An artifact the policy needs is not in the run directory, or cannot be read back."""
-
-    def __init__(self, path: Path, message: str) -> None:
-        super().__init__(message)
-        self.path = path
-        """The file that is missing or unreadable."""
-
-
-class UnknownPolicyError(RunDirError, LookupError):
-    """No such method, level, draw or seed in the run; the message (and ``valid``) lists what there is."""
-
-    def __init__(self, message: str, valid: Sequence[str]) -> None:
-        super().__init__(message)
-        self.valid = tuple(valid)
 
 
 @dataclass(frozen=True)
@@ -247,7 +227,7 @@ def load_policy(run_dir: str | Path, method: str = "kpr", level: str | None = No
         seeds = [str(s) for s in results.seeds]
         raise UnknownPolicyError(f"seed {seed} is not in this run; its seeds are {', '.join(seeds)}", seeds)
     try:
-        plan = make_plan(prog, run_dir, budget or results.budget, None, "cpu", results.episodes, False, results.seeds)
+        plan = make_plan(prog, out=run_dir, budget=budget or results.budget, episodes=results.episodes, seeds=results.seeds)
     except RunError as e:
         raise RunDirError(f"{program}: {e}") from None
     except KeyError:

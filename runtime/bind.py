@@ -1,7 +1,8 @@
 """Resolve every task's policy source into a network that maps observations to action logits.
 
 * ``train(learner, ...)``: the checkpoint its training job wrote (`runtime.study.policies`, keyed by
-  everything the weights depend on: env, reward, learner, hyper-parameters, seed);
+  everything the weights depend on: env, reward, learner, hyper-parameters, seed), loaded by
+  `load_trained`; every other source by `bind`:
 * ``checkpoint("path")`` / ``checkpoint("path", arch = NAME)``: the file read by its content
   (`runtime.ecosystem.load_policy_file`): our checkpoint, a Stable-Baselines3 zip, or a bare state dict
   of the named architecture (CleanRL's), loaded without running pickled code and checked to fit the env
@@ -16,7 +17,9 @@
   (`runtime.ecosystem.make_module`); the ``nn.Module`` it returns maps ``(B, *obs_shape)`` float32 in
   [0, 1] to ``(B, |A|)`` logits, and attacks differentiate through it.
 
-Every failure is a `BindError` that names the task and its position in the .kpr file. Every call of a
+Every failure is a `BindError` (`runtime.errors`, a `RunError`) that names the task and its position in
+the .kpr file; where it comes from a checkpoint's, a module's or a rule's own failure, that error is its
+``__cause__``. Every call of a
 rule's or a module's code (its import, the factory, each batch it is called on) runs under the run's time
 limit (`runtime.usercode`, ``kprc run --call-timeout``); one that runs past it is a `BindError` while
 binding, a `RuleError` later.
@@ -29,7 +32,7 @@ import importlib
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
 import numpy as np
 import torch
@@ -37,17 +40,11 @@ from gymnasium import spaces
 from torch import nn
 
 from kprlang import ir
-from runtime.ecosystem import ModuleError, load_policy_file, make_module, module_digest
-from runtime.policies import CheckpointError, freeze, load_checkpoint
+from runtime.ecosystem import load_policy_file, make_module, module_digest
+from runtime.errors import BindError, CheckpointError, ModuleError, RuleError
+from runtime.policies import freeze, load_checkpoint
 from runtime.store import stable_hash
 from runtime.usercode import DEFAULT_CALL_TIMEOUT, CallTimeout, call_limited, timed_out
-
-if TYPE_CHECKING:
-    from runtime.study.policies import TrainJob
-
-
-class BindError(Exception):
-    """A policy source that cannot be resolved; the message names the task and the file position."""
 
 
 def where(program: ir.Program, span) -> str:
@@ -77,12 +74,6 @@ class BoundPolicy:
     @property
     def differentiable(self) -> bool:
         return self.source != "rule"
-
-
-class RuleError(Exception):
-    """A rule-based policy that failed or returned something that is not action probabilities, or a rule
-    or module policy whose call ran past the time limit, on any call of the run; the message names the
-    task, its position in the .kpr file and the rule or module."""
 
 
 class RulePolicy(nn.Module):
@@ -202,12 +193,13 @@ def _source_digest(module: str) -> str | None:
     return hashlib.sha256(path.read_bytes()).hexdigest() if path is not None and path.is_file() else None
 
 
-def bind(program: ir.Program, task: ir.Task, job: TrainJob | None, probe: np.ndarray,
-         space: spaces.Box | None = None, call_timeout: float | None = DEFAULT_CALL_TIMEOUT) -> BoundPolicy:
-    """The resolved policy of ``task`` (its training ``job`` must have run), checked on ``probe``
-    observations ``(B, *obs_shape)`` float32 in [0, 1]. ``space``: the env's observation space, for a
-    checkpoint in another library's format (default: `observation_space`). ``call_timeout``: the seconds
-    each call of a rule's or a module's code may take (None or 0: no limit)."""
+def bind(program: ir.Program, task: ir.Task, probe: np.ndarray, space: spaces.Box | None = None,
+         call_timeout: float | None = DEFAULT_CALL_TIMEOUT) -> BoundPolicy:
+    """The resolved policy of ``task``, whose source is a checkpoint, a rule or a module (a
+    ``train(...)`` policy is `load_trained`'s), checked on ``probe`` observations ``(B, *obs_shape)``
+    float32 in [0, 1]. ``space``: the env's observation space, for a checkpoint in another library's
+    format (default: `observation_space`). ``call_timeout``: the seconds each call of a rule's or a
+    module's code may take (None or 0: no limit)."""
     src = task.policy
     at = f"{where(program, task.span)}: task {task.name}"
     n_actions = program.env.n_actions
@@ -216,8 +208,8 @@ def bind(program: ir.Program, task: ir.Task, job: TrainJob | None, probe: np.nda
         net = RulePolicy(fn, n_actions, f"{at}: rule '{src.module}:{src.function}'", call_timeout)
         try:
             net.probabilities(probe.copy())
-        except RuleError as e:
-            raise BindError(str(e)) from None
+        except RuleError as e:  # while binding, a BindError; the rule's own failure is its cause
+            raise BindError(str(e)) from e
         return BoundPolicy(task.name, net, "rule", stable_hash(["rule", src.module, src.function,
                                                                _source_digest(src.module)]),
                            origin={"source": "rule", "ref": f"{src.module}:{src.function}"})
@@ -227,7 +219,7 @@ def bind(program: ir.Program, task: ir.Task, job: TrainJob | None, probe: np.nda
         try:
             net = make_module(fn, ref, tuple(probe.shape[1:]), n_actions, probe, call_timeout)
         except ModuleError as e:
-            raise BindError(f"{at}: {e}") from None
+            raise BindError(f"{at}: {e}") from e
         return BoundPolicy(task.name, LimitedModule(net, f"{at}: module '{ref}'", call_timeout), "module",
                            stable_hash(["module", module_digest(ref, net)]), origin={"source": "module", "ref": ref})
     if isinstance(src, ir.CheckpointSource):
@@ -236,17 +228,25 @@ def bind(program: ir.Program, task: ir.Task, job: TrainJob | None, probe: np.nda
             loaded = load_policy_file(path, space or observation_space(program, probe), n_actions, src.arch,
                                       native_observation_space(program))
         except CheckpointError as e:
-            raise BindError(f"{at}: {e} (env {program.env.name})") from None
+            raise BindError(f"{at}: {e} (env {program.env.name})") from e
         freeze(loaded.net)
         digest = hashlib.sha256(path.read_bytes()).hexdigest()
         key = stable_hash(["checkpoint", digest] if src.arch is None else ["checkpoint", digest, src.arch])
         return BoundPolicy(task.name, loaded.net, "checkpoint", key, loaded.spec, loaded.meta,
                            origin={"source": "checkpoint", "path": str(Path(path).resolve()), "sha256": digest})
-    path = job.artifact.path
+    raise TypeError(f"{at}: a train(...) policy is loaded from its checkpoint by load_trained, not bound")
+
+
+def load_trained(program: ir.Program, task: ir.Task, checkpoint: Path, curve: Path | None, probe: np.ndarray
+                 ) -> BoundPolicy:
+    """The policy a training job wrote to ``checkpoint`` for ``task``, checked to fit the env (``probe``
+    as for `bind`), with its training ``curve`` (a metrics CSV) where there is one; its key is the
+    checkpoint's file stem (the job's key)."""
+    at = f"{where(program, task.span)}: task {task.name}"
     try:
-        net, spec, meta = load_checkpoint(path, in_shape=list(probe.shape[1:]), n_actions=n_actions)
+        net, spec, meta = load_checkpoint(checkpoint, in_shape=list(probe.shape[1:]), n_actions=program.env.n_actions)
     except CheckpointError as e:
-        raise BindError(f"{at}: {e} (env {program.env.name})") from None
+        raise BindError(f"{at}: {e} (env {program.env.name})") from e
     freeze(net)
-    curve = job.curve_path if job.curve_path.is_file() else None
-    return BoundPolicy(task.name, net, "train", path.stem, spec, meta, curve)
+    return BoundPolicy(task.name, net, "train", checkpoint.stem, spec, meta,
+                       curve if curve is not None and curve.is_file() else None)

@@ -25,15 +25,25 @@ def cmd_run(args: argparse.Namespace) -> int:
     for d in result.warnings:
         print(render_text(d, result.source, color=use_color(sys.stderr)), file=sys.stderr)
     try:
-        from runtime.study import Executor, RunError, run_study  # the torch import happens here
+        from runtime.study import RunError, run_study  # the torch import happens here
     except ImportError as e:
         print(f"kprc run: the runtime's dependencies are not installed ({e}); install them with "
               "`pip install 'kprlang[run]'`", file=sys.stderr)
         return 2
+    if args.executor == "ray":
+        try:
+            from runtime.ray_executor import RayCluster  # Ray is imported only by a run that asks for it
+        except ImportError:
+            print("kprc run: --executor ray: Ray is not installed; install it with `pip install 'kprlang[ray]'`",
+                  file=sys.stderr)
+            return 2
+        executor = RayCluster(address=args.ray_address)
+    else:
+        from runtime.local_pool import LOCAL as executor
     try:
         results = run_study(result.program, out=args.out, budget=args.budget, seed=args.seed, device=args.device,
                   episodes=args.episodes, progress=not args.no_progress, seeds=args.seeds,
-                  executor=Executor(kind=args.executor, address=args.ray_address), call_timeout=args.call_timeout)
+                  executor=executor, call_timeout=args.call_timeout)
     except RunError as e:
         print(f"kprc run: {e}", file=sys.stderr)
         return 1

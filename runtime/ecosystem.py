@@ -44,7 +44,8 @@ from torch import nn
 from kprlang import registry
 from runtime.envs.base import storage_high
 from runtime.envs.user import unit_box_affine
-from runtime.policies import (CheckpointError, check_tensors, freeze, is_checkpoint_payload, network_from_payload,
+from runtime.errors import CheckpointError, ModuleError
+from runtime.policies import (check_tensors, freeze, is_checkpoint_payload, network_from_payload,
                               read_torch_file)
 from runtime.usercode import CallTimeout, call_limited, timed_out
 
@@ -62,11 +63,6 @@ largest float32 below 1 (the logistic of any x above about 16.6 is stored as 1.0
 MAX_RATIO = 20
 """A compressed member may unpack to at most this many times its stored size (+ 1 MiB): weights barely
 compress, JSON about 5x; more is a crafted archive (a zip bomb). SB3 itself stores members uncompressed."""
-
-
-class ModuleError(Exception):
-    """A ``module(...)`` factory that fails, returns something that is not a fitting ``nn.Module``, or
-    whose output is not differentiable logits; the message names the factory."""
 
 
 @dataclass

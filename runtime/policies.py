@@ -30,10 +30,7 @@ from torch import nn
 
 from kprlang.files import write_bytes_atomic
 from runtime.store import FORMAT_VERSION
-
-
-class CheckpointError(ValueError):
-    """A checkpoint file is missing, unreadable, or does not fit the network spec it carries."""
+from runtime.errors import CheckpointError
 
 
 def _dense(width: int, hidden: list, n_actions: int) -> list[nn.Module]:

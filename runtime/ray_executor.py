@@ -1,7 +1,7 @@
 """The Ray executor (``kprc run --executor ray``): every job of a batch as one Ray task on a cluster.
 
-`runtime.parallel.run_parallel` hands a batch here when the run's `Executor` is ``ray``; this module is
-the only one that imports Ray, and only then. A job runs as it does in a local worker:
+`RayCluster` is the run's `runtime.parallel.Executor` when ``kprc run --executor ray`` asks for it; this
+module is the only one that imports Ray, and only then. A job runs as it does in a local worker:
 
 * one task per job, ``num_cpus=1`` (and the executor's ``gpus_per_job`` when the study's device is
   cuda), set up by `runtime.parallel.init_worker` (one torch thread, the import paths on ``sys.path``);
@@ -19,6 +19,7 @@ The run log gets a line per job naming the artifact it made and the node that ra
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import pickle
 import socket
@@ -27,12 +28,16 @@ from typing import Any, Callable, Sequence, TypeVar
 
 import ray
 
-from runtime.envs.base import RunError
+from runtime.errors import RunError
 from runtime.logs import log
-from runtime.parallel import Executor, init_worker, worker_context
+from runtime.parallel import init_worker, worker_context
 
 J = TypeVar("J")
 R = TypeVar("R")
+
+RAY_GPU_SHARE = 0.25
+"""The GPU share a task asks for when the study's device is cuda: a learner of this runtime's networks
+uses a fraction of a GPU, so four jobs share one."""
 
 MAX_RETRIES = 3
 """Times a job is retried after losing its worker process (a job's own exception is never retried)."""
@@ -63,44 +68,58 @@ def _label(job: object) -> str:
     return artifact.path.name if artifact is not None else repr(job)
 
 
-def connect(executor: Executor) -> None:
+def connect(address: str | None) -> None:
     """Join the executor's cluster (start a local one when it names none), once per process; the run log
     gets the cluster's size and, when Ray serves one, the dashboard's address."""
     if ray.is_initialized():
         return
     try:
-        info = ray.init(address=executor.address)
+        info = ray.init(address=address)
     except (ConnectionError, RuntimeError, ValueError) as e:
-        raise RunError(f"--ray-address {executor.address}: cannot join the Ray cluster: {e}") from None
+        raise RunError(f"--ray-address {address}: cannot join the Ray cluster: {e}") from None
     resources = ray.cluster_resources()
     log.info("Ray: %d node(s), %g CPUs, %g GPUs%s", len([n for n in ray.nodes() if n["Alive"]]),
              resources.get("CPU", 0), resources.get("GPU", 0),
              f", dashboard http://{info.dashboard_url}" if info.dashboard_url else "")
 
 
-def run_on_ray(fn: Callable[[J], R], jobs: Sequence[J], on_done: Callable[[J, R], None], context: Any,
-               import_paths: Sequence[str], executor: Executor) -> None:
-    """`runtime.parallel.run_parallel` on the executor's Ray cluster: one task per job, each result to
-    ``on_done`` as it finishes; what is still pending when one fails (or the driver is interrupted) is
-    cancelled."""
-    if not jobs:
-        return
-    connect(executor)
-    batch, shared = uuid.uuid4().hex, ray.put(pickle.dumps(context))
-    task = _run_job.options(num_gpus=executor.gpus_per_job) if executor.gpus_per_job else _run_job
-    pending = {task.remote(batch, [shared], list(import_paths), pickle.dumps((fn, job))): job for job in jobs}
-    try:
-        while pending:
-            [ready], _ = ray.wait(list(pending), num_returns=1)
-            job = pending.pop(ready)
-            try:
-                result, node = ray.get(ready)
-            except ray.exceptions.RayTaskError as e:  # the job's own exception, as a local run raises it
-                raise e.cause from e
-            except ray.exceptions.RayError as e:  # its worker or node lost more than MAX_RETRIES times
-                raise RunError(f"{_label(job)}: the Ray task failed {MAX_RETRIES + 1} times: {e}") from None
-            log.info("job %s ran on %s", _label(job), node)
-            on_done(job, result)
-    finally:
-        for ref in pending:
-            ray.cancel(ref)
+@dataclasses.dataclass(frozen=True)
+class RayCluster:
+    """`runtime.parallel.Executor` on a Ray cluster: one task per job, as many at once as the cluster
+    has CPUs."""
+
+    address: str | None = None
+    """The cluster to join (``auto``, ``ray://host:10001``, ``host:6379``); None starts a local one."""
+    gpus_per_job: float = 0.0
+    """The GPU share each task asks for (`for_device` sets it on cuda)."""
+
+    remote = True
+
+    def for_device(self, device: str) -> RayCluster:
+        return dataclasses.replace(self, gpus_per_job=RAY_GPU_SHARE) if device.startswith("cuda") else self
+
+    def run(self, fn: Callable[[J], R], jobs: Sequence[J], workers: int, on_done: Callable[[J, R], None],
+            context: Any = None, import_paths: Sequence[str] = ()) -> None:
+        """One task per job whatever ``workers``, each result to ``on_done`` as it finishes; what is
+        still pending when one fails (or the driver is interrupted) is cancelled."""
+        if not jobs:
+            return
+        connect(self.address)
+        batch, shared = uuid.uuid4().hex, ray.put(pickle.dumps(context))
+        task = _run_job.options(num_gpus=self.gpus_per_job) if self.gpus_per_job else _run_job
+        pending = {task.remote(batch, [shared], list(import_paths), pickle.dumps((fn, job))): job for job in jobs}
+        try:
+            while pending:
+                [ready], _ = ray.wait(list(pending), num_returns=1)
+                job = pending.pop(ready)
+                try:
+                    result, node = ray.get(ready)
+                except ray.exceptions.RayTaskError as e:  # the job's own exception, as a local run raises it
+                    raise e.cause from e
+                except ray.exceptions.RayError as e:  # its worker or node lost more than MAX_RETRIES times
+                    raise RunError(f"{_label(job)}: the Ray task failed {MAX_RETRIES + 1} times: {e}") from None
+                log.info("job %s ran on %s", _label(job), node)
+                on_done(job, result)
+        finally:
+            for ref in pending:
+                ray.cancel(ref)

@@ -38,6 +38,7 @@ from typing import Any, Callable, Iterator, TypeVar
 from pydantic import BaseModel
 
 from kprlang.files import write_bytes_atomic, write_text_atomic
+from runtime.errors import DamagedArtifactError
 
 FORMAT_VERSION = 2
 """Bumped whenever the layout of an artifact or what a key covers changes: every old key then misses."""
@@ -47,10 +48,6 @@ LOCK_FILE = "run.lock"
 
 log = logging.getLogger("kprc.store")
 T = TypeVar("T")
-
-
-class DamagedArtifactError(ValueError):
-    """An artifact whose bytes are not the ones published: their SHA-256 is not the one recorded."""
 
 
 def canonical(data: Any) -> Any:

@@ -69,7 +69,7 @@ def study(run):
     """The study's own methods, built the study's way (every artifact reused: nothing is trained), and its
     fusion data: their observations as the env emits them (uint8 planes), and as the study feeds them to its
     networks (`FusionData.unit`, the evaluation's conversion)."""
-    plan = make_plan(compile_file(run.parent / "api.kpr").program, run, "smoke", None, "cpu", EPISODES, False)
+    plan = make_plan(compile_file(run.parent / "api.kpr").program, out=run, budget="smoke", episodes=EPISODES)
     policies = train_policies(plan)
     data = collect(plan, policies)
     methods, _ = build_methods(plan, policies, data, fit_state_encoder(plan, data))

@@ -46,7 +46,7 @@ def test_the_keys_do_not_depend_on_how_the_kpr_path_is_spelled(tmp_path, monkeyp
     def key(spelled, cwd) -> str:
         monkeypatch.chdir(cwd)
         program = compile_file(spelled).program
-        plan = make_plan(program, tmp_path, "smoke", None, "cpu", None, False)
+        plan = make_plan(program, out=tmp_path, budget="smoke")
         return train_job(plan, program.main).artifact.path.name
 
     relative = "examples/cartpole/cartpole.kpr"
@@ -69,7 +69,7 @@ def test_a_rule_module_is_imported_from_the_kpr_files_folder_before_the_rest_of_
         '{\n    reward = 10 * reach(color=orange) - 1\n    policy = rule("shadowed_rules:act")\n}')
     program = compile_text(text, str(ours / "study.kpr")).program
     try:
-        bound = bind(program, program.tasks["T2"], None, np.zeros((2, 13, 5, 5), np.float32))
+        bound = bind(program, program.tasks["T2"], np.zeros((2, 13, 5, 5), np.float32))
         assert bound.net.probabilities(np.zeros((2, 13, 5, 5), np.float32)).argmax(axis=1).tolist() == [0, 0]
     finally:
         sys.modules.pop("shadowed_rules", None)
@@ -88,7 +88,7 @@ def test_an_edited_rule_module_gets_a_new_key(tmp_path, monkeypatch):
     def key(action: int) -> str:
         rules.write_text(f"import numpy as np\n\ndef act(obs):\n    return np.eye(4)[np.full(len(obs), {action})]\n")
         monkeypatch.delitem(sys.modules, "edited_rules", raising=False)  # a new run imports it afresh
-        return bind(program, program.tasks["T2"], None, probe).key
+        return bind(program, program.tasks["T2"], probe).key
 
     try:
         assert key(0) == key(0) != key(3)

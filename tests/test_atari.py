@@ -201,7 +201,7 @@ def test_ppo_frames_option_counts_emulator_frames_and_budgets_cap_episodes(tmp_p
     text = (ROOT / "knowledge" / "roadrunner.kpr").read_text().replace("policy = train(ppo)",
                                                                       "policy = train(ppo, frames = 40000)")
     program = compile_text(text, str(tmp_path / "roadrunner.kpr")).program
-    plan = make_plan(program, tmp_path / "run", "smoke", None, "cpu", None, False)
+    plan = make_plan(program, out=tmp_path / "run", budget="smoke")
     assert plan.budget is ATARI_BUDGETS["smoke"]
     assert plan.adapter.params["max_episode_frames"] == ATARI_BUDGETS["smoke"].env_caps["max_episode_frames"]
     job = train_job(plan, program.main)

@@ -471,7 +471,7 @@ def gradient_nets(sb3, tmp_path_factory) -> dict[str, tuple[nn.Module, torch.Ten
                                   to_unit_float(raw, space))
     _mynets(folder)
     program = _program(folder, 'module("mynets:make")')
-    out["module"] = (bind(program, program.main, None, _probe()).net, torch.from_numpy(_probe(16)))
+    out["module"] = (bind(program, program.main, _probe()).net, torch.from_numpy(_probe(16)))
     return out
 
 
@@ -517,7 +517,7 @@ def test_a_kpr_whose_tasks_recycle_sb3_cleanrl_and_module_policies_binds(goalgri
                        t6='checkpoint("agent.cleanrl_model", arch = mlp)', t3='module("mynets:make")')
     assert program.main.policy == ir.CheckpointSource(path=(tmp_path / "dqn.zip").resolve())
     assert program.tasks["T6"].policy.arch == "mlp" and program.tasks["T3"].policy.kind == "module"
-    plan = make_plan(program, tmp_path / "run", "smoke", None, "cpu", None, False)
+    plan = make_plan(program, out=tmp_path / "run", budget="smoke")
     policies = train_policies(plan)
     sources = {policies.main.source, *(p.source for p in policies.aux.values())}
     assert sources == {"checkpoint", "module"} and policies.aux["T3"].differentiable
@@ -537,9 +537,9 @@ def test_module_factories_and_their_errors_name_the_task(tmp_path):
     _mynets(tmp_path)
     probe = _probe()
     program = _program(tmp_path, 'module("mynets:make_fixed")')
-    bound = bind(program, program.main, None, probe)
+    bound = bind(program, program.main, probe)
     assert bound.source == "module" and bound.differentiable and bound.spec is None
-    again = bind(program, program.main, None, probe)
+    again = bind(program, program.main, probe)
     assert again.key == bound.key  # a seeded factory: the same weights, the same cache key
     expected = {
         "not_a_module": "returned a int, not a torch nn.Module",
@@ -552,11 +552,11 @@ def test_module_factories_and_their_errors_name_the_task(tmp_path):
     for function, message in expected.items():
         program = _program(tmp_path, f'module("mynets:{function}")')
         with pytest.raises(BindError) as e:
-            bind(program, program.main, None, probe)
+            bind(program, program.main, probe)
         assert "recycled.kpr:4:1: task TM" in str(e.value) and message in str(e.value), str(e.value)
     program = _program(tmp_path, 'module("nomodule:make")')
     with pytest.raises(BindError, match="cannot import module factory module 'nomodule'"):
-        bind(program, program.main, None, probe)
+        bind(program, program.main, probe)
 
 
 def test_a_checkpoint_that_does_not_fit_is_a_bind_error_naming_task_and_file(sb3, tmp_path):
@@ -565,7 +565,7 @@ def test_a_checkpoint_that_does_not_fit_is_a_bind_error_naming_task_and_file(sb3
     shutil.copy(sb3["dqn_mlp_cartpole"][0], tmp_path / "cartpole.zip")
     program = _program(tmp_path, 'checkpoint("cartpole.zip")')
     with pytest.raises(BindError) as e:
-        bind(program, program.main, None, _probe())
+        bind(program, program.main, _probe())
     msg = str(e.value)
     assert "recycled.kpr:4:1: task TM" in msg and "cartpole.zip takes 2 actions; the env has 4 (env goalgrid)" in msg, msg
 

@@ -61,7 +61,7 @@ experiment {{
 
 
 def _data(tmp_path: Path, mode: str):
-    plan = make_plan(_program(tmp_path, mode), tmp_path / "run", "smoke", None, "cpu", None, False)
+    plan = make_plan(_program(tmp_path, mode), out=tmp_path / "run", budget="smoke")
     policies = train_policies(plan)
     return collect(plan, policies), policies
 

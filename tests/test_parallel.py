@@ -11,7 +11,7 @@ from pathlib import Path
 
 SCRIPT = """
 import sys, time, os
-from runtime.parallel import run_parallel
+from runtime.local_pool import LOCAL
 
 def job(path):
     open(path, "w").write(str(os.getpid()))
@@ -19,7 +19,7 @@ def job(path):
 
 if __name__ == "__main__":
     folder = sys.argv[1]
-    run_parallel(job, [f"{folder}/a", f"{folder}/b"], 2, lambda j, r: None)
+    LOCAL.run(job, [f"{folder}/a", f"{folder}/b"], 2, lambda j, r: None)
 """
 
 
@@ -53,7 +53,7 @@ def test_workers_exit_when_the_parent_is_killed(tmp_path: Path):
 TENSORS = """
 import sys, threading
 import torch
-from runtime.parallel import run_parallel
+from runtime.local_pool import LOCAL
 
 def scaled(job):
     weights, factor = job
@@ -61,7 +61,7 @@ def scaled(job):
 
 if __name__ == "__main__":
     got = {}
-    run_parallel(scaled, [(torch.ones(1000), 2.0), (torch.ones(1000), 3.0)], 2, lambda j, r: got.update({j[1]: r}))
+    LOCAL.run(scaled, [(torch.ones(1000), 2.0), (torch.ones(1000), 3.0)], 2, lambda j, r: got.update({j[1]: r}))
     assert got[2.0]["w"].sum().item() == 2000.0 and got[3.0]["w"].sum().item() == 3000.0, got
     servers = [t.name for t in threading.enumerate() if "_serve" in t.name]
     print("servers:", servers)

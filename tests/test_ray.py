@@ -12,20 +12,20 @@ import pytest
 from kprlang import compile_file
 from kprlang.cli import build_parser
 from kprlang.cli import main as kprc
-from runtime.parallel import Executor, run_parallel
 from runtime.study import run_study
 
 ROOT = Path(__file__).parent.parent
-RAY = Executor(kind="ray")
 HERE = [str(Path(__file__).parent)]  # where a Ray worker imports this module's job functions from
 
 
 @pytest.fixture(scope="module")
 def cluster():
-    """One local two-CPU Ray cluster for the module (starting one costs a few seconds)."""
+    """The executor on one local two-CPU Ray cluster for the module (starting one costs a few seconds)."""
     ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'kprlang[ray]')")
+    from runtime.ray_executor import RayCluster
+
     ray.init(num_cpus=2, include_dashboard=False)
-    yield
+    yield RayCluster()
     ray.shutdown()
 
 
@@ -58,7 +58,7 @@ def test_goalgrid_smoke_study_on_ray_gives_the_local_executors_rows(cluster, tmp
     (tmp_path / "goalgrid.kpr").write_text(cut)
     program = compile_file(tmp_path / "goalgrid.kpr").program
     run_study(program, out=tmp_path / "local", budget="smoke", progress=False)
-    run_study(program, out=tmp_path / "ray", budget="smoke", progress=False, executor=RAY)
+    run_study(program, out=tmp_path / "ray", budget="smoke", progress=False, executor=cluster)
     assert json.loads((tmp_path / "ray" / "results.json").read_text())["rows"] == \
         json.loads((tmp_path / "local" / "results.json").read_text())["rows"]
     log = (tmp_path / "ray" / "run.log").read_text()
@@ -71,7 +71,7 @@ def test_goalgrid_smoke_study_on_ray_gives_the_local_executors_rows(cluster, tmp
 def test_a_job_whose_worker_is_killed_is_retried_and_the_batch_completes(cluster, tmp_path):
     jobs = [str(tmp_path / name) for name in ("a", "b", "c")]
     done: dict[str, int] = {}
-    run_parallel(_die_once, jobs, 2, done.__setitem__, import_paths=HERE, executor=RAY)
+    cluster.run(_die_once, jobs, 2, done.__setitem__, import_paths=HERE)
     assert sorted(done) == jobs
     for job in jobs:  # the retry ran in another process than the one that died
         assert done[job] != int(Path(job).read_text())
@@ -80,7 +80,7 @@ def test_a_job_whose_worker_is_killed_is_retried_and_the_batch_completes(cluster
 def test_a_jobs_own_error_reaches_the_caller_and_is_not_retried(cluster, tmp_path):
     marker = tmp_path / "attempts"
     with pytest.raises(ValueError, match="job attempts failed"):
-        run_parallel(_count_and_fail, [str(marker)], 1, lambda job, result: None, import_paths=HERE, executor=RAY)
+        cluster.run(_count_and_fail, [str(marker)], 1, lambda job, result: None, import_paths=HERE)
     assert marker.read_text() == "1"
 
 

@@ -390,7 +390,7 @@ def test_ensemble_members_never_share_the_main_tasks_seed_option(tmp_path):
 
     text = TINY.read_text().replace("- 1\n}", "- 1\n    policy = train(dqn, seed = 7)\n}", 1)
     program = compile_text(text, str(tmp_path / "seeded.kpr")).program
-    plan = make_plan(program, tmp_path / "run", "smoke", None, "cpu", None, False)
+    plan = make_plan(program, out=tmp_path / "run", budget="smoke")
     seeds = [train_job(plan, program.main, member).config.seed for member in range(5)]
     assert seeds[0] == 7 and len(set(seeds)) == 5
     assert train_job(plan, program.main, adversarial=0.02).config.seed != 7
@@ -414,7 +414,7 @@ def test_the_eps_sweep_belongs_to_the_full_and_paper_budgets(tmp_path):
     from runtime.study.plan import make_plan
 
     program = compile_file(ROOT / "knowledge" / "goalgrid.kpr").program
-    eps = {b: evaluated_eps(make_plan(program, tmp_path, b, None, "cpu", None, False)) for b in ("smoke", "cpu", "full", "paper")}
+    eps = {b: evaluated_eps(make_plan(program, out=tmp_path, budget=b)) for b in ("smoke", "cpu", "full", "paper")}
     assert eps["smoke"] == eps["cpu"] == [0.02]
     assert eps["full"] == eps["paper"] == [0.005, 0.01, 0.02, 0.05]
 
@@ -424,7 +424,7 @@ def test_study_seeds_come_from_the_command_line_the_file_or_the_budget(tmp_path)
 
     program = compile_file(ROOT / "knowledge" / "goalgrid.kpr").program
     seeds = lambda budget, seed=None, cli=None, p=program: make_plan(  # noqa: E731
-        p, tmp_path, budget, seed, "cpu", None, False, cli).seeds
+        p, out=tmp_path, budget=budget, seed=seed, seeds=cli).seeds
     assert seeds("cpu") == (0,) and seeds("full") == seeds("paper") == (0, 1, 2)
     assert seeds("full", seed=5) == (5, 6, 7) and seeds("cpu", cli=(4, 2)) == (4, 2)
     text = (ROOT / "knowledge" / "goalgrid.kpr").read_text().replace("episodes = 500", "episodes = 500\n    seeds = [3, 1]")
@@ -445,7 +445,6 @@ def test_the_long_budget_is_atari_only_and_evaluates_where_the_attacks_bite(tmp_
         run_study(compile_file(TINY).program, out=tmp_path / "run", budget="long", progress=False)
     msg = str(e.value)
     assert "tiny.kpr:2:1: budget 'long' is not a preset of env goalgrid" in msg and "'long' is for atari envs" in msg
-    plan = make_plan(compile_file(ROOT / "knowledge" / "roadrunner.kpr").program, tmp_path / "rr", "long", None, "cpu",
-                     None, False)
+    plan = make_plan(compile_file(ROOT / "knowledge" / "roadrunner.kpr").program, out=tmp_path / "rr", budget="long")
     assert plan.budget.ppo.total_steps == 122_880 and plan.n_eval == 20
     assert evaluated_eps(plan) == [0.002, 0.01]

@@ -21,12 +21,6 @@ from kprlang.ir import Reward
 from kprlang.vocab import EnvVocab
 
 
-class RunError(Exception):
-    """A study that cannot run as asked; the message says why (and where in the .kpr file). Defined here,
-    below every adapter, so that an env's own errors (`runtime.envs.user.EnvReportError`) are RunErrors;
-    `runtime.study` exports it."""
-
-
 def to_unit_float(obs: np.ndarray, space: spaces.Box, device: str | torch.device = "cpu") -> torch.Tensor:
     """A batch of stored observations ``(B, *shape)`` as float32 in [0, 1] on ``device``: integer
     observations (uint8 frames, {0, 1} planes) are divided by the space's upper bound, exactly once,

@@ -59,7 +59,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 
 from kprlang import ir
 from kprlang.vocab import EnvVocab, EventSig
-from runtime.envs.base import EnvAdapter, RunError
+from runtime.envs.base import EnvAdapter
+from runtime.errors import EnvReportError, RunError
 from runtime.rewards import CompiledReward, compile_reward
 from runtime.usercode import raised_at
 
@@ -105,11 +106,6 @@ def unit_space(space: spaces.Box) -> spaces.Box:
 def budget_family(v: EnvVocab) -> str:
     """The `runtime.budgets.FAMILIES` key that sizes a user env's studies, by its observation kind."""
     return {"vector": "vector", "grid": "gridworld", "image": "foodcourt"}[v.observation or "vector"]
-
-
-class EnvReportError(RunError):
-    """A user env whose ``info["events"]`` breaks the convention (see the module docstring), or that
-    cannot be made; the message names the env, and the event and the step where one is at fault."""
 
 
 def parse_events(info: Mapping[str, Any], vocab: EnvVocab, where: str) -> list[Occurrence]:

@@ -30,10 +30,10 @@ from pathlib import Path
 import torch
 
 from kprlang import ir
-from runtime.bind import RuleError
 from runtime.budgets import Budget
 from runtime.logs import Stages, log, open_run_log, stopped_by
-from runtime.parallel import LOCAL, Executor
+from runtime.local_pool import LOCAL
+from runtime.parallel import Executor
 from runtime.report import draw_figures, write_report
 from runtime.results import Results
 from runtime.stats import summarise
@@ -41,7 +41,8 @@ from runtime.study.data import collect, fit_state_encoder
 from runtime.study.evaluation import evaluate
 from runtime.study.formulas import diagnose_formulas
 from runtime.study.models import build_methods
-from runtime.study.plan import RunError, describe_machine, make_plan, run_source
+from runtime.errors import RunError
+from runtime.study.plan import describe_machine, make_plan, run_source
 from runtime.study.policies import train_policies
 from runtime.usercode import DEFAULT_CALL_TIMEOUT
 
@@ -78,7 +79,8 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
     A run holds its run directory (`runtime.store.ArtifactStore.lock`): another run on it waits, then reuses
     what this one made.
     """
-    plan = make_plan(program, out, budget, seed, device, episodes, progress, seeds, executor, call_timeout)
+    plan = make_plan(program, out=out, budget=budget, seed=seed, device=device, episodes=episodes, progress=progress,
+                     seeds=seeds, executor=executor, call_timeout=call_timeout)
     source = run_source(plan)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -133,8 +135,6 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
             results = results.model_copy(update={"timings": dict(stages.timings)})  # the report's own, too
             write_report(results, program, plan.run_dir, figures)
             return results
-    except RuleError as e:  # a rule-based policy failed mid-run (in this process or a worker)
-        raise RunError(str(e)) from None
     except OSError as e:  # the run directory cannot be made or written: a file in the way, a full disk
         raise RunError(stopped_by(e, plan.run_dir)) from None
     finally:

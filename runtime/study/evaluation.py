@@ -28,7 +28,7 @@ from runtime.attacks import JOINABLE, AttackSettings, joined, make_attack
 from runtime.envs import EnvAdapter
 from runtime.evaluate import RandomDecider, run_episodes, run_joined
 from runtime.logs import Progress
-from runtime.parallel import run_parallel, worker_context
+from runtime.parallel import worker_context
 from runtime.results import Row
 from runtime.store import Artifact, derive_seed
 from runtime.study.models import MethodSpec
@@ -168,8 +168,8 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
         # Cheapest first (an attacked target = self cell of a fused method queries every member's network).
         jobs = join_cells(list(todo.values()), methods, plan.n_eval)
         order = sorted(jobs, key=lambda j: (plan.budget.attacks.forwards(j[0].attack), j[0].target == "self"))
-        run_parallel(_evaluate, order, plan.budget.train_workers if plan.device == "cpu" else 1,
-                     evaluated, context, plan.import_paths, plan.executor)
+        plan.executor.run(_evaluate, order, plan.budget.train_workers if plan.device == "cpu" else 1,
+                          evaluated, context, plan.import_paths)
 
     main_benign = stats[cells[0].artifact.path]["mean"]
     span = main_benign - random_stats.mean

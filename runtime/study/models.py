@@ -28,7 +28,7 @@ from runtime.learn.distill import TEMPERATURE, DistillConfig, distill
 from runtime.logs import Progress
 from runtime.evaluate import Decider
 from runtime.methods import EnsembleMethod, KPRMethod, MeanPolicy, MLPFusionMethod, PolicyMethod, aux_distributions
-from runtime.parallel import run_parallel, worker_context
+from runtime.parallel import worker_context
 from runtime.policies import build_network, checkpoint_bytes, freeze, load_into
 from runtime.store import Artifact, stable_hash
 from runtime.study.data import SPLIT, FusionData, StateEncoder, attack_spec, attacked_states
@@ -307,8 +307,7 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
         context = FitContext(aux_probs=aux_probs, z=encoder.z, targets=data.targets, held_out=data.held_out,
                              attacked=attacked_states(plan, policies, data, encoder) if any(j.attacked for j in todo)
                              else None)
-        run_parallel(_fit, todo, b.train_workers if device == "cpu" else 1, fitted, context,
-                     executor=plan.executor)
+        plan.executor.run(_fit, todo, b.train_workers if device == "cpu" else 1, fitted, context)
     for job in fits:
         freeze(job.model.to(device))
     return built.methods, training

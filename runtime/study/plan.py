@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import importlib.util
 import logging
 import os
 import platform
@@ -18,9 +17,10 @@ import torch
 from kprlang import ir, registry
 from runtime.budgets import FAMILIES, Budget
 from runtime.envs import ADAPTERS, EnvAdapter, to_unit_float
-from runtime.envs.base import RunError
+from runtime.errors import RunError
 from runtime.envs.user import UserEnvAdapter, budget_family
-from runtime.parallel import LOCAL, Executor
+from runtime.local_pool import LOCAL
+from runtime.parallel import Executor
 from runtime.results import RunSource
 from runtime.store import ArtifactStore, derive_seed, stable_hash
 from runtime.usercode import DEFAULT_CALL_TIMEOUT, MAX_CALL_TIMEOUT
@@ -34,9 +34,6 @@ MAX_SEED = 2**31 - 2
 MAX_SEEDS = 100
 """Study seeds a run may hold (each is a whole replicate: every policy, fusion model and cell)."""
 
-RAY_GPU_SHARE = 0.25
-"""The GPU share a Ray task asks for when the study's device is cuda: a learner of this runtime's
-networks uses a fraction of a GPU, so four jobs share one."""
 
 
 
@@ -64,7 +61,7 @@ class StudyPlan:
     """The auxiliary tasks any level uses, in declaration order."""
     progress: bool
     executor: Executor = LOCAL
-    """Where every parallel job of the run goes (`runtime.parallel.run_parallel`)."""
+    """Where every parallel job of the run goes (`runtime.parallel.Executor`: `runtime.local_pool.LOCAL` or `runtime.ray_executor.RayCluster`)."""
     call_timeout: float | None = DEFAULT_CALL_TIMEOUT
     """The seconds each call of a `rule(...)` or `module(...)` policy may take (`runtime.usercode`; None or
     0: no limit). Not part of any key: a run either ends with the same artifacts or stops."""
@@ -199,24 +196,20 @@ def study_seeds(exp: ir.Experiment, budget: Budget, seed: int | None, seeds: tup
     return chosen
 
 
-def _executor(executor: Executor, device: str) -> Executor:
-    """The run's executor, checked: Ray installed where it is asked for, and its tasks asking for a GPU
-    share when the study computes on cuda."""
-    if executor.kind != "ray":
-        return executor
-    if importlib.util.find_spec("ray") is None:
-        raise RunError("--executor ray: Ray is not installed; install it with `pip install 'kprlang[ray]'`")
-    return dataclasses.replace(executor, gpus_per_job=RAY_GPU_SHARE) if device.startswith("cuda") else executor
-
-
 def default_run_dir(program: ir.Program, budget: str) -> Path:
     """Where `kprc run` writes without ``--out``: ``runs/<file stem>-<budget>``."""
     return Path("runs") / f"{program.path.stem}-{budget}"
 
 
-def make_plan(program: ir.Program, out: str | Path | None, budget: str | Budget | None, seed: int | None,
-              device: str, episodes: int | None, progress: bool, seeds: tuple[int, ...] | None = None,
-              executor: Executor = LOCAL, call_timeout: float | None = DEFAULT_CALL_TIMEOUT) -> StudyPlan:
+def make_plan(program: ir.Program, *, out: str | Path | None = None, budget: str | Budget | None = None,
+              seed: int | None = None, device: str = "cpu", episodes: int | None = None, progress: bool = False,
+              seeds: tuple[int, ...] | None = None, executor: Executor = LOCAL,
+              call_timeout: float | None = DEFAULT_CALL_TIMEOUT) -> StudyPlan:
+    """The checked plan of the study ``program`` describes: its budget (``budget``, else the file's,
+    else ``cpu``), seeds (``seeds``; else the file's list; else the budget's count from ``seed``), run
+    directory (``out``, else `default_run_dir`), resolved ``device`` (``auto``: cuda where present),
+    evaluation episodes a cell (``episodes`` overrides), knowledge levels and executor; ``progress``:
+    progress on the console. Writes nothing; a bad value is a `RunError` naming it."""
     exp = program.experiment
     adapter, b = _adapter(program, budget or exp.budget)
     if seed is not None and not 0 <= seed <= MAX_SEED:
@@ -231,11 +224,11 @@ def make_plan(program: ir.Program, out: str | Path | None, budget: str | Budget 
         raise RunError(f"{program.path}: no rule set to evaluate: declare `rules NAME {{ ... }}`")
     n_eval = episodes or b.eval_episodes or exp.episodes or (program.env.vocab or registry.ENVIRONMENTS[program.env.name]).paper_episodes
     run_dir = Path(out) if out is not None else default_run_dir(program, b.name)
-    if executor.kind == "ray":  # a task writes its policy there: the same path on every node
+    if executor.remote:  # a job writes its policy there: the same path on every node
         run_dir = run_dir.resolve()
     resolved = resolve_device(device)
     aux_names = tuple(t for t in program.tasks if any(t in rs.tasks for rs in levels))
     return StudyPlan(program=program, budget=b, seed=chosen[0], seeds=chosen, run_dir=run_dir, store=ArtifactStore(run_dir),
                      device=resolved, adapter=adapter, n_eval=n_eval, levels=levels,
-                     aux_names=aux_names, progress=progress, executor=_executor(executor, resolved),
+                     aux_names=aux_names, progress=progress, executor=executor.for_device(resolved),
                      call_timeout=call_timeout)

@@ -17,18 +17,17 @@ from dataclasses import dataclass
 from typing import Callable
 
 from kprlang import ir, registry
-from runtime.bind import BindError, BoundPolicy, bind
+from runtime.bind import BoundPolicy, bind, load_trained
 from runtime.envs import EnvAdapter
 from runtime.learn.adversarial import AdversarialConfig, UnionAdversary
 from runtime.learn.bc import BCConfig, DemonstrationLoss, pretrain
 from runtime.learn.dqn import DQNConfig, train_dqn
 from runtime.learn.ppo import PPOConfig, train_ppo
 from runtime.logs import MetricRows, Progress, log
-from runtime.parallel import run_parallel
 from runtime.policies import checkpoint_bytes, read_checkpoint
 from runtime.results import describe_origin
 from runtime.store import Artifact
-from runtime.study.plan import RunError, StudyPlan
+from runtime.study.plan import StudyPlan
 
 
 @dataclass(frozen=True)
@@ -158,8 +157,13 @@ def _train_missing(plan: StudyPlan, jobs: list[TrainJob]) -> None:
     todo = [j for j in jobs if plan.store.load(j.artifact, read_checkpoint) is None]
     todo.sort(key=lambda j: j.adversarial is None)  # the longest (~5x a plain policy) first: no idle worker at the end
     with Progress(len(todo), "training policies", plan.progress) as progress:
-        run_parallel(_train, todo, plan.budget.train_workers, lambda job, _: progress.update(job.task),
-                     import_paths=plan.import_paths, executor=plan.executor)
+        plan.executor.run(_train, todo, plan.budget.train_workers, lambda job, _: progress.update(job.task),
+                          import_paths=plan.import_paths)
+
+
+def _load(program: ir.Program, task: ir.Task, job: TrainJob, probe) -> BoundPolicy:
+    """The policy ``job`` trained for ``task`` (`runtime.bind.load_trained`), with its curve."""
+    return load_trained(program, task, job.artifact.path, job.curve_path, probe)
 
 
 def _train_return(policy: BoundPolicy) -> float:
@@ -187,11 +191,8 @@ def train_policies(plan: StudyPlan, ensure: Callable[[StudyPlan, list[TrainJob]]
     wants_adversarial = "adversarial" in exp.methods
     adversarial_job = train_job(plan, trained_main, adversarial=exp.eps) if wants_adversarial and not select else None
     probe = plan.probe()
-    try:  # checkpoints and rules first: a bad one is reported before any training
-        given = {t.name: bind(program, t, None, probe, call_timeout=plan.call_timeout)
-                 for t in tasks if t.name not in jobs}
-    except BindError as e:
-        raise RunError(str(e)) from None
+    # checkpoints and rules first: a bad one is reported (a BindError) before any training
+    given = {t.name: bind(program, t, probe, call_timeout=plan.call_timeout) for t in tasks if t.name not in jobs}
     for name, policy in given.items():
         log.info("recycled policy %s: %s", name, describe_origin(policy.origin))
 
@@ -201,20 +202,17 @@ def train_policies(plan: StudyPlan, ensure: Callable[[StudyPlan, list[TrainJob]]
     else:
         ensure(plan, [*jobs.values(), *member_jobs, *([adversarial_job] if adversarial_job else [])])
     bound = dict(given)
-    try:
-        if main_task.name in jobs:
-            bound[main_task.name] = bind(program, main_task, jobs[main_task.name], probe)
-        seeds = [bound[main_task.name], *(bind(program, trained_main, j, probe) for j in member_jobs)]
-        chosen, note = 0, None
-        if select:
-            chosen, note = _select_main(plan, [jobs[main_task.name], *member_jobs], seeds)
-            if wants_adversarial:
-                adversarial_job = train_job(plan, trained_main, chosen, adversarial=exp.eps)
-            ensure(plan, [*aux_jobs, *([adversarial_job] if adversarial_job else [])])
-        bound.update({j.task: bind(program, program.tasks[j.task], j, probe) for j in aux_jobs})
-        adversarial = bind(program, trained_main, adversarial_job, probe) if adversarial_job else None
-    except BindError as e:
-        raise RunError(str(e)) from None
+    if main_task.name in jobs:
+        bound[main_task.name] = _load(program, main_task, jobs[main_task.name], probe)
+    seeds = [bound[main_task.name], *(_load(program, trained_main, j, probe) for j in member_jobs)]
+    chosen, note = 0, None
+    if select:
+        chosen, note = _select_main(plan, [jobs[main_task.name], *member_jobs], seeds)
+        if wants_adversarial:
+            adversarial_job = train_job(plan, trained_main, chosen, adversarial=exp.eps)
+        ensure(plan, [*aux_jobs, *([adversarial_job] if adversarial_job else [])])
+    bound.update({j.task: _load(program, program.tasks[j.task], j, probe) for j in aux_jobs})
+    adversarial = _load(program, trained_main, adversarial_job, probe) if adversarial_job else None
     by_job = {**{j.task: bound[j.task] for j in jobs.values()}, **{j.task: m for j, m in zip(member_jobs, seeds[1:])},
               **({adversarial_job.task: adversarial} if adversarial_job else {})}
     return Policies(main=seeds[chosen], aux={n: bound[n] for n in plan.aux_names},
