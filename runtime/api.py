@@ -228,8 +228,8 @@ def load_policy(run_dir: str | Path, method: str = "kpr", level: str | None = No
         raise UnknownPolicyError(f"seed {seed} is not in this run; its seeds are {', '.join(seeds)}", seeds)
     try:
         plan = make_plan(prog, out=run_dir, budget=budget or results.budget, episodes=results.episodes, seeds=results.seeds)
-    except RunError as e:
-        raise RunDirError(f"{program}: {e}") from None
+    except RunError as e:  # the file no longer plans as the run did; the plan's own error is the cause
+        raise RunDirError(f"{program}: {e}") from e
     except KeyError:
         raise RunDirError(f"the run's budget {results.budget!r} is not a preset of env {prog.env.name}: pass the "
                           "Budget it ran with as budget=") from None
@@ -240,8 +240,10 @@ def load_policy(run_dir: str | Path, method: str = "kpr", level: str | None = No
 
     try:
         policies = train_policies(plan, ensure=hints.require_trained)
+    except RunDirError:  # an artifact missing or changed (`_Hints`): already the typed error
+        raise
     except RunError as e:  # a checkpoint(...) or rule(...) source of the .kpr that no longer binds
-        raise RunDirError(str(e)) from None
+        raise RunDirError(str(e)) from e
     env = plan.adapter.make(prog.main.reward, 1, 0, autoreset=False)
     space = env.single_observation_space
     env.close()

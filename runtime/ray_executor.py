@@ -62,10 +62,12 @@ def _run_job(batch: str, context: list[ray.ObjectRef], import_paths: list[str], 
     return fn(job), node
 
 
-def _label(job: object) -> str:
-    """What the run log calls a job: the file name of the artifact a study's job makes, else its repr."""
-    artifact = getattr(job, "artifact", None)
-    return artifact.path.name if artifact is not None else repr(job)
+def _labels(job: object) -> list[str]:
+    """What the run log calls a job: the file name of each artifact a study's job makes (a joined
+    evaluation job, a tuple of cells, makes several), else its repr."""
+    parts = job if isinstance(job, tuple) else (job,)
+    artifacts = [getattr(part, "artifact", None) for part in parts]
+    return [a.path.name for a in artifacts] if all(a is not None for a in artifacts) else [repr(job)]
 
 
 def connect(address: str | None) -> None:
@@ -117,8 +119,9 @@ class RayCluster:
                 except ray.exceptions.RayTaskError as e:  # the job's own exception, as a local run raises it
                     raise e.cause from e
                 except ray.exceptions.RayError as e:  # its worker or node lost more than MAX_RETRIES times
-                    raise RunError(f"{_label(job)}: the Ray task failed {MAX_RETRIES + 1} times: {e}") from None
-                log.info("job %s ran on %s", _label(job), node)
+                    raise RunError(f"{', '.join(_labels(job))}: the Ray task failed {MAX_RETRIES + 1} times: {e}") from None
+                for label in _labels(job):
+                    log.info("job %s ran on %s", label, node)
                 on_done(job, result)
         finally:
             for ref in pending:
