@@ -110,13 +110,30 @@ def has_window(stream: object) -> bool:
     return stream.isatty() and size.columns > 0 and size.lines > 0  # type: ignore[attr-defined]
 
 
+_ON_CONSOLE = [False]
+"""Whether `Progress` shows on the console: `console_progress` turns it on for a run."""
+
+
+@contextmanager
+def console_progress(enabled: bool) -> Iterator[None]:
+    """Progress on the console for the duration of a run (``kprc run`` without ``--no-progress``); off
+    outside one (the Python API, benchmarks, tests): a UI setting, kept out of the study's plan."""
+    before = _ON_CONSOLE[0]
+    _ON_CONSOLE[0] = enabled
+    try:
+        yield
+    finally:
+        _ON_CONSOLE[0] = before
+
+
 class Progress:
     """Jobs done out of ``total``: a bar on a terminal that has a size, else a line per job on stderr
-    (``enabled`` False: nothing on the console; the run log records every job either way)."""
+    (``enabled``, default `console_progress`'s setting, False: nothing on the console; the run log
+    records every job either way)."""
 
-    def __init__(self, total: int, desc: str, enabled: bool) -> None:
+    def __init__(self, total: int, desc: str, enabled: bool | None = None) -> None:
         self.total, self.desc, self.done = total, desc, 0
-        self.console = enabled and total > 0
+        self.console = (_ON_CONSOLE[0] if enabled is None else enabled) and total > 0
         self.bar = tqdm(total=total, desc=desc, dynamic_ncols=True) if self.console and has_window(sys.stderr) else None
 
     def update(self, what: str) -> None:

@@ -180,3 +180,14 @@ def test_progress_on_a_terminal_without_a_size_is_one_line_per_job(rows, columns
         assert "\r" in text and "2/2" in text and "training policies 1/2: TM" not in text
     else:
         assert text.splitlines() == ["training policies 1/2: TM", "training policies 2/2: T1"]
+
+
+def test_progress_shows_on_the_console_only_inside_a_run_that_asks(capsys):
+    from runtime.logs import console_progress
+
+    with Progress(1, "quiet by default", enabled=None) as progress:
+        progress.update("TM")
+    with console_progress(True):
+        with Progress(1, "inside a run", enabled=None) as progress:
+            progress.update("TM")
+    assert capsys.readouterr().err.splitlines() == ["inside a run 1/1: TM"]

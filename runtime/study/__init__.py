@@ -31,7 +31,7 @@ import torch
 
 from kprlang import ir
 from runtime.budgets import Budget
-from runtime.logs import Stages, log, open_run_log, stopped_by
+from runtime.logs import Stages, console_progress, log, open_run_log, stopped_by
 from runtime.local_pool import LOCAL
 from runtime.parallel import Executor
 from runtime.report import draw_figures, write_report
@@ -79,15 +79,15 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
     A run holds its run directory (`runtime.store.ArtifactStore.lock`): another run on it waits, then reuses
     what this one made.
     """
-    plan = make_plan(program, out=out, budget=budget, seed=seed, device=device, episodes=episodes, progress=progress,
-                     seeds=seeds, executor=executor, call_timeout=call_timeout)
+    plan = make_plan(program, out=out, budget=budget, seed=seed, device=device, episodes=episodes, seeds=seeds,
+                     executor=executor, call_timeout=call_timeout)
     source = run_source(plan)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     stages = Stages()
     start = time.time()
     try:
-        with open_run_log(plan.run_dir), plan.store.lock(_say) as waited:
+        with open_run_log(plan.run_dir), console_progress(progress), plan.store.lock(_say) as waited:
             log.info("kprc run %s: budget %s, seeds %s, device %s, %d evaluation episodes per cell",
                      program.path, plan.budget.name, ", ".join(map(str, plan.seeds)), plan.device, plan.n_eval)
             if waited is not None:

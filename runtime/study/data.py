@@ -222,7 +222,7 @@ def fit_state_encoder(plan: StudyPlan, data: FusionData) -> StateEncoder:
     vae, spec, config, artifact = job.vae, job.spec, job.config, job.artifact
 
     def build() -> dict:
-        with Progress(b.vae.max_epochs, "fitting state VAE (early stopping)", plan.progress) as progress:
+        with Progress(b.vae.max_epochs, "fitting state VAE (early stopping)") as progress:
             return fit_vae(vae, data.obs, config, unit=data.unit,
                            progress=lambda epoch, loss: progress.update(f"held-out loss {loss:.2f}"))
 

@@ -155,7 +155,7 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
         if cell.artifact.path not in stats:
             todo.setdefault(cell.artifact.path, cell)
 
-    with Progress(len(todo), "evaluating", plan.progress) as progress:
+    with Progress(len(todo), "evaluating") as progress:
         def evaluated(job: tuple[EvalCell, ...], results: list[dict]) -> None:
             for cell, result in zip(job, results):
                 cell.artifact.publish(json.dumps(result).encode())

@@ -291,7 +291,7 @@ def build_methods(plan: StudyPlan, policies: Policies, data: FusionData, encoder
         if info is not None:
             training[job.name] = info
     todo = [j for j in fits if j.name not in training]
-    with Progress(len(todo), "fitting fusion models", plan.progress) as progress:
+    with Progress(len(todo), "fitting fusion models") as progress:
         def fitted(job: FitJob, result: tuple[dict, dict]) -> None:
             state_dict, training[job.name] = result
             job.model.load_state_dict(state_dict)

@@ -59,7 +59,6 @@ class StudyPlan:
     """The knowledge levels, loosest first, a sampled level as its draws (`ir.RuleSet.drawn`)."""
     aux_names: tuple[str, ...]
     """The auxiliary tasks any level uses, in declaration order."""
-    progress: bool
     executor: Executor = LOCAL
     """Where every parallel job of the run goes (`runtime.parallel.Executor`: `runtime.local_pool.LOCAL` or `runtime.ray_executor.RayCluster`)."""
     call_timeout: float | None = DEFAULT_CALL_TIMEOUT
@@ -202,14 +201,14 @@ def default_run_dir(program: ir.Program, budget: str) -> Path:
 
 
 def make_plan(program: ir.Program, *, out: str | Path | None = None, budget: str | Budget | None = None,
-              seed: int | None = None, device: str = "cpu", episodes: int | None = None, progress: bool = False,
+              seed: int | None = None, device: str = "cpu", episodes: int | None = None,
               seeds: tuple[int, ...] | None = None, executor: Executor = LOCAL,
               call_timeout: float | None = DEFAULT_CALL_TIMEOUT) -> StudyPlan:
     """The checked plan of the study ``program`` describes: its budget (``budget``, else the file's,
     else ``cpu``), seeds (``seeds``; else the file's list; else the budget's count from ``seed``), run
     directory (``out``, else `default_run_dir`), resolved ``device`` (``auto``: cuda where present),
-    evaluation episodes a cell (``episodes`` overrides), knowledge levels and executor; ``progress``:
-    progress on the console. Writes nothing; a bad value is a `RunError` naming it."""
+    evaluation episodes a cell (``episodes`` overrides), knowledge levels and executor. Writes nothing; a
+    bad value is a `RunError` naming it."""
     exp = program.experiment
     adapter, b = _adapter(program, budget or exp.budget)
     if seed is not None and not 0 <= seed <= MAX_SEED:
@@ -230,5 +229,5 @@ def make_plan(program: ir.Program, *, out: str | Path | None = None, budget: str
     aux_names = tuple(t for t in program.tasks if any(t in rs.tasks for rs in levels))
     return StudyPlan(program=program, budget=b, seed=chosen[0], seeds=chosen, run_dir=run_dir, store=ArtifactStore(run_dir),
                      device=resolved, adapter=adapter, n_eval=n_eval, levels=levels,
-                     aux_names=aux_names, progress=progress, executor=executor.for_device(resolved),
+                     aux_names=aux_names, executor=executor.for_device(resolved),
                      call_timeout=call_timeout)

@@ -156,7 +156,7 @@ def _train_missing(plan: StudyPlan, jobs: list[TrainJob]) -> None:
     """Train the jobs whose checkpoints are missing or damaged, in parallel processes."""
     todo = [j for j in jobs if plan.store.load(j.artifact, read_checkpoint) is None]
     todo.sort(key=lambda j: j.adversarial is None)  # the longest (~5x a plain policy) first: no idle worker at the end
-    with Progress(len(todo), "training policies", plan.progress) as progress:
+    with Progress(len(todo), "training policies") as progress:
         plan.executor.run(_train, todo, plan.budget.train_workers, lambda job, _: progress.update(job.task),
                           import_paths=plan.import_paths)
 
