@@ -60,7 +60,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from kprlang import ir
 from kprlang.vocab import EnvVocab, EventSig
 from runtime.envs.base import EnvAdapter
-from runtime.errors import EnvReportError, RunError
+from runtime.errors import EnvReportError
 from runtime.rewards import CompiledReward, compile_reward
 from runtime.usercode import raised_at
 
