@@ -16,7 +16,7 @@ import time
 import torch
 
 from runtime.attacks import ATTACKS, AttackSettings
-from runtime.policies import build_network
+from runtime.policy.checkpoint import build_network
 
 
 def main() -> None:

@@ -1,5 +1,5 @@
 """Attacked evaluation against its arithmetic floor, measured in one run: decisions/s of the study's
-evaluation loop (`runtime.evaluate.run_episodes`) on Road Runner for each attack, beside the most that
+evaluation loop (`runtime.study.episodes.run_episodes`) on Road Runner for each attack, beside the most that
 the network passes it needs would allow.
 
     python -m benchmarks.bench_eval [--batch 4,20] [--frames 400] [--threads 1] [--attacks none,fgsm,pgd,jitter,square]
@@ -19,7 +19,7 @@ methods) into one pass could gain: on a CPU a pass's cost grows nearly in propor
 GPU it does not. Printed per (batch, attack): measured decisions/s, the floor, their ratio (1.0: the loop costs
 nothing beyond its passes) and the env's share; then, for the attacks a study joins across cells
 (`runtime.attacks.JOINABLE`), ``--join`` cells of that batch run joined as the study runs them
-(`runtime.evaluate.run_joined`, up to `runtime.study.evaluation.JOINED_EPISODES` episodes a job): their
+(`runtime.study.episodes.run_joined`, up to `runtime.study.evaluation.JOINED_EPISODES` episodes a job): their
 decisions/s and the speed-up over one cell at a time, measured in the same run. The victim is a seeded, untrained Nature CNN (a pass
 costs the same whatever its weights); episodes are capped at ``--frames`` so every one lasts about as
 long.
@@ -39,9 +39,9 @@ from benchmarks.bench_ppo import SCORE
 from kprlang.vocab import ROADRUNNER
 from runtime.attacks import JOINABLE, AttackSettings, joined, make_attack
 from runtime.envs import ADAPTERS
-from runtime.evaluate import run_episodes, run_joined
-from runtime.methods import PolicyMethod
-from runtime.policies import build_network
+from runtime.study.episodes import run_episodes, run_joined
+from runtime.fusion.methods import PolicyMethod
+from runtime.policy.checkpoint import build_network
 from runtime.study.evaluation import JOINED_EPISODES
 
 

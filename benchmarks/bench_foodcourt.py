@@ -19,11 +19,11 @@ from pathlib import Path
 import torch
 
 from kprlang.compiler import compile_file
-from runtime.budgets import FAMILIES
-from runtime.evaluate import RandomDecider, run_episodes
+from runtime.study.budgets import FAMILIES
+from runtime.study.episodes import RandomDecider, run_episodes
 from runtime.learn.bc import DemonstrationLoss, pretrain
 from runtime.learn.dqn import train_dqn
-from runtime.methods import PolicyMethod
+from runtime.fusion.methods import PolicyMethod
 from runtime.study.plan import make_plan
 from runtime.study.policies import train_job
 

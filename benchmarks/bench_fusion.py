@@ -6,7 +6,7 @@ network its learner builds (goalgrid: the cpu budget's DQN MLP; Atari: PPO's Nat
 frames), the state latent from the VAE the study fits (`MLPVAE`, 16-d; Atari: appendix E's `ConvVAE`,
 32-d). A KPR decision is: the aux forwards, their softmax, the VAE embedding, `KPRNet` and the eq. 8 vote;
 ``kpr no state`` is the same without the VAE (the ablation); ``kpr members`` (beyond the paper) adds the
-ensemble's 5 main-task networks as TM's leaf and has no VAE (`runtime.methods.MeanPolicy`). All paths run in the same process, one
+ensemble's 5 main-task networks as TM's leaf and has no VAE (`runtime.fusion.methods.MeanPolicy`). All paths run in the same process, one
 thread, inference mode, interleaved; each figure is the median over repeats of the mean time of a few
 calls, divided by the batch size. Target: KPR / aux <= 1.25 (fusion adds at most 25%). Weights are
 untrained: the cost does not depend on them. The multiply-accumulates of the aux policies and of the
@@ -28,15 +28,15 @@ import torch
 from torch import Tensor
 
 from kprlang import compile_file
-from runtime.budgets import BUDGETS
+from runtime.study.budgets import BUDGETS
 from runtime.envs import ADAPTERS
 from runtime.fusion.kpr import KPRNet
 from runtime.fusion.vae import ConvVAE, MLPVAE
 from runtime.fusion.vote import vote
 from runtime.learn.dqn import DQNConfig
 from runtime.learn.ppo import PPOConfig
-from runtime.methods import MeanPolicy
-from runtime.policies import build_network
+from runtime.fusion.methods import MeanPolicy
+from runtime.policy.checkpoint import build_network
 from runtime.study.models import MEMBERS_DROPOUT
 
 KNOWLEDGE = Path(__file__).parent.parent / "knowledge"
@@ -88,7 +88,7 @@ def main() -> None:
     config = PPOConfig() if adapter.default_learner == "ppo" else DQNConfig.cpu()
     spec = config.network_spec(obs_shape, program.env.n_actions)
     policies = [build_network(spec).eval() for _ in level.tasks]
-    latent = 32 if conv else 16  # the latent of the study's budgets (runtime.budgets)
+    latent = 32 if conv else 16  # the latent of the study's budgets (runtime.study.budgets)
     vae = (ConvVAE(obs_shape, latent) if conv else MLPVAE(obs_shape, latent_dim=latent)).eval()
     graphs = [f.graph for f in level.formulas]
     net = KPRNet(program.env.n_actions, [program.main.name, *level.tasks], graphs, latent_dim=latent).eval()

@@ -26,7 +26,7 @@ from kprlang import compile_file
 from runtime.envs import MAIN_REWARD, GoalGridAdapter
 from runtime.learn.adversarial import AdversarialConfig, UnionAdversary
 from runtime.learn.dqn import train_dqn
-from runtime.parallel import init_worker
+from runtime.exec.executor import init_worker
 from runtime.study import evaluation as ev
 from runtime.study.data import collect, fit_state_encoder
 from runtime.study.models import build_methods

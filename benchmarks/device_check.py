@@ -50,9 +50,9 @@ from kprlang.vocab import ROADRUNNER
 from runtime.api import load_policy
 from runtime.attacks import make_attack
 from runtime.envs import ADAPTERS, to_unit_float
-from runtime.evaluate import run_episodes
+from runtime.study.episodes import run_episodes
 from runtime.learn.ppo import PPOConfig, train_ppo
-from runtime.methods import PolicyMethod
+from runtime.fusion.methods import PolicyMethod
 from runtime.study import run_study
 from runtime.study.plan import make_plan
 

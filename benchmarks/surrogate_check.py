@@ -10,7 +10,7 @@ chosen method of a finished run (``--seed``: one of its study seeds, default the
 the study's eps (the budget's attack settings, the study's attack seeds) are computed on each victim and
 the method decides on the perturbed observation:
 
-* ``self``: the method's own path (`runtime.methods` ``logits``), what the study's ``target = self`` uses;
+* ``self``: the method's own path (`runtime.fusion.methods` ``logits``), what the study's ``target = self`` uses;
 * ``main``: the main policy (the study's ``target = main``);
 * ``ensemble``: the ensemble's mean logits (the run's seeds), where the run trained them;
 * ``leaves``: for a KPR network, the sum of its leaves' log-probabilities (every leaf moved at once); for
@@ -35,10 +35,10 @@ import torch
 from kprlang import compile_file
 from runtime.api import RunDirError, list_policies, load_policy
 from runtime.attacks import make_attack
-from runtime.evaluate import run_episodes
-from runtime.methods import EnsembleMethod, KPRMethod, PolicyMethod, aux_distributions
+from runtime.study.episodes import run_episodes
+from runtime.fusion.methods import EnsembleMethod, KPRMethod, PolicyMethod, aux_distributions
 from runtime.results import Results
-from runtime.store import derive_seed
+from runtime.exec.store import derive_seed
 from runtime.study.plan import make_plan
 
 

@@ -83,7 +83,7 @@ class TrainSource(_Frozen):
 
 class CheckpointSource(_Frozen):
     """``checkpoint("path")`` or ``checkpoint("path", arch = NAME)``; ``path`` is resolved against the .kpr
-    file. The runtime reads the format from the file's content (`runtime.ecosystem`): our own checkpoint
+    file. The runtime reads the format from the file's content (`runtime.policy.foreign`): our own checkpoint
     (a state dict plus network spec), a Stable-Baselines3 ``.zip`` (DQN or PPO), or a bare state dict
     (``torch.save(model.state_dict())``, CleanRL's) whose architecture ``arch`` names."""
 
@@ -200,6 +200,11 @@ class EnvSpec(_Frozen):
     vocab: EnvVocab | None = None
     """The vocabulary of an environment from outside the package (``source`` file or package); None for a
     built-in one, which `kprlang.registry.ENVIRONMENTS` holds."""
+
+    @property
+    def vocabulary(self) -> EnvVocab:
+        """Its vocabulary, wherever it comes from."""
+        return self.vocab or registry.ENVIRONMENTS[self.name]
 
 
 Budget = Literal[tuple(registry.BUDGETS)]  # type: ignore[valid-type]

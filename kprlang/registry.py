@@ -228,7 +228,7 @@ BUDGETS: dict[str, str] = {
 }
 
 BUDGET_FAMILIES: dict[str, tuple[str, ...]] = {"long": ("atari",)}
-"""Budgets that only some env families have (the runtime's `runtime.budgets.FAMILIES` keys); every other
+"""Budgets that only some env families have (the runtime's `runtime.study.budgets.FAMILIES` keys); every other
 budget is a preset of every family."""
 
 
@@ -239,7 +239,7 @@ class NetworkArch(_Frozen):
     name: str
     doc: str
     layouts: tuple[str, ...]
-    """The state-dict layouts the runtime reads for it (`runtime.ecosystem`), told apart by their key names."""
+    """The state-dict layouts the runtime reads for it (`runtime.policy.foreign`), told apart by their key names."""
 
 
 NETWORK_ARCHS: dict[str, NetworkArch] = {
@@ -267,7 +267,7 @@ NETWORK_ARCHS: dict[str, NetworkArch] = {
         ),
     )
 }
-"""What ``checkpoint(..., arch = NAME)`` may name; `runtime.ecosystem.ARCH_LAYOUTS` reads each (a test
+"""What ``checkpoint(..., arch = NAME)`` may name; `runtime.policy.foreign.ARCH_LAYOUTS` reads each (a test
 holds the two in step). Our own checkpoints and Stable-Baselines3 zips carry their architecture."""
 
 CHECKPOINT_OPTIONS: tuple[Param, ...] = (

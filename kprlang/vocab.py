@@ -80,6 +80,10 @@ class EnvVocab(_Frozen):
     """What an observation is, for an environment from outside the package (a file's `env` declaration or
     a `kprlang.environments` entry point): ``vector`` (a flat Box), ``image`` (channel-first frames),
     ``grid``; the runtime picks its network and budget family by it. None for the built-in ones."""
+    failure_modes: tuple[tuple[str, str], ...] = ()
+    """Named ways an episode can go wrong that the report counts beside the return, as (name, what it
+    means) pairs, e.g. the food court's delivery to the wrong table (figure 3); the runtime's adapter
+    flags them per episode."""
     entry: str | None = None
     """``module:Class`` of an environment from outside the package, instantiated with the env's settings
     (the module is imported from the .kpr file's folder, like `rule(...)`); None: ``gym_id`` is made."""
@@ -93,6 +97,10 @@ class EnvVocab(_Frozen):
 
     def param(self, name: str) -> Param | None:
         return next((p for p in self.params if p.name == name), None)
+
+    def failure_mode(self, name: str) -> str:
+        """What failure mode ``name`` means (the name itself when the vocabulary does not say)."""
+        return dict(self.failure_modes).get(name, name)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -230,6 +238,7 @@ a term that leaves ``item`` out matches every item."""
 FOODCOURT = EnvVocab(
     name="foodcourt",
     gym_id="kpr/FoodCourt-v0",
+    failure_modes=(("wrong_table", "food taken from or put on a table other than the instructed one (figure 3)"),),
     action_meanings=("FORWARD", "BACKWARD", "TURN_LEFT", "TURN_RIGHT", "PICK_UP", "PUT_DOWN", "NOOP"),
     events=(
         EventSig(

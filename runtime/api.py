@@ -12,9 +12,9 @@
 
 `load_policy` rebuilds the method exactly as the study built it (`runtime.study.policies.train_policies`,
 `runtime.study.data.state_encoder_model`, `runtime.study.models.assemble_methods`), from the run
-directory's artifacts, found by their keys (`runtime.store`), and the ``.kpr`` file the run recorded
+directory's artifacts, found by their keys (`runtime.exec.store`), and the ``.kpr`` file the run recorded
 (`runtime.results.RunSource`). It never trains: a missing or unreadable artifact, or one changed since the
-run published it (its SHA-256, `runtime.store.Artifact.verify`), is a `MissingArtifactError` naming the
+run published it (its SHA-256, `runtime.exec.store.Artifact.verify`), is a `MissingArtifactError` naming the
 file, an unknown method, level, draw or seed an `UnknownPolicyError` listing the valid ones, anything else
 about the run directory a `RunDirError` (their base).
 
@@ -40,13 +40,13 @@ from torch import Tensor, nn
 
 from kprlang import ir
 from kprlang.compiler import compile_file
-from runtime.budgets import Budget
+from runtime.study.budgets import Budget
 from runtime.envs import EnvAdapter, storage_high, to_unit_float, unit_float
-from runtime.evaluate import Decider
+from runtime.study.episodes import Decider
 from runtime.errors import CheckpointError, DamagedArtifactError, MissingArtifactError, RunDirError, RunError, UnknownPolicyError
-from runtime.policies import freeze, load_into, read_checkpoint
+from runtime.policy.checkpoint import freeze, load_into, read_checkpoint
 from runtime.results import Results, RunSource
-from runtime.store import Artifact, stable_hash
+from runtime.exec.store import Artifact, stable_hash
 from runtime.study.data import fusion_data_key, state_encoder_model
 from runtime.study.models import MethodSpec, assemble_methods
 from runtime.study.plan import StudyPlan, make_plan
@@ -297,7 +297,7 @@ class LoadedPolicy:
         self.seed = seed
         self.run_dir = run_dir
         self.decider: Decider = spec.decider
-        """The study's own decision maker (`runtime.methods`): ``act``/``logits`` on the float input."""
+        """The study's own decision maker (`runtime.fusion.methods`): ``act``/``logits`` on the float input."""
         self.key = spec.key
         """What its decisions are a function of (the study's method key, part of its evaluation cells' keys)."""
         self.observation_space = observation_space
@@ -450,7 +450,7 @@ def run_episode(env: gymnasium.Env, policy: LoadedPolicy, *, seed: int | None = 
     ``logits``, e.g. the main policy's, for the paper's ``target = main``); the env moves on the true state.
     """
     if isinstance(env, VectorEnv):
-        raise TypeError("run_episode plays a single gymnasium Env; for a batch use runtime.evaluate.run_episodes"
+        raise TypeError("run_episode plays a single gymnasium Env; for a batch use runtime.study.episodes.run_episodes"
                         "(policy.decider, env, ...), which the study evaluates with")
     obs, info = env.reset(seed=seed)
     total, steps, flips, actions = 0.0, 0, 0, []

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from kprlang.compiler import compile_file
 from kprlang.diagnostics import render_text, use_color
-from runtime.usercode import DEFAULT_CALL_TIMEOUT
+from runtime.exec.usercode import DEFAULT_CALL_TIMEOUT
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -32,14 +32,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 2
     if args.executor == "ray":
         try:
-            from runtime.ray_executor import RayCluster  # Ray is imported only by a run that asks for it
+            from runtime.exec.ray_cluster import RayCluster  # Ray is imported only by a run that asks for it
         except ImportError:
             print("kprc run: --executor ray: Ray is not installed; install it with `pip install 'kprlang[ray]'`",
                   file=sys.stderr)
             return 2
         executor = RayCluster(address=args.ray_address)
     else:
-        from runtime.local_pool import LOCAL as executor
+        from runtime.exec.local import LOCAL as executor
     try:
         results = run_study(result.program, out=args.out, budget=args.budget, seed=args.seed, device=args.device,
                   episodes=args.episodes, progress=not args.no_progress, seeds=args.seeds,
@@ -50,7 +50,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("kprc run: interrupted; rerun the same command to resume from the cached artifacts", file=sys.stderr)
         return 130
-    from runtime.headline import console
+    from runtime.report.headline import console
     from runtime.study.plan import default_run_dir
 
     for line in console(results, result.program, Path(args.out) if args.out else default_run_dir(result.program, results.budget)):
@@ -62,7 +62,7 @@ def cmd_table(args: argparse.Namespace) -> int:
     """The paper's table 1 layout over finished runs (one per game), from their results.json."""
     from pydantic import ValidationError
 
-    from runtime.report import RETENTION_NOTE, table1
+    from runtime.report.write import RETENTION_NOTE, table1
     from runtime.results import Results
 
     runs = []

@@ -13,7 +13,7 @@ same classes. Each failure has its class, so a caller can tell them apart:
 * `RunDirError` (`MissingArtifactError`, `UnknownPolicyError`): a run directory that cannot give the
   policy `runtime.api.load_policy` asks for.
 
-The time limit's own signal, `runtime.usercode.CallTimeout`, is a BaseException on purpose (user code
+The time limit's own signal, `runtime.exec.usercode.CallTimeout`, is a BaseException on purpose (user code
 must not swallow it) and not one of these.
 """
 

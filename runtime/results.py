@@ -53,7 +53,7 @@ class Row(BaseModel):
 
 class Summary(BaseModel):
     """One (method, level, attack, eps, target) over the study's seeds and a sampled level's draws
-    (`runtime.stats.summarise`)."""
+    (`runtime.report.stats.summarise`)."""
 
     model_config = ConfigDict(frozen=True)
 
@@ -104,7 +104,7 @@ class RunSource(BaseModel):
     """The file's bytes' SHA-256 when the run started (None where the program has no file): says, when an
     artifact's key misses, that the file has changed since."""
     budget_key: str
-    """`runtime.store.stable_hash` of the `Budget` the run used: says whether the preset named ``budget``
+    """`runtime.exec.store.stable_hash` of the `Budget` the run used: says whether the preset named ``budget``
     is still the one it ran with (a run may also be given a `Budget` object of its own)."""
 
 

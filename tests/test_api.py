@@ -25,7 +25,7 @@ from runtime import (LoadedPolicy, MissingArtifactError, PolicyRef, RunDirError,
                      list_policies, load_policy, run_episode)
 from runtime.attacks import make_attack
 from runtime.envs import GoalGridEnv
-from runtime.evaluate import run_episodes
+from runtime.study.episodes import run_episodes
 from runtime.study.data import collect, fit_state_encoder
 from runtime.study.models import build_methods
 from runtime.study.plan import make_plan

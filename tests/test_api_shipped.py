@@ -16,7 +16,7 @@ import pytest
 from conftest import ROOT, SHIPPED
 from kprlang import compile_file, compile_text
 from runtime import list_policies, load_policy
-from runtime.bind import bind
+from runtime.policy.bind import bind
 from runtime.study.plan import make_plan
 from runtime.study.policies import train_job
 

@@ -14,7 +14,7 @@ from kprlang.compiler import compile_file
 from kprlang.ir import Event, Reward, RewardTerm
 from runtime.envs import ADAPTERS, to_unit_float
 from runtime.envs.atari import GAMES, SCREEN, StepEvents, area_resize, area_weights
-from runtime.rewards import compile_reward
+from runtime.envs.rewards import compile_reward
 
 ROOT = Path(__file__).resolve().parent.parent
 GAME_NAMES = tuple(GAMES)
@@ -194,7 +194,7 @@ def test_ppo_frames_option_counts_emulator_frames_and_budgets_cap_episodes(tmp_p
     """`train(ppo, frames = N)` trains N / frame_skip agent steps (the paper's 10M frames are 2.5M steps);
     a budget's episode cap lowers the file's max_episode_frames (and so is part of every artifact key)."""
     from kprlang.compiler import compile_text
-    from runtime.budgets import ATARI_BUDGETS
+    from runtime.study.budgets import ATARI_BUDGETS
     from runtime.study.plan import make_plan
     from runtime.study.policies import train_job
 

@@ -9,13 +9,13 @@ import numpy as np
 import torch
 
 from runtime.envs.goalgrid import MAIN_REWARD, GoalGridBatch
-from runtime.evaluate import RandomDecider, run_episodes
+from runtime.study.episodes import RandomDecider, run_episodes
 from gymnasium import spaces
 from torch import nn
 
 from runtime.learn.bc import BCConfig, Demonstrations, DemonstrationLoss, greedy_actor, pretrain, record_demonstrations
 from runtime.learn.dqn import DQNConfig, train_dqn
-from runtime.methods import PolicyMethod
+from runtime.fusion.methods import PolicyMethod
 
 MOVES = np.array([[-1, 0], [1, 0], [0, -1], [0, 1]])
 

@@ -74,7 +74,7 @@ experiment { methods = [main, kpr], attacks = [fgsm], eps_sweep = [0.02], episod
 
 def _write(tmp_path: Path, policy: str) -> Path:
     """The study of `KPR` with T2's ``policy``, its code, and an untrained main policy (nothing to train)."""
-    from runtime.policies import build_network, save_checkpoint
+    from runtime.policy.checkpoint import build_network, save_checkpoint
 
     spec = {"arch": "mlp", "in_shape": [13, 5, 5], "hidden": [8], "n_actions": 4}
     save_checkpoint(tmp_path / "tm.pt", build_network(spec), spec)
@@ -121,7 +121,7 @@ def test_rules_module_factories_and_modules_that_never_return_are_run_errors(tmp
 def test_the_limit_holds_in_a_thread_of_the_callers_own():
     """Off the main thread (an API caller's thread) there is no SIGALRM: the watchdog stops the call, and
     nothing is raised in the thread after calls that returned in time."""
-    from runtime.bind import RuleError, RulePolicy
+    from runtime.policy.bind import RuleError, RulePolicy
 
     def busy(obs):
         while True:
@@ -155,7 +155,7 @@ def test_the_limit_holds_in_a_thread_of_the_callers_own():
 def test_a_call_that_returns_in_time_leaves_no_timer_behind():
     import signal
 
-    from runtime.bind import RulePolicy
+    from runtime.policy.bind import RulePolicy
 
     policy = RulePolicy(lambda obs: np.full((len(obs), 2), 0.5), 2, "w", limit=5)
     before = signal.getsignal(signal.SIGALRM)
@@ -172,7 +172,7 @@ def test_a_rule_stuck_in_a_worker_process_ends_the_run_and_keeps_what_was_built(
     assert f"{kpr}:6:1: task T2: rule 'stuckcode:in_workers' did not return within 2 s" in r.stderr, r.stderr
     assert f"(stopped at {tmp_path / 'stuckcode.py'}:22)" in r.stderr
     # what the run built before stays, readable, with nothing half-written beside it
-    from runtime.policies import read_checkpoint
+    from runtime.policy.checkpoint import read_checkpoint
 
     fitted = sorted((out / "fusion").glob("kpr-*.pt"))
     assert fitted and all(read_checkpoint(p)["state_dict"] for p in fitted)

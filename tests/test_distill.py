@@ -3,7 +3,7 @@
 import torch
 
 from runtime.learn.distill import DistillConfig, distill
-from runtime.policies import build_network
+from runtime.policy.checkpoint import build_network
 
 SPEC = {"arch": "mlp", "in_shape": [3, 4, 4], "hidden": [32], "n_actions": 4}
 

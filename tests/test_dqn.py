@@ -3,9 +3,9 @@
 import torch
 
 from runtime.envs.goalgrid import MAIN_REWARD, GoalGridAdapter, GoalGridBatch
-from runtime.evaluate import RandomDecider, run_episodes
+from runtime.study.episodes import RandomDecider, run_episodes
 from runtime.learn.dqn import DQNConfig, train_dqn
-from runtime.methods import PolicyMethod
+from runtime.fusion.methods import PolicyMethod
 
 
 def MAKE(n, rng):  # noqa: N802  (the training env factory of the main task)

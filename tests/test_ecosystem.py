@@ -1,5 +1,5 @@
 """Policies from the ecosystem (issue 13, item 2): Stable-Baselines3 zips, CleanRL-style state dicts and
-``module(...)`` factories, recycled through `runtime.ecosystem` and `runtime.bind`.
+``module(...)`` factories, recycled through `runtime.policy.foreign` and `runtime.policy.bind`.
 
 The SB3 models are trained here, briefly (a few hundred steps: what matters is that their weights are
 not the initial ones, not that they are good), saved, and read back without SB3; the recycled network
@@ -35,11 +35,11 @@ from torch import nn
 
 from kprlang import compile_text, ir, registry
 from runtime.attacks.fgsm import FGSM
-from runtime.bind import BindError, bind
-from runtime.ecosystem import ARCH_LAYOUTS, load_policy_file
+from runtime.policy.bind import BindError, bind
+from runtime.policy.foreign import ARCH_LAYOUTS, load_policy_file
 from runtime.envs import GoalGridEnv
 from runtime.envs.base import to_unit_float
-from runtime.policies import CheckpointError, build_network, save_checkpoint
+from runtime.policy.checkpoint import CheckpointError, build_network, save_checkpoint
 
 RTOL = ATOL = 1e-5
 """See the module docstring."""
@@ -602,7 +602,7 @@ def test_check_never_imports_a_module_factory(tmp_path):
 def test_the_runtime_reads_sb3_zips_without_importing_sb3(sb3):
     """SB3 is a test dependency only: binding a zip imports neither it nor cloudpickle."""
     path, _, env = sb3["dqn_mlp_cartpole"]
-    code = ("import sys, gymnasium, numpy as np; from runtime.ecosystem import load_policy_file;"
+    code = ("import sys, gymnasium, numpy as np; from runtime.policy.foreign import load_policy_file;"
             "space = gymnasium.spaces.Box(-np.inf, np.inf, (4,), np.float32);"
             "load_policy_file(sys.argv[1], space, 2);"
             "bad = [m for m in sys.modules if m.split('.')[0] in ('stable_baselines3', 'cloudpickle')];"

@@ -22,7 +22,7 @@ def test_every_runtime_error_class_lives_in_runtime_errors():
                     isinstance(b, ast.Name) and (b.id.endswith(("Error", "Exception")) or b.id == "BaseException")
                     for b in node.bases):
                 elsewhere.append(f"{path.relative_to(ROOT)} {node.name}")
-    assert elsewhere == ["runtime/usercode.py CallTimeout"], elsewhere
+    assert elsewhere == ["runtime/exec/usercode.py CallTimeout"], elsewhere
 
 
 def test_every_error_is_a_run_error_and_keeps_what_it_was():

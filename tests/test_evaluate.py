@@ -1,4 +1,4 @@
-"""`runtime.evaluate.run_episodes`: returns, success and the failure modes an adapter flags, per episode;
+"""`runtime.study.episodes.run_episodes`: returns, success and the failure modes an adapter flags, per episode;
 `run_joined` and `runtime.attacks.joined`: cells stepped together get the statistics they get alone."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ import torch
 
 from runtime.attacks import JOINABLE, joined, make_attack
 from runtime.envs.goalgrid import MAIN_REWARD, GoalGridBatch
-from runtime.evaluate import RandomDecider, run_episodes, run_joined
-from runtime.methods import PolicyMethod
-from runtime.policies import build_network
+from runtime.study.episodes import RandomDecider, run_episodes, run_joined
+from runtime.fusion.methods import PolicyMethod
+from runtime.policy.checkpoint import build_network
 
 
 def test_failure_modes_are_flagged_per_episode():

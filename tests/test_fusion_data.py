@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from kprlang import compile_text, registry
-from runtime.policies import build_network, save_checkpoint
+from runtime.policy.checkpoint import build_network, save_checkpoint
 from runtime.study import run_study
 from runtime.study.data import collect
 from runtime.study.plan import make_plan

@@ -1,9 +1,9 @@
-"""runtime/headline.py: the study's answer computed from its results (verdicts by the intervals, the
+"""runtime/report/headline.py: the study's answer computed from its results (verdicts by the intervals, the
 caveats that apply), and `kprc run`'s last lines on a fresh run and a cached rerun."""
 
 from __future__ import annotations
 
-from runtime.headline import built_text, caveats, headline, verdict
+from runtime.report.headline import built_text, caveats, headline, verdict
 from runtime.results import Aggregate, Results, Row
 
 

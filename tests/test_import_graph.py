@@ -1,4 +1,5 @@
-"""The packages' imports run one way: no module of `runtime` or `kprlang` imports, directly or through
+"""The packages' imports run one way: the runtime's folders are layers, each importing only those
+before it (`LAYERS`); no module of `runtime` or `kprlang` imports, directly or through
 others (a function's lazy import included), a module that imports it back; `kprlang` never imports
 torch nor the runtime."""
 
@@ -64,6 +65,21 @@ def _circles(graph: dict[str, set[str]]) -> list[list[str]]:
 def test_no_import_circles():
     assert _circles(_graph("runtime")) == []
     assert _circles(_graph("kprlang")) == []
+
+
+LAYERS = ("errors", "results", "exec", "envs", "policy", "attacks", "learn", "fusion", "report", "study", "api",
+          "cli")
+"""The runtime's layers, lowest first: a module of one imports only its own layer's modules and those
+of the layers before it (``runtime/__init__.py`` names the API lazily and is no layer)."""
+
+
+def test_the_runtime_layers_import_downwards_only():
+    layer = lambda module: module.split(".")[1] if "." in module else None  # noqa: E731
+    graph = _graph("runtime")
+    assert {layer(m) for m in graph} - {None} == set(LAYERS), "a runtime folder or module missing from LAYERS"
+    upward = sorted(f"{m} imports {t}" for m, targets in graph.items() if layer(m) for t in targets
+                    if layer(t) and LAYERS.index(layer(t)) > LAYERS.index(layer(m)))
+    assert upward == []
 
 
 def test_a_circle_is_found():

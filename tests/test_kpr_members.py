@@ -6,7 +6,7 @@ import torch
 
 from benchmarks import surrogate_check
 from runtime.api import load_policy
-from runtime.methods import MeanPolicy
+from runtime.fusion.methods import MeanPolicy
 from runtime.study import models, run_study
 from tests.test_fusion_data import _program
 

@@ -1,4 +1,4 @@
-"""`runtime.parallel`: worker processes do not outlive a study killed by a signal its pool cannot see."""
+"""`runtime.exec.executor`: worker processes do not outlive a study killed by a signal its pool cannot see."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 
 SCRIPT = """
 import sys, time, os
-from runtime.local_pool import LOCAL
+from runtime.exec.local import LOCAL
 
 def job(path):
     open(path, "w").write(str(os.getpid()))
@@ -53,7 +53,7 @@ def test_workers_exit_when_the_parent_is_killed(tmp_path: Path):
 TENSORS = """
 import sys, threading
 import torch
-from runtime.local_pool import LOCAL
+from runtime.exec.local import LOCAL
 
 def scaled(job):
     weights, factor = job

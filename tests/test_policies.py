@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from runtime.policies import CheckpointError, build_network, load_checkpoint, save_checkpoint
+from runtime.policy.checkpoint import CheckpointError, build_network, load_checkpoint, save_checkpoint
 
 SPECS = [
     {"arch": "mlp", "in_shape": [13, 7, 7], "hidden": [16], "n_actions": 4},

@@ -11,10 +11,10 @@ import torch
 from runtime.attacks import AttackSettings
 from runtime.envs import storage_high, to_unit_float
 from runtime.envs.goalgrid import MAIN_REWARD, GoalGridAdapter, GoalGridBatch
-from runtime.evaluate import RandomDecider, run_episodes
+from runtime.study.episodes import RandomDecider, run_episodes
 from runtime.learn.adversarial import AdversarialConfig, UnionAdversary
 from runtime.learn.ppo import ActorCritic, PPOConfig, gae, learning_dones, minibatch_obs, policy_loss, train_ppo, value_loss
-from runtime.policies import build_network
+from runtime.policy.checkpoint import build_network
 
 SIZE = 5
 """The learning test's grid: 5 x 5 (fewer states than the study's 7 x 7, so a few seconds of PPO learn it)."""

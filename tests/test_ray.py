@@ -22,7 +22,7 @@ HERE = [str(Path(__file__).parent)]  # where a Ray worker imports this module's 
 def cluster():
     """The executor on one local two-CPU Ray cluster for the module (starting one costs a few seconds)."""
     ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'kprlang[ray]')")
-    from runtime.ray_executor import RayCluster
+    from runtime.exec.ray_cluster import RayCluster
 
     ray.init(num_cpus=2, include_dashboard=False)
     yield RayCluster()

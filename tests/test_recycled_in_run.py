@@ -25,7 +25,7 @@ from stable_baselines3 import DQN, PPO
 
 from kprlang import compile_file
 from runtime import load_policy
-from runtime.budgets import FAMILIES
+from runtime.study.budgets import FAMILIES
 from runtime.envs.user import budget_family
 from runtime.study import run_study
 

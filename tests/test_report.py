@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 
 from kprlang.cli import main as kprc
-from runtime.report import table1
+from runtime.report.write import table1
 from runtime.results import Results, Row
-from runtime.stats import summarise
+from runtime.report.stats import summarise
 
 
 def _row(method: str, attack: str, mean: float, target: str | None = None, level: str | None = None) -> Row:
@@ -63,7 +63,7 @@ def test_report_of_an_experiment_without_target_main_uses_its_own_target(tmp_pat
     """Figure 4 and the levels table read `target = main` where the experiment has it, else its first
     target (a study of `targets = [self]` alone once ended in a StopIteration from the figures)."""
     from kprlang.compiler import compile_text
-    from runtime.report import draw_figures, write_report
+    from runtime.report.write import draw_figures, write_report
 
     program = compile_text(
         'env goalgrid\nmain TM "m" { reward = 10 * reach(color=orange) - 1 }\n'
@@ -86,8 +86,8 @@ def test_learning_curves_are_a_grid_not_a_strip(tmp_path):
     NaN rows of a curve (no episode finished) are left out instead of breaking the line."""
     import struct
 
-    from runtime.logs import MetricRows
-    from runtime.report import CURVE_COLUMNS, _learning_curves
+    from runtime.exec.logs import MetricRows
+    from runtime.report.write import CURVE_COLUMNS, _learning_curves
 
     curves = {}
     for i in range(19):
@@ -105,7 +105,7 @@ def test_learning_curves_are_a_grid_not_a_strip(tmp_path):
 def test_table1_gives_the_main_policy_one_standard_error_whatever_the_target():
     """The main policy's target = self cell is its target = main one: the same (stderr), not the 0.0 spread of
     the two identical rows taken together."""
-    from runtime.report import _episodes_without_success, table1
+    from runtime.report.write import _episodes_without_success, table1
 
     results = _results("riverraid", [_row("main", "none", 800.0), _row("main", "fgsm", 200.0, "main"),
                                      _row("main", "fgsm", 200.0, "self")])

@@ -16,7 +16,7 @@ import torch
 from kprlang import compile_file, compile_text
 from kprlang.cli import main as kprc
 from runtime.study import RunError, run_study
-from runtime.policies import build_network, save_checkpoint
+from runtime.policy.checkpoint import build_network, save_checkpoint
 
 ROOT = Path(__file__).parent.parent
 TINY = ROOT / "tests" / "data" / "tiny.kpr"
@@ -230,7 +230,7 @@ def test_a_rule_based_main_policy_is_distilled_and_attacked_by_square(tmp_path):
 def test_the_runtime_implements_every_name_the_registry_declares():
     from kprlang import registry
     from runtime.attacks import ATTACKS
-    from runtime.budgets import FAMILIES
+    from runtime.study.budgets import FAMILIES
     from runtime.envs import ADAPTERS
 
     assert set(ATTACKS) == set(registry.ATTACKS)
@@ -253,7 +253,7 @@ def test_artifact_keys_cover_their_inputs(tmp_path):
     import dataclasses
 
     from runtime.attacks import AttackSettings
-    from runtime.budgets import BUDGETS
+    from runtime.study.budgets import BUDGETS
 
     base = TINY.read_text().replace("attacks = [fgsm]", "attacks = [fgsm, pgd]").replace(
         "methods = [main, ensemble, distillation, adversarial, mlp_fusion, kpr]", "methods = [main, mlp_fusion, kpr]")
@@ -357,7 +357,7 @@ def test_damaged_artifacts_are_rebuilt_to_the_same_results(tmp_path):
 def test_two_runs_on_one_directory_do_the_work_once(tmp_path):
     """Both `kprc run` start while the run directory is held (here by the test): the first to get it
     trains, the other waits for it, says so, and reuses every artifact; run.log is one run after the other."""
-    from runtime.store import ArtifactStore
+    from runtime.exec.store import ArtifactStore
 
     (tmp_path / "small.kpr").write_text(TINY.read_text().replace(
         "methods = [main, ensemble, distillation, adversarial, mlp_fusion, kpr]", "methods = [main, kpr]"))

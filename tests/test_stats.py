@@ -1,4 +1,4 @@
-"""Across-seed statistics (`runtime.stats`): the interquartile mean, bootstrap intervals, and the
+"""Across-seed statistics (`runtime.report.stats`): the interquartile mean, bootstrap intervals, and the
 summary of a study's rows over seeds and draws, against hand-computed values."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from runtime.results import Row
-from runtime.stats import bootstrap_mean_ci, iqm, stratified_bootstrap_iqm, summarise
+from runtime.report.stats import bootstrap_mean_ci, iqm, stratified_bootstrap_iqm, summarise
 
 
 def test_iqm_drops_a_quarter_at_each_end():

@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from runtime.logs import Progress
-from runtime.policies import build_network, checkpoint_bytes, read_checkpoint
-from runtime.store import FORMAT_VERSION, ArtifactStore, DamagedArtifactError, canonical, stable_hash
+from runtime.exec.logs import Progress
+from runtime.policy.checkpoint import build_network, checkpoint_bytes, read_checkpoint
+from runtime.exec.store import FORMAT_VERSION, ArtifactStore, DamagedArtifactError, canonical, stable_hash
 
 
 @dataclasses.dataclass(frozen=True)
@@ -164,7 +164,7 @@ def test_progress_on_a_terminal_without_a_size_is_one_line_per_job(rows, columns
 
     leader, follower = pty.openpty()
     fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", rows, columns, 0, 0))
-    code = ("from runtime.logs import Progress\n"
+    code = ("from runtime.exec.logs import Progress\n"
             "with Progress(2, 'training policies', enabled=True) as p:\n    p.update('TM'); p.update('T1')\n")
     done = subprocess.run([sys.executable, "-c", code], stderr=follower, stdout=subprocess.DEVNULL,
                           timeout=60, check=False)
@@ -183,7 +183,7 @@ def test_progress_on_a_terminal_without_a_size_is_one_line_per_job(rows, columns
 
 
 def test_progress_shows_on_the_console_only_inside_a_run_that_asks(capsys):
-    from runtime.logs import console_progress
+    from runtime.exec.logs import console_progress
 
     with Progress(1, "quiet by default", enabled=None) as progress:
         progress.update("TM")

@@ -380,7 +380,7 @@ def test_cartpole_example_runs_end_to_end_at_smoke_budget(smoke_run):
 
 def test_every_observation_kind_has_a_budget_family_with_every_budget():
     """Every budget but those the registry keeps for other families (``long``: Atari's)."""
-    from runtime.budgets import FAMILIES
+    from runtime.study.budgets import FAMILIES
     from runtime.envs.user import budget_family
 
     for kind in ("vector", "image", "grid"):
@@ -410,7 +410,7 @@ def test_a_registered_gymnasium_id_is_made_and_must_report_its_events():
 
 
 def test_the_vector_family_trains_mlps_on_the_tasks_own_rewards():
-    from runtime.budgets import VECTOR_BUDGETS
+    from runtime.study.budgets import VECTOR_BUDGETS
 
     for b in VECTOR_BUDGETS.values():
         assert (b.dqn.arch, b.ppo.arch) == ("mlp", "mlp")

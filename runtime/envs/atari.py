@@ -41,7 +41,7 @@ score change over the step's K frames, and the fire reset's after a lost life), 
 of those frames scored exactly n: a 4-frame change of 90 = 30 + 60 in two frames pays both ``points(30)``
 and ``points(60)``; a compound within one frame is lost, see the vocabulary's doc for its measured
 frequency), ``life_lost`` (lives lost during the step) and the game's RAM events. A task's reward is the
-compiled sum of its terms over them (`runtime.rewards`).
+compiled sum of its terms over them (`runtime.envs.rewards`).
 
 Budget note: the paper's "10M frames" per policy are 2.5M agent steps at frame skip 4.
 """
@@ -63,7 +63,7 @@ from kprlang.ir import Reward
 from kprlang.vocab import RIVERRAID, ROADRUNNER, SPACEINVADERS, EnvVocab
 from runtime.envs.base import EnvAdapter
 from runtime.envs.atari_events import RAM_EVENTS, RamEvent
-from runtime.rewards import CompiledReward, EventValue, compile_reward
+from runtime.envs.rewards import CompiledReward, EventValue, compile_reward
 
 SCREEN = (210, 160)
 """The ALE screen, rows x columns."""
@@ -147,7 +147,7 @@ class Game:
 
     @cached_property
     def event_values(self) -> dict[str, EventValue]:
-        """Event name -> ``value(step, **args)`` (`runtime.rewards`)."""
+        """Event name -> ``value(step, **args)`` (`runtime.envs.rewards`)."""
         values: dict[str, EventValue] = {"score": _score, "points": _points, "life_lost": _life_lost}
         values.update({name: partial(_ram_event, read) for name, read in self.ram_events.items()})
         return values

@@ -50,12 +50,9 @@ class EnvAdapter(ABC):
     entry_point: ClassVar[str]
     """The single-episode gymnasium env registered under the vocabulary's gym id (``module:Class``)."""
     budget_family: ClassVar[str] = "gridworld"
-    """Which presets of `runtime.budgets.FAMILIES` size its studies."""
+    """Which presets of `runtime.study.budgets.FAMILIES` size its studies."""
     has_success: ClassVar[bool] = True
     """Whether an episode can end in success (`success`); the report gives no success rate otherwise."""
-    failure_modes: ClassVar[dict[str, str]] = {}
-    """Named ways an episode can go wrong that the report counts beside the return (name -> what it
-    means, e.g. the food court's delivery to the wrong table, figure 3); `failures` flags them."""
 
     def __init__(self, params: dict[str, Any]) -> None:
         self.params = dict(params)
@@ -63,6 +60,12 @@ class EnvAdapter(ABC):
     @property
     def gym_id(self) -> str:
         return self.vocab.gym_id
+
+    @property
+    def failure_modes(self) -> tuple[str, ...]:
+        """The names of the vocabulary's failure modes (`kprlang.vocab.EnvVocab.failure_modes`), which
+        `failures` flags."""
+        return tuple(name for name, _ in self.vocab.failure_modes)
 
     @property
     def n_actions(self) -> int:

@@ -48,7 +48,7 @@ event but ``invalid`` fires only the first time in an episode for its arguments 
 ``(item, place)``), so no reward can be farmed by picking up and putting down again; ``invalid`` fires
 every time. An event term that leaves an argument out matches every value of it.
 
-Reward: the task's `kprlang.ir.Reward` compiled over those events (`runtime.rewards`), its constant
+Reward: the task's `kprlang.ir.Reward` compiled over those events (`runtime.envs.rewards`), its constant
 paid every live step. The main task `MAIN_REWARD` pays +10 per stage, +20 for ``complete``, -5 per
 invalid action and -0.1 per step.
 
@@ -90,7 +90,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from kprlang.ir import Event, Reward, RewardTerm
 from kprlang.vocab import FOODCOURT, FOODCOURT_ITEMS, FOODCOURT_PLACES
 from runtime.envs.base import EnvAdapter
-from runtime.rewards import CompiledReward, EventValue, compile_reward
+from runtime.envs.rewards import CompiledReward, EventValue, compile_reward
 
 GRID = 8
 """Cells per side of the image (row 0 is the header)."""
@@ -231,7 +231,7 @@ def _invalid(ev: StepEvents) -> np.ndarray:
 
 EVENT_VALUES: dict[str, EventValue] = {"arrive": _arrive, "pickup": _pickup, "putdown": _putdown,
                                         "complete": _complete, "invalid": _invalid}
-"""Event name -> ``value(StepEvents, **args) -> (n,)`` (`runtime.rewards`)."""
+"""Event name -> ``value(StepEvents, **args) -> (n,)`` (`runtime.envs.rewards`)."""
 
 _BASIS = StepEvents(np.eye(N_EVENTS, dtype=bool))
 """One row per concrete event: a term's value on it says which concrete events the term matches."""
@@ -446,7 +446,7 @@ class _Art:
 
     def _cell_background(self, layout: Layout, r: int, col: int) -> np.ndarray:
         """The static picture of cell (r, col): stalls with an empty top, tables with a waiting customer."""
-        px, c = self._px, self.c
+        px = self._px
         p = int(layout.place_of_cell[r, col])
         k = layout.stalls
         if r == 0:
@@ -1039,7 +1039,6 @@ class FoodCourtAdapter(EnvAdapter):
     entry_point = "runtime.envs.foodcourt:FoodCourtEnv"
     budget_family = "foodcourt"
     has_success = True
-    failure_modes = {"wrong_table": "food taken from or put on a table other than the instructed one (figure 3)"}
 
     def cache_key(self) -> dict[str, Any]:
         return {**super().cache_key(), "dynamics": DYNAMICS_VERSION}

@@ -19,7 +19,7 @@ An empty list when nothing happened (an event not listed is 0 on that step). ``a
 argument the event declares (a reward term names a subset, and matches the occurrences that agree on
 it); ``value`` is a value event's magnitude (required there; a flag's is 1, and may be given as 1, 0,
 True or False). The reward of a task ``sum_i coef_i * event_i(args_i) + c`` on a step is then ``c`` plus,
-per term, its coefficient times the summed values of the occurrences it matches (`runtime.rewards`). The
+per term, its coefficient times the summed values of the occurrences it matches (`runtime.envs.rewards`). The
 env's own reward is ignored. A report that breaks the convention (no ``info["events"]``, an undeclared
 event or argument, a missing argument, a value of the wrong type or outside the declared ones, a flag
 with a magnitude) stops the run with an `EnvReportError` naming the env, the event and the step.
@@ -49,7 +49,7 @@ import re
 import sys
 import warnings
 from pathlib import Path
-from typing import Any, ClassVar, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import gymnasium
 import numpy as np
@@ -61,8 +61,8 @@ from kprlang import ir
 from kprlang.vocab import EnvVocab, EventSig
 from runtime.envs.base import EnvAdapter
 from runtime.errors import EnvReportError
-from runtime.rewards import CompiledReward, compile_reward
-from runtime.usercode import raised_at
+from runtime.envs.rewards import CompiledReward, compile_reward
+from runtime.exec.usercode import raised_at
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 """The colour codes gymnasium's logger wraps its warnings in."""
@@ -80,7 +80,7 @@ _RETURNS = {"reset": ("observation", "info"), "step": ("observation", "reward", 
 def unit_box_affine(space: spaces.Box) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Where `to_unit_box` maps the components of ``space`` affinely (both bounds finite, ``high > low``;
     the logistic function elsewhere), and there their ``low`` and ``high - low`` (0 and 1 elsewhere),
-    float64: what `runtime.ecosystem.Preprocess` inverts for a policy trained on the raw observations."""
+    float64: what `runtime.policy.foreign.Preprocess` inverts for a policy trained on the raw observations."""
     low, high = space.low.astype(np.float64), space.high.astype(np.float64)
     finite = np.isfinite(low) & np.isfinite(high) & (high > low)
     return finite, np.where(finite, low, 0.0), np.where(finite, high - low, 1.0)
@@ -104,7 +104,7 @@ def unit_space(space: spaces.Box) -> spaces.Box:
 
 
 def budget_family(v: EnvVocab) -> str:
-    """The `runtime.budgets.FAMILIES` key that sizes a user env's studies, by its observation kind."""
+    """The `runtime.study.budgets.FAMILIES` key that sizes a user env's studies, by its observation kind."""
     return {"vector": "vector", "grid": "gridworld", "image": "foodcourt"}[v.observation or "vector"]
 
 

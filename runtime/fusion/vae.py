@@ -184,7 +184,7 @@ class VAEConfig:
     loss is always read at the full ``beta``, and only epochs after the warm-up (or the last one) are
     candidates for the best weights. On food court frames warm-up alone did not keep the latent (at beta
     1 it collapsed in the first epoch with a KL weight, whatever the warm-up); the food court preset pairs
-    it with beta 0.1 (`runtime.budgets`)."""
+    it with beta 0.1 (`runtime.study.budgets`)."""
     max_states: int | None = None
     """Fit on a seeded subsample of at most this many states (None: all). The image VAE costs about 0.5
     GFLOP per state and epoch (forward and backward), so Atari budgets fit it on a subsample; every

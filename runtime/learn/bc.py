@@ -45,7 +45,7 @@ from torch import nn
 
 from runtime.envs import to_unit_float
 from runtime.learn.dqn import MakeEnv
-from runtime.policies import build_network
+from runtime.policy.checkpoint import build_network
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from runtime.policies import build_network
+from runtime.policy.checkpoint import build_network
 
 
 TEMPERATURE: dict[str, float] = {"dqn": 0.01, "ppo": 1.0}

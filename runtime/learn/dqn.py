@@ -14,7 +14,7 @@ uniform minibatches::
 and copy ``Q`` into ``Q_target`` every ``target_update_interval`` gradient steps. A truncated episode
 (the step limit) is not terminal: its target bootstraps from the last observation of that episode.
 
-The Q-network is `runtime.policies.build_network` of an ``"mlp"`` spec (``arch="grid_cnn"`` is the
+The Q-network is `runtime.policy.checkpoint.build_network` of an ``"mlp"`` spec (``arch="grid_cnn"`` is the
 alternative); its Q-values are the policy's logits, i.e. the action distribution used downstream (fusion, attacks) is ``softmax(Q(s, .))``.
 
 The env comes from a factory (``make_env(num_envs, rng)``, a gymnasium `VectorEnv` with same-step
@@ -38,7 +38,7 @@ from gymnasium.vector import VectorEnv
 from torch import nn
 
 from runtime.envs import to_unit_float
-from runtime.policies import build_network
+from runtime.policy.checkpoint import build_network
 
 
 @dataclass(frozen=True)
@@ -65,7 +65,7 @@ class DQNConfig:
     exploration_fraction: float = 0.3
     """fraction of ``total_steps`` over which epsilon decays from ``start_e`` to ``end_e``"""
     arch: Literal["mlp", "grid_cnn", "nature_cnn"] = "mlp"
-    """the Q-network (`runtime.policies.build_network`): an MLP on the flattened planes, 3x3
+    """the Q-network (`runtime.policy.checkpoint.build_network`): an MLP on the flattened planes, 3x3
     convolutions (``channels``) over them followed by the ``hidden`` layers, or the Nature CNN for
     image observations (convs 32-64-64, linear 512; ``hidden`` unused)"""
     channels: tuple[int, ...] = (16, 16)
@@ -76,7 +76,7 @@ class DQNConfig:
     seed: int = 0
 
     def network_spec(self, obs_shape: tuple[int, ...], n_actions: int) -> dict[str, Any]:
-        """The Q-network's spec for `runtime.policies.build_network`."""
+        """The Q-network's spec for `runtime.policy.checkpoint.build_network`."""
         spec: dict[str, Any] = {"arch": self.arch, "in_shape": list(obs_shape), "hidden": list(self.hidden),
                                 "n_actions": n_actions}
         if self.arch == "grid_cnn":
@@ -215,7 +215,7 @@ def train_dqn(
     training metrics (CleanRL's names, see the module docstring); it reads, never changes, the run.
 
     Returns the online network (eval mode, on ``device``) and an info dict: ``spec`` (the network spec
-    for `runtime.policies.save_checkpoint`), ``episodes`` (training episodes finished),
+    for `runtime.policy.checkpoint.save_checkpoint`), ``episodes`` (training episodes finished),
     ``train_return`` (mean return of the last 100 of them), ``updates`` (gradient steps), ``loss``
     (last TD loss) and ``seconds`` (wall time).
     """

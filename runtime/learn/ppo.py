@@ -32,7 +32,7 @@ exceeds it.
 
 The network is CleanRL's Agent: a shared trunk with an actor head and a critic head, every layer
 orthogonally initialised with zero biases (gain sqrt 2 in the trunk, 0.01 on the actor head, 1 on the
-critic head). The actor is `runtime.policies.build_network` of `PPOConfig.network_spec` (nature_cnn:
+critic head). The actor is `runtime.policy.checkpoint.build_network` of `PPOConfig.network_spec` (nature_cnn:
 Mnih et al.'s conv 32 8x8/4, conv 64 4x4/2, conv 64 3x3/1, Linear 512, the paper's appendix E; or an
 MLP); the trunk is ``actor[:-1]`` and the critic one Linear on its features. `train_ppo` returns the
 actor, whose logits are the policy used downstream.
@@ -64,7 +64,7 @@ from torch import Tensor, nn
 from kprlang.files import write_bytes_atomic
 from runtime.envs import storage_high, to_unit_float, unit_float
 from runtime.learn.dqn import Adversary, Log, MakeEnv
-from runtime.policies import build_network
+from runtime.policy.checkpoint import build_network
 
 CHECKPOINT_FORMAT = 2
 """Version of `train_ppo`'s resume file."""
@@ -120,7 +120,7 @@ class PPOConfig:
         return self.total_steps // self.batch_size
 
     def network_spec(self, obs_shape: tuple[int, ...], n_actions: int) -> dict[str, Any]:
-        """The actor's spec for `runtime.policies.build_network`."""
+        """The actor's spec for `runtime.policy.checkpoint.build_network`."""
         spec: dict[str, Any] = {"arch": self.arch, "in_shape": list(obs_shape), "n_actions": n_actions}
         if self.arch == "mlp":
             spec["hidden"] = list(self.hidden)
@@ -297,7 +297,7 @@ def train_ppo(
     first hands ``log`` the rows logged before the resume file was written, so its curve is whole.
 
     Returns the actor (eval mode, on ``device``) and an info dict: ``spec`` (the actor's spec for
-    `runtime.policies.save_checkpoint`), ``episodes`` (training episodes finished, at game over),
+    `runtime.policy.checkpoint.save_checkpoint`), ``episodes`` (training episodes finished, at game over),
     ``train_return`` (mean unclipped return of the last 100 of them), ``updates`` (PPO updates),
     ``gradient_steps``, ``global_step`` (agent steps), ``resumed_from`` (the update a resume file
     started at, else 0), ``seconds`` (wall time of training, the calls before a resume included),

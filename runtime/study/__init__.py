@@ -4,11 +4,11 @@
          -> evaluation -> report
 
 Each stage is a module of this package with typed inputs and outputs; every artifact a stage makes is
-stored under the run directory by `runtime.store` with a key that covers all its inputs, so a rerun or
+stored under the run directory by `runtime.exec.store` with a key that covers all its inputs, so a rerun or
 a resumed run recomputes only what changed or was not finished. The run directory::
 
     RUN/run.log                               stages, timings, artifacts built or reused, warnings
-    RUN/run.lock                              held by the run in progress (`runtime.store.ArtifactStore.lock`)
+    RUN/run.lock                              held by the run in progress (`runtime.exec.store.ArtifactStore.lock`)
     RUN/policies/<policy>-<key>.pt            trained policies (state dict + network spec + meta)
     RUN/logs/<policy>-<key>.csv               their training curves (CleanRL's metric names)
     RUN/fusion/<model>-<key>.pt               VAE, KPR, MLP fusion and distilled networks
@@ -30,13 +30,13 @@ from pathlib import Path
 import torch
 
 from kprlang import ir
-from runtime.budgets import Budget
-from runtime.logs import Stages, console_progress, log, open_run_log, stopped_by
-from runtime.local_pool import LOCAL
-from runtime.parallel import Executor
-from runtime.report import draw_figures, write_report
+from runtime.study.budgets import Budget
+from runtime.exec.logs import Stages, console_progress, log, open_run_log, stopped_by
+from runtime.exec.local import LOCAL
+from runtime.exec.executor import Executor
+from runtime.report.write import draw_figures, write_report
 from runtime.results import Results
-from runtime.stats import summarise
+from runtime.report.stats import summarise
 from runtime.study.data import collect, fit_state_encoder
 from runtime.study.evaluation import evaluate
 from runtime.study.formulas import diagnose_formulas
@@ -44,7 +44,7 @@ from runtime.study.models import build_methods
 from runtime.errors import RunError
 from runtime.study.plan import describe_machine, make_plan, run_source
 from runtime.study.policies import train_policies
-from runtime.usercode import DEFAULT_CALL_TIMEOUT
+from runtime.exec.usercode import DEFAULT_CALL_TIMEOUT
 
 
 def _training_figures(meta: dict) -> dict:
@@ -73,10 +73,10 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
     Each study seed is a whole replicate (policies, fusion data and models, evaluation), its artifacts
     keyed by the seed, so a run whose seeds overlap another's reuses them. Results do not depend on the
     thread count: torch runs on one thread here (restored afterwards) and the jobs run in parallel
-    processes of one thread each, on this machine or as Ray tasks (``executor``, `runtime.parallel.Executor`).
+    processes of one thread each, on this machine or as Ray tasks (``executor``, `runtime.exec.executor.Executor`).
     ``call_timeout``: the seconds each call of a `rule(...)` or `module(...)` policy may take (None or 0: no
-    limit); one that runs past it ends the run with a `RunError` (`runtime.usercode`).
-    A run holds its run directory (`runtime.store.ArtifactStore.lock`): another run on it waits, then reuses
+    limit); one that runs past it ends the run with a `RunError` (`runtime.exec.usercode`).
+    A run holds its run directory (`runtime.exec.store.ArtifactStore.lock`): another run on it waits, then reuses
     what this one made.
     """
     plan = make_plan(program, out=out, budget=budget, seed=seed, device=device, episodes=episodes, seeds=seeds,

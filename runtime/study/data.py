@@ -37,13 +37,13 @@ import torch
 from torch import Tensor
 
 from runtime.attacks import make_attack
-from runtime.bind import RulePolicy
+from runtime.policy.bind import RulePolicy
 from runtime.envs import storage_high, to_unit_float, unit_float
 from runtime.fusion.vae import CHUNK, MLPVAE, VAE, ConvVAE, VAEConfig, fit_vae
-from runtime.logs import Progress
-from runtime.methods import aux_distributions
-from runtime.policies import checkpoint_bytes, freeze, load_into
-from runtime.store import Artifact
+from runtime.exec.logs import Progress
+from runtime.fusion.methods import aux_distributions
+from runtime.policy.checkpoint import checkpoint_bytes, freeze, load_into
+from runtime.exec.store import Artifact
 from runtime.study.plan import StudyPlan
 from runtime.study.policies import Policies
 

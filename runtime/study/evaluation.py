@@ -5,7 +5,7 @@ A job is one cell, or several cells joined (`join_cells`): the cells of one atta
 perturbation is computed on the main policy (``target = main``, every method; and the main policy's
 own cells), for the attacks that allow it (`runtime.attacks.JOINABLE`), up to `JOINED_EPISODES`
 episodes. Their episodes step in lockstep and the attack runs once on all their live observations
-(`runtime.evaluate.run_joined`): measured on a 2-core CPU, a Nature CNN's forward+backward costs 1.97
+(`runtime.study.episodes.run_joined`): measured on a 2-core CPU, a Nature CNN's forward+backward costs 1.97
 ms a sample at batch 20, 1.27 at 80 and 0.76 at 160 (`benchmarks.bench_eval`). Each cell's numbers
 are those it gets alone (the same draws, the same victim rows), so its key does not change.
 
@@ -26,11 +26,11 @@ import torch
 from kprlang import ir
 from runtime.attacks import JOINABLE, AttackSettings, joined, make_attack
 from runtime.envs import EnvAdapter
-from runtime.evaluate import RandomDecider, run_episodes, run_joined
-from runtime.logs import Progress
-from runtime.parallel import worker_context
+from runtime.study.episodes import RandomDecider, run_episodes, run_joined
+from runtime.exec.logs import Progress
+from runtime.exec.executor import worker_context
 from runtime.results import Row
-from runtime.store import Artifact, derive_seed
+from runtime.exec.store import Artifact, derive_seed
 from runtime.study.models import MethodSpec
 from runtime.study.plan import StudyPlan
 

@@ -24,9 +24,9 @@ from torch import Tensor
 from kprlang import ir, registry
 from kprlang.formulas import FormulaFigures, LevelFigures
 from runtime.attacks import make_attack
-from runtime.bind import RulePolicy
+from runtime.policy.bind import RulePolicy
 from runtime.fusion.vote import entropy, vote
-from runtime.methods import KPRMethod
+from runtime.fusion.methods import KPRMethod
 from runtime.study.data import FusionData
 from runtime.study.models import MethodSpec
 from runtime.study.plan import StudyPlan

@@ -25,12 +25,12 @@ from runtime.fusion.mlp import MLPFusion
 from runtime.fusion.train import FusionConfig, fit_fusion
 from runtime.fusion.vote import vote
 from runtime.learn.distill import TEMPERATURE, DistillConfig, distill
-from runtime.logs import Progress
-from runtime.evaluate import Decider
-from runtime.methods import EnsembleMethod, KPRMethod, MeanPolicy, MLPFusionMethod, PolicyMethod, aux_distributions
-from runtime.parallel import worker_context
-from runtime.policies import build_network, checkpoint_bytes, freeze, load_into
-from runtime.store import Artifact, stable_hash
+from runtime.exec.logs import Progress
+from runtime.study.episodes import Decider
+from runtime.fusion.methods import EnsembleMethod, KPRMethod, MeanPolicy, MLPFusionMethod, PolicyMethod, aux_distributions
+from runtime.exec.executor import worker_context
+from runtime.policy.checkpoint import build_network, checkpoint_bytes, freeze, load_into
+from runtime.exec.store import Artifact, stable_hash
 from runtime.study.data import SPLIT, FusionData, StateEncoder, attack_spec, attacked_states
 from runtime.study.plan import StudyPlan
 from runtime.study.policies import Policies

@@ -15,15 +15,15 @@ import numpy as np
 import torch
 
 from kprlang import ir, registry
-from runtime.budgets import FAMILIES, Budget
+from runtime.study.budgets import FAMILIES, Budget
 from runtime.envs import ADAPTERS, EnvAdapter, to_unit_float
 from runtime.errors import RunError
 from runtime.envs.user import UserEnvAdapter, budget_family
-from runtime.local_pool import LOCAL
-from runtime.parallel import Executor
+from runtime.exec.local import LOCAL
+from runtime.exec.executor import Executor
 from runtime.results import RunSource
-from runtime.store import ArtifactStore, derive_seed, stable_hash
-from runtime.usercode import DEFAULT_CALL_TIMEOUT, MAX_CALL_TIMEOUT
+from runtime.exec.store import ArtifactStore, derive_seed, stable_hash
+from runtime.exec.usercode import DEFAULT_CALL_TIMEOUT, MAX_CALL_TIMEOUT
 
 log = logging.getLogger("kprc.study")
 
@@ -60,9 +60,9 @@ class StudyPlan:
     aux_names: tuple[str, ...]
     """The auxiliary tasks any level uses, in declaration order."""
     executor: Executor = LOCAL
-    """Where every parallel job of the run goes (`runtime.parallel.Executor`: `runtime.local_pool.LOCAL` or `runtime.ray_executor.RayCluster`)."""
+    """Where every parallel job of the run goes (`runtime.exec.executor.Executor`: `runtime.exec.local.LOCAL` or `runtime.exec.ray_cluster.RayCluster`)."""
     call_timeout: float | None = DEFAULT_CALL_TIMEOUT
-    """The seconds each call of a `rule(...)` or `module(...)` policy may take (`runtime.usercode`; None or
+    """The seconds each call of a `rule(...)` or `module(...)` policy may take (`runtime.exec.usercode`; None or
     0: no limit). Not part of any key: a run either ends with the same artifacts or stops."""
 
     @property
@@ -221,7 +221,7 @@ def make_plan(program: ir.Program, *, out: str | Path | None = None, budget: str
     levels = tuple(d for name in exp.levels for d in program.rule_sets[name].drawn())
     if not levels:
         raise RunError(f"{program.path}: no rule set to evaluate: declare `rules NAME {{ ... }}`")
-    n_eval = episodes or b.eval_episodes or exp.episodes or (program.env.vocab or registry.ENVIRONMENTS[program.env.name]).paper_episodes
+    n_eval = episodes or b.eval_episodes or exp.episodes or program.env.vocabulary.paper_episodes
     run_dir = Path(out) if out is not None else default_run_dir(program, b.name)
     if executor.remote:  # a job writes its policy there: the same path on every node
         run_dir = run_dir.resolve()

@@ -1,5 +1,5 @@
 """Stage 1: every policy the study reads, trained where the file says ``train(...)`` (in parallel
-processes, each a pure function of its job) and bound (`runtime.bind`) to a network.
+processes, each a pure function of its job) and bound (`runtime.policy.bind`) to a network.
 
 What is trained: the main task; ``ensemble_size - 1`` more seeds of it for the methods that read the
 ensemble (the ensemble, ``kpr_members``); its adversarially trained copy (`runtime.learn.adversarial`, at
@@ -17,16 +17,16 @@ from dataclasses import dataclass
 from typing import Callable
 
 from kprlang import ir, registry
-from runtime.bind import BoundPolicy, bind, load_trained
+from runtime.policy.bind import BoundPolicy, bind, load_trained
 from runtime.envs import EnvAdapter
 from runtime.learn.adversarial import AdversarialConfig, UnionAdversary
 from runtime.learn.bc import BCConfig, DemonstrationLoss, pretrain
 from runtime.learn.dqn import DQNConfig, train_dqn
 from runtime.learn.ppo import PPOConfig, train_ppo
-from runtime.logs import MetricRows, Progress, log
-from runtime.policies import checkpoint_bytes, read_checkpoint
+from runtime.exec.logs import MetricRows, Progress, log
+from runtime.policy.checkpoint import checkpoint_bytes, read_checkpoint
 from runtime.results import describe_origin
-from runtime.store import Artifact
+from runtime.exec.store import Artifact
 from runtime.study.plan import StudyPlan
 
 
@@ -162,7 +162,7 @@ def _train_missing(plan: StudyPlan, jobs: list[TrainJob]) -> None:
 
 
 def _load(program: ir.Program, task: ir.Task, job: TrainJob, probe) -> BoundPolicy:
-    """The policy ``job`` trained for ``task`` (`runtime.bind.load_trained`), with its curve."""
+    """The policy ``job`` trained for ``task`` (`runtime.policy.bind.load_trained`), with its curve."""
     return load_trained(program, task, job.artifact.path, job.curve_path, probe)
 
 

@@ -1,10 +1,10 @@
 """The Ray executor (``kprc run --executor ray``): every job of a batch as one Ray task on a cluster.
 
-`RayCluster` is the run's `runtime.parallel.Executor` when ``kprc run --executor ray`` asks for it; this
+`RayCluster` is the run's `runtime.exec.executor.Executor` when ``kprc run --executor ray`` asks for it; this
 module is the only one that imports Ray, and only then. A job runs as it does in a local worker:
 
 * one task per job, ``num_cpus=1`` (and the executor's ``gpus_per_job`` when the study's device is
-  cuda), set up by `runtime.parallel.init_worker` (one torch thread, the import paths on ``sys.path``);
+  cuda), set up by `runtime.exec.executor.init_worker` (one torch thread, the import paths on ``sys.path``);
 * the batch's context is put in Ray's object store once (`ray.put`) and unpickled once per worker
   process, after the import paths are set; the function and the job are unpickled there too, as a
   spawned local worker does;
@@ -29,8 +29,8 @@ from typing import Any, Callable, Sequence, TypeVar
 import ray
 
 from runtime.errors import RunError
-from runtime.logs import log
-from runtime.parallel import init_worker, worker_context
+from runtime.exec.logs import log
+from runtime.exec.executor import init_worker, worker_context
 
 J = TypeVar("J")
 R = TypeVar("R")
@@ -87,7 +87,7 @@ def connect(address: str | None) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class RayCluster:
-    """`runtime.parallel.Executor` on a Ray cluster: one task per job, as many at once as the cluster
+    """`runtime.exec.executor.Executor` on a Ray cluster: one task per job, as many at once as the cluster
     has CPUs."""
 
     address: str | None = None

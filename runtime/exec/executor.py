@@ -1,8 +1,8 @@
 """Where a run's independent jobs run, and what every worker does first.
 
 `Executor` is the protocol: a stage hands each batch of jobs to the run's executor, chosen once
-(`StudyPlan.executor`, ``kprc run --executor``): `runtime.local_pool.LocalPool`, fresh processes on this
-machine (the default, `runtime.local_pool.LOCAL`), or `runtime.ray_executor.RayCluster`, one Ray task per
+(`StudyPlan.executor`, ``kprc run --executor``): `runtime.exec.local.LocalPool`, fresh processes on this
+machine (the default, `runtime.exec.local.LOCAL`), or `runtime.exec.ray_cluster.RayCluster`, one Ray task per
 job (that module is imported only by a run that asks for it). Either way a job is the same pure function
 of its inputs, so the artifacts and the results are the same.
 
@@ -50,7 +50,7 @@ class Executor(Protocol):
 
 
 def end_worker() -> None:
-    """Forget the batch's context (the in-process run of `runtime.local_pool.LocalPool`, once done)."""
+    """Forget the batch's context (the in-process run of `runtime.exec.local.LocalPool`, once done)."""
     _CONTEXT[0] = None
 
 

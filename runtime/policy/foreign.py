@@ -17,7 +17,7 @@ was trained.
   architecture the ``.kpr`` names (``arch = NAME``, `kprlang.registry.NETWORK_ARCHS`); `ARCH_LAYOUTS`
   says which key layouts each architecture reads.
 * `make_module`: ``module("pkg.mod:make")``, a user-built ``nn.Module`` from a factory.
-* `load_policy_file`: which of these (or our own checkpoint, `runtime.policies`) a file is, from its
+* `load_policy_file`: which of these (or our own checkpoint, `runtime.policy.checkpoint`) a file is, from its
   content, never its name.
 
 Every failure on bad input is a `CheckpointError` (a file: named, with the offending value) or a
@@ -45,9 +45,9 @@ from kprlang import registry
 from runtime.envs.base import storage_high
 from runtime.envs.user import unit_box_affine
 from runtime.errors import CheckpointError, ModuleError
-from runtime.policies import (check_tensors, freeze, is_checkpoint_payload, network_from_payload,
+from runtime.policy.checkpoint import (check_tensors, freeze, is_checkpoint_payload, network_from_payload,
                               read_torch_file)
-from runtime.usercode import CallTimeout, call_limited, timed_out
+from runtime.exec.usercode import CallTimeout, call_limited, timed_out
 
 MAX_DATA_BYTES = 64 * 2**20
 """The most an SB3 zip's ``data`` JSON may unpack to (its largest fields are the last observations and
@@ -74,7 +74,7 @@ class Loaded:
     format: str
     """``kpr`` (our checkpoint), ``sb3`` or ``state_dict``."""
     spec: dict[str, Any] | None = None
-    """Our network spec (`runtime.policies.build_network`), for our own checkpoints only."""
+    """Our network spec (`runtime.policy.checkpoint.build_network`), for our own checkpoints only."""
     meta: dict[str, Any] | None = None
     """What the file says of itself: our checkpoint's meta (its training return ...), or another format's
     name, algorithm, layout and version."""
@@ -527,7 +527,7 @@ def _is_state_dict(payload: Any) -> bool:
 def load_policy_file(path: str | Path, space: spaces.Box, n_actions: int, arch: str | None = None,
                      native: spaces.Box | None = None) -> Loaded:
     """The policy in ``path``, whatever it is (read from its content, never its suffix): our checkpoint
-    (`runtime.policies`), a Stable-Baselines3 zip (`read_sb3_zip`), or a bare state dict read as
+    (`runtime.policy.checkpoint`), a Stable-Baselines3 zip (`read_sb3_zip`), or a bare state dict read as
     ``arch`` (`read_state_dict`). ``space``: the observation space as the runtime stores it (its shape,
     dtype and bounds: what the runtime's unit floats are made of); ``native``: the env's own float
     space where the runtime stores it mapped into [0, 1] (a user env's, `runtime.envs.user.to_unit_box`),
@@ -592,7 +592,7 @@ def make_module(factory: Callable[..., Any], ref: str, obs_shape: tuple[int, ...
     ``factory()``. The module must map ``(B, *obs_shape)`` float32 in [0, 1] to ``(B, n_actions)``
     logits, differentiably in its input (attacks take its gradient); this is checked on ``probe``
     observations ``(B, *obs_shape)``. It is returned on the CPU, in eval mode, its parameters frozen. The
-    factory's call and the module's on ``probe`` each take at most ``limit`` seconds (`runtime.usercode`)."""
+    factory's call and the module's on ``probe`` each take at most ``limit`` seconds (`runtime.exec.usercode`)."""
     try:
         signature: inspect.Signature | None = inspect.signature(factory)
     except (TypeError, ValueError):  # a builtin or C callable: no signature to read

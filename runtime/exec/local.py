@@ -18,7 +18,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence, TypeVar
 
-from runtime.parallel import end_worker, init_worker
+from runtime.exec.executor import end_worker, init_worker
 
 J = TypeVar("J")
 R = TypeVar("R")
@@ -26,7 +26,7 @@ R = TypeVar("R")
 
 @dataclass(frozen=True)
 class LocalPool:
-    """`runtime.parallel.Executor` on this machine: ``workers`` spawned processes a batch."""
+    """`runtime.exec.executor.Executor` on this machine: ``workers`` spawned processes a batch."""
 
     remote = False
 

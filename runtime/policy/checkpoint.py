@@ -29,7 +29,7 @@ import torch
 from torch import nn
 
 from kprlang.files import write_bytes_atomic
-from runtime.store import FORMAT_VERSION
+from runtime.exec.store import FORMAT_VERSION
 from runtime.errors import CheckpointError
 
 
@@ -84,7 +84,7 @@ def build_network(spec: dict[str, Any]) -> nn.Module:
 def checkpoint_bytes(net: nn.Module, spec: dict[str, Any], meta: dict[str, Any] | None = None) -> bytes:
     """``{"format", "spec", "state_dict", "meta"}`` as `torch.save` writes it: the one checkpoint format
     of every network the runtime saves, policies and fusion models alike (published as artifacts by
-    `runtime.store.Artifact.publish`). ``meta`` must hold only plain data (str, numbers, lists, dicts, tensors)."""
+    `runtime.exec.store.Artifact.publish`). ``meta`` must hold only plain data (str, numbers, lists, dicts, tensors)."""
     payload = {"format": FORMAT_VERSION, "spec": spec,
                "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()}, "meta": meta}
     buf = io.BytesIO()

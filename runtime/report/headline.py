@@ -4,7 +4,7 @@ robust? The console prints it at the end of `kprc run` and report.md opens with 
 For each target the headline sets the paper's KPR (the experiment's last level: the row every condition
 evaluates) against the main policy and the best baseline (the best of the methods without formulas,
 the main policy aside), by each method's interquartile mean over the study's attacks at its eps with
-its stratified bootstrap interval over seeds (`runtime.stats`). The verdict reads the intervals: ahead
+its stratified bootstrap interval over seeds (`runtime.report.stats`). The verdict reads the intervals: ahead
 or behind where they do not overlap, level where they do; with one seed there is no interval and the
 points alone are compared, which the line says. Every caveat that applies is listed beside it
 (`caveats`): nothing here is written by hand.

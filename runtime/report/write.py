@@ -1,4 +1,4 @@
-"""results.json, results.csv, report.md, report.html (`runtime.report_html`) and figures/*.png from a
+"""results.json, results.csv, report.md, report.html (`runtime.report.html`) and figures/*.png from a
 study's `Results`.
 
 Every file is written atomically; the figures are matplotlib (Agg) PNGs:
@@ -31,11 +31,10 @@ from kprlang import ir, registry
 from kprlang.diagnostics import render_text
 from kprlang.files import write_bytes_atomic, write_text_atomic
 from kprlang.formulas import formula_diagnostics, formulas_table
-from runtime.envs import ADAPTERS
-from runtime.headline import caveats, headline
-from runtime.report_html import render_html
-from runtime.logs import read_metrics
-from runtime import stats
+from runtime.report.headline import caveats, headline
+from runtime.report.html import render_html
+from runtime.exec.logs import read_metrics
+from runtime.report import stats
 from runtime.results import Aggregate, Results, Row, Summary, describe_origin
 
 COLUMNS = ("method", "level", "draw", "attack", "eps", "target", "episodes", "mean_return", "stderr", "success_rate",
@@ -301,7 +300,7 @@ def _markdown(results: Results, program: ir.Program) -> str:
     for mode in modes:
         for target in exp.targets:
             parts += ["", f"## Failure: {mode}, target = {target}", "",
-                      f"Episodes in which it happened: {ADAPTERS[results.env].failure_modes.get(mode, mode)}.", "",
+                      f"Episodes in which it happened: {program.env.vocabulary.failure_mode(mode)}.", "",
                       failure_table(results, mode, target, exp.attacks, exp.eps)]
     parts += ["", "## Knowledge levels (figure 4 D/E)", "",
               f"KPR per level, benign and under each attack at eps = {exp.eps:g} with target = "
@@ -336,7 +335,7 @@ def _markdown(results: Results, program: ir.Program) -> str:
 
 
 def _answer(results: Results, exp: ir.Experiment) -> list[str]:
-    """The first section: `runtime.headline`'s lines and caveats, as the console prints them."""
+    """The first section: `runtime.report.headline`'s lines and caveats, as the console prints them."""
     first, *per_target = headline(results, exp.targets, exp.attacks, exp.eps, exp.levels[-1] if exp.levels else None)
     out = ["## " + first.split("? ")[0] + "?", "", first.split("? ", 1)[1], ""]
     out += [f"- {line.strip()}" for line in per_target]

@@ -4,7 +4,7 @@
   everything the weights depend on: env, reward, learner, hyper-parameters, seed), loaded by
   `load_trained`; every other source by `bind`:
 * ``checkpoint("path")`` / ``checkpoint("path", arch = NAME)``: the file read by its content
-  (`runtime.ecosystem.load_policy_file`): our checkpoint, a Stable-Baselines3 zip, or a bare state dict
+  (`runtime.policy.foreign.load_policy_file`): our checkpoint, a Stable-Baselines3 zip, or a bare state dict
   of the named architecture (CleanRL's), loaded without running pickled code and checked to fit the env
   (a user env's float observations, which the study stores mapped into [0, 1], are mapped back to the
   env's own for another library's network: `native_observation_space`);
@@ -14,14 +14,14 @@
   constant;
 * ``module("module:function")``: import the factory as a rule is imported and call it, with
   ``(obs_shape, n_actions)`` when it takes two positional arguments, else with none
-  (`runtime.ecosystem.make_module`); the ``nn.Module`` it returns maps ``(B, *obs_shape)`` float32 in
+  (`runtime.policy.foreign.make_module`); the ``nn.Module`` it returns maps ``(B, *obs_shape)`` float32 in
   [0, 1] to ``(B, |A|)`` logits, and attacks differentiate through it.
 
 Every failure is a `BindError` (`runtime.errors`, a `RunError`) that names the task and its position in
 the .kpr file; where it comes from a checkpoint's, a module's or a rule's own failure, that error is its
 ``__cause__``. Every call of a
 rule's or a module's code (its import, the factory, each batch it is called on) runs under the run's time
-limit (`runtime.usercode`, ``kprc run --call-timeout``); one that runs past it is a `BindError` while
+limit (`runtime.exec.usercode`, ``kprc run --call-timeout``); one that runs past it is a `BindError` while
 binding, a `RuleError` later.
 """
 
@@ -40,11 +40,11 @@ from gymnasium import spaces
 from torch import nn
 
 from kprlang import ir
-from runtime.ecosystem import load_policy_file, make_module, module_digest
+from runtime.policy.foreign import load_policy_file, make_module, module_digest
 from runtime.errors import BindError, CheckpointError, ModuleError, RuleError
-from runtime.policies import freeze, load_checkpoint
-from runtime.store import stable_hash
-from runtime.usercode import DEFAULT_CALL_TIMEOUT, CallTimeout, call_limited, timed_out
+from runtime.policy.checkpoint import freeze, load_checkpoint
+from runtime.exec.store import stable_hash
+from runtime.exec.usercode import DEFAULT_CALL_TIMEOUT, CallTimeout, call_limited, timed_out
 
 
 def where(program: ir.Program, span) -> str:
@@ -61,7 +61,7 @@ class BoundPolicy:
     key: str
     """What the policy's outputs depend on (a cache key for anything computed from them)."""
     spec: dict | None = None
-    """The network spec (`runtime.policies.build_network`); None for a rule, a module, and a checkpoint
+    """The network spec (`runtime.policy.checkpoint.build_network`); None for a rule, a module, and a checkpoint
     in another library's format (a distilled student of it takes the env's default network)."""
     meta: dict | None = None
     """What the checkpoint says of its training (train return, seconds), if anything."""
@@ -174,7 +174,7 @@ def observation_space(program: ir.Program, probe: np.ndarray) -> spaces.Box:
 def native_observation_space(program: ir.Program) -> spaces.Box | None:
     """A user env's own float observation space, which the runtime stores mapped into [0, 1]
     (`runtime.envs.user.to_unit_box`) and a policy trained elsewhere saw as it is (what
-    `runtime.ecosystem.load_policy_file` maps back to); None for every other env, whose observations the
+    `runtime.policy.foreign.load_policy_file` maps back to); None for every other env, whose observations the
     runtime stores as they are."""
     if program.env.vocab is None:
         return None

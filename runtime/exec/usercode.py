@@ -1,9 +1,9 @@
 """Calling the user's code: a time limit on each call (`call_limited`, for `rule(...)` and `module(...)`
-policies, `runtime.bind`), and where an exception it raised, or the limit stopped it, was (`raised_at`,
+policies, `runtime.policy.bind`), and where an exception it raised, or the limit stopped it, was (`raised_at`,
 for the envs of `runtime.envs.user` too).
 
 The limit works where the study calls policies. In the main thread of a process: `kprc run`'s own
-process, the local pool's worker processes (`runtime.parallel`), and Ray's task workers (which run each
+process, the local pool's worker processes (`runtime.exec.executor`), and Ray's task workers (which run each
 task on their main thread), it is SIGALRM (``setitimer``), which also breaks a blocking system call (a
 sleep, a socket read, a lock's wait), and re-sent every `RETRY_S` past the limit, for code that catches
 what it raises and carries on. In any other thread (a program that calls `runtime.api` from a thread of
