@@ -71,3 +71,58 @@ def test_replay_buffer_stores_each_frame_once_and_pairs_it_with_its_true_success
             assert ai == action and ti == float(was_terminated)
             if not was_terminated:  # a terminated transition's s' is never read
                 assert o2 == true_next
+
+
+class Interrupted(Exception):
+    """The kill a resume test simulates."""
+
+
+def test_resume_is_exact_with_an_adversary_and_a_demonstration_loss(tmp_path):
+    """A run killed after its resume file was written goes on from it and ends with the weights, curve,
+    adversary counts and episode totals of an uninterrupted run: every generator (exploration, replay
+    sampling, env, adversary, demonstration minibatches) and the replay buffer come back."""
+    import numpy as np
+    import pytest
+
+    from runtime.learn.adversarial import AdversarialConfig, UnionAdversary
+    from runtime.learn.bc import BCConfig, DemonstrationLoss, Demonstrations
+
+    torch.set_num_threads(1)
+    config = DQNConfig.smoke(total_steps=1_600, num_envs=8, buffer_size=2_000, learning_starts=400)
+    space = MAKE(1, np.random.default_rng(0)).single_observation_space
+    rng = np.random.default_rng(5)
+    demos = Demonstrations(space=space, obs=rng.integers(0, 2, (64, *space.shape)).astype(space.dtype),
+                           actions=rng.integers(0, 4, 64), taken=rng.integers(0, 4, 64), episodes=1, successes=0,
+                           mean_length=64.0)
+
+    def run(**kwargs):
+        adversary = UnionAdversary(AdversarialConfig(eps=0.05, seed=3))
+        demo_loss = DemonstrationLoss(demos, BCConfig(batch_size=16), seed=1, weight=0.5)
+        net, info = train_dqn(MAKE, config, adversary=adversary, extra_loss=demo_loss, log_rows=10, **kwargs)
+        return net, info, adversary
+
+    full: list[tuple[int, dict]] = []
+    straight, info, straight_adversary = run(log=lambda step, m: full.append((step, m)))
+    path = tmp_path / "dqn.resume"
+
+    def crash(step: int, metrics: dict) -> None:
+        if step == 100 * config.num_envs:  # logged before the save at iteration 100: the file is from 50
+            raise Interrupted
+
+    with pytest.raises(Interrupted):
+        run(log=crash, checkpoint=path, checkpoint_every=50)
+    assert path.exists()
+    rows: list[tuple[int, dict]] = []
+    resumed, resumed_info, resumed_adversary = run(log=lambda step, m: rows.append((step, m)), checkpoint=path,
+                                                   checkpoint_every=50)
+    assert resumed_info["resumed_from"] == 50 and info["resumed_from"] == 0
+    assert all(torch.equal(x, y) for x, y in zip(straight.state_dict().values(), resumed.state_dict().values()))
+    assert [s for s, _ in rows] == [s for s, _ in full] == [k * 20 * config.num_envs for k in range(1, 11)]
+    drop_speed = lambda rs: np.array([[v for k, v in m.items() if k != "charts/SPS"] for _, m in rs])  # noqa: E731
+    assert np.array_equal(drop_speed(rows), drop_speed(full), equal_nan=True)
+    assert resumed_adversary.counts == straight_adversary.counts and sum(straight_adversary.counts.values()) > 0
+    assert (resumed_info["episodes"], resumed_info["updates"]) == (info["episodes"], info["updates"])
+    with pytest.raises(ValueError, match="another DQN config"):
+        train_dqn(MAKE, DQNConfig.smoke(**{**config.__dict__, "lr": config.lr / 2}), checkpoint=path)
+    with pytest.raises(ValueError, match="whose adversary differs"):
+        train_dqn(MAKE, config, extra_loss=DemonstrationLoss(demos, BCConfig(batch_size=16), seed=1), checkpoint=path)

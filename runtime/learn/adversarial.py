@@ -61,6 +61,14 @@ class UnionAdversary:
     def clean_weight(self) -> float:
         return self.config.clean_weight
 
+    def get_state(self) -> dict:
+        """The generator's state and the counts, for a learner's resume file."""
+        return {"generator": self.generator.get_state(), "counts": dict(self.counts)}
+
+    def set_state(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+        self.counts.update(state["counts"])
+
     def __call__(self, model: nn.Module, obs: Tensor) -> Tensor:
         """``obs`` ``(B, ...)`` in [0, 1] -> perturbed ``(B, ...)``, detached, within the eps ball."""
         i = int(torch.randint(len(self.attacks), (1,), generator=self.generator, device=self.generator.device))

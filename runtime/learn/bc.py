@@ -44,7 +44,7 @@ from gymnasium import spaces
 from torch import nn
 
 from runtime.envs import to_unit_float
-from runtime.learn.dqn import MakeEnv
+from runtime.learn.common import MakeEnv
 from runtime.policy.checkpoint import build_network
 
 
@@ -173,6 +173,13 @@ class DemonstrationLoss:
             agree = sum(int((q_network(self.unit(np.arange(i, min(i + 256, n)))).argmax(dim=1)
                              == self.actions[i:i + 256]).sum()) for i in range(0, n, 256))
         return agree / n
+
+    def get_state(self) -> dict[str, Any]:
+        """The minibatch sampler's state, for the refinement's resume file."""
+        return self.rng.bit_generator.state
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self.rng.bit_generator.state = state
 
 
 def greedy_actor(q_network: nn.Module, space: spaces.Box, device: str = "cpu") -> Actor:

@@ -26,18 +26,19 @@ Training curves are reported under CleanRL's metric names (``charts/episodic_ret
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, replace
-from typing import Any, Callable, Literal, Protocol
+from typing import Any, Callable, Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from gymnasium import spaces
-from gymnasium.vector import VectorEnv
 from torch import nn
 
 from runtime.envs import to_unit_float
+from runtime.learn.common import Adversary, Log, MakeEnv, ResumeFile, has_state, replay
 from runtime.policy.checkpoint import build_network
 
 
@@ -148,6 +149,18 @@ class ReplayBuffer:
         self.pos = (k + 1) % len(self.obs)
         self.written = min(self.written + 1, len(self.obs))
 
+    def get_state(self) -> dict[str, Any]:
+        """Every stored transition and the ring's position, for a learner's resume file."""
+        return {"obs": self.obs, "actions": self.actions, "rewards": self.rewards, "terminated": self.terminated,
+                "truncated": self.truncated, "finals": [[k, j, o] for (k, j), o in self.finals.items()],
+                "pos": self.pos, "written": self.written}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        for name in ("obs", "actions", "rewards", "terminated", "truncated"):
+            getattr(self, name)[...] = state[name]
+        self.finals = {(int(k), int(j)): o for k, j, o in state["finals"]}
+        self.pos, self.written = int(state["pos"]), int(state["written"])
+
     def __len__(self) -> int:
         """Transitions that can be sampled (every written row but the newest)."""
         return max(self.written - 1, 0) * self.obs.shape[1]
@@ -171,23 +184,9 @@ class ReplayBuffer:
         )
 
 
-class Adversary(Protocol):
-    """Perturbs training states (`runtime.learn.adversarial.UnionAdversary`)."""
-
-    clean_weight: float
-
-    def __call__(self, model: nn.Module, obs: torch.Tensor) -> torch.Tensor: ...
-
-
 def linear_schedule(start_e: float, end_e: float, duration: float, t: int) -> float:
     slope = (end_e - start_e) / duration
     return max(slope * t + start_e, end_e)
-
-
-MakeEnv = Callable[[int, np.random.Generator], VectorEnv]
-"""``make_env(num_envs, rng)``: the training envs of one task (same-step autoreset)."""
-Log = Callable[[int, dict[str, float]], None]
-"""``log(global_step, {metric name: value})``."""
 
 
 def train_dqn(
@@ -199,6 +198,8 @@ def train_dqn(
     log_rows: int = 100,
     init: nn.Module | None = None,
     extra_loss: Callable[[nn.Module, nn.Module], torch.Tensor] | None = None,
+    checkpoint: str | os.PathLike | None = None,
+    checkpoint_every: int | None = None,
 ) -> tuple[nn.Module, dict[str, Any]]:
     """Train a Q-network on the episodes of ``make_env``; with ``init`` (a network of this config's
     spec, e.g. `runtime.learn.bc.pretrain`'s), start from a copy of its weights instead of a fresh
@@ -214,10 +215,19 @@ def train_dqn(
     initialised under a forked, locally seeded torch RNG. ``log`` receives about ``log_rows`` rows of
     training metrics (CleanRL's names, see the module docstring); it reads, never changes, the run.
 
+    With ``checkpoint``, every ``checkpoint_every`` vector steps (default: a tenth of the run) a resume
+    file (`runtime.learn.common.ResumeFile`) is written atomically: both networks, the optimizer, the
+    generators, the replay buffer, the env's ``get_state()`` where it has one, the adversary's and
+    ``extra_loss``'s state where they have one, and the loop's variables. If the file exists the run
+    goes on from it (a ValueError if it was written for another config) and ends exactly as an
+    uninterrupted run would; the resumed run first hands ``log`` the rows logged before. The interval
+    is an argument, not part of the config, so it changes no result and no cache key.
+
     Returns the online network (eval mode, on ``device``) and an info dict: ``spec`` (the network spec
     for `runtime.policy.checkpoint.save_checkpoint`), ``episodes`` (training episodes finished),
     ``train_return`` (mean return of the last 100 of them), ``updates`` (gradient steps), ``loss``
-    (last TD loss) and ``seconds`` (wall time).
+    (last TD loss), ``resumed_from`` (the vector step a resume file started at, else 0) and ``seconds``
+    (wall time, the calls before a resume included).
     """
     start_time = time.perf_counter()
     env_seed, explore_seed, replay_seed = np.random.SeedSequence(config.seed).spawn(3)
@@ -241,8 +251,24 @@ def train_dqn(
     finished_returns: list[float] = []
     updates, loss, q_mean = 0, torch.tensor(float("nan")), float("nan")
     iterations = config.total_steps // config.num_envs
-    log_every, logged_episodes, logged_at = max(1, iterations // log_rows), 0, (time.perf_counter(), 0)
-    for iteration in range(iterations):
+    log_every, logged_episodes = max(1, iterations // log_rows), 0
+    history: list[list] = []  # every [global_step, metrics] row logged so far, resumed runs' included
+    parts = {"q_network": q_network, "target_network": target_network, "optimizer": optimizer,
+             "explore": explore_rng, "replay": replay_rng, "buffer": rb, "env": env, "adversary": adversary,
+             "extra_loss": extra_loss}
+    resume = ResumeFile.at(checkpoint, "dqn", config)
+    loop = resume.restore(parts) if resume is not None else None
+    if loop is not None:
+        if not has_state(env):
+            raise ValueError(f"resume file {resume.path}: this env cannot restore its episodes "
+                             "(no get_state/set_state), so the replay buffer's last row would not match it")
+        obs, episode_return, finished_returns, history = loop["obs"], loop["episode_return"], loop["finished_returns"], loop["log"]
+        updates, loss, q_mean, logged_episodes = loop["updates"], torch.tensor(loop["loss"]), loop["q_mean"], loop["logged_episodes"]
+        replay(log, history)
+    first, seconds_before = (loop["iteration"], loop["seconds"]) if loop is not None else (0, 0.0)
+    save_every = checkpoint_every or max(1, iterations // 10)
+    logged_at = (time.perf_counter(), first * config.num_envs)
+    for iteration in range(first, iterations):
         step = iteration * config.num_envs
         epsilon = linear_schedule(config.start_e, config.end_e, config.exploration_fraction * config.total_steps, step)
         explore = explore_rng.random(config.num_envs) < epsilon
@@ -269,7 +295,7 @@ def train_dqn(
                     td_target = b_rewards + config.gamma * target_max * (1.0 - b_terminated)
                 q_sa = q_network(b_obs).gather(1, b_actions[:, None]).squeeze(1)
                 loss = td_loss(q_sa, td_target)
-                q_mean = q_sa.detach().mean()
+                q_mean = float(q_sa.detach().mean())
                 if adversary is not None:
                     b_adv = adversary(q_network, b_obs)
                     q_adv = q_network(b_adv).gather(1, b_actions[:, None]).squeeze(1)
@@ -286,15 +312,21 @@ def train_dqn(
         if log is not None and ((iteration + 1) % log_every == 0 or iteration + 1 == iterations):
             now, global_step = time.perf_counter(), step + config.num_envs
             recent = finished_returns[logged_episodes:]
-            log(global_step, {
+            history.append([global_step, {
                 "charts/episodic_return": float(np.mean(recent)) if recent else float("nan"),
                 "charts/episodes": float(len(finished_returns)),
                 "losses/td_loss": float(loss.detach()),
-                "losses/q_values": float(q_mean),
+                "losses/q_values": q_mean,
                 "charts/epsilon": float(epsilon),
                 "charts/SPS": (global_step - logged_at[1]) / max(now - logged_at[0], 1e-9),
-            })
+            }])
+            log(*history[-1])
             logged_episodes, logged_at = len(finished_returns), (now, global_step)
+        if resume is not None and ((iteration + 1) % save_every == 0 or iteration + 1 == iterations):
+            resume.save(parts, {"iteration": iteration + 1, "obs": obs, "episode_return": episode_return,
+                                "finished_returns": finished_returns, "updates": updates, "loss": float(loss.detach()),
+                                "q_mean": q_mean, "logged_episodes": logged_episodes, "log": history,
+                                "seconds": seconds_before + time.perf_counter() - start_time})
 
     q_network.eval()
     info = {
@@ -303,6 +335,7 @@ def train_dqn(
         "train_return": float(np.mean(finished_returns[-100:])) if finished_returns else float("nan"),
         "updates": updates,
         "loss": float(loss.detach()),
-        "seconds": time.perf_counter() - start_time,
+        "resumed_from": first,
+        "seconds": seconds_before + time.perf_counter() - start_time,
     }
     return q_network, info

@@ -47,13 +47,10 @@ network. Training curves are reported under CleanRL's metric names (``charts/epi
 
 from __future__ import annotations
 
-import dataclasses
-import io
 import math
 import os
 import time
 from dataclasses import dataclass, replace
-from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -61,13 +58,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from kprlang.files import write_bytes_atomic
 from runtime.envs import storage_high, to_unit_float, unit_float
-from runtime.learn.dqn import Adversary, Log, MakeEnv
+from runtime.learn.common import Adversary, Log, MakeEnv, ResumeFile, has_state, replay
 from runtime.policy.checkpoint import build_network
-
-CHECKPOINT_FORMAT = 2
-"""Version of `train_ppo`'s resume file."""
 
 
 @dataclass(frozen=True)
@@ -224,28 +217,6 @@ def minibatch_obs(b_obs: Tensor, idx: Tensor, high: float | None, channels_last:
     return unit_float(x.to(device), high)
 
 
-def _encode(value: Any) -> Any:
-    """Plain data with numpy arrays -> what ``torch.load(weights_only=True)`` reads (arrays as bytes)."""
-    if isinstance(value, np.ndarray):
-        return {"__ndarray__": value.tobytes(), "dtype": value.dtype.str, "shape": list(value.shape)}
-    if isinstance(value, dict):
-        return {k: _encode(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return type(value)(_encode(v) for v in value)
-    return value
-
-
-def _decode(value: Any) -> Any:
-    """The inverse of `_encode`."""
-    if isinstance(value, dict) and "__ndarray__" in value:
-        return np.frombuffer(value["__ndarray__"], np.dtype(value["dtype"])).reshape(value["shape"]).copy()
-    if isinstance(value, dict):
-        return {k: _decode(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return type(value)(_decode(v) for v in value)
-    return value
-
-
 def train_ppo(
     make_env: MakeEnv,
     config: PPOConfig = PPOConfig(),
@@ -276,14 +247,13 @@ def train_ppo(
     `torch.Generator`, and the network is initialised under a forked, locally seeded torch RNG.
 
     With ``checkpoint``, every ``config.checkpoint_every`` updates and after the last one a resume
-    file is written atomically (readable with ``torch.load(weights_only=True)``): the agent and the
-    optimizer, the update index, the generators' states (and the adversary's ``generator``, if it
-    has one), the loop's state between rollouts (current observations, episode accumulators,
-    finished episodes), the rows logged so far, the adversary's attack counts, the wall time so far
-    and the env's ``get_state()`` where the env has one. If the file exists, the
-    run resumes from it (a ValueError if it was written for another config) and ends exactly as an
-    uninterrupted run would; an env without ``get_state``/``set_state`` restarts its episodes from a
-    reset instead, and the resumed run is then not identical.
+    file (`runtime.learn.common.ResumeFile`) is written atomically: the agent and the optimizer, the
+    generators' states, the adversary's generator and attack counts, the env's ``get_state()`` where
+    the env has one, and the loop's state between rollouts (update index, current observations,
+    episode accumulators, finished episodes, the rows logged so far, the wall time so far). If the
+    file exists, the run resumes from it (a ValueError if it was written for another config) and ends
+    exactly as an uninterrupted run would; an env without ``get_state``/``set_state`` restarts its
+    episodes from a reset instead, and the resumed run is then not identical.
 
     ``until`` (agent steps, needs ``checkpoint``): stop after update ``until // batch_size`` (at most
     the config's last), write the resume file there and return the actor as it is at that point: a
@@ -335,56 +305,28 @@ def train_ppo(
     episode_return, episode_length = np.zeros(n, np.float64), np.zeros(n, np.int64)
     finished_returns: list[float] = []
     finished_lengths: list[int] = []
-    first_update, seconds_before = 0, 0.0
     history: list[list] = []  # every [global_step, metrics] row logged so far, resumed runs' included
-    path = Path(checkpoint) if checkpoint is not None else None
-    if path is not None and path.exists():
-        state = torch.load(path, weights_only=True, map_location="cpu")
-        if state.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"resume file {path} has format {state.get('format')}, this version reads {CHECKPOINT_FORMAT}: "
-                             "delete it to train from the start")
-        if state["config"] != dataclasses.asdict(config):
-            raise ValueError(f"resume file {path} was written for another PPO config: {state['config']!r}")
-        agent.load_state_dict(state["agent"])
-        optimizer.load_state_dict(state["optimizer"])
-        shuffle_rng.bit_generator.state = state["rng"]["shuffle"]
-        action_gen.set_state(state["rng"]["actions"])
-        if state["rng"]["adversary"] is not None:
-            adversary.generator.set_state(state["rng"]["adversary"])
-        if state["env"] is not None and hasattr(env, "set_state"):
-            env.set_state(_decode(state["env"]))
-            loop = _decode(state["loop"])
+    parts = {"agent": agent, "optimizer": optimizer, "shuffle": shuffle_rng, "actions": action_gen,
+             "adversary": adversary, "env": env}
+    resume = ResumeFile.at(checkpoint, "ppo", config)
+    loop = resume.restore(parts) if resume is not None else None
+    if loop is not None:
+        if has_state(env):  # else its episodes restart from the reset above
             obs, episode_return, episode_length = loop["obs"], loop["episode_return"], loop["episode_length"]
-        finished_returns, finished_lengths = list(state["loop"]["finished_returns"]), list(state["loop"]["finished_lengths"])
-        first_update, seconds_before = state["update"], state["seconds"]
-        history = state["log"]
-        if adversary is not None and state["adversary_counts"] is not None:
-            adversary.counts.update(state["adversary_counts"])
-        if log is not None:  # the rows written before the kill, so the curve is whole
-            for global_step, metrics in history:
-                log(global_step, metrics)
+        finished_returns, finished_lengths, history = loop["finished_returns"], loop["finished_lengths"], loop["log"]
+        replay(log, history)
+    first_update, seconds_before = (loop["update"], loop["seconds"]) if loop is not None else (0, 0.0)
 
     def save(update: int) -> None:
-        generator = getattr(adversary, "generator", None)
-        payload = {
-            "format": CHECKPOINT_FORMAT, "config": dataclasses.asdict(config), "update": update,
-            "agent": agent.state_dict(), "optimizer": optimizer.state_dict(),
-            "rng": {"shuffle": shuffle_rng.bit_generator.state, "actions": action_gen.get_state(),
-                    "adversary": generator.get_state() if isinstance(generator, torch.Generator) else None},
-            "loop": _encode({"obs": obs, "episode_return": episode_return, "episode_length": episode_length,
-                             "finished_returns": finished_returns, "finished_lengths": finished_lengths}),
-            "env": _encode(env.get_state()) if hasattr(env, "get_state") else None,
-            "log": history, "seconds": seconds_before + time.perf_counter() - start_time,
-            "adversary_counts": dict(adversary.counts) if hasattr(adversary, "counts") else None,
-        }
-        buf = io.BytesIO()
-        torch.save(payload, buf)
-        write_bytes_atomic(path, buf.getvalue())
+        resume.save(parts, {"update": update, "obs": obs, "episode_return": episode_return,
+                            "episode_length": episode_length, "finished_returns": finished_returns,
+                            "finished_lengths": finished_lengths, "log": history,
+                            "seconds": seconds_before + time.perf_counter() - start_time})
 
     iterations = config.num_updates
     last = iterations if until is None else min(iterations, until // batch)
     if first_update > last:
-        raise ValueError(f"resume file {path} is at update {first_update}, past until={until} agent steps (update {last})")
+        raise ValueError(f"resume file {resume.path} is at update {first_update}, past until={until} agent steps (update {last})")
     log_every, logged_episodes = max(1, iterations // log_rows), len(finished_returns)
     logged_at = (time.perf_counter(), first_update * batch)
     rollout_seconds = learn_seconds = 0.0
@@ -488,7 +430,7 @@ def train_ppo(
             }
             history.append([global_step, metrics])
             logged_episodes, logged_at = len(finished_returns), (now, global_step)
-        if path is not None and ((update + 1) % config.checkpoint_every == 0 or update + 1 in (iterations, last)):
+        if resume is not None and ((update + 1) % config.checkpoint_every == 0 or update + 1 in (iterations, last)):
             save(update + 1)  # after the update's row joined the history, before anyone reads it
         if history and history[-1][0] == (update + 1) * batch and log is not None:
             log(*history[-1])

@@ -33,7 +33,7 @@ from runtime.study.plan import StudyPlan
 @dataclass(frozen=True)
 class TrainJob:
     """One policy to train: everything its learner (DQN or PPO, by the config's type) needs, and where
-    its checkpoint, curve and (PPO) resume file go."""
+    its checkpoint, curve and resume file go."""
 
     task: str
     """The policy's name (the task, ``-seed<k>`` for an ensemble member, ``-adversarial``)."""
@@ -53,7 +53,7 @@ class TrainJob:
 
     @property
     def resume_path(self):
-        """Where a learner that checkpoints (PPO) keeps its resume file until the policy is written."""
+        """Where the learner keeps its resume file until the policy is written."""
         return self.artifact.path.with_suffix(".resume")
 
 
@@ -121,13 +121,14 @@ def train_job(plan: StudyPlan, task: ir.Task, member: int = 0, adversarial: floa
 
 
 def _train(job: TrainJob) -> None:
-    """Worker: train one policy; write its training curve, then publish its checkpoint. PPO resumes
-    from its resume file where a killed run left one, and deletes it once the policy is written."""
+    """Worker: train one policy; write its training curve, then publish its checkpoint. The learner
+    resumes from its resume file where a killed run left one (a behaviour-cloned DQN clones again, then
+    goes on from the file's weights); the file is deleted once the policy is written."""
     adversary = UnionAdversary(job.adversarial, job.device) if job.adversarial is not None else None
     curve = MetricRows()
     make_env = lambda n, rng: job.adapter.make(job.reward, n, rng)  # noqa: E731
+    job.resume_path.parent.mkdir(parents=True, exist_ok=True)
     if isinstance(job.config, PPOConfig):
-        job.resume_path.parent.mkdir(parents=True, exist_ok=True)
         net, info = train_ppo(make_env, job.config, job.device, log=curve, adversary=adversary,
                               checkpoint=job.resume_path)
     else:
@@ -137,7 +138,7 @@ def _train(job: TrainJob) -> None:
             init, demos, cloned = pretrain(spec, make_env, job.bc, job.config.seed, job.device)
             demo_loss = DemonstrationLoss(demos, job.bc, job.config.seed, job.device)
         net, info = train_dqn(make_env, job.config, job.device, log=curve, adversary=adversary, init=init,
-                              extra_loss=demo_loss)
+                              extra_loss=demo_loss, checkpoint=job.resume_path)
         if cloned is not None:
             info["seconds"] += cloned["seconds"]
     meta = {"task": job.task, "reward": str(job.reward), "config": dataclasses.asdict(job.config),
