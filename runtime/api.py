@@ -10,9 +10,8 @@
     actions = policy.act(obs)                     # raw observations in (uint8 frames ...), actions out
     logits = policy.logits(x)                     # differentiable w.r.t. the float input x in [0, 1]
 
-`load_policy` rebuilds the method exactly as the study built it (`runtime.study.policies.train_policies`,
-`runtime.study.data.state_encoder_model`, `runtime.study.models.assemble_methods`), from the run
-directory's artifacts, found by their keys (`runtime.exec.store`), and the ``.kpr`` file the run recorded
+`load_policy` rebuilds the method exactly as the study built it (`runtime.study.stored_methods`: the
+study's stages in the study's order, computing nothing), from the run directory's artifacts, found by their keys (`runtime.exec.store`), and the ``.kpr`` file the run recorded
 (`runtime.results.RunSource`). It never trains: a missing or unreadable artifact, or one changed since the
 run published it (its SHA-256, `runtime.exec.store.Artifact.verify`), is a `MissingArtifactError` naming the
 file, an unknown method, level, draw or seed an `UnknownPolicyError` listing the valid ones, anything else
@@ -47,10 +46,10 @@ from runtime.errors import CheckpointError, DamagedArtifactError, MissingArtifac
 from runtime.policy.checkpoint import freeze, load_into, read_checkpoint
 from runtime.results import Results, RunSource
 from runtime.exec.store import Artifact, stable_hash
-from runtime.study.data import fusion_data_key, state_encoder_model
-from runtime.study.models import MethodSpec, assemble_methods
+from runtime.study import stored_methods
+from runtime.study.models import MethodSpec
 from runtime.study.plan import StudyPlan, make_plan
-from runtime.study.policies import TrainJob, train_policies
+from runtime.study.policies import TrainJob
 
 
 @dataclass(frozen=True)
@@ -239,17 +238,12 @@ def load_policy(run_dir: str | Path, method: str = "kpr", level: str | None = No
     hints = _Hints(run_dir, Path(program), source, plan.budget)
 
     try:
-        policies = train_policies(plan, ensure=hints.require_trained)
+        stored = stored_methods(plan, ensure=hints.require_trained, device=device)
     except RunDirError:  # an artifact missing or changed (`_Hints`): already the typed error
         raise
     except RunError as e:  # a checkpoint(...) or rule(...) source of the .kpr that no longer binds
         raise RunDirError(str(e)) from e
-    env = plan.adapter.make(prog.main.reward, 1, 0, autoreset=False)
-    space = env.single_observation_space
-    env.close()
-    data_key = fusion_data_key(plan, policies)
-    encoder = state_encoder_model(plan, data_key, space.shape, device)
-    built = assemble_methods(plan, policies, data_key, space.shape, encoder.vae, encoder.artifact.path.name, device)
+    space, encoder, built = stored.observation_space, stored.encoder, stored.assembly
     spec = next((m for m in built.methods if (m.method, m.level, m.draw) == (ref.method, ref.level, ref.draw)), None)
     if spec is None:
         raise RunDirError(f"{program} no longer has {ref} (the run's results have it): the file has changed since "

@@ -25,9 +25,12 @@ from __future__ import annotations
 
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import torch
+from gymnasium import spaces
 
 from kprlang import ir
 from runtime.study.budgets import Budget
@@ -37,13 +40,13 @@ from runtime.exec.executor import Executor
 from runtime.report.write import draw_figures, write_report
 from runtime.results import Results
 from runtime.report.stats import summarise
-from runtime.study.data import collect, fit_state_encoder
+from runtime.study.data import EncoderJob, collect, fit_state_encoder, fusion_data_key, state_encoder_model
 from runtime.study.evaluation import evaluate
 from runtime.study.formulas import diagnose_formulas
-from runtime.study.models import build_methods
+from runtime.study.models import MethodAssembly, assemble_methods, build_methods
 from runtime.errors import RunError
-from runtime.study.plan import describe_machine, make_plan, run_source
-from runtime.study.policies import train_policies
+from runtime.study.plan import StudyPlan, describe_machine, make_plan, run_source
+from runtime.study.policies import TrainJob, train_policies
 from runtime.exec.usercode import DEFAULT_CALL_TIMEOUT
 
 
@@ -141,4 +144,31 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
         torch.set_num_threads(threads)
 
 
-__all__ = ["Executor", "RunError", "run_study"]
+@dataclass(frozen=True)
+class StoredMethods:
+    """A replicate's methods as its stages build them, before any fitted weights are loaded: the main
+    task's observation space, the state VAE's job and the methods' assembly (`MethodAssembly`)."""
+
+    observation_space: spaces.Box
+    encoder: EncoderJob
+    assembly: MethodAssembly
+
+
+def stored_methods(plan: StudyPlan, *, ensure: Callable[[StudyPlan, list[TrainJob]], None], device: str
+                   ) -> StoredMethods:
+    """The stages of `run_study` up to the fusion models, in its order, computing nothing a run
+    stores: the policies bound with ``ensure(plan, jobs)`` in place of training (it raises where a
+    checkpoint is missing), the fusion data's key in place of the data, the VAE and fusion networks
+    freshly initialised beside their artifacts. `runtime.api.load_policy` loads a finished run's
+    methods from it."""
+    policies = train_policies(plan, ensure=ensure)
+    env = plan.adapter.make(plan.program.main.reward, 1, 0, autoreset=False)
+    space = env.single_observation_space
+    env.close()
+    data_key = fusion_data_key(plan, policies)
+    encoder = state_encoder_model(plan, data_key, space.shape, device)
+    assembly = assemble_methods(plan, policies, data_key, space.shape, encoder.vae, encoder.artifact.path.name, device)
+    return StoredMethods(space, encoder, assembly)
+
+
+__all__ = ["Executor", "RunError", "StoredMethods", "run_study", "stored_methods"]
