@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, NamedTuple
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, WithJsonSchema
 
@@ -18,6 +18,16 @@ SCHEMA_VERSION = 1
 """`Results.schema_version`: raised when a field changes meaning or is removed (an added field with a default
 keeps it). ``runtime/results.schema.json`` is the JSON Schema of this version (`results_schema`)."""
 SCHEMA_PATH = Path(__file__).with_name("results.schema.json")
+
+
+class Cell(NamedTuple):
+    """What a row or summary is the result of: one method (at one knowledge level) under one condition."""
+
+    method: str
+    level: str | None
+    attack: str
+    eps: float
+    target: str | None
 
 
 class Row(BaseModel):
@@ -50,6 +60,10 @@ class Row(BaseModel):
     """The study seed (replicate) the row belongs to."""
     budget: str
 
+    @property
+    def cell(self) -> Cell:
+        return Cell(self.method, self.level, self.attack, self.eps, self.target)
+
 
 class Summary(BaseModel):
     """One (method, level, attack, eps, target) over the study's seeds and a sampled level's draws
@@ -75,6 +89,10 @@ class Summary(BaseModel):
     """A sampled level's per-draw score, averaged over seeds: the spread due to which formulas were drawn."""
     mean_return: float
     success_rate: float | None
+
+    @property
+    def cell(self) -> Cell:
+        return Cell(self.method, self.level, self.attack, self.eps, self.target)
 
 
 class Aggregate(BaseModel):

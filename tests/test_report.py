@@ -63,7 +63,8 @@ def test_report_of_an_experiment_without_target_main_uses_its_own_target(tmp_pat
     """Figure 4 and the levels table read `target = main` where the experiment has it, else its first
     target (a study of `targets = [self]` alone once ended in a StopIteration from the figures)."""
     from kprlang.compiler import compile_text
-    from runtime.report.write import draw_figures, write_report
+    from runtime.report.figures import draw_figures
+    from runtime.report.write import write_report
 
     program = compile_text(
         'env goalgrid\nmain TM "m" { reward = 10 * reach(color=orange) - 1 }\n'
@@ -87,7 +88,7 @@ def test_learning_curves_are_a_grid_not_a_strip(tmp_path):
     import struct
 
     from runtime.exec.logs import MetricRows
-    from runtime.report.write import CURVE_COLUMNS, _learning_curves
+    from runtime.report.figures import CURVE_COLUMNS, learning_curves_figure
 
     curves = {}
     for i in range(19):
@@ -96,7 +97,7 @@ def test_learning_curves_are_a_grid_not_a_strip(tmp_path):
             rows(step * 100, {"charts/episodic_return": float("nan") if step == 3 else float(step + i)})
         rows.write(tmp_path / f"T{i}.csv")
         curves[f"T{i}"] = tmp_path / f"T{i}.csv"
-    png = _learning_curves(curves, 1, "goalgrid, budget cpu, seed 0")
+    png = learning_curves_figure(curves, 1, "goalgrid, budget cpu, seed 0")
     width, height = struct.unpack(">II", png[16:24])  # the IHDR chunk
     rows_of_panels = -(-19 // CURVE_COLUMNS)
     assert width < 2000 and height > 300 * rows_of_panels

@@ -1,17 +1,5 @@
-"""results.json, results.csv, report.md, report.html (`runtime.report.html`) and figures/*.png from a
-study's `Results`.
-
-Every file is written atomically; the figures are matplotlib (Agg) PNGs:
-
-* ``fig4_bc.png``: each method's return, benign (figure 4 B) and under the study's first attack at its
-  eps with ``target = main`` (figure 4 C; an experiment without that target: its first one);
-* ``fig4_de.png``: KPR's return per knowledge level, benign and attacked so (figure 4 D/E);
-* ``return_vs_eps_<attack>_<target>.png``: normalised return of every method against eps (the raw
-  return where normalisation is undefined);
-* ``flip_rate_<target>.png``: the fraction of decisions each attack changed, per method, at the study's eps;
-* ``learning_curve_<policy>.png``: each trained policy's episodic return and loss (DQN's TD loss, PPO's
-  value loss) against env steps (Atari: emulator frames); ``learning_curves.png``: every policy's
-  return, one panel per task.
+"""results.json, results.csv, report.md, report.html (`runtime.report.html`) and figures/*.png
+(`runtime.report.figures`) from a study's `Results`; every file is written atomically.
 
 `table1` renders the paper's table 1 layout (raw returns with retention) for one study or, through
 ``kprc table RUN_DIR...``, for several (one per game).
@@ -31,23 +19,15 @@ from kprlang import ir, registry
 from kprlang.diagnostics import render_text
 from kprlang.files import write_bytes_atomic, write_text_atomic
 from kprlang.formulas import formula_diagnostics, formulas_table
+from runtime.report.figures import figure_names
 from runtime.report.headline import caveats, headline
 from runtime.report.html import render_html
-from runtime.exec.logs import read_metrics
-from runtime.report import stats
-from runtime.results import Aggregate, Results, Row, Summary, describe_origin
+from runtime.report.labels import (attack_name, benign, figure_target, label, method_labels, normalised,
+                                   rows_by_cell)
+from runtime.results import Results, Row, Summary, describe_origin
 
 COLUMNS = ("method", "level", "draw", "attack", "eps", "target", "episodes", "mean_return", "stderr", "success_rate",
            "normalized_return", "flip_rate", "seed", "budget")
-
-
-def label(row: Row | Summary | Aggregate, results: Results) -> str:
-    """The method's name in the report (`kprlang.registry.METHODS`)."""
-    return registry.METHODS[row.method].label_for(row.level, results.ensemble_size)
-
-
-def attack_name(attack: str) -> str:
-    return registry.ATTACKS[attack].label
 
 
 def _csv(results: Results) -> str:
@@ -59,28 +39,14 @@ def _csv(results: Results) -> str:
     return buf.getvalue()
 
 
-def _methods(results: Results) -> list[str]:
-    return list(dict.fromkeys(label(c, results) for c in results.summary))
-
-
-def _normalised(results: Results) -> bool:
-    """Whether the normalised return is defined: the main policy is above the random policy benign in
-    every seed."""
-    return stats.score_name(results.rows) == "normalized_return"
-
-
-def _one_row(results: Results) -> dict[tuple, Row]:
-    return {(r.method, r.level, r.attack, r.eps, r.target): r for r in results.rows}
-
-
 def _cell_text(results: Results) -> Callable[[Summary], str]:
     """One seed, one draw: mean return (standard error over episodes) · normalised return. Otherwise:
     the score's mean [95% interval over seeds], and a sampled level's range over its draws."""
-    rows = _one_row(results)
+    rows = rows_by_cell(results)
 
     def text(c: Summary) -> str:
         if c.seeds == 1 and c.draws == 1:
-            r = rows[(c.method, c.level, c.attack, c.eps, c.target)]
+            r = rows[c.cell]
             raw = f"{r.mean_return:.2f} ({r.stderr:.2f})"
             return raw if math.isnan(r.normalized_return) else f"{raw} · {r.normalized_return:.2f}"
         if c.seeds > 1:
@@ -98,7 +64,7 @@ def _grid(results: Results, head: list[str], cols: list[dict[str, Summary]], tex
     ``cols`` entry (method label -> cell), ``text(cell)`` in each, the best mean of each column in bold."""
     best = [max(c.mean for c in col.values()) if col else None for col in cols]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for m in _methods(results):
+    for m in method_labels(results):
         if len(cols) > 1 and not any(m in col for col in cols[1:]):
             continue
         cells = [m]
@@ -109,15 +75,11 @@ def _grid(results: Results, head: list[str], cols: list[dict[str, Summary]], tex
     return "\n".join(lines)
 
 
-def _benign(results: Results) -> dict[str, Summary]:
-    return {label(c, results): c for c in results.summary if c.attack == "none"}
-
-
 def _table(results: Results, target: str | None, attack: str) -> str:
     """Methods x (benign, ``attack`` at each eps), with the success rate."""
     attacked = [c for c in results.summary if c.attack == attack and c.target == target]
     eps_values = sorted({c.eps for c in attacked})
-    cols = [_benign(results)] + [{label(c, results): c for c in attacked if c.eps == e} for e in eps_values]
+    cols = [benign(results)] + [{label(c, results): c for c in attacked if c.eps == e} for e in eps_values]
     head = ["method", "benign"] + [f"{attack_name(attack)} eps={e:g}" for e in eps_values]
     text = _cell_text(results)
     return _grid(results, head, cols,
@@ -126,7 +88,7 @@ def _table(results: Results, target: str | None, attack: str) -> str:
 
 def _paper_table(results: Results, target: str, attacks: tuple[str, ...], eps: float) -> str:
     """The paper's table 1/2: methods x (benign, every attack at the study's eps)."""
-    cols = [_benign(results)] + [{label(c, results): c for c in results.summary if c.attack == a and c.target == target
+    cols = [benign(results)] + [{label(c, results): c for c in results.summary if c.attack == a and c.target == target
                                   and c.eps == eps} for a in attacks]
     head = ["method", "benign"] + [attack_name(a) for a in attacks]
     return _grid(results, head, cols, _cell_text(results))
@@ -138,7 +100,7 @@ def failure_table(results: Results, mode: str, target: str, attacks: tuple[str, 
     conds = [("none", None)] + [(a, target) for a in attacks]
     head = ["method", "benign"] + [attack_name(a) for a in attacks]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for m in _methods(results):
+    for m in method_labels(results):
         cells = []
         for attack, tgt in conds:
             rates = [r.failure_rates[mode] for r in results.rows if label(r, results) == m and r.attack == attack
@@ -156,12 +118,6 @@ def _aggregate_table(results: Results, target: str) -> str:
         interval = f"[{a.ci_low:.3f}, {a.ci_high:.3f}]" if len(results.seeds) > 1 else "(one seed)"
         lines.append(f"| {label(a, results)} | {a.iqm:.3f} | {interval} |")
     return "\n".join(lines)
-
-
-def figure_target(exp: ir.Experiment) -> str:
-    """The target of figure 4 and the levels table: the paper's ``main`` where the experiment has it,
-    else its first."""
-    return "main" if "main" in exp.targets else exp.targets[0]
 
 
 def _levels_table(results: Results, program: ir.Program) -> str:
@@ -201,7 +157,7 @@ def table1(runs: list[Results], target: str = "main") -> str:
         study_eps = _study_eps(results)
         cells: dict[str, dict[str, tuple[float, float]]] = {}
         for key in ["none", *attacks]:
-            for m in _methods(results):
+            for m in method_labels(results):
                 rows = [r for r in results.rows if label(r, results) == m and r.attack == key
                         and (key == "none" or (r.eps == study_eps and r.target == target))]
                 if not rows and key != "none":  # a study without the main policy's self rows: its self is main
@@ -211,7 +167,7 @@ def table1(runs: list[Results], target: str = "main") -> str:
                     cells.setdefault(m, {})[key] = _mean_and_error(rows)
         best = {k: max((v[k][0] for v in cells.values() if k in v), default=None) for k in ["none", *attacks]}
         for i, (m, by_attack) in enumerate(cells.items()):
-            benign = by_attack.get("none", (float("nan"), 0.0))[0]
+            benign_return = by_attack.get("none", (float("nan"), 0.0))[0]
             out = [m, results.env if i == 0 else ""]
             for k in ["none", *attacks]:
                 if k not in by_attack:
@@ -220,7 +176,7 @@ def table1(runs: list[Results], target: str = "main") -> str:
                 mean, err = by_attack[k]
                 text = f"{mean:.1f} ({err:.1f})"
                 if k != "none":
-                    text += f" · {100 * mean / benign:.0f}%" if benign > 0 else " · n/a"
+                    text += f" · {100 * mean / benign_return:.0f}%" if benign_return > 0 else " · n/a"
                 out.append(f"**{text}**" if mean == best[k] else text)
             lines.append("| " + " | ".join(out) + " |")
     return "\n".join(lines)
@@ -253,7 +209,7 @@ def _mean_and_error(rows: list[Row]) -> tuple[float, float]:
 def _markdown(results: Results, program: ir.Program) -> str:
     exp = program.experiment
     seeds = ", ".join(map(str, results.seeds))
-    score = "normalised return" if _normalised(results) else "mean return"
+    score = "normalised return" if normalised(results) else "mean return"
     parts = [
         f"# KPR study: {Path(results.program).name}",
         "",
@@ -272,7 +228,7 @@ def _markdown(results: Results, program: ir.Program) -> str:
         *(["KPR without the state node is the ablation of KPR's state node that DESIGN.md asks for: it runs wherever `kpr` "
            "is listed."] if any(r.method == "kpr_no_state" for r in results.rows) else []),
         "",
-        ("Normalised return: `(R - R_random) / (R_main_benign - R_random)`, per seed." if _normalised(results) else
+        ("Normalised return: `(R - R_random) / (R_main_benign - R_random)`, per seed." if normalised(results) else
          "Normalised return: undefined here (the main policy is not above the random policy benign), so the"
          " tables and figures give raw returns.") + " Best mean per column in bold.",
         "Each cell: " + (f"the {score}'s mean over the {len(results.seeds)} seeds [95% percentile bootstrap interval"
@@ -330,7 +286,7 @@ def _markdown(results: Results, program: ir.Program) -> str:
               "`report` is drawing the figures; writing the files after it takes a fraction of a second.", "",
               "| stage | seconds |", "|---|---|"]
     parts += [f"| {k} | {v:.1f} |" for k, v in results.timings.items()]
-    parts += ["", "Figures: " + ", ".join(f"`figures/{p}`" for p in _figure_names(results, program)), ""]
+    parts += ["", "Figures: " + ", ".join(f"`figures/{p}`" for p in figure_names(program)), ""]
     return "\n".join(parts)
 
 
@@ -362,220 +318,8 @@ def _source_of(program: ir.Program) -> str | None:
         return None
 
 
-def _figure_names(results: Results, program: ir.Program) -> list[str]:
-    exp = program.experiment
-    names = ["fig4_bc.png", "fig4_de.png"]
-    names += [f"return_vs_eps_{a}_{t}.png" for a in exp.attacks for t in exp.targets]
-    names += [f"flip_rate_{t}.png" for t in exp.targets]
-    return names + ["learning_curve_<policy>.png", "learning_curves.png"]
-
-
-def _learning_curve(name: str, curve: Path, frame_skip: int = 1) -> bytes:
-    """Episodic return and the loss against training steps (emulator frames where ``frame_skip`` > 1)."""
-    import matplotlib.pyplot as plt
-
-    metrics = read_metrics(curve)
-    steps = [frame_skip * x for x in metrics.get("global_step", [])]
-    loss = next((k for k in ("losses/td_loss", "losses/value_loss") if k in metrics), None)  # DQN's, PPO's
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
-    for ax, key in zip(axes, ("charts/episodic_return", loss)):
-        if key is not None and key in metrics:  # rows without a finished episode (NaN) are left out, not gaps
-            pts = [(x, y) for x, y in zip(steps, metrics[key]) if not math.isnan(y)]
-            ax.plot([x for x, _ in pts], [y for _, y in pts], marker="." if len(pts) < 3 else None, label=key)
-        ax.set_xlabel("emulator frames (all envs)" if frame_skip > 1 else "agent steps (all envs)")
-        ax.set_ylabel(key or "no loss logged")
-    fig.suptitle(f"{name}: training curve (CleanRL's metric names)")
-    return _png(fig)
-
-
-CURVE_COLUMNS = 4
-"""Panels per row of ``learning_curves.png`` (19 panels in one row made an 8,316-pixel-wide strip)."""
-
-
-def _learning_curves(curves: dict[str, Path], frame_skip: int = 1, title: str = "") -> bytes:
-    """Every trained policy's episodic return against training frames (agent steps when ``frame_skip`` is
-    1), one panel per task: the main task's seeds and its adversarial copy share a panel."""
-    import matplotlib.pyplot as plt
-
-    panels: dict[str, list[str]] = {}
-    for name in sorted(curves):
-        panels.setdefault(name.split("-")[0], []).append(name)
-    cols = min(CURVE_COLUMNS, len(panels))
-    rows = math.ceil(len(panels) / cols)
-    fig, grid = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
-    axes = [ax for row in grid for ax in row]
-    for ax in axes[len(panels):]:
-        ax.axis("off")
-    for i, (ax, (task, names)) in enumerate(zip(axes, panels.items())):
-        for name in names:
-            metrics = read_metrics(curves[name])
-            if "charts/episodic_return" not in metrics:
-                continue
-            pts = [(frame_skip * x, y) for x, y in zip(metrics["global_step"], metrics["charts/episodic_return"])
-                   if not math.isnan(y)]
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], label=name, lw=1)
-        ax.set_title(task)
-        ax.set_xlabel("emulator frames" if frame_skip > 1 else "agent steps")
-        if i % cols == 0:
-            ax.set_ylabel("charts/episodic_return")
-        ax.legend(fontsize=6)
-    fig.suptitle(f"{title}: every trained policy's training return")
-    return _png(fig)
-
-
-def _png(fig) -> bytes:
-    import matplotlib.pyplot as plt
-
-    buf = io.BytesIO()
-    fig.tight_layout()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    return buf.getvalue()
-
-
-MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
-LINES = ("-", "--", "-.", ":")
-
-
-def _caption(results: Results) -> str:
-    """What every figure names: the env, the budget, the seeds and the episodes a cell."""
-    seeds = ", ".join(map(str, results.seeds))
-    return (f"{results.env}, budget {results.budget}, seed{'s' * (len(results.seeds) > 1)} {seeds}, "
-            f"{results.episodes} episodes a cell")
-
-
-def method_colours(results: Results) -> dict[str, str]:
-    """One colour per method label, the same in every figure (matplotlib's tab10, then tab20)."""
-    import matplotlib
-
-    names = _methods(results)
-    cmap = matplotlib.colormaps["tab10" if len(names) <= 10 else "tab20"]
-    return {m: matplotlib.colors.to_hex(cmap(i % cmap.N)) for i, m in enumerate(names)}
-
-
-def _figures(results: Results, program: ir.Program) -> dict[str, bytes]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    exp = program.experiment
-    attack, target = exp.attacks[0], figure_target(exp)
-    summary = results.summary
-    rows = _one_row(results)
-    seeds = len(results.seeds) > 1
-    normalised = _normalised(results)
-    ylabel = "normalised return" if normalised else "episode return"
-    colours = method_colours(results)
-    errors = ("error bars: 95% bootstrap interval over seeds" if seeds else
-              "error bars: standard error over episodes (a sampled level: the range of its draws)")
-    caption = _caption(results)
-    main = rows.get(("main", None, "none", 0.0, None))
-    scale = 1.0 / (main.mean_return - results.random_return) if normalised and main is not None else 1.0
-
-    def bar(c: Summary) -> tuple[float, tuple[float, float]]:
-        """The plotted score and its error bar: the interval over seeds (several seeds), the range over a
-        sampled level's draws (one seed), or the standard error over episodes (one seed, one draw)."""
-        if seeds:
-            return c.mean, (c.mean - c.ci_low, c.ci_high - c.mean)
-        if c.draw_means:
-            return c.mean, (c.mean - min(c.draw_means), max(c.draw_means) - c.mean)
-        r = rows[(c.method, c.level, c.attack, c.eps, c.target)]
-        return c.mean, (r.stderr * scale, r.stderr * scale)
-
-    floor = 0.0 if normalised else results.random_return
-    """Bars grow from the random policy's return (0 when normalised): a longer bar is a better result."""
-
-    def baseline(ax) -> None:
-        ax.axhline(floor, color="grey", ls=":", lw=1, label=f"random policy ({floor:.3g})")
-
-    def bars(ax, cells: list[Summary], names: list[str], colour: list[str] | None = None) -> None:
-        vals = [bar(c) for c in cells]
-        ax.bar(range(len(cells)), [v - floor for v, _ in vals], bottom=floor,
-               yerr=[[e[0] for _, e in vals], [e[1] for _, e in vals]], capsize=3, color=colour)
-        ax.set_xticks(range(len(cells)), names, rotation=35, ha="right", fontsize=8)
-
-    benign = _benign(results)
-    hit = {label(c, results): c for c in summary if c.attack == attack and c.target == target and c.eps == exp.eps}
-    out: dict[str, bytes] = {}
-
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
-    for ax, data, title in ((axes[0], benign, "B. benign"), (axes[1], hit, f"C. {attack_name(attack)} eps={exp.eps:g}, target = {target}")):
-        bars(ax, list(data.values()), list(data), [colours[m] for m in data])
-        ax.set_title(title)
-        baseline(ax)
-    axes[0].set_ylabel(ylabel)
-    axes[0].legend(fontsize=8)
-    fig.suptitle(f"{caption}; {errors}", fontsize=9)
-    out["fig4_bc.png"] = _png(fig)
-
-    levels = [name for name in exp.levels if any(c.method == "kpr" and c.level == name for c in summary)]
-    fig, axes = plt.subplots(1, 2, figsize=(9, 4), sharey=True)
-    for ax, cond, title in ((axes[0], "none", "D. benign"), (axes[1], attack, f"E. {attack_name(attack)} eps={exp.eps:g}")):
-        cells = [next(c for c in summary if c.method == "kpr" and c.level == name and c.attack == cond
-                      and (cond == "none" or (c.target == target and c.eps == exp.eps))) for name in levels]
-        bars(ax, cells, levels)
-        for i, c in enumerate(cells):  # each draw of a sampled level (its mean over seeds)
-            if c.draw_means:
-                ax.scatter([i] * len(c.draw_means), c.draw_means, color="black", s=12, zorder=3)
-        ax.set_title(title + ("" if cond == "none" else f", target = {target}"))
-        ax.set_xlabel("knowledge level")
-        baseline(ax)
-    axes[0].set_ylabel("KPR " + ylabel + " (dots: draws)")
-    axes[0].legend(fontsize=8)
-    fig.suptitle(f"{caption}; {errors}", fontsize=9)
-    out["fig4_de.png"] = _png(fig)
-
-    for a in exp.attacks:
-        for t in exp.targets:
-            fig, ax = plt.subplots(figsize=(7.5, 4.4))
-            for k, m in enumerate(_methods(results)):
-                pts = sorted((c.eps, c.mean) for c in summary if label(c, results) == m and c.attack == a
-                             and c.target == t)
-                if not pts:
-                    continue
-                pts = [(0.0, benign[m].mean)] + pts  # lines that coincide stay apart by their markers and dashes
-                ax.plot([p[0] for p in pts], [p[1] for p in pts], marker=MARKERS[k % len(MARKERS)],
-                        ls=LINES[k % len(LINES)], color=colours[m], label=m, alpha=0.85)
-            ax.set_xlabel("eps (L-inf)")
-            ax.set_ylabel(ylabel + (" (mean over seeds)" if seeds else ""))
-            ax.set_title(f"{attack_name(a)}, target = {t}; {caption}", fontsize=9)
-            baseline(ax)
-            ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
-            out[f"return_vs_eps_{a}_{t}.png"] = _png(fig)
-
-    for t in exp.targets:
-        fig, ax = plt.subplots(figsize=(7, 4))
-        names = [m for m in _methods(results)
-                 if any(label(c, results) == m and c.target == t for c in summary)]
-        width = 0.8 / max(1, len(exp.attacks))
-        for i, a in enumerate(exp.attacks):
-            vals = [np.mean([r.flip_rate for r in results.rows if label(r, results) == m and r.attack == a
-                             and r.target == t and r.eps == exp.eps] or [0.0]) for m in names]
-            ax.bar([j + i * width for j in range(len(names))], vals, width, label=attack_name(a))
-        ax.set_xticks([j + 0.4 - width / 2 for j in range(len(names))], names, rotation=35, ha="right", fontsize=8)
-        ax.set_ylabel(f"decisions changed at eps={exp.eps:g}")
-        ax.set_title(f"target = {t}; {caption}", fontsize=9)
-        ax.set_ylim(0, 1)  # a rate: the legend sits outside, not above 1
-        ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))
-        out[f"flip_rate_{t}.png"] = _png(fig)
-    return out
-
-
-def draw_figures(results: Results, program: ir.Program, curves: dict[str, Path]) -> dict[str, bytes]:
-    """Every figure of the module docstring as PNG bytes by file name; ``curves``: each trained
-    policy's metrics CSV. The bulk of the report stage's time (matplotlib)."""
-    figures = _figures(results, program)
-    frame_skip = int(program.env.params.get("frame_skip", 1))
-    for name, curve in curves.items():
-        figures[f"learning_curve_{name}.png"] = _learning_curve(name, curve, frame_skip)
-    if curves:
-        figures["learning_curves.png"] = _learning_curves(curves, frame_skip, _caption(results))
-    return figures
-
-
 def write_report(results: Results, program: ir.Program, run_dir: Path, figures: dict[str, bytes]) -> None:
-    """results.json, results.csv, the figures (from `draw_figures`), report.md and report.html."""
+    """results.json, results.csv, the figures (from `runtime.report.figures.draw_figures`), report.md and report.html."""
     write_text_atomic(run_dir / "results.json", results.model_dump_json(indent=2) + "\n")
     write_text_atomic(run_dir / "results.csv", _csv(results))
     for name, data in figures.items():

@@ -37,7 +37,8 @@ from runtime.study.budgets import Budget
 from runtime.exec.logs import Stages, console_progress, log, open_run_log, stopped_by
 from runtime.exec.local import LOCAL
 from runtime.exec.executor import Executor
-from runtime.report.write import draw_figures, write_report
+from runtime.report.figures import draw_figures
+from runtime.report.write import write_report
 from runtime.results import Results
 from runtime.report.stats import summarise
 from runtime.study.data import EncoderJob, collect, fit_state_encoder, fusion_data_key, state_encoder_model
