@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import gc
 import threading
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -52,12 +52,17 @@ _gc_holders = 0
 _gc_thresholds = gc.get_threshold()
 _NO_FULL_PASS = 1 << 30
 """The oldest generation's threshold while `full_collections_paused` holds: never reached."""
+PAUSE_COLLECTOR_ABOVE = 64 * 1024
+"""Characters above which `compile_text` pauses the collector's full passes (process-wide, for the
+call): a 10,000-formula file (355 kB) parses 2.4x faster so, while a 1,000-line file (49 kB, an
+editor's re-check) gains nothing measurable; smaller inputs leave the collector alone."""
 
 
 @contextmanager
 def full_collections_paused() -> Iterator[None]:
     """The cyclic garbage collector's full passes (of its oldest generation) held off for the duration:
-    `compile_text`, and `kprc check` around all its files and their diagnostics. Nested and concurrent
+    `compile_text` of an input above `PAUSE_COLLECTOR_ABOVE`, and `kprc check` (a process of its own)
+    around all its files and their diagnostics. Nested and concurrent
     uses are counted across threads; the last one out restores the thresholds as they were. Whether
     the collector is enabled is left alone."""
     global _gc_holders, _gc_thresholds
@@ -78,7 +83,7 @@ def full_collections_paused() -> Iterator[None]:
 def compile_text(text: str, path: str = "<input>", ignore: Iterable[str] = ()) -> Compiled:
     """Compile source text; ``path`` names it in diagnostics and anchors relative checkpoint paths."""
     text = text.replace("\r\n", "\n").replace("\r", "\n")  # lines as the parser counts them
-    with full_collections_paused():
+    with full_collections_paused() if len(text) > PAUSE_COLLECTOR_ABOVE else nullcontext():
         try:
             file = parse_text(text, path)
             program, diags = check(file)

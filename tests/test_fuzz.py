@@ -209,8 +209,8 @@ def built_and_loaded(tmp_path_factory):
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.data())
 def test_a_parser_loaded_from_the_cache_parses_as_a_built_one(built_and_loaded, data):
-    """Both ways (`_drive` on its tables, lark's own loop), on mutated knowledge files: up to 15 per
-    example, since switching parsers rebuilds `_drive`'s tables."""
+    """Both ways (`kprlang.lalr.drive` on its tables, lark's own loop), on mutated knowledge files: up to 15 per
+    example, since switching parsers rebuilds its tables."""
     from kprlang import parser
 
     n = data.draw(st.integers(1, 15))
@@ -222,3 +222,11 @@ def test_a_parser_loaded_from_the_cache_parses_as_a_built_one(built_and_loaded, 
             results.append([(_fast(t), _reference(t)) for t in texts])
     built, loaded = results
     assert all(_same(a[0], b[0]) and _same(a[1], b[1]) and _same(a[0], a[1]) for a, b in zip(built, loaded))
+
+
+def test_the_loop_runs_on_the_pinned_lark():
+    """`kprlang.lalr.tables` reads lark's internals; on the lark that pyproject.toml pins it must find
+    them (else every parse would silently fall back to lark's slower loop)."""
+    from kprlang import lalr, parser
+
+    assert lalr.tables(parser._lark(), parser._ToAst) is not None

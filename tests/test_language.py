@@ -230,7 +230,7 @@ def test_threads_compiling_different_files_get_their_own_diagnostics_and_paths()
     assert failures == []
 
 
-def test_compile_text_holds_off_full_collections_and_restores_the_thresholds(monkeypatch):
+def test_compile_text_holds_off_full_collections_for_a_large_input_only_and_restores_the_thresholds(monkeypatch):
     import gc
 
     from kprlang import compiler
@@ -242,8 +242,12 @@ def test_compile_text_holds_off_full_collections_and_restores_the_thresholds(mon
         return real(file)
 
     monkeypatch.setattr(compiler, "check", check)
-    text = HEAD + 'task T1 "a" { reward = reach(shape=star) }\nrules h { r1: TM -> T1 }\n'
+    small = HEAD + 'task T1 "a" { reward = reach(shape=star) }\nrules h { r1: TM -> T1 }\n'
+    text = small + ("# " + "x" * 77 + "\n") * (compiler.PAUSE_COLLECTOR_ABOVE // 80 + 1)
+    assert len(small) <= compiler.PAUSE_COLLECTOR_ABOVE < len(text)
     before = gc.get_threshold()
+    assert compile_text(small).program is not None and seen == [(before, True)]  # left alone
+    seen.clear()
     assert compile_text(text).program is not None and gc.get_threshold() == before
     gc.disable()
     try:
