@@ -6,7 +6,8 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from runtime.envs.foodcourt import EMPTY, MAIN_REWARD, FoodCourtBatch
+from runtime.envs.foodcourt import MAIN_REWARD, FoodCourtBatch
+from runtime.envs.foodcourt.court import EMPTY
 
 OUT = Path(__file__).resolve().parent / "foodcourt.png"
 SCALE = 4

@@ -14,9 +14,9 @@ import runtime.envs  # noqa: F401  (registers kpr/FoodCourt-v0)
 from kprlang.compiler import compile_file
 from kprlang.ir import Event, Reward, RewardTerm
 from runtime.envs import ADAPTERS
-from runtime.envs.foodcourt import (BACKWARD, EMPTY, EVENTS, FOOD_CODE, FORWARD, GRID, INVALID, MAIN_REWARD, NOOP,
-                                    PICK_UP, PICKUP, PUT_DOWN, TURN_LEFT, TURN_RIGHT, USED_TRAY, FoodCourtBatch,
-                                    FoodCourtEnv, term_masks)
+from runtime.envs.foodcourt import FoodCourtBatch, FoodCourtEnv
+from runtime.envs.foodcourt.court import (BACKWARD, EMPTY, EVENTS, FOOD_CODE, FORWARD, GRID, INVALID, MAIN_REWARD, NOOP,
+                                          PICK_UP, PICKUP, PUT_DOWN, TURN_LEFT, TURN_RIGHT, USED_TRAY, term_masks)
 
 ROOT = Path(__file__).resolve().parent.parent
 PROGRAM = compile_file(ROOT / "knowledge" / "foodcourt.kpr").program
