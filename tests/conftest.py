@@ -1,6 +1,14 @@
 """Fixtures shared by the test files: the smoke study of each shipped ``.kpr`` file, run once a session
 and read by every test about it (tests/test_run.py, test_user_env.py, test_foodcourt_study.py,
-test_atari_study.py, test_api_shipped.py)."""
+test_atari_study.py, test_api_shipped.py).
+
+The tiers: a test that reads a smoke study (`smoke_run`) is marked ``e2e`` here; the others that run a
+whole study, a process or an install carry ``@pytest.mark.e2e`` themselves, learning runs and scale
+inputs of several seconds ``@pytest.mark.slow``. The fast tier, a developer's inner loop::
+
+    .venv/bin/python -m pytest -m "not e2e and not slow"
+
+CI runs every test."""
 
 from __future__ import annotations
 
@@ -23,6 +31,12 @@ SMOKE_CUTS = {"knowledge/goalgrid.kpr": (("targets = [main, self]", "targets = [
 """What the smoke run of a shipped file changes in it, for CI time: the gridworld's attacks computed on
 the main policy only (its 297-cell grid is for the cpu budget; every attack x target runs on
 tests/data/tiny.kpr in test_run.py). No cut changes a policy or a method."""
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if "smoke_run" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.e2e)
 
 
 @pytest.fixture(scope="session")

@@ -76,6 +76,7 @@ def study(run):
     return plan, {PolicyRef(m.method, m.level, m.draw): m for m in methods}, data.obs.numpy(), data.unit()
 
 
+@pytest.mark.e2e
 def test_every_evaluated_method_loads_and_runs_in_the_studys_evaluation_loop(run, loaded, study):
     """Every (method, level, draw) of results.json loads, and the study's own evaluation loop, driven by the
     loaded policy on the same seeded episodes, gives the benign mean return results.json holds for it. (At
@@ -100,6 +101,7 @@ def test_every_evaluated_method_loads_and_runs_in_the_studys_evaluation_loop(run
         assert (policy.method, policy.level, policy.draw, policy.seed) == (ref.method, ref.level, ref.draw, 0)
 
 
+@pytest.mark.e2e
 def test_decisions_and_logits_equal_the_studys_methods_on_raw_observations(loaded, study):
     _, methods, raw, unit = study
     assert raw.dtype == np.uint8 and len(raw) > 100 and unit.dtype == torch.float32
@@ -117,6 +119,7 @@ def test_decisions_and_logits_equal_the_studys_methods_on_raw_observations(loade
     assert not [(a, b) for i, a in enumerate(refs) for b in refs[i + 1:] if torch.allclose(logits[a], logits[b])]
 
 
+@pytest.mark.e2e
 def test_one_observation_a_batch_numpy_and_torch_agree(loaded, study):
     _, _, raw, _ = study
     policy = loaded[PolicyRef("kpr", "two")]
@@ -139,6 +142,7 @@ def test_one_observation_a_batch_numpy_and_torch_agree(loaded, study):
         policy.act(batch.astype(np.float32) * 255)
 
 
+@pytest.mark.e2e
 def test_kpr_logits_have_a_gradient_that_attacks_use(loaded, study):
     _, _, raw, _ = study
     for ref in (PolicyRef("kpr", "two"), PolicyRef("kpr", "one", 1), PolicyRef("kpr_at", "two")):
@@ -156,6 +160,7 @@ def test_kpr_logits_have_a_gradient_that_attacks_use(loaded, study):
         assert F.cross_entropy(policy.logits(adv), label) > F.cross_entropy(policy.logits(x), label)
 
 
+@pytest.mark.e2e
 def test_the_study_env_and_run_episode(loaded):
     policy = loaded[PolicyRef("kpr", "two")]
     env = policy.make_env()
@@ -183,6 +188,7 @@ def test_the_study_env_and_run_episode(loaded):
     assert np.isfinite(mean)
 
 
+@pytest.mark.e2e
 def test_unknown_names_list_the_valid_ones(run):
     cases = [(dict(method="kpr_tree"), "it has main, ensemble, adversarial, distillation, mlp_fusion, kpr, kpr_no_state, kpr_at"),
              (dict(method="kpr", level="three"), "kpr has the levels one, two"),
@@ -210,6 +216,7 @@ def _artifact(run: Path, kind: str, name: str) -> Path:
     return path
 
 
+@pytest.mark.e2e
 def test_a_deleted_or_damaged_artifact_is_a_typed_error_naming_the_file(run, tmp_path):
     copy = _copy(run, tmp_path / "run")
     kpr = _artifact(copy, "fusion", "kpr-two")
@@ -235,6 +242,7 @@ def test_a_deleted_or_damaged_artifact_is_a_typed_error_naming_the_file(run, tmp
     assert not list((copy / "policies").glob("T6-*.pt"))  # nothing was trained
 
 
+@pytest.mark.e2e
 def test_an_artifact_changed_since_the_run_is_a_typed_error(run, tmp_path):
     from test_store import flip_a_weight
 
@@ -247,6 +255,7 @@ def test_an_artifact_changed_since_the_run_is_a_typed_error(run, tmp_path):
         assert e.value.path == path and "rerun `kprc run" in str(e.value) and path.exists()  # never moved aside
 
 
+@pytest.mark.e2e
 def test_a_changed_program_is_named_as_the_reason(run, tmp_path):
     changed = tmp_path / "api.kpr"
     changed.write_text(PROGRAM.replace('{ reward = 10 * reach(shape=star) - 1 }', '{ reward = 9 * reach(shape=star) - 1 }'))
@@ -256,6 +265,7 @@ def test_a_changed_program_is_named_as_the_reason(run, tmp_path):
     assert e.value.path.name.startswith("T3-") and "another key" in text and f"{changed} has changed since the run" in text
 
 
+@pytest.mark.e2e
 def test_a_run_directory_that_cannot_say_what_made_it(run, tmp_path):
     with pytest.raises(RunDirError, match="not a finished run"):
         load_policy(tmp_path, "kpr")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from runtime.envs.goalgrid import MAIN_REWARD, GoalGridBatch
@@ -78,6 +79,7 @@ def test_demonstrations_are_labelled_by_the_expert_whoever_acts():
     assert joined.episodes == demos.episodes  # the expert's own episodes only
 
 
+@pytest.mark.slow
 def test_a_cloned_network_acts_as_its_expert_and_keeps_it_while_refined():
     """Cloned from 1,000 expert episodes and one DAgger round, the greedy Q-network reaches the star far
     more often than a random policy on unseen layouts (measured: 90% against 20%); DQN refinement with

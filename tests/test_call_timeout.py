@@ -90,6 +90,7 @@ def _kprc_run(kpr: Path, out: Path, *flags: str) -> subprocess.CompletedProcess:
                            "--no-progress", *flags], capture_output=True, text=True, cwd=kpr.parent, timeout=600)
 
 
+@pytest.mark.e2e
 def test_a_rule_that_never_returns_ends_kprc_run_naming_task_position_and_where_it_stopped(tmp_path):
     kpr = _write(tmp_path, 'rule("stuckcode:stuck")')
     r = _kprc_run(kpr, tmp_path / "run", "--call-timeout", "1")
@@ -163,6 +164,7 @@ def test_a_call_that_returns_in_time_leaves_no_timer_behind():
     assert signal.getitimer(signal.ITIMER_REAL) == (0.0, 0.0) and signal.getsignal(signal.SIGALRM) is before
 
 
+@pytest.mark.e2e
 def test_a_rule_stuck_in_a_worker_process_ends_the_run_and_keeps_what_was_built(tmp_path):
     kpr = _write(tmp_path, 'rule("stuckcode:in_workers")')
     out = tmp_path / "run"
@@ -179,6 +181,7 @@ def test_a_rule_stuck_in_a_worker_process_ends_the_run_and_keeps_what_was_built(
     assert not list(out.rglob("*.tmp"))  # no temporary file of an atomic write left behind
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("value", ["-1", "nan", "inf", "1e300"])
 def test_the_limit_is_a_number_of_seconds_up_to_a_week(tmp_path, value):
     r = subprocess.run([sys.executable, "-m", "kprlang.cli", "run", str(ROOT / "tests" / "data" / "tiny.kpr"),

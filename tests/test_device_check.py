@@ -8,11 +8,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from benchmarks import device_check
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.e2e
 def test_device_check_on_the_cpu(tmp_path):
     text = (ROOT / "tests" / "data" / "tiny.kpr").read_text()
     assert text.count("methods = [main, ensemble, distillation, adversarial, mlp_fusion, kpr]") == 1
@@ -32,6 +35,7 @@ def test_device_check_on_the_cpu(tmp_path):
     assert report["machine"]["device"] == "cpu" and "peak_device_memory_mib" not in report
 
 
+@pytest.mark.e2e
 def test_the_shell_script_refuses_cuda_without_a_gpu_in_one_line():
     """CI has no GPU: the script says so and what to run instead (the check is never skipped silently)."""
     done = subprocess.run([str(ROOT / "benchmarks" / "device_check.sh"), "--device", "cuda:0"], capture_output=True,

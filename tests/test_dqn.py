@@ -1,5 +1,6 @@
 """The DQN learner: better than random at the smoke budget, and deterministic for a seed."""
 
+import pytest
 import torch
 
 from runtime.envs.goalgrid import MAIN_REWARD, GoalGridAdapter, GoalGridBatch
@@ -17,6 +18,7 @@ def _episodes(decider, n: int = 300, seed: int = 11):
     return run_episodes(decider, env, GoalGridAdapter({"size": 7, "max_steps": 30}).success)
 
 
+@pytest.mark.slow
 def test_smoke_dqn_beats_a_random_policy():
     torch.set_num_threads(1)
     net, info = train_dqn(MAKE, DQNConfig.smoke())
@@ -77,12 +79,12 @@ class Interrupted(Exception):
     """The kill a resume test simulates."""
 
 
+@pytest.mark.slow
 def test_resume_is_exact_with_an_adversary_and_a_demonstration_loss(tmp_path):
     """A run killed after its resume file was written goes on from it and ends with the weights, curve,
     adversary counts and episode totals of an uninterrupted run: every generator (exploration, replay
     sampling, env, adversary, demonstration minibatches) and the replay buffer come back."""
     import numpy as np
-    import pytest
 
     from runtime.learn.adversarial import AdversarialConfig, UnionAdversary
     from runtime.learn.bc import BCConfig, DemonstrationLoss, Demonstrations

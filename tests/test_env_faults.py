@@ -137,6 +137,7 @@ def _kprc_run(tmp_path: Path, fault: str) -> tuple[subprocess.CompletedProcess, 
     ("reset", "env walk, batch step 0, env 0, reset: reset of faulty_env:Faulty raised ValueError: the reset broke"),
     ("nan", f"{S2} returned the observation [nan], not finite"),  # in a worker process
 ])
+@pytest.mark.e2e
 def test_kprc_run_on_a_faulty_env_exits_1_with_the_message_and_keeps_the_run_log(tmp_path, fault, words):
     r, out = _kprc_run(tmp_path, fault)
     assert r.returncode == 1, r.stdout + r.stderr

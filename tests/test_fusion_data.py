@@ -92,6 +92,7 @@ def test_epsilon_and_noise_visit_states_the_greedy_episodes_do_not(tmp_path):
     assert {tuple(s.tolist()) for s in again.obs.flatten(1).to(torch.uint8)} == states["noise"]
 
 
+@pytest.mark.e2e
 def test_kpr_at_is_its_own_row_beside_kpr_with_its_own_key(tmp_path):
     program = _program(tmp_path, "greedy", "main, kpr, kpr_at")
     out = tmp_path / "run"

@@ -22,6 +22,7 @@ def test_mean_policy_is_the_members_mean_distribution_and_differentiable():
     assert x.grad is not None and all(m.weight.grad is not None for m in members)
 
 
+@pytest.mark.e2e
 def test_kpr_members_is_its_own_row_keyed_by_the_ensemble_and_its_dropout(tmp_path, monkeypatch, capsys):
     program = _program(tmp_path, "greedy", "main, kpr_members")
     out = tmp_path / "run"

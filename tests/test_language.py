@@ -366,6 +366,7 @@ def test_iterative_graph_has_the_recursive_order(text):
     ("(" * 10000 + "T1" + " & T1)" * 10000, ("and", 10001)),
     ("T1 | (" * 10000 + "T1" + ")" * 10000, ("or", 10001)),
 ])
+@pytest.mark.slow
 def test_deep_formulas_are_walked_without_recursion(body, shape):
     result = compile_text(HEAD + f'task T1 "a" {{ reward = reach(shape=star) }}\nrules h {{ r1: TM -> {body} }}', "t.kpr")
     assert not result.errors, result.errors

@@ -594,6 +594,7 @@ BROKEN = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("what", BROKEN)
 def test_a_broken_message_gets_an_error_and_the_server_goes_on(what):
     """The server answers a message it cannot read with an error response of id null (it cannot tell the

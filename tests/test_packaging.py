@@ -6,9 +6,12 @@ import sys
 import zipfile
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).parent.parent
 
 
+@pytest.mark.e2e
 def test_wheel_ships_the_grammar_and_checks_from_it(tmp_path):
     subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", str(ROOT),
                     "-w", str(tmp_path)], check=True, capture_output=True)
@@ -31,6 +34,7 @@ def test_wheel_ships_the_grammar_and_checks_from_it(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
 
 
+@pytest.mark.e2e
 def test_the_compiler_installs_and_checks_without_the_runtime(tmp_path):
     """`pip install .` with no extra: lark, pydantic and networkx only; `kprc check` works, `kprc run`
     says which extra it needs."""

@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 SCRIPT = """
 import sys, time, os
 from runtime.exec.local import LOCAL
@@ -32,6 +34,7 @@ def _alive(pid: int) -> bool:
         return f.read().split()[2] != "Z"
 
 
+@pytest.mark.e2e
 def test_workers_exit_when_the_parent_is_killed(tmp_path: Path):
     script = tmp_path / "study.py"
     script.write_text(SCRIPT)
@@ -68,6 +71,7 @@ if __name__ == "__main__":
 """
 
 
+@pytest.mark.e2e
 def test_tensors_cross_to_and_from_workers_as_copies_without_a_descriptor_server(tmp_path: Path):
     """Jobs and results holding tensors arrive whole, and no process of the run serves file descriptors:
     torch's sharing reductions start a socket server thread whose handshake with a worker ended by

@@ -45,6 +45,7 @@ def _count_and_fail(marker: str) -> None:
     raise ValueError(f"job {path.name} failed")
 
 
+@pytest.mark.e2e
 def test_goalgrid_smoke_study_on_ray_gives_the_local_executors_rows(cluster, tmp_path):
     """The shipped gridworld study, cut to two knowledge levels (one sampled) and one attack, target and
     eps (tests/test_run.py runs the wider grid): every job a Ray task, the same rows as the local pool
@@ -68,6 +69,7 @@ def test_goalgrid_smoke_study_on_ray_gives_the_local_executors_rows(cluster, tmp
     assert "ran on" not in (tmp_path / "local" / "run.log").read_text()
 
 
+@pytest.mark.e2e
 def test_a_job_whose_worker_is_killed_is_retried_and_the_batch_completes(cluster, tmp_path):
     jobs = [str(tmp_path / name) for name in ("a", "b", "c")]
     done: dict[str, int] = {}

@@ -162,6 +162,7 @@ def envs(tmp_path, monkeypatch):
     sys.modules.pop("judged_envs", None)
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("case", list(CASES))
 def test_a_recycled_sb3_policy_decides_inside_a_run_as_sb3s_predict(case, envs, tmp_path, monkeypatch):
     entry, kind, algorithm, policy = CASES[case]

@@ -68,6 +68,7 @@ def test_goalgrid_smoke_study_writes_every_artifact(smoke_run):
     assert "| ensemble (5 seeds) |" in report  # the label carries the budget's ensemble size
 
 
+@pytest.mark.e2e
 def test_rerun_reuses_artifacts_and_a_killed_run_resumes_to_the_same_results(tmp_path):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "kprlang.cli", "run", str(TINY), "--budget", "smoke", "--no-progress", "--out"]
@@ -178,6 +179,7 @@ def test_a_learner_the_env_has_no_implementation_of_is_a_check_error():
     assert compiled.diagnostics[0].message == "learner 'ppo' is not implemented for env goalgrid"
 
 
+@pytest.mark.e2e
 def test_rule_policies_are_used_as_constants(tmp_path):
     """A hand-written aux policy goes through binding, fusion and evaluation (and gets no gradient)."""
     (tmp_path / "construles.py").write_text("import numpy as np\ndef up(obs):\n    p = np.full((len(obs), 4), 0.1)\n"
@@ -188,6 +190,7 @@ def test_rule_policies_are_used_as_constants(tmp_path):
     assert all(np.isfinite(r.mean_return) for r in results.rows)
 
 
+@pytest.mark.e2e
 def test_every_attack_and_target_runs_end_to_end(tmp_path):
     text = TINY.read_text().replace("attacks = [fgsm]", "attacks = [fgsm, pgd, jitter, square]\n    targets = [main, self]")
     program = compile_text(text, str(tmp_path / "all.kpr")).program
@@ -212,6 +215,7 @@ def test_every_attack_and_target_runs_end_to_end(tmp_path):
         assert "| adversarial training |" in table
 
 
+@pytest.mark.e2e
 def test_a_rule_based_main_policy_is_distilled_and_attacked_by_square(tmp_path):
     """Policy agnostic: a hand-written main policy is a teacher, an ensemble member and a Square victim."""
     (tmp_path / "mainrule.py").write_text("import numpy as np\ndef right(obs):\n    p = np.full((len(obs), 4), 0.1)\n"
@@ -247,6 +251,7 @@ def test_the_runtime_implements_every_name_the_registry_declares():
     assert set(_HOW) == set(registry.FUSION_DATA)
 
 
+@pytest.mark.e2e
 def test_artifact_keys_cover_their_inputs(tmp_path):
     """Changing a formula refits only the fusion models that read it (no policy is touched); changing
     PGD's step count re-evaluates only the PGD cells (and measures the formulas again under PGD)."""
@@ -322,6 +327,7 @@ def test_a_checkpoint_spec_cannot_decide_memory_nor_carry_nan_or_code(tmp_path):
     (1, "raise SystemExit(3)", "SystemExit(3)"),
     (2, "return np.full((len(obs), 4), np.nan)", "negative or non-finite"),
 ])
+@pytest.mark.e2e
 def test_a_rule_that_fails_after_its_first_batch_names_task_and_position(tmp_path, case, body, expected):
     (tmp_path / f"laterules{case}.py").write_text(
         "import numpy as np\nCALLS = [0]\ndef late(obs):\n    CALLS[0] += 1\n    if CALLS[0] > 1:\n"
@@ -331,6 +337,7 @@ def test_a_rule_that_fails_after_its_first_batch_names_task_and_position(tmp_pat
     assert f"bad.kpr:9:1: task T3: rule 'laterules{case}:late'" in msg and expected in msg, msg
 
 
+@pytest.mark.e2e
 def test_damaged_artifacts_are_rebuilt_to_the_same_results(tmp_path):
     """Truncated files, and files whose content was changed but still parses (an edited cell, a flipped
     weight): each is set aside as *.damaged, logged and rebuilt."""
@@ -354,6 +361,7 @@ def test_damaged_artifacts_are_rebuilt_to_the_same_results(tmp_path):
     assert f"{flipped} cannot be read back (its SHA-256" in log
 
 
+@pytest.mark.e2e
 def test_two_runs_on_one_directory_do_the_work_once(tmp_path):
     """Both `kprc run` start while the run directory is held (here by the test): the first to get it
     trains, the other waits for it, says so, and reuses every artifact; run.log is one run after the other."""

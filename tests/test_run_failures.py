@@ -182,6 +182,7 @@ def _interrupt(cmd: list[str], run_log: Path, ready) -> tuple[int, str, str]:
     return proc.returncode, err, run_log.read_text()[len(before):]
 
 
+@pytest.mark.e2e
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="finds the workers through /proc")
 def test_ctrl_c_while_workers_start_ends_the_run_in_one_line_and_a_resume_says_what_it_reuses(tmp_path):
     out = tmp_path / "run"

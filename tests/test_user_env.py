@@ -514,6 +514,7 @@ experiment { methods = [main, kpr], attacks = [fgsm] }
 """
 
 
+@pytest.mark.e2e
 def test_an_image_env_of_your_own_runs_end_to_end_with_the_conv_networks(tmp_path):
     """uint8 frames: stored as they are, Nature CNN policies, the image VAE as the state node, and a
     deployed policy that acts on the env's own frames."""
