@@ -179,7 +179,7 @@ def use_color(stream: object, environ: dict[str, str] | None = None) -> bool:
 
 def render_text(diag: Diagnostic, source: str | None, lines: Sequence[str] | None = None, color: bool = False) -> str:
     """``path:line:col: CODE message``, then the source line with carets under the span and the hint.
-    ``lines``: ``source.split("\n")``, when the caller renders many diagnostics of one file (splitting
+    ``lines``: ``source.split("\\n")``, when the caller renders many diagnostics of one file (splitting
     it for each was quadratic). ``color``: ANSI colours (`use_color` says when), the text otherwise the same."""
     s = diag.span
     out = [f"{_paint(f'{s.file}:{s.line}:{s.col}:', 'bold', color)} {_paint(diag.code, diag.severity, color)} {diag.message}"]

@@ -14,7 +14,6 @@ import pytest
 import torch
 
 from kprlang import compile_file, compile_text
-from kprlang.cli import main as kprc
 from runtime.study import RunError, run_study
 from runtime.policy.checkpoint import build_network, save_checkpoint
 
