@@ -4,8 +4,9 @@ error, builds the `kprlang.ir.Program`.
 What is checked (codes in `kprlang.diagnostics.RULES`): declarations present and unique; environment,
 its settings and the events rewards use, against `kprlang.registry` (no environment is imported); policy
 sources (a `rule(...)` or `module(...)` is never imported, a checkpoint never loaded: only its path is
-looked at, and its `arch` against `registry.NETWORK_ARCHS`); formulas: names resolve, and the logic
-lints, on truth tables (`kprlang.logic`).
+looked at, and its `arch` against `registry.NETWORK_ARCHS`); formulas: names resolve, and each rule
+set's truth tables (`kprlang.lints.rule_set_logic`); then the lints of `kprlang.lints` read what this
+pass resolved.
 """
 
 from __future__ import annotations
@@ -17,25 +18,11 @@ import re
 from pathlib import Path
 from typing import Collection, Iterable
 
-from kprlang import ast, ir, logic, registry, vocab
+from kprlang import ast, ir, lints, registry, vocab
 from kprlang.ast import Span
 from kprlang.diagnostics import Diagnostic
 from kprlang.levels import SampleError, draw_subsets
 from kprlang.lower import to_text, walk
-
-SUBSUMPTION_BUDGET = 1 << 30
-"""W204 compares every pair of a rule set's formulas over all the k tasks they mention: (n^2 + s) * 2^k
-bit operations for n formulas of s nodes in all. Rule sets above this budget are not checked for
-subsumption (duplicates still are)."""
-
-FORMULA_BUDGET = 1 << 29
-"""E111, W202 and W203 evaluate a formula of s nodes over its k tasks: s * 2^k bit operations, and up
-to that many bits held at once (64 MiB). A formula above it is not linted, like one over more than
-`logic.MAX_VARS` tasks."""
-
-FILE_BUDGET = 1 << 33
-"""What the per-formula lints of one file may spend in all (about 0.1 s); formulas past it are not
-linted."""
 
 _RULE_REF = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*:[A-Za-z_][A-Za-z0-9_]*$")
 
@@ -93,8 +80,10 @@ class _Checker:
         """Every task name any formula mentions (W205), including formulas with errors."""
         self.formula_names: dict[str, Iterable[str]] = {}
         """Every formula name a rule set declares, including those with errors (for subsets)."""
-        self.logic_left = FILE_BUDGET
-        """What the per-formula logic lints may still spend (bit operations)."""
+        self.logic: list[lints.RuleSetLogic] = []
+        """Each rule set's formulas with their truth tables and verdicts, for the lints."""
+        self.logic_left = [lints.FILE_BUDGET]
+        """What the per-formula truth tables may still spend (bit operations; `lints.rule_set_logic`)."""
         self.suggest_left = SUGGESTION_BUDGET
         self.runnable = registry.runnable_envs()
         self.suggested: dict[tuple[str, str, int], str] = {}
@@ -153,7 +142,10 @@ class _Checker:
         tasks = self._tasks([d for d in decls if isinstance(d, ast.TaskDecl)], mains[0] if mains else None)
         main_name = mains[0].name.value if mains else None
         rule_sets = self._rule_sets(decls, tasks, main_name)
-        self._unused_tasks(tasks, main_name)
+        facts = lints.Facts(main=main_name, rule_sets=tuple(self.logic), mentioned=frozenset(self.mentioned),
+                            tasks=tuple((name, self.task_name_spans[name]) for name in tasks))
+        for lint in lints.LINTS.values():
+            lint(facts, self.report)
         experiment = self._experiment(experiments[0] if experiments else None, rule_sets, tasks, main_name)
 
         if self.has_errors or env is None or main_name is None or experiment is None:
@@ -803,75 +795,14 @@ class _Checker:
                             self.suggest(v.name, declared_sorted, "declared tasks"))
             if undefined:
                 continue
-            if main is not None and main not in names:
-                self.report("W201", f"formula '{name}' does not mention the main task {main}", f.expr.span,
-                            f"KPR formulas relate the auxiliary tasks to {main}, as in `{main} -> ...`")
             # Validated, as the other models are: with pydantic 2.14 validating (1.9 us) costs less than
             # the model_construct (3.3 us) that this hot path of big files used before.
             formula = ir.Formula(name=name, text=to_text(f.expr), tasks=names, span=f.span)
             formula._expr = f.expr
             out.append(formula)
             linted.append((f, names, size))
-        self._logic(linted, main)
+        self.logic.append(lints.rule_set_logic(linted, main, self.logic_left))
         return out
-
-    def _logic(self, formulas: list[tuple[ast.FormulaDecl, tuple[str, ...], int]], main: str | None) -> None:
-        """E111, W202 and W203 per formula (linear, within `FORMULA_BUDGET` and `FILE_BUDGET`); W204 over
-        pairs within `SUBSUMPTION_BUDGET`.
-
-        When W204 can afford all the rule set's formulas, each one's table is made once, over all the
-        rule set's tasks, for both (a formula's value does not depend on the tasks it does not
-        mention, so every lint reads the same from it); otherwise over its own tasks, and W204 makes
-        its own when the formulas left for it fit."""
-        shared = _shared_variables(formulas)
-        canonical: dict[tuple[tuple[str, ...], int], ast.FormulaDecl] = {}
-        contingent: list[tuple[ast.FormulaDecl, tuple[str, ...], int, int]] = []  # and names, size, table
-        for f, names, size in formulas:
-            k = len(names)
-            cost = size << k if k <= logic.MAX_VARS else None
-            if cost is None or cost > FORMULA_BUDGET or cost > self.logic_left:
-                continue
-            self.logic_left -= cost
-            own = tuple(sorted(names))
-            variables = own if shared is None else shared
-            t = logic.table(f.expr, variables)
-            if t == logic.full(len(variables)):
-                self.report("W202", f"formula '{f.name.value}' is a tautology: it holds whatever the tasks do",
-                            f.expr.span, "it carries no knowledge about the main task")
-                continue
-            if main in names and logic.restrict(t, variables, main, True) == 0:
-                self.report("E111", f"formula '{f.name.value}' cannot hold while {main} holds", f.expr.span,
-                            f"under {main} = true it is a contradiction; check the negations")
-                continue
-            if t == 0:
-                self.report("E111", f"formula '{f.name.value}' can never hold", f.expr.span)
-                continue
-            key = (own, t)  # the same tasks and the same table: equivalent
-            if key in canonical:
-                other = canonical[key]
-                self.report("W203", f"formula '{f.name.value}' is equivalent to '{other.name.value}'", f.expr.span,
-                            f"'{other.name.value}' is on line {other.span.line}")
-                continue
-            canonical[key] = f
-            contingent.append((f, names, size, t))
-        variables = tuple(sorted({task for _, names, _, _ in contingent for task in names}))
-        n, size = len(contingent), sum(c[2] for c in contingent)
-        if n < 2 or not _subsumption_fits(n, size, len(variables)):
-            return
-        decls = [c[0] for c in contingent]
-        tables = [logic.table(f.expr, variables) for f in decls] if shared is None else [c[3] for c in contingent]
-        for j, fb in enumerate(decls):
-            for i, fa in enumerate(decls):
-                if i != j and logic.implies(tables[i], tables[j]):
-                    self.report("W204", f"formula '{fb.name.value}' is implied by '{fa.name.value}'", fb.expr.span,
-                                f"'{fa.name.value}' (line {fa.span.line}) already says all of it")
-                    break
-
-    def _unused_tasks(self, tasks: dict[str, ir.Task], main: str | None) -> None:
-        for name in tasks:
-            if name != main and name not in self.mentioned:
-                self.report("W205", f"task '{name}' is used by no formula", self.task_name_spans[name],
-                            "KPR only reads auxiliary policies through formulas")
 
     # ---- experiment --------------------------------------------------------------------------
 
@@ -970,20 +901,6 @@ def _occurrences(e: ast.Formula) -> tuple[list[ast.Var], int]:
         if isinstance(node, ast.Var):
             variables.append(node)
     return variables, size
-
-
-def _subsumption_fits(n: int, size: int, k: int) -> bool:
-    """Whether W204 may compare ``n`` formulas of ``size`` nodes in all over ``k`` tasks
-    (`SUBSUMPTION_BUDGET`)."""
-    return k <= logic.MAX_VARS and (n * n + size) << k <= SUBSUMPTION_BUDGET
-
-
-def _shared_variables(formulas: list[tuple[ast.FormulaDecl, tuple[str, ...], int]]) -> tuple[str, ...] | None:
-    """All the tasks of a rule set's formulas (each with its tasks and size) when W204 can afford to
-    compare them all: `_Checker._logic` then makes each formula's table over these, once for every
-    lint. None otherwise (each table over the formula's own tasks)."""
-    everywhere = tuple(sorted({task for _, names, _ in formulas for task in names}))
-    return everywhere if _subsumption_fits(len(formulas), sum(size for *_, size in formulas), len(everywhere)) else None
 
 
 def check(file: ast.File) -> tuple[ir.Program | None, list[Diagnostic]]:

@@ -135,10 +135,10 @@ _LINTED = HEAD + "".join(f'task {v} "x" {{ reward = reach(shape=star) }}\n' for 
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(st.booleans(), formulas), min_size=1, max_size=7))
 def test_logic_lints_read_the_same_from_shared_tables_as_from_each_formulas_own(drawn):
-    """`_logic` makes a rule set's tables once over all its tasks when W204 can afford them; every
-    diagnostic (E111, W202, W203, W204, and W201 beside them) is the one that tables over each
-    formula's own tasks give. ``True``: the formula is written `TM -> ...`."""
-    from kprlang import check
+    """`lints.rule_set_logic` makes a rule set's tables once over all its tasks when W204 can afford
+    them; every diagnostic (E111, W202, W203, W204, and W201 beside them) is the one that tables over
+    each formula's own tasks give. ``True``: the formula is written `TM -> ...`."""
+    from kprlang import lints
 
     body = "\n".join(f"  f{i}: {'TM -> ' if under else ''}{text}" for i, (under, text) in enumerate(drawn))
     text = _LINTED + f"rules h {{\n{body}\n}}\n"
@@ -148,7 +148,7 @@ def test_logic_lints_read_the_same_from_shared_tables_as_from_each_formulas_own(
 
     shared = diagnostics()
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(check, "_shared_variables", lambda formulas: None)
+        mp.setattr(lints, "shared_variables", lambda formulas: None)
         assert diagnostics() == shared
 
 
@@ -388,14 +388,14 @@ def _shape_top(e):
 
 
 def test_the_logic_lints_stay_within_their_budget(monkeypatch):
-    from kprlang import check
+    from kprlang import lints
 
     names = [f"T{i}" for i in range(12)]
     tasks = "".join(f'task {n} "x" {{ reward = reach(shape=star) }}\n' for n in names)
     big = " & ".join(names * 50) + " & !T0"  # a contradiction under the main task, over 13 tasks
     text = HEAD + tasks + f"rules h {{ r1: TM -> {big} }}"
     assert [d.code for d in compile_text(text).diagnostics] == ["E111"]
-    monkeypatch.setattr(check, "FORMULA_BUDGET", 600 << 13)  # below its cost: not linted
+    monkeypatch.setattr(lints, "FORMULA_BUDGET", 600 << 13)  # below its cost: not linted
     assert [d.code for d in compile_text(text).diagnostics] == []
 
 
