@@ -10,8 +10,9 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-_API = ("Episode", "LoadedPolicy", "MissingArtifactError", "PolicyRef", "RunDirError", "StudyEnv",
-        "UnknownPolicyError", "list_policies", "load_policy", "run_episode")
+__all__ = ["Episode", "LoadedPolicy", "MissingArtifactError", "PolicyRef", "RunDirError", "StudyEnv",
+           "UnknownPolicyError", "list_policies", "load_policy", "run_episode"]
+_API = frozenset(__all__)
 
 if TYPE_CHECKING:
     from runtime.api import (Episode, LoadedPolicy, MissingArtifactError, PolicyRef, RunDirError, StudyEnv,
@@ -29,5 +30,3 @@ def __getattr__(name: str) -> Any:
 def __dir__() -> list[str]:
     return sorted([*globals(), *_API])
 
-
-__all__ = list(_API)
