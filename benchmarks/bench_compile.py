@@ -14,7 +14,7 @@
 
 It measures the kprlang it imports (the first line says which), whose checkout's root is also where
 the `kprc check` processes start: ``PYTHONPATH=../other-checkout python benchmarks/bench_compile.py``
-measures that checkout's code on the same workloads (how the README's before/after figures were taken). The processes run as
+measures that checkout's code on the same workloads (how the before/after figures of docs/benchmarks.md were taken). The processes run as
 an installed package does, with bytecode caches (PYTHONDONTWRITEBYTECODE is dropped for them).
 """
 

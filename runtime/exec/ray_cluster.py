@@ -12,7 +12,7 @@ module is the only one that imports Ray, and only then. A job runs as it does in
   an exception the job raises is not retried: it reaches the caller as it would locally;
 * results reach ``on_done`` in the order they finish (`ray.wait`), in the driver, which writes the
   evaluated cells and fitted models; a trained policy is written by its task, so the run directory
-  must be reachable at the same path from every node (README, "Running a study on Ray").
+  must be reachable at the same path from every node (docs/guide/ray.md).
 
 The run log gets a line per job naming the artifact it made and the node that ran it.
 """

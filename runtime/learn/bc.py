@@ -73,7 +73,7 @@ class BCConfig:
     demo_weight: float = 10.0
     """weight of J_BC beside DQN's TD loss in the refinement: measured on the food court at 64 px (a
     clone completing 89% of 100 seeded episodes, 8,000 refinement steps), weight 1 left 20%, 3 left
-    52%, 10 kept 89% (README, "The Robot Food Court")"""
+    52%, 10 kept 89% (docs/environments/foodcourt.md)"""
     max_grad_norm: float = 10.0
 
 

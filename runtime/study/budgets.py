@@ -141,7 +141,7 @@ _ATARI_LONG = dataclasses.replace(
     eps_also=(0.01,))
 """Where a CPU-trained Road Runner policy is vulnerable: 122,880 agent steps (491,520 frames, 120 PPO
 updates) per policy, the smallest stage of ``benchmarks/vulnerability_curve.py`` whose main policy keeps
-at most half its return under PGD at some eps <= 0.01 (README, "Where the attacks bite": 0.13 at eps
+at most half its return under PGD at some eps <= 0.01 (docs/environments/atari.md, "Where the attacks bite": 0.13 at eps
 0.01; at 61,440 it kept all of it), 20 evaluation episodes a cell (an interval over episodes), 16
 fusion-data games, every attack at the file's eps and at 0.01. Cost on 2 cores, estimated (not yet
 measured end to end): the 8 policies twice the `cpu` budget's 30 minutes, the evaluation several hours
@@ -181,7 +181,7 @@ ATARI_BUDGETS: dict[str, Budget] = {
 }
 """Atari (PPO policies): ``smoke`` is one PPO update (1,024 agent steps) per policy, a 2-member ensemble
 and 32-step episodes, so CI runs all three games; ``paper`` is 10M frames (2.5M agent steps) per
-policy and the paper's 70 evaluation episodes: GPU work (see the README for its estimated cost). Its
+policy and the paper's 70 evaluation episodes: GPU work (docs/environments/atari.md gives its estimated cost). Its
 fusion data are 10 full-length main-policy episodes: at most 270,000 states, 7.6 GB as uint8 frames."""
 
 def _foodcourt_dqn(**overrides) -> DQNConfig:
