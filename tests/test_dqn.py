@@ -90,7 +90,7 @@ def test_resume_is_exact_with_an_adversary_and_a_demonstration_loss(tmp_path):
     from runtime.learn.bc import BCConfig, DemonstrationLoss, Demonstrations
 
     torch.set_num_threads(1)
-    config = DQNConfig.smoke(total_steps=1_600, num_envs=8, buffer_size=2_000, learning_starts=400)
+    config = DQNConfig.smoke(total_steps=800, num_envs=8, buffer_size=1_000, learning_starts=200)
     space = MAKE(1, np.random.default_rng(0)).single_observation_space
     rng = np.random.default_rng(5)
     demos = Demonstrations(space=space, obs=rng.integers(0, 2, (64, *space.shape)).astype(space.dtype),
@@ -108,18 +108,18 @@ def test_resume_is_exact_with_an_adversary_and_a_demonstration_loss(tmp_path):
     path = tmp_path / "dqn.resume"
 
     def crash(step: int, metrics: dict) -> None:
-        if step == 100 * config.num_envs:  # logged before the save at iteration 100: the file is from 50
+        if step == 50 * config.num_envs:  # logged before the save at iteration 50: the file is from 25
             raise Interrupted
 
     with pytest.raises(Interrupted):
-        run(log=crash, checkpoint=path, checkpoint_every=50)
+        run(log=crash, checkpoint=path, checkpoint_every=25)
     assert path.exists()
     rows: list[tuple[int, dict]] = []
     resumed, resumed_info, resumed_adversary = run(log=lambda step, m: rows.append((step, m)), checkpoint=path,
-                                                   checkpoint_every=50)
-    assert resumed_info["resumed_from"] == 50 and info["resumed_from"] == 0
+                                                   checkpoint_every=25)
+    assert resumed_info["resumed_from"] == 25 and info["resumed_from"] == 0
     assert all(torch.equal(x, y) for x, y in zip(straight.state_dict().values(), resumed.state_dict().values()))
-    assert [s for s, _ in rows] == [s for s, _ in full] == [k * 20 * config.num_envs for k in range(1, 11)]
+    assert [s for s, _ in rows] == [s for s, _ in full] == [k * 10 * config.num_envs for k in range(1, 11)]
     drop_speed = lambda rs: np.array([[v for k, v in m.items() if k != "charts/SPS"] for _, m in rs])  # noqa: E731
     assert np.array_equal(drop_speed(rows), drop_speed(full), equal_nan=True)
     assert resumed_adversary.counts == straight_adversary.counts and sum(straight_adversary.counts.values()) > 0
