@@ -18,9 +18,14 @@ from typing import Callable
 
 import pytest
 
+from kprlang import compile_file, compile_text, ir
 from kprlang.cli import main as kprc
+from kprlang.diagnostics import render_text
 
 ROOT = Path(__file__).parent.parent
+"""The repository's root: every test names files from here."""
+TINY = ROOT / "tests" / "data" / "tiny.kpr"
+"""The smallest complete gridworld study (5x5, six tasks, every method, attack and target)."""
 
 SHIPPED = tuple(sorted(str(p.relative_to(ROOT)) for folder in ("knowledge", "examples")
                        for p in (ROOT / folder).rglob("*.kpr")))
@@ -33,10 +38,19 @@ the main policy only (its 297-cell grid is for the cpu budget; every attack x ta
 tests/data/tiny.kpr in test_run.py). No cut changes a policy or a method."""
 
 
+def program_of(source: str | Path, path: str | Path = "<input>") -> ir.Program:
+    """The program of a ``.kpr`` file (a `Path`) or of text (compiled as the file ``path``, which anchors
+    its relative paths); the test fails on an error, listing the diagnostics."""
+    result = compile_file(source) if isinstance(source, Path) else compile_text(source, str(path))
+    assert result.program is not None, "\n".join(render_text(d, None) for d in result.diagnostics)
+    return result.program
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         if "smoke_run" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.e2e)
+            item.add_marker(pytest.mark.xdist_group("smoke"))  # `-n 2 --dist loadgroup`: one worker makes them
 
 
 @pytest.fixture(scope="session")

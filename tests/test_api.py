@@ -19,7 +19,7 @@ import torch
 from gymnasium.utils.env_checker import check_env
 from torch.nn import functional as F
 
-from kprlang import compile_file
+from conftest import ROOT, program_of
 from kprlang.cli import main as kprc
 from runtime import (LoadedPolicy, MissingArtifactError, PolicyRef, RunDirError, StudyEnv, UnknownPolicyError,
                      list_policies, load_policy, run_episode)
@@ -31,7 +31,6 @@ from runtime.study.models import build_methods
 from runtime.study.plan import make_plan
 from runtime.study.policies import train_policies
 
-ROOT = Path(__file__).parent.parent
 EPISODES = 8
 """Evaluation episodes per cell (`--episodes`): the replay below plays them again."""
 
@@ -69,7 +68,7 @@ def study(run):
     """The study's own methods, built the study's way (every artifact reused: nothing is trained), and its
     fusion data: their observations as the env emits them (uint8 planes), and as the study feeds them to its
     networks (`FusionData.unit`, the evaluation's conversion)."""
-    plan = make_plan(compile_file(run.parent / "api.kpr").program, out=run, budget="smoke", episodes=EPISODES)
+    plan = make_plan(program_of(run.parent / "api.kpr"), out=run, budget="smoke", episodes=EPISODES)
     policies = train_policies(plan)
     data = collect(plan, policies)
     methods, _ = build_methods(plan, policies, data, fit_state_encoder(plan, data))

@@ -9,12 +9,12 @@ test_user_env.py, test_foodcourt_study.py, test_atari_study.py) read too: the lo
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import ROOT, SHIPPED
-from kprlang import compile_file, compile_text
+from conftest import ROOT, SHIPPED, program_of
 from runtime import list_policies, load_policy
 from runtime.policy.bind import bind
 from runtime.study.plan import make_plan
@@ -45,7 +45,7 @@ def test_the_keys_do_not_depend_on_how_the_kpr_path_is_spelled(tmp_path, monkeyp
     relative one, and the same file run from its own folder retrained everything."""
     def key(spelled, cwd) -> str:
         monkeypatch.chdir(cwd)
-        program = compile_file(spelled).program
+        program = program_of(Path(spelled))
         plan = make_plan(program, out=tmp_path, budget="smoke")
         return train_job(plan, program.main).artifact.path.name
 
@@ -67,7 +67,7 @@ def test_a_rule_module_is_imported_from_the_kpr_files_folder_before_the_rest_of_
     text = (ROOT / "tests" / "data" / "tiny.kpr").read_text().replace(
         "{ reward = 10 * reach(color=orange) - 1 }",
         '{\n    reward = 10 * reach(color=orange) - 1\n    policy = rule("shadowed_rules:act")\n}')
-    program = compile_text(text, str(ours / "study.kpr")).program
+    program = program_of(text, str(ours / "study.kpr"))
     try:
         bound = bind(program, program.tasks["T2"], np.zeros((2, 13, 5, 5), np.float32))
         assert bound.net.probabilities(np.zeros((2, 13, 5, 5), np.float32)).argmax(axis=1).tolist() == [0, 0]
@@ -82,7 +82,7 @@ def test_an_edited_rule_module_gets_a_new_key(tmp_path, monkeypatch):
     text = (ROOT / "tests" / "data" / "tiny.kpr").read_text().replace(
         "{ reward = 10 * reach(color=orange) - 1 }",
         '{\n    reward = 10 * reach(color=orange) - 1\n    policy = rule("edited_rules:act")\n}')
-    program = compile_text(text, str(tmp_path / "study.kpr")).program
+    program = program_of(text, str(tmp_path / "study.kpr"))
     probe = np.zeros((2, 13, 5, 5), np.float32)
 
     def key(action: int) -> str:

@@ -4,28 +4,22 @@ exact resume, and the event layer wired to the tasks of `knowledge/*.kpr`."""
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from kprlang.compiler import compile_file
+from conftest import ROOT, program_of
 from kprlang.ir import Event, Reward, RewardTerm
 from runtime.envs import ADAPTERS, to_unit_float
 from runtime.envs.atari import GAMES, SCREEN, StepEvents, area_resize, area_weights
 from runtime.envs.rewards import compile_reward
 
-ROOT = Path(__file__).resolve().parent.parent
 GAME_NAMES = tuple(GAMES)
 
 
-def _program(name: str):
-    return compile_file(ROOT / "knowledge" / f"{name}.kpr").program
-
-
 def _adapter(name: str, **params):
-    program = _program(name)
+    program = program_of(ROOT / "knowledge" / f"{name}.kpr")
     return ADAPTERS[name]({**program.env.params, **params}), program
 
 
@@ -193,14 +187,13 @@ def test_river_raid_refuel_task_reads_the_fuel_gauge():
 def test_ppo_frames_option_counts_emulator_frames_and_budgets_cap_episodes(tmp_path):
     """`train(ppo, frames = N)` trains N / frame_skip agent steps (the paper's 10M frames are 2.5M steps);
     a budget's episode cap lowers the file's max_episode_frames (and so is part of every artifact key)."""
-    from kprlang.compiler import compile_text
     from runtime.study.budgets import ATARI_BUDGETS
     from runtime.study.plan import make_plan
     from runtime.study.policies import train_job
 
     text = (ROOT / "knowledge" / "roadrunner.kpr").read_text().replace("policy = train(ppo)",
                                                                       "policy = train(ppo, frames = 40000)")
-    program = compile_text(text, str(tmp_path / "roadrunner.kpr")).program
+    program = program_of(text, str(tmp_path / "roadrunner.kpr"))
     plan = make_plan(program, out=tmp_path / "run", budget="smoke")
     assert plan.budget is ATARI_BUDGETS["smoke"]
     assert plan.adapter.params["max_episode_frames"] == ATARI_BUDGETS["smoke"].env_caps["max_episode_frames"]

@@ -6,14 +6,14 @@ steps were read off the RAM and checked on the screens when the fixtures were re
 """
 
 import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import ROOT
 from runtime.envs.atari_events import RAM_EVENTS, RIVERRAID_FUEL, ROADRUNNER_SEED_TIMER, RamEvent
 
-DATA = Path(__file__).parent / "data" / "atari"
+DATA = ROOT / "tests" / "data" / "atari"
 K = 4
 STEPS = 500
 

@@ -15,9 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kprlang import compile_file
-
-ROOT = Path(__file__).parent.parent
+from conftest import ROOT, program_of
 
 STUCK = """\
 import multiprocessing
@@ -113,7 +111,7 @@ def test_rules_module_factories_and_modules_that_never_return_are_run_errors(tmp
     monkeypatch.syspath_prepend(str(tmp_path))
     kpr = _write(tmp_path, policy)
     with pytest.raises(RunError) as e:
-        run_study(compile_file(kpr).program, out=tmp_path / "run", budget="smoke", progress=False, call_timeout=0.5)
+        run_study(program_of(kpr), out=tmp_path / "run", budget="smoke", progress=False, call_timeout=0.5)
     assert f"{kpr}:6:1: {words}" in str(e.value), str(e.value)
     assert f"(stopped at {tmp_path / 'stuckcode.py'}:" in str(e.value)
     assert not (tmp_path / "run" / "fusion").exists()  # refused before anything is built

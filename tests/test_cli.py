@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
+from conftest import ROOT
 from kprlang.cli import main
 from kprlang.fmt import format_text
 
-ROOT = Path(__file__).parent.parent
 KNOWLEDGE = sorted(str(p) for p in (ROOT / "knowledge").glob("*.kpr"))
 OK = 'env goalgrid\nmain TM "m" { reward = 10 * reach(color=orange) - 1 }\ntask T1 "a" { reward = reach(shape=star) }\n'
 

@@ -10,9 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import ROOT
 from benchmarks import device_check
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.e2e

@@ -33,7 +33,8 @@ from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.policies import BasePolicy
 from torch import nn
 
-from kprlang import compile_text, ir, registry
+from conftest import ROOT, TINY, program_of
+from kprlang import ir, registry
 from runtime.attacks.fgsm import FGSM
 from runtime.policy.bind import BindError, bind
 from runtime.policy.foreign import ARCH_LAYOUTS, load_policy_file
@@ -432,10 +433,9 @@ def _mynets(folder: Path) -> None:
         "    raise RuntimeError('no GPU here')\n")
 
 
-TINY = Path(__file__).parent / "data" / "tiny.kpr"
 
 
-def _program(folder: Path, main: str, t2: str = "", t6: str = "", t3: str = "") -> ir.Program:
+def _tiny_recycling(folder: Path, main: str, t2: str = "", t6: str = "", t3: str = "") -> ir.Program:
     """tests/data/tiny.kpr with the given policy sources (a task left "" is trained as in the file)."""
     text = TINY.read_text()
     for task, policy in (("TM", main), ("T2", t2), ("T6", t6), ("T3", t3)):
@@ -444,9 +444,7 @@ def _program(folder: Path, main: str, t2: str = "", t6: str = "", t3: str = "") 
             end = text.index("}", start)
             text = text[:end] + f"  policy = {policy}\n" + text[end:]
     text = text.replace("methods = [main, ensemble, distillation, adversarial, mlp_fusion, kpr]", "methods = [main, kpr]")
-    result = compile_text(text, str(folder / "recycled.kpr"))
-    assert result.program is not None, [d.message for d in result.diagnostics]
-    return result.program
+    return program_of(text, folder / "recycled.kpr")
 
 
 def _probe(n: int = 8) -> np.ndarray:
@@ -470,7 +468,7 @@ def gradient_nets(sb3, tmp_path_factory) -> dict[str, tuple[nn.Module, torch.Ten
         out[f"cleanrl {name}"] = (load_policy_file(folder / f"{name}.pt", space, n, arch=arch).net,
                                   to_unit_float(raw, space))
     _mynets(folder)
-    program = _program(folder, 'module("mynets:make")')
+    program = _tiny_recycling(folder, 'module("mynets:make")')
     out["module"] = (bind(program, program.main, _probe()).net, torch.from_numpy(_probe(16)))
     return out
 
@@ -513,7 +511,7 @@ def test_a_kpr_whose_tasks_recycle_sb3_cleanrl_and_module_policies_binds(goalgri
                                   nn.Linear(84, 4))
     torch.save(agent.state_dict(), tmp_path / "agent.cleanrl_model")
     _mynets(tmp_path)
-    program = _program(tmp_path, 'checkpoint("dqn.zip")', t2='checkpoint("ppo.zip")',
+    program = _tiny_recycling(tmp_path, 'checkpoint("dqn.zip")', t2='checkpoint("ppo.zip")',
                        t6='checkpoint("agent.cleanrl_model", arch = mlp)', t3='module("mynets:make")')
     assert program.main.policy == ir.CheckpointSource(path=(tmp_path / "dqn.zip").resolve())
     assert program.tasks["T6"].policy.arch == "mlp" and program.tasks["T3"].policy.kind == "module"
@@ -536,7 +534,7 @@ def test_a_kpr_whose_tasks_recycle_sb3_cleanrl_and_module_policies_binds(goalgri
 def test_module_factories_and_their_errors_name_the_task(tmp_path):
     _mynets(tmp_path)
     probe = _probe()
-    program = _program(tmp_path, 'module("mynets:make_fixed")')
+    program = _tiny_recycling(tmp_path, 'module("mynets:make_fixed")')
     bound = bind(program, program.main, probe)
     assert bound.source == "module" and bound.differentiable and bound.spec is None
     again = bind(program, program.main, probe)
@@ -550,11 +548,11 @@ def test_module_factories_and_their_errors_name_the_task(tmp_path):
         "missing": "module 'mynets' has no function 'missing'",
     }
     for function, message in expected.items():
-        program = _program(tmp_path, f'module("mynets:{function}")')
+        program = _tiny_recycling(tmp_path, f'module("mynets:{function}")')
         with pytest.raises(BindError) as e:
             bind(program, program.main, probe)
         assert "recycled.kpr:4:1: task TM" in str(e.value) and message in str(e.value), str(e.value)
-    program = _program(tmp_path, 'module("nomodule:make")')
+    program = _tiny_recycling(tmp_path, 'module("nomodule:make")')
     with pytest.raises(BindError, match="cannot import module factory module 'nomodule'"):
         bind(program, program.main, probe)
 
@@ -563,7 +561,7 @@ def test_a_checkpoint_that_does_not_fit_is_a_bind_error_naming_task_and_file(sb3
     import shutil
 
     shutil.copy(sb3["dqn_mlp_cartpole"][0], tmp_path / "cartpole.zip")
-    program = _program(tmp_path, 'checkpoint("cartpole.zip")')
+    program = _tiny_recycling(tmp_path, 'checkpoint("cartpole.zip")')
     with pytest.raises(BindError) as e:
         bind(program, program.main, _probe())
     msg = str(e.value)
@@ -576,7 +574,7 @@ def test_a_checkpoint_that_does_not_fit_is_a_bind_error_naming_task_and_file(sb3
 def test_check_parses_the_new_sources_into_typed_ir(tmp_path):
     (tmp_path / "agent.cleanrl_model").write_bytes(b"")  # `kprc check` never opens it
     (tmp_path / "dqn.zip").write_bytes(b"")
-    program = _program(tmp_path, 'module("pkg.nets:make")', t2='checkpoint("agent.cleanrl_model", arch = "nature_cnn")',
+    program = _tiny_recycling(tmp_path, 'module("pkg.nets:make")', t2='checkpoint("agent.cleanrl_model", arch = "nature_cnn")',
                        t6='checkpoint("dqn.zip")')
     assert program.main.policy == ir.ModuleSource(module="pkg.nets", function="make")
     assert program.tasks["T2"].policy == ir.CheckpointSource(path=(tmp_path / "agent.cleanrl_model").resolve(),
@@ -608,5 +606,5 @@ def test_the_runtime_reads_sb3_zips_without_importing_sb3(sb3):
             "bad = [m for m in sys.modules if m.split('.')[0] in ('stable_baselines3', 'cloudpickle')];"
             "assert not bad, bad")
     r = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True,
-                       cwd=Path(__file__).parent.parent)
+                       cwd=ROOT)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kprlang import compile_file
+from conftest import program_of
 
 FAULTY_ENV = """\
 import gymnasium
@@ -104,7 +104,7 @@ def test_a_faulty_env_stops_the_batch_naming_declaration_entry_value_and_step(tm
 
     monkeypatch.syspath_prepend(str(tmp_path))
     kpr = _write(tmp_path, fault)
-    program = compile_file(kpr).program
+    program = program_of(kpr)
     env = UserEnvAdapter.for_program(program).make(program.main.reward, 2, seed=0)
     with pytest.raises(EnvReportError) as e:
         env.reset()
@@ -120,7 +120,7 @@ def test_a_good_env_passes_the_checks_and_its_observations_are_stored_as_before(
     from runtime.envs.user import UserEnvAdapter
 
     monkeypatch.syspath_prepend(str(tmp_path))
-    program = compile_file(_write(tmp_path, "none")).program
+    program = program_of(_write(tmp_path, "none"))
     env = UserEnvAdapter.for_program(program).make(program.main.reward, 2, seed=0)
     assert env.reset()[0].tolist() == [[0.5], [0.5]]
     assert env.step(np.array([1, 0]))[0].tolist() == [[0.75], [0.25]]

@@ -5,11 +5,9 @@ from __future__ import annotations
 
 import ast
 import inspect
-from pathlib import Path
 
+from conftest import ROOT
 import runtime.errors as errors
-
-ROOT = Path(__file__).parent.parent
 
 
 def test_every_runtime_error_class_lives_in_runtime_errors():

@@ -2,16 +2,16 @@
 file checks clean."""
 
 import json
-from pathlib import Path
 
 import pytest
 
+from conftest import ROOT
 from kprlang import compile_text
 from kprlang.cli import main
 from kprlang.diagnostics import RULES
 from kprlang.explanations import EXPLANATIONS
 
-GOLDEN = Path(__file__).parent / "golden"
+GOLDEN = ROOT / "tests" / "golden"
 WITH_EXAMPLE = sorted(c for c, e in EXPLANATIONS.items() if e.example is not None)
 
 

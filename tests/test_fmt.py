@@ -3,19 +3,18 @@ program kept, `--check`/`--diff`, and the refusal to write a file the formatter 
 than the layout of."""
 
 import dataclasses
-from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from conftest import ROOT
 from kprlang import compile_text, fmt
 from kprlang.cli import main
 from kprlang.fmt import FormatError, format_text
 from kprlang.parser import SourceError, parse_text
 from test_fuzz import KNOWLEDGE, TOKENS, _mutate
 
-ROOT = Path(__file__).parent.parent
 FORMATTED = sorted(str(p) for p in (*(ROOT / "knowledge").glob("*.kpr"), ROOT / "examples" / "cartpole" / "cartpole.kpr"))
 
 # Each construct as written carelessly, and as `kprc fmt` writes it.
@@ -279,7 +278,7 @@ def test_layout(name):
     source, expected = PAIRS[name]
     assert format_text(source, f"{name}.kpr") == expected
     assert format_text(expected, f"{name}.kpr") == expected  # idempotent
-    assert _program(expected) == _program(source) and _comments(expected) == _comments(source)
+    assert _tree(expected) == _tree(source) and _comments(expected) == _comments(source)
 
 
 def _strip(x):
@@ -292,7 +291,7 @@ def _strip(x):
     return x
 
 
-def _program(text: str):
+def _tree(text: str):
     return _strip(parse_text(text, "t.kpr"))
 
 
@@ -434,7 +433,7 @@ def _check_round_trip(text: str) -> None:
         assert e.message.startswith(NOQA_REFUSAL) and "# noqa" in text, e
         return
     assert format_text(out, "fuzz.kpr") == out
-    assert _program(out) == _program(text) and _comments(out) == _comments(text)
+    assert _tree(out) == _tree(text) and _comments(out) == _comments(text)
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -3,23 +3,21 @@ settings, the gymnasium env and adapter, and the scripted expert on every task o
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import gymnasium
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from conftest import ROOT, program_of
 import runtime.envs  # noqa: F401  (registers kpr/FoodCourt-v0)
-from kprlang.compiler import compile_file
 from kprlang.ir import Event, Reward, RewardTerm
 from runtime.envs import ADAPTERS
 from runtime.envs.foodcourt import FoodCourtBatch, FoodCourtEnv
 from runtime.envs.foodcourt.court import (BACKWARD, EMPTY, EVENTS, FOOD_CODE, FORWARD, GRID, INVALID, MAIN_REWARD, NOOP,
                                           PICK_UP, PICKUP, PUT_DOWN, TURN_LEFT, TURN_RIGHT, USED_TRAY, term_masks)
 
-ROOT = Path(__file__).resolve().parent.parent
-PROGRAM = compile_file(ROOT / "knowledge" / "foodcourt.kpr").program
+PROGRAM = program_of(ROOT / "knowledge" / "foodcourt.kpr")
 TASKS: dict[str, Reward] = {"TM": PROGRAM.main.reward, **{name: t.reward for name, t in PROGRAM.tasks.items()}}
 N, E, S, W = range(4)
 # Poses facing the places of the default court (3 stalls, 4 tables), as (row, col, heading).

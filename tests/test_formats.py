@@ -15,12 +15,12 @@ from pathlib import Path
 import jsonschema
 import pytest
 
+from conftest import ROOT
 from kprlang.ast import Span
 from kprlang.cli import main
 from kprlang.diagnostics import RULES, Diagnostic, render_github
 from kprlang.explanations import EXPLANATIONS
 
-ROOT = Path(__file__).parent.parent
 GOLDEN = ROOT / "tests" / "golden"
 OASIS_ID = "https://docs.oasis-open.org/sarif/sarif/v2.1.0/errata01/os/schemas/sarif-schema-2.1.0.json"
 

@@ -12,13 +12,13 @@ from pathlib import Path
 import pytest
 import torch
 
-from kprlang import compile_text
+from conftest import ROOT, program_of
 from kprlang.cli import main as kprc
 from kprlang.formulas import FormulaFigures, LevelFigures, formula_diagnostics
 from runtime.study.data import held_out_episodes
 from runtime.study.formulas import _kept, _without
 
-GOLDEN = Path(__file__).parent / "golden"
+GOLDEN = ROOT / "tests" / "golden"
 
 
 def test_every_fifth_episode_is_held_out_and_a_short_run_holds_out_its_last():
@@ -67,7 +67,7 @@ def _level(agreement=0.9, kept=0.5, without=-0.01, se=0.01) -> LevelFigures:
     (_level(without=0.03, se=0.01), ["W303"]),
 ])
 def test_the_thresholds_of_the_formula_codes(figures, codes):
-    program = compile_text(SOURCE, "f.kpr").program
+    program = program_of(SOURCE, "f.kpr")
     found = formula_diagnostics([figures], program)
     assert [d.code for d in found] == codes
     assert all((d.span.line, d.span.col) == (11, 5) for d in found)
@@ -125,7 +125,7 @@ def test_a_smoke_run_measures_every_kpr_network_and_reports_the_formulas(smoke_r
 
 
 def test_a_formula_flagged_in_several_levels_gets_one_diagnostic_naming_each():
-    program = compile_text(SOURCE + "rules low = high[r2, r3]\n", "f.kpr").program
+    program = program_of(SOURCE + "rules low = high[r2, r3]\n", "f.kpr")
     low = _level(agreement=0.2).model_copy(update={"level": "low"})
     (d,) = formula_diagnostics([low, _level(agreement=0.4)], program)
     assert (d.code, d.span.line, d.span.col) == ("W301", 11, 5)

@@ -6,7 +6,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from kprlang import compile_text, registry
+from conftest import program_of
+from kprlang import registry
 from runtime.policy.checkpoint import build_network, save_checkpoint
 from runtime.study import run_study
 from runtime.study.data import collect
@@ -16,7 +17,7 @@ from runtime.study.policies import train_policies
 TASKS = ("TM", "T2", "T6", "T3")
 
 
-def _program(folder: Path, fusion_data: str = "greedy", methods: str = "main, kpr", eps: float = 0.1):
+def _tiny_on_checkpoints(folder: Path, fusion_data: str = "greedy", methods: str = "main, kpr", eps: float = 0.1):
     """tests/data/tiny.kpr's study with every policy a checkpoint of a seeded random MLP without biases
     (on these sparse one-hot observations a random bias would pick the same action everywhere; without,
     the argmax follows the observation, and noise of radius eps changes some decisions)."""
@@ -55,13 +56,11 @@ experiment {{
 """
     path = folder / f"study-{fusion_data}.kpr"
     path.write_text(text)  # what a finished run's policies are rebuilt from (`runtime.api.load_policy`)
-    result = compile_text(text, str(path))
-    assert result.program is not None, [d.message for d in result.diagnostics]
-    return result.program
+    return program_of(text, path)
 
 
 def _data(tmp_path: Path, mode: str):
-    plan = make_plan(_program(tmp_path, mode), out=tmp_path / "run", budget="smoke")
+    plan = make_plan(_tiny_on_checkpoints(tmp_path, mode), out=tmp_path / "run", budget="smoke")
     policies = train_policies(plan)
     return collect(plan, policies), policies
 
@@ -94,7 +93,7 @@ def test_epsilon_and_noise_visit_states_the_greedy_episodes_do_not(tmp_path):
 
 @pytest.mark.e2e
 def test_kpr_at_is_its_own_row_beside_kpr_with_its_own_key(tmp_path):
-    program = _program(tmp_path, "greedy", "main, kpr, kpr_at")
+    program = _tiny_on_checkpoints(tmp_path, "greedy", "main, kpr, kpr_at")
     out = tmp_path / "run"
     results = run_study(program, out=out, budget="smoke", episodes=8, progress=False)
     levels = {(r.method, r.level) for r in results.rows}
@@ -108,6 +107,6 @@ def test_kpr_at_is_its_own_row_beside_kpr_with_its_own_key(tmp_path):
     assert "kpr_at: " in (out / "run.log").read_text()
 
     # kpr alone does not fit kpr_at; kpr_at alone does not fit kpr
-    only = run_study(_program(tmp_path, "greedy", "main, kpr_at"), out=tmp_path / "only", budget="smoke",
+    only = run_study(_tiny_on_checkpoints(tmp_path, "greedy", "main, kpr_at"), out=tmp_path / "only", budget="smoke",
                      episodes=8, progress=False)
     assert {r.method for r in only.rows} == {"main", "kpr_at"}

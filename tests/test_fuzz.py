@@ -4,15 +4,15 @@ the file."""
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from conftest import ROOT
 from kprlang import compile_text
 
-KNOWLEDGE = [p.read_text() for p in sorted((Path(__file__).parent.parent / "knowledge").glob("*.kpr"))]
+KNOWLEDGE = [p.read_text() for p in sorted((ROOT / "knowledge").glob("*.kpr"))]
 TOKENS = ["env", "main", "task", "rules", "experiment", "reward", "policy", "goalgrid", "TM", "T1", "T2", "r1",
           "{", "}", "(", ")", "[", "]", "=", ":", ",", "->", "<->", "&", "|", "!", "+", "-", "*", "10", "0.5",
           '"x"', "reach", "color", "orange", "train", "dqn", "rule", '"a:b"', "checkpoint", "\n", "#c\n", "@",

@@ -10,10 +10,11 @@ from pathlib import Path
 
 import pytest
 
+from conftest import ROOT
 from kprlang.cli import main
 from kprlang.diagnostics import RULES
 
-GOLDEN = Path(__file__).parent / "golden"
+GOLDEN = ROOT / "tests" / "golden"
 CASES = sorted(GOLDEN.glob("*.kpr"))
 
 

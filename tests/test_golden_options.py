@@ -12,9 +12,10 @@ from pathlib import Path
 
 import pytest
 
+from conftest import ROOT
 from kprlang.cli import main
 
-OPTIONS = Path(__file__).parent / "golden" / "options"
+OPTIONS = ROOT / "tests" / "golden" / "options"
 CASES = sorted(OPTIONS.glob("*.txt"))
 
 

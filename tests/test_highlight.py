@@ -27,10 +27,10 @@ from lark import Lark
 from lark.lexer import PatternStr
 from pygments.token import Comment, Error, Keyword, Name, Number, Operator, Punctuation, String, Whitespace
 
+from conftest import ROOT
 from kprlang.highlight import KprLexer
 from kprlang.parser import grammar_text
 
-ROOT = Path(__file__).parent.parent
 SOURCES = sorted([*(ROOT / "knowledge").glob("*.kpr"), *(ROOT / "examples").glob("**/*.kpr")])
 TEXTMATE = json.loads((ROOT / "editors" / "kpr.tmLanguage.json").read_text(encoding="utf-8"))
 _IDS = [str(p.relative_to(ROOT)) for p in SOURCES]

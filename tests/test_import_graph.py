@@ -6,9 +6,8 @@ torch nor the runtime."""
 from __future__ import annotations
 
 import ast
-from pathlib import Path
 
-ROOT = Path(__file__).parent.parent
+from conftest import ROOT
 
 
 def _graph(package: str) -> dict[str, set[str]]:

@@ -1,12 +1,12 @@
 """The shipped knowledge files compile cleanly and their graphs match the paper's appendices."""
 
-from pathlib import Path
 
 import pytest
 
+from conftest import ROOT
 from kprlang import compile_file
 
-KNOWLEDGE = Path(__file__).parent.parent / "knowledge"
+KNOWLEDGE = ROOT / "knowledge"
 
 
 def _program(name: str):

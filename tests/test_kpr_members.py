@@ -8,7 +8,7 @@ from benchmarks import surrogate_check
 from runtime.api import load_policy
 from runtime.fusion.methods import MeanPolicy
 from runtime.study import models, run_study
-from tests.test_fusion_data import _program
+from tests.test_fusion_data import _tiny_on_checkpoints
 
 
 def test_mean_policy_is_the_members_mean_distribution_and_differentiable():
@@ -24,7 +24,7 @@ def test_mean_policy_is_the_members_mean_distribution_and_differentiable():
 
 @pytest.mark.e2e
 def test_kpr_members_is_its_own_row_keyed_by_the_ensemble_and_its_dropout(tmp_path, monkeypatch, capsys):
-    program = _program(tmp_path, "greedy", "main, kpr_members")
+    program = _tiny_on_checkpoints(tmp_path, "greedy", "main, kpr_members")
     out = tmp_path / "run"
     results = run_study(program, out=out, budget="smoke", episodes=8, progress=False)
     assert {(r.method, r.level) for r in results.rows} == {("main", None), ("kpr_members", "one"),

@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from conftest import program_of
 from kprlang import ast, compile_text, logic
 from kprlang.lower import to_graph, to_text
 from kprlang.parser import SourceError, parse_text
@@ -59,20 +60,20 @@ def test_graph_of_tm_implies_t1_and_not_t2():
 def test_repeated_task_gets_one_leaf_per_occurrence():
     e = _expr("TM -> T1 | (T1 & T2)")
     tasks = 'task T1 "a" { reward = reach(shape=star) }\ntask T2 "b" { reward = reach(shape=star) }\n'
-    (formula,) = compile_text(HEAD + tasks + "rules h { r1: TM -> T1 | (T1 & T2) }").program.rule_sets["h"].formulas
+    (formula,) = program_of(HEAD + tasks + "rules h { r1: TM -> T1 | (T1 & T2) }").rule_sets["h"].formulas
     assert formula.tasks == ("TM", "T1", "T2")  # distinct, in order of first appearance
     assert [d["name"] for _, d in to_graph(e).nodes(data=True)].count("T1") == 2
 
 
 def test_reward_terms_and_signs():
-    p = compile_text(HEAD + 'task T1 "x" { reward = -2.5 * reach(color=blue) + reach(shape=star) - 1 }\n'
-                     'rules h { r: TM -> T1 }').program
+    p = program_of(HEAD + 'task T1 "x" { reward = -2.5 * reach(color=blue) + reach(shape=star) - 1 }\n'
+                     'rules h { r: TM -> T1 }')
     terms = [(t.coef, t.event and t.event.args) for t in p.tasks["T1"].reward.terms]
     assert terms == [(-2.5, {"color": "blue"}), (1.0, {"shape": "star"}), (-1.0, None)]
 
 
 def test_settings_defaults_and_overrides():
-    p = compile_text(HEAD + 'rules h { r: TM }\nexperiment { eps = 0.02, attacks = [pgd], episodes = 7 }').program
+    p = program_of(HEAD + 'rules h { r: TM }\nexperiment { eps = 0.02, attacks = [pgd], episodes = 7 }')
     assert p.experiment.eps == 0.02 and p.experiment.attacks == ("pgd",) and p.experiment.episodes == 7
     assert p.experiment.eps_sweep == (0.005, 0.01, 0.02, 0.05) and p.experiment.levels == ("h",)
     assert p.main.policy.learner == "dqn"  # the env's default learner
@@ -84,7 +85,7 @@ def test_policy_sources(tmp_path):
                    'task T2 "y" { policy = rule("pkg.mod:fn") }\n'
                    'task T3 "z" { reward = reach(letter=T) policy = train(dqn, steps=500, lr=0.001) }\n'
                    'rules h { r: TM -> T1 & T2 & T3 }')
-    p = compile_text(text, str(tmp_path / "f.kpr")).program
+    p = program_of(text, str(tmp_path / "f.kpr"))
     assert p.tasks["T1"].policy.path == (tmp_path / "t1.pt").resolve()
     assert (p.tasks["T2"].policy.module, p.tasks["T2"].policy.function) == ("pkg.mod", "fn")
     assert p.tasks["T3"].policy.options == {"steps": 500, "lr": 0.001}

@@ -8,7 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from kprlang import compile_file, compile_text, levels
+from conftest import ROOT, program_of
+from kprlang import compile_text, levels
 from kprlang.levels import SampleError, draw_subsets
 
 HEAD = '''env goalgrid
@@ -56,7 +57,7 @@ def test_random_subsets_past_the_enumeration_limit_meet_the_size(monkeypatch):
 def test_goalgrid_levels_are_the_documented_draws():
     """Draws use `random.random` alone, whose sequence Python guarantees: these are the same on every
     machine and version (a change here changes every study's lower levels)."""
-    program = compile_file("knowledge/goalgrid.kpr").program
+    program = program_of(ROOT / "knowledge" / "goalgrid.kpr")
     low, moderate = program.rule_sets["low"], program.rule_sets["moderate"]
     assert low.draws == (("r3", "r9"), ("r5", "r9"), ("r7", "r9"))
     assert moderate.draws == (("r2", "r4", "r6", "r10", "r12"), ("r3", "r6", "r7", "r11", "r12"),

@@ -19,15 +19,15 @@ import sys
 import tempfile
 import threading
 import time
-from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from conftest import ROOT
+
 pytest.importorskip("pygls")
 
-ROOT = Path(__file__).parent.parent
 TIMEOUT = 20.0
 
 

@@ -4,11 +4,10 @@ pygments finds the `kpr` lexer through its entry point; the compiler alone (no `
 import subprocess
 import sys
 import zipfile
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).parent.parent
+from conftest import ROOT
 
 
 @pytest.mark.e2e

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import ROOT
+
 SCRIPT = """
 import sys, time, os
 from runtime.exec.local import LOCAL
@@ -38,7 +40,7 @@ def _alive(pid: int) -> bool:
 def test_workers_exit_when_the_parent_is_killed(tmp_path: Path):
     script = tmp_path / "study.py"
     script.write_text(SCRIPT)
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parent.parent)}
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
     parent = subprocess.Popen([sys.executable, str(script), str(tmp_path)], env=env)
     deadline = time.time() + 60
     while time.time() < deadline and not ((tmp_path / "a").exists() and (tmp_path / "b").exists()):
@@ -78,7 +80,7 @@ def test_tensors_cross_to_and_from_workers_as_copies_without_a_descriptor_server
     Ctrl-C printed a ConnectionResetError traceback on the run's console."""
     script = tmp_path / "tensors.py"
     script.write_text(TENSORS)
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parent.parent)}
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
     done = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=240)
     assert done.returncode == 0, done.stderr
     assert "servers: []" in done.stdout

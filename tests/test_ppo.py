@@ -170,7 +170,6 @@ def test_resume_is_exact(tmp_path):
         train_ppo(MAKE, PPOConfig.smoke(**{**config.__dict__, "lr": 1e-3}), checkpoint=path)
 
 
-
 def test_stages_of_one_run(tmp_path):
     """``until`` takes the policy part-way (3 of 8 updates, off the checkpoint period) and a later call
     goes on: the stages end where an uninterrupted run ends, and a resume file past ``until`` is refused."""

@@ -9,13 +9,12 @@ from pathlib import Path
 
 import pytest
 
-from kprlang import compile_file
+from conftest import ROOT, program_of
 from kprlang.cli import build_parser
 from kprlang.cli import main as kprc
 from runtime.study import run_study
 
-ROOT = Path(__file__).parent.parent
-HERE = [str(Path(__file__).parent)]  # where a Ray worker imports this module's job functions from
+HERE = [str(ROOT / "tests")]  # where a Ray worker imports this module's job functions from
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +56,7 @@ def test_goalgrid_smoke_study_on_ray_gives_the_local_executors_rows(cluster, tmp
         "levels = [low, moderate, high]", "levels = [low, high]")
     assert cut.count("\n") == text.count("\n") and cut != text
     (tmp_path / "goalgrid.kpr").write_text(cut)
-    program = compile_file(tmp_path / "goalgrid.kpr").program
+    program = program_of(tmp_path / "goalgrid.kpr")
     run_study(program, out=tmp_path / "local", budget="smoke", progress=False)
     run_study(program, out=tmp_path / "ray", budget="smoke", progress=False, executor=cluster)
     assert json.loads((tmp_path / "ray" / "results.json").read_text())["rows"] == \

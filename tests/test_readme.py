@@ -4,11 +4,11 @@ it is (a fragment would be marked ```text instead)."""
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
+from conftest import ROOT
 from kprlang.compiler import compile_text
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = ROOT / "README.md"
 
 
 def test_every_kpr_block_of_the_readme_checks_without_errors():

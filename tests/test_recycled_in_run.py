@@ -23,7 +23,7 @@ import pytest
 import torch
 from stable_baselines3 import DQN, PPO
 
-from kprlang import compile_file
+from conftest import program_of
 from runtime import load_policy
 from runtime.study.budgets import FAMILIES
 from runtime.envs.user import budget_family
@@ -44,7 +44,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-HERE = Path(__file__).parent
+HERE = ROOT / "tests"
 
 
 class Judged(gymnasium.Env):
@@ -172,7 +172,7 @@ def test_a_recycled_sb3_policy_decides_inside_a_run_as_sb3s_predict(case, envs, 
     model = algorithm(policy, env, seed=0, device="cpu", **options)
     model.save(tmp_path / "sb3.zip")
     (tmp_path / "judged.kpr").write_text(KPR.format(entry=entry, kind=kind, steps=STEPS))
-    program = compile_file(tmp_path / "judged.kpr").program
+    program = program_of(tmp_path / "judged.kpr")
     # The smoke budget in one process: its evaluation's two cells would start two worker processes
     # (each importing torch and SB3) for a few hundred decisions.
     budget = dataclasses.replace(FAMILIES[budget_family(program.env.vocab)]["smoke"], train_workers=1)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+from conftest import program_of
 from kprlang.cli import main as kprc
 from runtime.report.write import table1
 from runtime.results import Results, Row
@@ -62,14 +63,13 @@ def test_kprc_table_reads_run_directories(tmp_path, capsys):
 def test_report_of_an_experiment_without_target_main_uses_its_own_target(tmp_path):
     """Figure 4 and the levels table read `target = main` where the experiment has it, else its first
     target (a study of `targets = [self]` alone once ended in a StopIteration from the figures)."""
-    from kprlang.compiler import compile_text
     from runtime.report.figures import draw_figures
     from runtime.report.write import write_report
 
-    program = compile_text(
+    program = program_of(
         'env goalgrid\nmain TM "m" { reward = 10 * reach(color=orange) - 1 }\n'
         'task T1 "a" { reward = 10 * reach(shape=star) - 1 }\nrules high { r1: TM -> T1 }\n'
-        "experiment { attacks = [fgsm]\n eps = 0.01\n targets = [self] }\n", str(tmp_path / "self.kpr")).program
+        "experiment { attacks = [fgsm]\n eps = 0.01\n targets = [self] }\n", str(tmp_path / "self.kpr"))
     rows = [_row("main", "none", 8.0), _row("main", "fgsm", 2.0, "self"),
             _row("kpr", "none", 7.0, level="high"), _row("kpr", "fgsm", 5.0, "self", "high")]
     summary, aggregates = summarise(rows, 0.01, ["fgsm"], ["self"])

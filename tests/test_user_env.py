@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import ROOT, program_of
 from kprlang import compile_text, registry, vocab
 
 DECLARED = """\
@@ -68,7 +69,7 @@ def test_a_declared_env_becomes_a_vocabulary_in_the_ir():
 def test_an_entry_instead_of_an_id_and_actions_by_count():
     text = DECLARED.replace('"MyGame-v0" {', '{\n    entry = "mygame.envs:Game"').replace(
         "actions = [left, right, jump]", "actions = 4")
-    env = compile_text(text, "t.kpr").program.env
+    env = program_of(text, "t.kpr").env
     assert (env.gym_id, env.vocab.entry, env.action_meanings) == ("", "mygame.envs:Game",
                                                                   ("ACTION_0", "ACTION_1", "ACTION_2", "ACTION_3"))
     bad = DECLARED.replace('"MyGame-v0" {', '{\n    entry = "not a reference"')
@@ -138,7 +139,7 @@ def test_an_entry_point_gives_the_vocabulary(tmp_path, monkeypatch):
 def test_an_entry_point_may_be_a_function_returning_the_vocabulary(tmp_path, monkeypatch):
     _install(tmp_path, "mygame_vocab", VOCAB_MODULE, "mygame = mygame_vocab:make")
     monkeypatch.syspath_prepend(str(tmp_path))
-    assert compile_text(PACKAGED, "t.kpr").program.env.vocab.name == "mygame"
+    assert program_of(PACKAGED, "t.kpr").env.vocab.name == "mygame"
 
 
 @pytest.mark.parametrize("body, entry, words", [
@@ -174,7 +175,6 @@ def test_check_imports_no_torch_nor_the_runtime_for_a_declared_or_packaged_env(t
 
 # ---- the runtime: info["events"], the batch, check_env (runtime.envs.user) -------------------------
 
-ROOT = Path(__file__).resolve().parents[1]
 CARTPOLE = ROOT / "examples" / "cartpole" / "cartpole.kpr"
 
 LINE_ENV = """\
@@ -243,7 +243,7 @@ def _line_program(tmp_path: Path, cls: str = "Line", report: str = "good"):
 
 
 def _sig_vocab() -> vocab.EnvVocab:
-    return compile_text(DECLARED, "t.kpr").program.env.vocab
+    return program_of(DECLARED, "t.kpr").env.vocab
 
 
 @pytest.mark.parametrize("info, words", [
@@ -277,7 +277,7 @@ def test_info_events_read_as_the_rewards_say():
                                        {"name": "score", "args": {"n": 7}, "value": 2.5},
                                        {"name": "score", "args": {"n": 3}, "value": 4.0}]}, v, "s"),
               parse_events({"events": []}, v, "s")]
-    main = compile_text(DECLARED, "t.kpr").program.main.reward  # 10 coin(gold) + score(7) + alive
+    main = program_of(DECLARED, "t.kpr").main.reward  # 10 coin(gold) + score(7) + alive
     assert compile_user_reward(main, v)(report).tolist() == [13.5, 0.0]
 
 
@@ -393,7 +393,7 @@ def test_a_registered_gymnasium_id_is_made_and_must_report_its_events():
 
     text = ('env cp "CartPole-v1" {\n    actions = 2\n    max_episode_steps = 20\n    event alive\n}\n'
             'main TM "m" { reward = alive }\n')
-    program = compile_text(text, "t.kpr").program
+    program = program_of(text, "t.kpr")
     adapter = UserEnvAdapter.for_program(program)
     assert adapter.observation_space.shape == (4,) and adapter.max_episode_steps == 20  # the setting: the cap
     env = adapter.make(program.main.reward, 1, seed=0)
@@ -434,7 +434,7 @@ def test_a_packaged_env_runs_through_the_same_adapter(tmp_path, monkeypatch):
                          paper_episodes=10, observation="vector")
         """, "line = line_vocab:VOCAB")
     monkeypatch.syspath_prepend(str(tmp_path))
-    program = compile_text('env line\nmain TM "m" { reward = 10 * edge - 1 }\n', str(tmp_path / "p.kpr")).program
+    program = program_of('env line\nmain TM "m" { reward = 10 * edge - 1 }\n', str(tmp_path / "p.kpr"))
     assert program.env.source == "package"
     env = UserEnvAdapter.for_program(program).make(program.main.reward, 1, seed=0, autoreset=False)
     env.reset()
