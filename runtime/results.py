@@ -124,6 +124,9 @@ class RunSource(BaseModel):
     budget_key: str
     """`runtime.exec.store.stable_hash` of the `Budget` the run used: says whether the preset named ``budget``
     is still the one it ran with (a run may also be given a `Budget` object of its own)."""
+    commit: str | None = None
+    """The commit of the kprlang checkout that ran it (`runtime.study.plan.code_commit`; ``-dirty`` where
+    tracked files differed from it); None from an installed wheel or in a file written before it was recorded."""
 
 
 class Results(BaseModel):
@@ -171,6 +174,9 @@ class Results(BaseModel):
     formulas: tuple[LevelFigures, ...] = ()
     """What each formula of each fitted KPR network did on held-out states (`kprlang.formulas`; none in a
     results.json written before they were measured)."""
+    packages: dict[str, str] = {}
+    """The installed version of kprlang and of each distribution it requires (`runtime.study.plan.installed_versions`);
+    empty in a file written before they were recorded."""
     machine: dict[str, str]
     """Where the numbers were computed (`runtime.study.plan.describe_machine`): trained weights, and so
     every row, are bit-reproducible on one machine but may differ in the last bits between CPUs whose

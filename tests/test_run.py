@@ -2,6 +2,8 @@
 
 import json
 import os
+import platform
+import re
 import signal
 import subprocess
 import sys
@@ -13,12 +15,12 @@ import numpy as np
 import pytest
 import torch
 
-from kprlang import compile_file, compile_text
+from conftest import ROOT, TINY, program_of
+from kprlang import compile_text
 from runtime.study import RunError, run_study
 from runtime.policy.checkpoint import build_network, save_checkpoint
+from runtime.study.plan import SIMD_FLAG, describe_machine, installed_versions
 
-ROOT = Path(__file__).parent.parent
-TINY = ROOT / "tests" / "data" / "tiny.kpr"
 
 
 def _rows(run_dir: Path) -> list[dict]:
@@ -40,6 +42,9 @@ def test_goalgrid_smoke_study_writes_every_artifact(smoke_run):
     results = json.loads((out / "results.json").read_text())
     random_return = results["random_return"]
     assert results["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert results["packages"]["torch"] == torch.__version__ and results["packages"]["numpy"] == np.__version__
+    commit = results["source"]["commit"]  # this checkout's, as `git describe --always --dirty` gives it
+    assert commit is None or re.fullmatch(r"[0-9a-f]{40}(-dirty)?", commit), commit
     main_benign = next(r for r in rows if r["method"] == "main" and r["attack"] == "none")["mean_return"]
     for r in rows:  # (R - R_random) / (R_main_benign - R_random), undefined when main is no better than random
         expected = (r["mean_return"] - random_return) / (main_benign - random_return) if main_benign > random_return else None
@@ -48,6 +53,7 @@ def test_goalgrid_smoke_study_writes_every_artifact(smoke_run):
     report = (out / "report.md").read_text()
     assert "| KPR (high) |" in report and "FGSM eps=0.02" in report and "nan" not in report
     assert f"cpu_capability {results['machine']['cpu_capability']}" in report
+    assert f"torch {torch.__version__}" in report.split("Software: ", 1)[1].split("\n", 1)[0]
     for fig in ("fig4_bc", "fig4_de", "return_vs_eps_fgsm_main", "flip_rate_main"):
         assert (out / "figures" / f"{fig}.png").read_bytes()[:4] == b"\x89PNG"
     header = (out / "results.csv").read_text().splitlines()[0]
@@ -97,7 +103,7 @@ def test_rerun_reuses_artifacts_and_a_killed_run_resumes_to_the_same_results(tmp
     assert done_before <= {p.name for p in (killed / "policies").glob("*.pt")}
 
     mtimes = {p: p.stat().st_mtime for p in (fresh / "policies").glob("*.pt")}
-    results = run_study(compile_file(TINY).program, out=fresh, budget="smoke", progress=False)
+    results = run_study(program_of(TINY), out=fresh, budget="smoke", progress=False)
     assert [r.model_dump() for r in results.rows] == _rows(fresh)
     assert {p: p.stat().st_mtime for p in mtimes} == mtimes  # nothing retrained
     assert results.timings["policies"] < 5
@@ -110,14 +116,12 @@ def test_rerun_reuses_artifacts_and_a_killed_run_resumes_to_the_same_results(tmp
     assert again[0] == lines[0] and again[2:] == lines[2:]  # the same headline from the same results
 
 
-def _program(tmp_path: Path, extra: str, env_line: str = 'env goalgrid "kpr/GoalGrid-v0" { size = 5, max_steps = 12 }'):
+def _tiny_with(tmp_path: Path, extra: str, env_line: str = 'env goalgrid "kpr/GoalGrid-v0" { size = 5, max_steps = 12 }'):
     text = TINY.read_text().replace('env goalgrid "kpr/GoalGrid-v0" { size = 5, max_steps = 12 }', env_line)
     text = text.replace('task T3 "find the star object"   { reward = 10 * reach(shape=star) - 1 }', extra)
     path = tmp_path / "bad.kpr"
     path.write_text(text)
-    result = compile_file(path)
-    assert result.program is not None, [d.message for d in result.diagnostics]
-    return result.program
+    return program_of(path)
 
 
 def _run_error(tmp_path: Path, program) -> str:
@@ -129,24 +133,24 @@ def _run_error(tmp_path: Path, program) -> str:
 def test_checkpoint_that_does_not_fit_names_task_and_position(tmp_path):
     spec = {"arch": "mlp", "in_shape": [13, 7, 7], "hidden": [8], "n_actions": 4}
     save_checkpoint(tmp_path / "t3.pt", build_network(spec), spec)
-    msg = _run_error(tmp_path, _program(tmp_path, 'task T3 "star" { policy = checkpoint("t3.pt") }'))
+    msg = _run_error(tmp_path, _tiny_with(tmp_path, 'task T3 "star" { policy = checkpoint("t3.pt") }'))
     assert "bad.kpr:9:1: task T3" in msg and "[13, 7, 7]" in msg and "[13, 5, 5]" in msg
 
 
 def test_checkpoint_that_is_not_a_checkpoint(tmp_path):
     (tmp_path / "t3.pt").write_bytes(b"garbage")
-    msg = _run_error(tmp_path, _program(tmp_path, 'task T3 "star" { policy = checkpoint("t3.pt") }'))
+    msg = _run_error(tmp_path, _tiny_with(tmp_path, 'task T3 "star" { policy = checkpoint("t3.pt") }'))
     assert "task T3" in msg and "cannot be read" in msg
 
 
 def test_rule_that_cannot_be_imported_or_has_the_wrong_shape(tmp_path):
     (tmp_path / "myrules.py").write_text("import numpy as np\ndef wrong(obs):\n    return np.ones((len(obs), 3)) / 3\n"
                                          "def right(obs):\n    return np.full((len(obs), 4), 0.25)\n")
-    msg = _run_error(tmp_path, _program(tmp_path, 'task T3 "star" { policy = rule("nomodule:f") }'))
+    msg = _run_error(tmp_path, _tiny_with(tmp_path, 'task T3 "star" { policy = rule("nomodule:f") }'))
     assert "task T3" in msg and "cannot import rule module 'nomodule'" in msg
-    msg = _run_error(tmp_path, _program(tmp_path, 'task T3 "star" { policy = rule("myrules:missing") }'))
+    msg = _run_error(tmp_path, _tiny_with(tmp_path, 'task T3 "star" { policy = rule("myrules:missing") }'))
     assert "has no function 'missing'" in msg
-    msg = _run_error(tmp_path, _program(tmp_path, 'task T3 "star" { policy = rule("myrules:wrong") }'))
+    msg = _run_error(tmp_path, _tiny_with(tmp_path, 'task T3 "star" { policy = rule("myrules:wrong") }'))
     assert "returned shape (8, 3)" in msg and "expected (8, 4)" in msg
 
 
@@ -163,7 +167,7 @@ def test_a_decorative_gym_id_is_refused_at_check_and_at_run(tmp_path):
         compiled = compile_text(text, "other.kpr")
         assert [(d.code, d.span.line, d.span.col) for d in compiled.diagnostics] == [("E116", 2, 14)]
         assert 'runs "kpr/GoalGrid-v0", not "my/Other-v0"' in compiled.diagnostics[0].message
-        program = compile_file(TINY).program  # a program whose env id was changed after checking
+        program = program_of(TINY)  # a program whose env id was changed after checking
         forged = program.model_copy(update={"env": program.env.model_copy(update={"gym_id": "my/Other-v0"})})
         msg = _run_error(tmp_path, forged)
         assert "tiny.kpr:2:1" in msg and "runs 'kpr/GoalGrid-v0', not 'my/Other-v0'" in msg
@@ -183,7 +187,7 @@ def test_rule_policies_are_used_as_constants(tmp_path):
     """A hand-written aux policy goes through binding, fusion and evaluation (and gets no gradient)."""
     (tmp_path / "construles.py").write_text("import numpy as np\ndef up(obs):\n    p = np.full((len(obs), 4), 0.1)\n"
                                          "    p[:, 0] = 0.7\n    return p\n")
-    program = _program(tmp_path, 'task T3 "star" { policy = rule("construles:up") }')
+    program = _tiny_with(tmp_path, 'task T3 "star" { policy = rule("construles:up") }')
     results = run_study(program, out=tmp_path / "run", budget="smoke", progress=False)
     assert {r.method for r in results.rows} >= {"kpr", "mlp_fusion"}
     assert all(np.isfinite(r.mean_return) for r in results.rows)
@@ -192,7 +196,7 @@ def test_rule_policies_are_used_as_constants(tmp_path):
 @pytest.mark.e2e
 def test_every_attack_and_target_runs_end_to_end(tmp_path):
     text = TINY.read_text().replace("attacks = [fgsm]", "attacks = [fgsm, pgd, jitter, square]\n    targets = [main, self]")
-    program = compile_text(text, str(tmp_path / "all.kpr")).program
+    program = program_of(text, str(tmp_path / "all.kpr"))
     results = run_study(program, out=tmp_path / "run", budget="smoke", progress=False)
     cells = {(r.attack, r.target) for r in results.rows}
     assert cells == {("none", None)} | {(a, t) for a in ("fgsm", "pgd", "jitter", "square") for t in ("main", "self")}
@@ -264,7 +268,7 @@ def test_artifact_keys_cover_their_inputs(tmp_path):
     out = tmp_path / "run"
 
     def run(text: str, budget=BUDGETS["smoke"]):
-        program = compile_text(text, str(tmp_path / "tiny.kpr")).program
+        program = program_of(text, str(tmp_path / "tiny.kpr"))
         run_study(program, out=out, budget=budget, progress=False)
         return {p.relative_to(out): p.stat().st_mtime_ns for p in out.rglob("*") if p.suffix in (".pt", ".json")
                 and p.parent.name in ("policies", "fusion", "eval")}
@@ -315,7 +319,7 @@ def test_a_checkpoint_spec_cannot_decide_memory_nor_carry_nan_or_code(tmp_path):
     torch.save({"spec": spec, "state_dict": state, "meta": Payload()}, tmp_path / "code.pt")
     cases["code.pt"] = "never runs their pickled code"
     for name, expected in cases.items():
-        msg = _run_error(tmp_path, _program(tmp_path, f'task T3 "star" {{ policy = checkpoint("{name}") }}'))
+        msg = _run_error(tmp_path, _tiny_with(tmp_path, f'task T3 "star" {{ policy = checkpoint("{name}") }}'))
         assert "bad.kpr:9:1: task T3" in msg and name in msg and expected in msg, msg
         assert "weights_only=False" not in msg  # never advise loading code
     assert not (tmp_path / "run" / "policies").exists()  # refused before any training
@@ -331,7 +335,7 @@ def test_a_rule_that_fails_after_its_first_batch_names_task_and_position(tmp_pat
     (tmp_path / f"laterules{case}.py").write_text(
         "import numpy as np\nCALLS = [0]\ndef late(obs):\n    CALLS[0] += 1\n    if CALLS[0] > 1:\n"
         f"        {body}\n    return np.full((len(obs), 4), 0.25)\n")
-    program = _program(tmp_path, f'task T3 "star" {{ policy = rule("laterules{case}:late") }}')
+    program = _tiny_with(tmp_path, f'task T3 "star" {{ policy = rule("laterules{case}:late") }}')
     msg = _run_error(tmp_path, program)
     assert f"bad.kpr:9:1: task T3: rule 'laterules{case}:late'" in msg and expected in msg, msg
 
@@ -342,7 +346,7 @@ def test_damaged_artifacts_are_rebuilt_to_the_same_results(tmp_path):
     weight): each is set aside as *.damaged, logged and rebuilt."""
     from test_store import flip_a_weight
 
-    program = compile_file(TINY).program
+    program = program_of(TINY)
     out = tmp_path / "run"
     fresh = run_study(program, out=out, budget="smoke", progress=False)
     cells = sorted((out / "eval").glob("*.json"))
@@ -396,7 +400,7 @@ def test_ensemble_members_never_share_the_main_tasks_seed_option(tmp_path):
     from runtime.study.policies import train_job
 
     text = TINY.read_text().replace("- 1\n}", "- 1\n    policy = train(dqn, seed = 7)\n}", 1)
-    program = compile_text(text, str(tmp_path / "seeded.kpr")).program
+    program = program_of(text, str(tmp_path / "seeded.kpr"))
     plan = make_plan(program, out=tmp_path / "run", budget="smoke")
     seeds = [train_job(plan, program.main, member).config.seed for member in range(5)]
     assert seeds[0] == 7 and len(set(seeds)) == 5
@@ -404,7 +408,7 @@ def test_ensemble_members_never_share_the_main_tasks_seed_option(tmp_path):
 
 
 def test_unbounded_counts_are_refused_before_training(tmp_path):
-    program = compile_file(TINY).program
+    program = program_of(TINY)
     with pytest.raises(RunError, match=r"--episodes must be in \[1, 10000000\], got 1000000000000"):
         run_study(program, out=tmp_path / "run", budget="smoke", episodes=10**12, progress=False)
     with pytest.raises(RunError, match=r"--seed must be in"):
@@ -420,7 +424,7 @@ def test_the_eps_sweep_belongs_to_the_full_and_paper_budgets(tmp_path):
     from runtime.study.evaluation import evaluated_eps
     from runtime.study.plan import make_plan
 
-    program = compile_file(ROOT / "knowledge" / "goalgrid.kpr").program
+    program = program_of(ROOT / "knowledge" / "goalgrid.kpr")
     eps = {b: evaluated_eps(make_plan(program, out=tmp_path, budget=b)) for b in ("smoke", "cpu", "full", "paper")}
     assert eps["smoke"] == eps["cpu"] == [0.02]
     assert eps["full"] == eps["paper"] == [0.005, 0.01, 0.02, 0.05]
@@ -429,13 +433,13 @@ def test_the_eps_sweep_belongs_to_the_full_and_paper_budgets(tmp_path):
 def test_study_seeds_come_from_the_command_line_the_file_or_the_budget(tmp_path):
     from runtime.study.plan import make_plan
 
-    program = compile_file(ROOT / "knowledge" / "goalgrid.kpr").program
+    program = program_of(ROOT / "knowledge" / "goalgrid.kpr")
     seeds = lambda budget, seed=None, cli=None, p=program: make_plan(  # noqa: E731
         p, out=tmp_path, budget=budget, seed=seed, seeds=cli).seeds
     assert seeds("cpu") == (0,) and seeds("full") == seeds("paper") == (0, 1, 2)
     assert seeds("full", seed=5) == (5, 6, 7) and seeds("cpu", cli=(4, 2)) == (4, 2)
     text = (ROOT / "knowledge" / "goalgrid.kpr").read_text().replace("episodes = 500", "episodes = 500\n    seeds = [3, 1]")
-    listed = compile_text(text, "s.kpr").program
+    listed = program_of(text, "s.kpr")
     assert seeds("full", p=listed) == (3, 1)  # the file's list, whatever the budget's count
     assert seeds("full", seed=9, p=listed) == (9, 10, 11)  # --seed names the first of the budget's count
     for cli, message in (((1, 1), "lists a seed twice"), ((-1,), r"seeds must be in \[0,")):
@@ -449,9 +453,19 @@ def test_the_long_budget_is_atari_only_and_evaluates_where_the_attacks_bite(tmp_
     from runtime.study.plan import make_plan
 
     with pytest.raises(RunError) as e:
-        run_study(compile_file(TINY).program, out=tmp_path / "run", budget="long", progress=False)
+        run_study(program_of(TINY), out=tmp_path / "run", budget="long", progress=False)
     msg = str(e.value)
     assert "tiny.kpr:2:1: budget 'long' is not a preset of env goalgrid" in msg and "'long' is for atari envs" in msg
-    plan = make_plan(compile_file(ROOT / "knowledge" / "roadrunner.kpr").program, out=tmp_path / "rr", budget="long")
+    plan = make_plan(program_of(ROOT / "knowledge" / "roadrunner.kpr"), out=tmp_path / "rr", budget="long")
     assert plan.budget.ppo.total_steps == 122_880 and plan.n_eval == 20
     assert evaluated_eps(plan) == [0.002, 0.01]
+
+
+def test_the_machine_record_names_the_vector_flags_and_the_versions():
+    machine, versions = describe_machine(), installed_versions()
+    flags = machine["cpu_flags"].split()
+    assert all(SIMD_FLAG.fullmatch(f) for f in flags) and flags == sorted(flags)
+    if platform.machine() == "x86_64" and Path("/proc/cpuinfo").exists():
+        assert "sse2" in flags  # every x86-64 CPU has it
+    assert versions["torch"] == torch.__version__ and versions["pydantic"] and versions["kprlang"]
+    assert list(versions) == sorted(versions)

@@ -13,15 +13,11 @@ from __future__ import annotations
 
 import base64
 import html
-import importlib.metadata
 import re
 
 from markdown_it import MarkdownIt
 
 from runtime.results import Results
-
-PACKAGES = ("kprlang", "torch", "numpy", "gymnasium", "ale-py", "matplotlib", "pydantic", "lark")
-"""Versions the page lists beside the machine (those installed)."""
 
 _STYLE = """
 body { font: 15px/1.45 system-ui, sans-serif; margin: 0 auto; max-width: 78rem; padding: 1rem 2rem; color: #222; }
@@ -80,16 +76,6 @@ def _slug(text: str, used: set[str]) -> str:
     return slug
 
 
-def _versions() -> list[tuple[str, str]]:
-    out = []
-    for name in PACKAGES:
-        try:
-            out.append((name, importlib.metadata.version(name)))
-        except importlib.metadata.PackageNotFoundError:
-            continue
-    return out
-
-
 def render_html(markdown: str, results: Results, figures: dict[str, bytes]) -> str:
     """The page of the module docstring: ``markdown`` (report.md's text) rendered, ``figures`` (name ->
     PNG bytes) inlined after it, and the settings table."""
@@ -109,7 +95,8 @@ def render_html(markdown: str, results: Results, figures: dict[str, bytes]) -> s
                 ("seeds", ", ".join(map(str, results.seeds))), ("device", results.device),
                 ("episodes a cell", str(results.episodes)), ("fusion data", results.fusion_data),
                 *((f"machine: {k}", v) for k, v in results.machine.items()),
-                *((f"package: {k}", v) for k, v in _versions())]
+                *([("commit", results.source.commit)] if results.source and results.source.commit else []),
+                *((f"package: {k}", v) for k, v in results.packages.items())]
     figure_html = "".join(
         f'<figure id="figure-{html.escape(name)}"><img alt="{html.escape(name)}" '
         f'src="data:image/png;base64,{base64.b64encode(data).decode("ascii")}"><figcaption>figures/{html.escape(name)}'

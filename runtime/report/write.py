@@ -206,6 +206,13 @@ def _mean_and_error(rows: list[Row]) -> tuple[float, float]:
     return float(np.mean(means)), float(np.std(means, ddof=1) / math.sqrt(len(means)))
 
 
+def _software(results: Results) -> list[str]:
+    """The report's line on the code a study ran: kprlang's commit and the versions it ran with."""
+    commit = results.source.commit if results.source else None
+    parts = ([f"kprlang at commit `{commit}`"] if commit else []) + [f"{k} {v}" for k, v in results.packages.items()]
+    return [f"Software: {', '.join(parts)}."] if parts else []
+
+
 def _markdown(results: Results, program: ir.Program) -> str:
     exp = program.experiment
     seeds = ", ".join(map(str, results.seeds))
@@ -225,6 +232,7 @@ def _markdown(results: Results, program: ir.Program) -> str:
         *([("Recycled policies: " + "; ".join(f"{task}: {describe_origin(o)}" for task, o in results.recycled.items())
             + ".")] if results.recycled else []),
         "Machine: " + ", ".join(f"{k} {v}" for k, v in results.machine.items()) + ".",
+        *_software(results),
         *(["KPR without the state node is the ablation of KPR's state node that DESIGN.md asks for: it runs wherever `kpr` "
            "is listed."] if any(r.method == "kpr_no_state" for r in results.rows) else []),
         "",

@@ -46,7 +46,7 @@ from runtime.study.evaluation import evaluate
 from runtime.study.formulas import diagnose_formulas
 from runtime.study.models import MethodAssembly, assemble_methods, build_methods
 from runtime.errors import RunError
-from runtime.study.plan import StudyPlan, describe_machine, make_plan, run_source
+from runtime.study.plan import StudyPlan, describe_machine, installed_versions, make_plan, run_source
 from runtime.study.policies import TrainJob, train_policies
 from runtime.exec.usercode import DEFAULT_CALL_TIMEOUT
 
@@ -132,7 +132,7 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
                               random_return=sum(random_returns) / len(random_returns), rows=tuple(rows),
                               summary=summary, aggregates=aggregates, timings=stages.timings, training=training,
                               main_policy=tuple(mains), source=source, formulas=tuple(formulas),
-                              machine=describe_machine(), recycled=recycled,
+                              machine=describe_machine(), packages=installed_versions(), recycled=recycled,
                               built=plan.store.made_since(start))
             with stages.stage("report"):
                 figures = draw_figures(results, program, curves)

@@ -7,7 +7,10 @@ import hashlib
 import logging
 import os
 import platform
+import re
+import subprocess
 from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
 
 import gymnasium
@@ -110,7 +113,8 @@ def run_source(plan: StudyPlan) -> RunSource:
         digest: str | None = hashlib.sha256(path.read_bytes()).hexdigest()
     except OSError:  # a program compiled from text under a name that is no file
         digest = None
-    return RunSource(program=str(path.resolve()), sha256=digest, budget_key=stable_hash(plan.budget))
+    return RunSource(program=str(path.resolve()), sha256=digest, budget_key=stable_hash(plan.budget),
+                     commit=code_commit())
 
 
 def resolve_device(name: str) -> str:
@@ -125,16 +129,51 @@ def resolve_device(name: str) -> str:
     return name
 
 
+SIMD_FLAG = re.compile(r"(sse\w*|ssse3|avx\w*|fma|f16c|amx\w*|neon|asimd\w*|sve\w*)")
+"""The CPU flags `describe_machine` records: the vector instructions the kernels may take, which decide
+how a float sum is rounded (the rest, hundreds of them, say nothing about a result)."""
+
+
 def describe_machine() -> dict[str, str]:
-    """The host a study ran on: CPU model, the SIMD level torch's kernels use, core count, versions."""
-    cpu = platform.processor() or platform.machine()
+    """The host a study ran on: CPU model and vector flags (`SIMD_FLAG`), the SIMD level torch's kernels
+    use, core count, platform, Python and torch."""
     try:
-        cpu = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                   if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return {"cpu": cpu, "cpu_capability": torch.backends.cpu.get_cpu_capability(), "cores": str(os.cpu_count()),
-            "platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__}
+        info = Path("/proc/cpuinfo").read_text().split("\n\n")[0]  # the first processor's block
+    except OSError:
+        info = ""
+    fields = {key.strip(): value.strip() for key, _, value in (line.partition(":") for line in info.splitlines())}
+    cpu = fields.get("model name") or platform.processor() or platform.machine()
+    flags = " ".join(sorted(f for f in fields.get("flags", fields.get("Features", "")).split() if SIMD_FLAG.fullmatch(f)))
+    return {"cpu": cpu, "cpu_flags": flags, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "cores": str(os.cpu_count()), "platform": platform.platform(), "python": platform.python_version(),
+            "torch": torch.__version__}
+
+
+def installed_versions() -> dict[str, str]:
+    """kprlang's version and that of every distribution it requires (its extras' included) installed
+    here, by name: with `code_commit`, what a figure needs to be made again (`Results.packages`)."""
+    names = ["kprlang"] + [re.match(r"[A-Za-z0-9._-]+", r).group(0) for r in metadata.requires("kprlang") or ()]
+    versions = {}
+    for name in dict.fromkeys(n.lower() for n in names):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue
+    return dict(sorted(versions.items()))
+
+
+def code_commit() -> str | None:
+    """The commit of the git checkout kprlang runs from (``git describe --always --dirty``: a ``-dirty``
+    suffix where tracked files differ from it); None where it runs from no checkout (an installed wheel)."""
+    root = Path(__file__).resolve().parents[2]
+    if not (root / ".git").exists():
+        return None
+    try:
+        done = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty", "--abbrev=40"],
+                              capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return done.stdout.strip() or None if done.returncode == 0 else None
 
 
 def _preset(family: str, name: str, env: str, at: str) -> Budget:
