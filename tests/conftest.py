@@ -8,11 +8,14 @@ inputs of several seconds ``@pytest.mark.slow``. The fast tier, a developer's in
 
     .venv/bin/python -m pytest -m "not e2e and not slow"
 
-CI runs every test."""
+CI runs every test, on every core (`pytest -n auto --dist loadgroup`, pytest-xdist): the tests of a smoke
+study are one group (``xdist_group("smoke")``), so one worker makes each study once, and each worker's
+torch gets its share of the cores."""
 
 from __future__ import annotations
 
 import contextlib
+import os
 from pathlib import Path
 from typing import Callable
 
@@ -31,11 +34,15 @@ SHIPPED = tuple(sorted(str(p.relative_to(ROOT)) for folder in ("knowledge", "exa
                        for p in (ROOT / folder).rglob("*.kpr")))
 """Every ``.kpr`` file the repository ships, relative to its root."""
 
+_ONE_ATTACK = (("attacks = [fgsm, pgd, jitter, square]", "attacks = [fgsm]"), ("targets = [main, self]", "targets = [main]"))
 SMOKE_CUTS = {"knowledge/goalgrid.kpr": (("targets = [main, self]", "targets = [main]"),
-                                         ("eps_sweep = [0.005, 0.01, 0.02, 0.05]", "eps_sweep = [0.01, 0.02]"))}
+                                         ("eps_sweep = [0.005, 0.01, 0.02, 0.05]", "eps_sweep = [0.01, 0.02]")),
+              "knowledge/riverraid.kpr": _ONE_ATTACK, "knowledge/spaceinvaders.kpr": _ONE_ATTACK}
 """What the smoke run of a shipped file changes in it, for CI time: the gridworld's attacks computed on
 the main policy only (its 297-cell grid is for the cpu budget; every attack x target runs on
-tests/data/tiny.kpr in test_run.py). No cut changes a policy or a method."""
+tests/data/tiny.kpr in test_run.py); River Raid and Space Invaders under FGSM on the main policy only
+(every attack x target runs on Road Runner, through the same networks: 55 s of River Raid's 115 s were
+its 59 evaluation cells). No cut changes a policy or a method."""
 
 
 def program_of(source: str | Path, path: str | Path = "<input>") -> ir.Program:
@@ -44,6 +51,14 @@ def program_of(source: str | Path, path: str | Path = "<input>") -> ir.Program:
     result = compile_file(source) if isinstance(source, Path) else compile_text(source, str(path))
     assert result.program is not None, "\n".join(render_text(d, None) for d in result.diagnostics)
     return result.program
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))  # set in each xdist worker
+    if workers > 1:
+        import torch
+
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // workers))
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

@@ -1,5 +1,6 @@
 """`kprc run knowledge/{roadrunner,riverraid,spaceinvaders}.kpr --budget smoke` end to end: PPO policies
-through the Atari adapter, the image VAE, every method under every attack and target, the report."""
+through the Atari adapter, the image VAE, every method under every attack and target (Road Runner; the
+other two under FGSM on the main policy, conftest.SMOKE_CUTS), the report."""
 
 from __future__ import annotations
 
@@ -17,7 +18,9 @@ def test_atari_smoke_study(game, smoke_run):
     assert {r["method"] for r in rows} == {"main", "ensemble", "distillation", "adversarial", "mlp_fusion", "kpr",
                                            "kpr_no_state"}
     attacked = {(r["attack"], r["target"]) for r in rows if r["attack"] != "none"}
-    assert attacked == {(a, t) for a in ("fgsm", "pgd", "jitter", "square") for t in ("main", "self")}
+    every = game == "roadrunner"  # the others' smoke runs are cut to FGSM on the main policy (conftest.SMOKE_CUTS)
+    assert attacked == ({(a, t) for a in ("fgsm", "pgd", "jitter", "square") for t in ("main", "self")} if every
+                        else {("fgsm", "main")})
     assert all(r["success_rate"] is None for r in rows)  # Atari episodes have no success, only returns
     assert all(r["budget"] == "smoke" and r["episodes"] == 2 for r in rows)
     training = results["training"]
@@ -40,4 +43,4 @@ def test_atari_smoke_study(game, smoke_run):
     report = (out / "report.md").read_text()
     assert "success rate" not in report and "· 0%" not in report
     assert f"Main policy: {chosen}, the best final training return" in report
-    assert "## Table: every attack at eps" in report and "target = self" in report
+    assert "## Table: every attack at eps" in report and ("target = self" in report) == every

@@ -9,10 +9,12 @@ from pathlib import Path
 
 import pytest
 
-from conftest import ROOT, program_of
+from conftest import ROOT, TINY, program_of
 from kprlang.cli import build_parser
 from kprlang.cli import main as kprc
 from runtime.study import run_study
+
+pytestmark = pytest.mark.xdist_group("ray")  # one worker starts the module's cluster
 
 HERE = [str(ROOT / "tests")]  # where a Ray worker imports this module's job functions from
 
@@ -45,18 +47,13 @@ def _count_and_fail(marker: str) -> None:
 
 
 @pytest.mark.e2e
-def test_goalgrid_smoke_study_on_ray_gives_the_local_executors_rows(cluster, tmp_path):
-    """The shipped gridworld study, cut to two knowledge levels (one sampled) and one attack, target and
-    eps (tests/test_run.py runs the wider grid): every job a Ray task, the same rows as the local pool
-    (compared as results.json has them: a NaN normalized return is null there), a log line per job."""
-    text = (ROOT / "knowledge" / "goalgrid.kpr").read_text()
-    cut = text.replace("targets = [main, self]", "targets = [main]").replace(
-        "eps_sweep = [0.005, 0.01, 0.02, 0.05]", "eps_sweep = [0.02]").replace(
-        "attacks = [fgsm, pgd, jitter, square]", "attacks = [fgsm]").replace(
-        "levels = [low, moderate, high]", "levels = [low, high]")
-    assert cut.count("\n") == text.count("\n") and cut != text
-    (tmp_path / "goalgrid.kpr").write_text(cut)
-    program = program_of(tmp_path / "goalgrid.kpr")
+def test_a_smoke_study_on_ray_gives_the_local_executors_rows(cluster, tmp_path):
+    """tests/data/tiny.kpr with a sampled level (two draws), methods that train, distil, adversarially
+    train and fit: every job a Ray task, the same rows as the local pool (compared as results.json has
+    them: a NaN normalized return is null there), a log line per job."""
+    text = TINY.read_text().replace("rules one = two[r1]", "rules one = sample(two, formulas = 1, tasks = 2, draws = 2, seed = 0)")
+    assert "sample(" in text
+    program = program_of(text, tmp_path / "tiny.kpr")
     run_study(program, out=tmp_path / "local", budget="smoke", progress=False)
     run_study(program, out=tmp_path / "ray", budget="smoke", progress=False, executor=cluster)
     assert json.loads((tmp_path / "ray" / "results.json").read_text())["rows"] == \
