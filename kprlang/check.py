@@ -1,7 +1,7 @@
 """Semantic analysis: one pass over a parsed file that collects every diagnostic and, when there is no
 error, builds the `kprlang.ir.Program`.
 
-What is checked (codes in `kprlang.diagnostics.RULES`): declarations present and unique; environment,
+What is checked (codes in `kprlang.rules.RULES`): declarations present and unique; environment,
 its settings and the events rewards use, against `kprlang.registry` (no environment is imported); policy
 sources (a `rule(...)` or `module(...)` is never imported, a checkpoint never loaded: only its path is
 looked at, and its `arch` against `registry.NETWORK_ARCHS`); formulas: names resolve, and each rule

@@ -23,9 +23,10 @@ from pathlib import Path
 from typing import Collection, Sequence
 
 from kprlang.compiler import Compiled, compile_file, full_collections_paused
-from kprlang.diagnostics import (RULES, render_github, render_json, render_text, selected_codes, unmatched_selectors,
+from kprlang.diagnostics import (render_github, render_json, render_text, selected_codes, unmatched_selectors,
                                  use_color)
 from kprlang.formulas import RunReadError, read_run, with_run
+from kprlang.rules import RULES
 
 ALL_CODES = frozenset(RULES)
 

@@ -20,84 +20,12 @@ from __future__ import annotations
 import json
 import os
 import re
-from typing import Iterable, Literal, Sequence
+from typing import Iterable, Sequence
 
 from pydantic import BaseModel, ConfigDict
 
 from kprlang.ast import Comment, Span
-
-Severity = Literal["error", "warning"]
-
-
-class Rule(BaseModel):
-    model_config = ConfigDict(frozen=True)
-
-    code: str
-    name: str
-    summary: str
-
-    @property
-    def severity(self) -> Severity:
-        return "error" if self.code.startswith("E") else "warning"
-
-
-RULES: dict[str, Rule] = {
-    r.code: r
-    for r in (
-        Rule(code="E001", name="syntax-error", summary="the text does not follow the grammar"),
-        Rule(code="E002", name="unreadable-file", summary="the file cannot be read: missing, not UTF-8, or too large"),
-        Rule(code="E003", name="missing-env", summary="no `env` declaration"),
-        Rule(code="E004", name="missing-main", summary="no `main` task"),
-        Rule(code="E005", name="formulas-too-large",
-             summary="the formulas hold more than 500,000 tasks and operators in all"),
-        Rule(code="E006", name="too-many-declarations",
-             summary="the file holds more than 30,000 declarations (tasks, rule sets, env, experiment)"),
-        Rule(code="E101", name="duplicate-name", summary="a name is declared twice in the same scope"),
-        Rule(code="E102", name="undefined-task", summary="a formula names a task that is not declared"),
-        Rule(code="E103", name="undefined-rule", summary="a rule set or formula reference names nothing"),
-        Rule(code="E104", name="unknown-env", summary="the environment has no vocabulary"),
-        Rule(code="E105", name="unknown-event", summary="a reward uses an event the environment does not emit"),
-        Rule(code="E106", name="bad-event-argument", summary="an event argument is unknown, repeated or ill-typed"),
-        Rule(code="E107", name="bad-setting", summary="a setting is unknown or its value has the wrong type or range"),
-        Rule(code="E108", name="bad-policy-source", summary="a policy source is unknown or malformed"),
-        Rule(code="E109", name="missing-checkpoint", summary="a checkpoint file does not exist"),
-        Rule(code="E110", name="untrainable-task", summary="a task must be trained but declares no reward"),
-        Rule(code="E111", name="contradicts-main", summary="a formula cannot hold while the main task holds"),
-        Rule(code="E112", name="repeated-declaration", summary="a second `env`, `main` or `experiment` declaration"),
-        Rule(code="E113", name="attack-needs-gradients", summary="a gradient attack targets a rule-based main policy"),
-        Rule(code="E114", name="no-gradient-path", summary="under target = self a gradient attack meets a method that reads only rules"),
-        Rule(code="E115", name="learner-not-available", summary="a learner that is not implemented for the environment"),
-        Rule(code="E116", name="wrong-environment-id", summary="the gymnasium id is not the one the environment runs"),
-        Rule(code="E117", name="bad-sample", summary="a sampled rule set is malformed or cannot be drawn as asked"),
-        Rule(code="E118", name="no-expert", summary="`init = bc` clones a scripted expert the environment does not have"),
-        Rule(code="E119", name="unknown-architecture",
-             summary="`checkpoint(..., arch = NAME)` names no network architecture"),
-        Rule(code="E120", name="architecture-of-zip",
-             summary="`arch` given for a Stable-Baselines3 .zip, which carries its own architecture"),
-        Rule(code="E121", name="bad-env-declaration",
-             summary="an environment's declaration (an `env` block's, or a package's `kprlang.environments` "
-                     "entry point) is malformed"),
-        Rule(code="E122", name="duplicate-event",
-             summary="an `env` block declares an event, or an argument of one, twice"),
-        Rule(code="W201", name="formula-without-main", summary="a formula does not mention the main task"),
-        Rule(code="W202", name="tautology", summary="a formula holds whatever the tasks do"),
-        Rule(code="W203", name="duplicate-formula", summary="a formula is equivalent to another in its rule set"),
-        Rule(code="W204", name="subsumed-formula", summary="a formula is implied by another in its rule set"),
-        Rule(code="W205", name="unused-task", summary="an auxiliary task is used by no formula"),
-        Rule(code="W206", name="event-never-fires", summary="an event argument names a value the environment never produces"),
-        Rule(code="W207", name="constant-reward", summary="a reward has no event: every policy is equally good"),
-        Rule(code="W208", name="empty-rule-set", summary="a rule set holds no formula"),
-        Rule(code="W209", name="unused-noqa", summary="a noqa comment silences nothing"),
-        # Reported from a finished run (`kprlang.formulas`, ``kprc check --run DIR``), not from the text alone
-        Rule(code="W301", name="formula-disagrees-with-main",
-             summary="in a run, the formula's policy mostly disagrees with the main policy on held-out states"),
-        Rule(code="W302", name="formula-never-kept",
-             summary="in a run, the vote almost never keeps the formula's policy"),
-        Rule(code="W303", name="formula-hurts-under-attack",
-             summary="in a run, leaving the formula out of the vote raises its agreement under attack"),
-    )
-}
-
+from kprlang.rules import RULES, Rule, Severity
 
 def selected_codes(select: Iterable[str] = ("ALL",), ignore: Iterable[str] = ()) -> frozenset[str]:
     """The codes that ``kprc check --select ... --ignore ...`` shows, by ruff's rules: each selector is a

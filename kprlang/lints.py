@@ -5,8 +5,7 @@ its well-formed formulas: `rule_set_logic` evaluates each formula's truth table 
 within `FORMULA_BUDGET` and the file's `FILE_BUDGET`) and classifies it (a tautology, a contradiction
 under the main task, a duplicate of an earlier formula, or contingent). The lints then read those
 `Facts` and report; each is testable alone (``lint(facts, report)``) and is one entry of `LINTS`. What
-a code means to a user (its summary, its explanation) is `kprlang.diagnostics.RULES` and
-`kprlang.explanations.EXPLANATIONS`, keyed by the same code; suppression (``# noqa: CODE``,
+a code means to a user (its summary, its explanation) is its `kprlang.rules.Rule`; suppression (``# noqa: CODE``,
 ``# kprc: allow CODE``) applies to every code alike (`kprlang.diagnostics.suppressed`).
 """
 
@@ -131,7 +130,7 @@ Report = Callable[[str, str, Span, "str | None"], None]
 
 
 class Lint:
-    """A rule over the resolved file: ``code`` (a key of `kprlang.diagnostics.RULES`) and ``__call__``."""
+    """A rule over the resolved file: ``code`` (a key of `kprlang.rules.RULES`) and ``__call__``."""
 
     code: ClassVar[str]
 

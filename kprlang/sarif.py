@@ -1,7 +1,7 @@
 """`kprc check --format sarif`: diagnostics as a SARIF 2.1.0 log, for code-scanning tools (GitHub code
 scanning, the SARIF viewers of VS Code and Visual Studio).
 
-One run: ``tool.driver`` is kprc with every rule of `kprlang.diagnostics.RULES` (its summary as the short
+One run: ``tool.driver`` is kprc with every rule of `kprlang.rules.RULES` (its summary as the short
 description, why it matters as the full one, and its explanation, with the example and fix, as help);
 each diagnostic is a result with its rule's id and index, its level, its message (and hint), and one
 physical location. A file under the current directory is named by a relative URI on the base id
@@ -20,8 +20,9 @@ from pathlib import Path
 from typing import Iterable
 from urllib.parse import quote
 
-from kprlang.diagnostics import RULES, Diagnostic, message_with_hint
-from kprlang.explanations import EXPLANATIONS, to_markdown
+from kprlang.diagnostics import Diagnostic, message_with_hint
+from kprlang.explanations import to_markdown
+from kprlang.rules import RULES
 
 SCHEMA = "https://docs.oasis-open.org/sarif/sarif/v2.1.0/errata01/os/schemas/sarif-schema-2.1.0.json"
 SRCROOT = "%SRCROOT%"
@@ -53,13 +54,13 @@ def render_sarif(diags: Iterable[Diagnostic], base: Path | None = None) -> str:
 
 
 def _rule(code: str) -> dict:
-    rule, e = RULES[code], EXPLANATIONS[code]
+    rule = RULES[code]
     return {
         "id": code,
         "name": rule.name,
         "shortDescription": {"text": rule.summary},
-        "fullDescription": {"text": e.why},
-        "help": {"text": e.fix, "markdown": to_markdown(rule)},
+        "fullDescription": {"text": rule.why},
+        "help": {"text": rule.fix, "markdown": to_markdown(rule)},
         "defaultConfiguration": {"level": rule.severity},
     }
 

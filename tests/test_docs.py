@@ -9,7 +9,7 @@ import pytest
 
 from conftest import ROOT
 from kprlang import compile_text
-from kprlang.diagnostics import RULES
+from kprlang.rules import RULES
 from kprlang.registry import ENVIRONMENTS
 
 DOCS = ROOT / "docs"

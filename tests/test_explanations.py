@@ -8,15 +8,14 @@ import pytest
 from conftest import ROOT
 from kprlang import compile_text
 from kprlang.cli import main
-from kprlang.diagnostics import RULES
-from kprlang.explanations import EXPLANATIONS
+from kprlang.rules import RULES
 
 GOLDEN = ROOT / "tests" / "golden"
-WITH_EXAMPLE = sorted(c for c, e in EXPLANATIONS.items() if e.example is not None)
+WITH_EXAMPLE = sorted(c for c, rule in RULES.items() if rule.example is not None)
 
 
 def test_every_code_is_explained():
-    assert set(EXPLANATIONS) == set(RULES)
+    assert all(rule.why and rule.fix for rule in RULES.values())
     # no short file shows these: an unreadable file, and files past the size limits (their golden cases
     # make them: tests/golden/E002.kpr, E005.kpr, E006.kpr)
     # nor these: a finished run reports them (their golden cases pair a file with a run's results.json)
@@ -26,7 +25,7 @@ def test_every_code_is_explained():
 
 @pytest.mark.parametrize("code", WITH_EXAMPLE)
 def test_the_example_reports_its_code_and_the_fix_checks_clean(code: str, tmp_path, monkeypatch):
-    e = EXPLANATIONS[code]
+    e = RULES[code]
     monkeypatch.chdir(tmp_path)  # checkpoint paths are relative to the file: only `files` exist here
     for name in e.files:
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
@@ -41,13 +40,13 @@ def test_the_example_reports_its_code_and_the_fix_checks_clean(code: str, tmp_pa
 def test_explain_prints_the_rule_its_reasons_example_and_fix(code: str, capsys):
     assert main(["explain", code]) == 0
     out = capsys.readouterr().out
-    rule, e = RULES[code], EXPLANATIONS[code]
+    rule = RULES[code]
     assert out.startswith(f"# {code} {rule.name} ({rule.severity})\n")
     assert "## Why it matters" in out and "## Fix" in out
-    for text in (e.example, e.fixed):
+    for text in (rule.example, rule.fixed):
         if text is not None:
             assert f"```kpr\n{text}```" in out  # the tested files, verbatim
-    assert ("## Example" in out) == (e.example is not None)
+    assert ("## Example" in out) == (rule.example is not None)
 
 
 def test_explain_takes_any_case_and_rule_names_and_json(capsys):
@@ -59,7 +58,7 @@ def test_explain_takes_any_case_and_rule_names_and_json(capsys):
     data = json.loads(capsys.readouterr().out)
     assert data["code"] == "E109" and data["name"] == "missing-checkpoint" and data["severity"] == "error"
     assert set(data) == {"code", "name", "severity", "summary", "why", "fix", "example", "fixed", "files"}
-    assert data["example"] == EXPLANATIONS["E109"].example
+    assert data["example"] == RULES["E109"].example
 
 
 @pytest.mark.parametrize(("query", "suggested"), [

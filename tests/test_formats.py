@@ -18,8 +18,8 @@ import pytest
 from conftest import ROOT
 from kprlang.ast import Span
 from kprlang.cli import main
-from kprlang.diagnostics import RULES, Diagnostic, render_github
-from kprlang.explanations import EXPLANATIONS
+from kprlang.diagnostics import Diagnostic, render_github
+from kprlang.rules import RULES
 
 GOLDEN = ROOT / "tests" / "golden"
 OASIS_ID = "https://docs.oasis-open.org/sarif/sarif/v2.1.0/errata01/os/schemas/sarif-schema-2.1.0.json"
@@ -96,11 +96,11 @@ def test_sarif_rules_carry_the_explanations_and_outside_files_get_absolute_uris(
     for rule in run["tool"]["driver"]["rules"]:
         code = rule["id"]
         assert rule["name"] == RULES[code].name and rule["shortDescription"]["text"] == RULES[code].summary
-        assert rule["fullDescription"]["text"] == EXPLANATIONS[code].why
-        assert rule["help"]["text"] == EXPLANATIONS[code].fix
+        assert rule["fullDescription"]["text"] == RULES[code].why
+        assert rule["help"]["text"] == RULES[code].fix
         assert rule["defaultConfiguration"]["level"] == RULES[code].severity
-        if EXPLANATIONS[code].example:
-            assert EXPLANATIONS[code].example in rule["help"]["markdown"]
+        if RULES[code].example:
+            assert RULES[code].example in rule["help"]["markdown"]
 
 
 def test_sarif_of_clean_files_has_no_result(sarif_schema, capsys):

@@ -12,7 +12,7 @@ import pytest
 
 from conftest import ROOT
 from kprlang.cli import main
-from kprlang.diagnostics import RULES
+from kprlang.rules import RULES
 
 GOLDEN = ROOT / "tests" / "golden"
 CASES = sorted(GOLDEN.glob("*.kpr"))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from kprlang import ast, lints
 from kprlang.ast import Span
-from kprlang.diagnostics import RULES
+from kprlang.rules import RULES
 from kprlang.parser import parse_text
 
 

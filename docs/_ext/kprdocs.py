@@ -1,5 +1,4 @@
-"""Pages generated from the code at build time: one page per diagnostic code (`kprlang.diagnostics.RULES`
-with `kprlang.explanations.EXPLANATIONS`: its example compiled here, with the output `kprc check` gives,
+"""Pages generated from the code at build time: one page per diagnostic code (`kprlang.rules.RULES`: its example compiled here, with the output `kprc check` gives,
 and its fixed file, which must check clean) and one page of the built-in environments' vocabularies
 (`kprlang.vocab`). A code whose example does not report it, or whose fixed file does not check clean,
 fails the build."""
@@ -15,8 +14,8 @@ from sphinx.errors import ExtensionError
 
 from kprlang import registry
 from kprlang.compiler import compile_text
-from kprlang.diagnostics import RULES, render_text
-from kprlang.explanations import EXPLANATIONS
+from kprlang.diagnostics import render_text
+from kprlang.rules import RULES
 from kprlang.vocab import EnvVocab
 
 
@@ -49,17 +48,17 @@ def _language(text: str) -> str:
 
 
 def diagnostic_page(code: str) -> str:
-    rule, why = RULES[code], EXPLANATIONS[code]
-    lines = [f"# {code} {rule.name}", "", f"**{rule.severity}**: {rule.summary}.", "", "## Why", "", why.why, "",
-             "## How to fix it", "", why.fix, ""]
-    if why.example is not None:
-        output, found = _compiled(why.example, why.files)
+    rule = RULES[code]
+    lines = [f"# {code} {rule.name}", "", f"**{rule.severity}**: {rule.summary}.", "", "## Why", "", rule.why, "",
+             "## How to fix it", "", rule.fix, ""]
+    if rule.example is not None:
+        output, found = _compiled(rule.example, rule.files)
         if code not in found:
             raise ExtensionError(f"the example of {code} reports {found}, not {code}")
-        if _compiled(why.fixed, why.files)[1]:
-            raise ExtensionError(f"the fixed file of {code} does not check clean: {_compiled(why.fixed, why.files)[0]}")
-        lines += ["## Example", "", f"```{_language(why.example)}", why.example.rstrip("\n"), "```", "", "`kprc check example.kpr`:", "",
-                  "```text", output, "```", "", "Fixed:", "", "```kpr", why.fixed.rstrip("\n"), "```", ""]
+        if _compiled(rule.fixed, rule.files)[1]:
+            raise ExtensionError(f"the fixed file of {code} does not check clean: {_compiled(rule.fixed, rule.files)[0]}")
+        lines += ["## Example", "", f"```{_language(rule.example)}", rule.example.rstrip("\n"), "```", "", "`kprc check example.kpr`:", "",
+                  "```text", output, "```", "", "Fixed:", "", "```kpr", rule.fixed.rstrip("\n"), "```", ""]
     lines += [f"Suppress it on one line with `# noqa: {code}`, in a whole file with `# kprc: allow {code}`, "
               f"or everywhere with `kprc check --ignore {code}`; `kprc explain {code}` prints this page.", ""]
     return "\n".join(lines)
