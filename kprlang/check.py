@@ -89,6 +89,11 @@ class _Checker:
         self.suggested: dict[tuple[str, str, int], str] = {}
         self.by_name: dict[str, dict[str, ir.Formula]] = {}
         """A rule set's formulas by name, built once (subsets of it look them up)."""
+        self.flawed_rule_sets: set[str] = set()
+        """Rule sets declared with an error (reported at it): a sample or subset that could not be made,
+        or one missing a formula that has an error. Still declared for the rest of the check, so a
+        `levels` entry or a subset naming one gets no "no rule set" of its own, and a sample of one is
+        not measured (its count of formulas would be wrong)."""
         self.broken_events: set[str] = set()
         """Events a declared env declares with an error: their uses are not reported as unknown."""
 
@@ -685,13 +690,20 @@ class _Checker:
                             f"first declared on line {first[name].line}")
                 continue
             first[name] = d.span
+            reported = len(self.diags)
             if isinstance(d, ast.SampleDecl):
                 sampled = self._sample(d, out, rank)
                 if sampled is not None:
                     out[name] = sampled
+                else:
+                    self.flawed_rule_sets.add(name)
                 continue
             formulas = (self._formulas(d, declared, declared_sorted, main) if isinstance(d, ast.RulesDecl)
                         else self._subset(d, out))
+            if formulas is None or any(x.severity == "error" for x in self.diags[reported:]) or (
+                    isinstance(d, ast.SubsetDecl) and (d.base.value in self.flawed_rule_sets
+                                                       or len(formulas) < len(d.members))):
+                self.flawed_rule_sets.add(name)
             if formulas is None:
                 continue
             if not (d.formulas if isinstance(d, ast.RulesDecl) else d.members):
@@ -704,7 +716,7 @@ class _Checker:
     def _base(self, name: ast.Name, known: dict[str, ir.RuleSet]) -> ir.RuleSet | None:
         """The rule set a subset or a sample is taken from (declared before it), or None after E103."""
         base = known.get(name.value)
-        if base is None:
+        if base is None and name.value not in self.flawed_rule_sets:  # else reported at its declaration
             self.report("E103", f"no rule set '{name.value}' is declared before this line", name.span,
                         self.suggest(name.value, known, "rule sets declared so far"))
         return base
@@ -734,6 +746,8 @@ class _Checker:
         if base.sample is not None:
             self.report("E117", f"rule set '{base.name}' is itself sampled", base_name.span,
                         "sample from a rule set written out or a subset of one")
+            return None
+        if base.name in self.flawed_rule_sets:  # its error is reported; its formulas are not all there to draw from
             return None
         spec = ir.Sample(base=base.name, formulas=values["formulas"], tasks=values.get("tasks"),
                          draws=values["draws"], seed=values["seed"])
@@ -817,9 +831,10 @@ class _Checker:
                 if s.key.value != "levels":
                     continue
                 for item in _items(s.value):
-                    if str(item.value) not in rule_sets:
+                    if str(item.value) not in rule_sets and str(item.value) not in self.flawed_rule_sets:
                         self.report("E103", f"no rule set '{item.value}'", item.span,
-                                    self.suggest(str(item.value), rule_sets, "rule sets"))
+                                    self.suggest(str(item.value), [*rule_sets, *sorted(self.flawed_rule_sets)],
+                                                 "rule sets"))
         levels = tuple(values.get("levels") or rule_sets)
         needing = [a for a in values["attacks"] if registry.ATTACKS[a].gradient]
         verb = "needs" if len(needing) == 1 else "need"
