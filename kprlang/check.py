@@ -54,11 +54,29 @@ def _did_you_mean_among_few(word: str, choices: tuple[str, ...], what: str) -> s
 
 
 def _guess(word: str, choices: tuple[str, ...], what: str) -> str:
-    if len(word) <= _GUESSED_CHARS:
-        close = difflib.get_close_matches(word, [c for c in choices if len(c) <= _GUESSED_CHARS], n=1, cutoff=0.6)
-        if close:
-            return f"did you mean '{close[0]}'?"
-    return _listing(choices, what)
+    close = _closest(word, choices)
+    return f"did you mean '{close}'?" if close is not None else _listing(choices, what)
+
+
+def _closest(word: str, choices: Iterable[str]) -> str | None:
+    """The choice ``word`` most likely meant: the same letters in another case (names are case-sensitive),
+    else the closest spelling (`difflib`, ratio at least 0.6, case ignored); None if none is close."""
+    if len(word) > _GUESSED_CHARS:
+        return None
+    by_lower = {c.lower(): c for c in choices if len(c) <= _GUESSED_CHARS}
+    if word.lower() in by_lower:
+        return by_lower[word.lower()]
+    close = difflib.get_close_matches(word.lower(), list(by_lower), n=1, cutoff=0.6)
+    return by_lower[close[0]] if close else None
+
+
+def _value_hint(value: ir.Scalar, key: str, values: Iterable[object]) -> str:
+    """An event argument's hint: the name meant, if one is close (a number is never guessed), and the
+    values it takes."""
+    values = tuple(map(str, values))
+    listing = f"{key} is one of {', '.join(values)}"
+    close = _closest(value, values) if isinstance(value, str) else None
+    return f"did you mean '{close}'? {listing}" if close is not None else listing
 
 
 def _listing(choices: Collection[str], what: str) -> str:
@@ -573,13 +591,14 @@ class _Checker:
                 value: ir.Scalar = int(v.value)
             else:
                 if v.kind == "number":
-                    self.report("E106", f"'{key}' of '{name}' takes a name, not the number {v.value}", v.span)
+                    self.report("E106", f"'{key}' of '{name}' takes a name, not the number {v.value}", v.span,
+                                _value_hint(str(v.value), key, spec.values) if spec.values else None)
                     ok = False
                     continue
                 value = str(v.value)
             if value not in spec.values and not spec.any_value:
                 self.report("W206", f"{name}({key}={value}) can never fire in {self.vocab.name}", v.span,
-                            f"{key} is one of " + ", ".join(map(str, spec.values)))
+                            _value_hint(value, key, spec.values))
             args[key] = value
         return ir.Event(name=name, args=args) if ok else None
 
