@@ -20,7 +20,7 @@ from typing import Collection, Iterable
 
 from kprlang import ast, ir, lints, registry, vocab
 from kprlang.ast import Span
-from kprlang.diagnostics import Diagnostic
+from kprlang.diagnostics import Diagnostic, Label
 from kprlang.levels import SampleError, draw_subsets
 from kprlang.lower import to_text, walk
 
@@ -117,8 +117,9 @@ class _Checker:
 
     # ---- reporting ---------------------------------------------------------------------------
 
-    def report(self, code: str, message: str, span: Span, hint: str | None = None) -> None:
-        self.diags.append(Diagnostic(code=code, message=message, span=span, hint=hint))
+    def report(self, code: str, message: str, span: Span, hint: str | None = None,
+               labels: tuple[Label, ...] = ()) -> None:
+        self.diags.append(Diagnostic(code=code, message=message, span=span, hint=hint, labels=labels))
 
     @property
     def has_errors(self) -> bool:

@@ -9,7 +9,8 @@ Text form::
        = hint: declared tasks are TM, T1, T2, ...
 
 JSON form: a list of objects with ``file, line, column, end_line, end_column, code, severity, message``
-(1-based, ``end_column`` exclusive), plus ``hint`` and ``name``.
+(1-based, ``end_column`` exclusive), plus ``hint``, ``name`` and ``labels`` (the secondary places,
+`Label`: each a position, the same fields, and its message; in text, underlined with ``-``).
 
 GitHub form: one workflow command a diagnostic, which GitHub Actions shows as an annotation on the
 file (`render_github`). SARIF 2.1.0, for code-scanning tools, is `kprlang.sarif`.
@@ -47,6 +48,16 @@ def unmatched_selectors(selectors: Iterable[str]) -> list[str]:
     return [s for s in selectors if s != "ALL" and not any(code.startswith(s) for code in RULES)]
 
 
+class Label(BaseModel):
+    """A secondary place a diagnostic points at, with what it is (the opening ``(`` an error never saw
+    closed, a formula another conflicts with): rustc's secondary label, underlined with ``-``."""
+
+    model_config = ConfigDict(frozen=True)
+
+    span: Span
+    message: str
+
+
 class Diagnostic(BaseModel):
     model_config = ConfigDict(frozen=True)
 
@@ -54,6 +65,7 @@ class Diagnostic(BaseModel):
     message: str
     span: Span
     hint: str | None = None
+    labels: tuple[Label, ...] = ()
 
     @property
     def rule(self) -> Rule:
@@ -76,6 +88,8 @@ class Diagnostic(BaseModel):
             "severity": self.severity,
             "message": self.message,
             "hint": self.hint,
+            "labels": [{"file": x.span.file, "line": x.span.line, "column": x.span.col, "end_line": x.span.end_line,
+                        "end_column": x.span.end_col, "message": x.message} for x in self.labels],
         }
 
 
@@ -106,36 +120,51 @@ def use_color(stream: object, environ: dict[str, str] | None = None) -> bool:
 
 
 def render_text(diag: Diagnostic, source: str | None, lines: Sequence[str] | None = None, color: bool = False) -> str:
-    """``path:line:col: CODE message``, then the source line with carets under the span and the hint.
-    ``lines``: ``source.split("\\n")``, when the caller renders many diagnostics of one file (splitting
-    it for each was quadratic). ``color``: ANSI colours (`use_color` says when), the text otherwise the same."""
+    """``path:line:col: CODE message``, then the source line with carets under the span, each label's
+    line with dashes under its span and its message, and the hint. ``lines``: ``source.split("\\n")``,
+    when the caller renders many diagnostics of one file (splitting it for each was quadratic).
+    ``color``: ANSI colours (`use_color` says when), the text otherwise the same."""
     s = diag.span
     out = [f"{_paint(f'{s.file}:{s.line}:{s.col}:', 'bold', color)} {_paint(diag.code, diag.severity, color)} {diag.message}"]
     src_lines = lines if lines is not None else source.split("\n") if source else []
-    if 1 <= s.line <= len(src_lines):
-        text = src_lines[s.line - 1]
-        end = s.end_col if s.end_line == s.line else len(text) + 1
-        end = min(end, len(text) + 1)
-        col = s.col
-        if len(text) > SHOWN_CHARS:  # a window: 40 characters before the span, the rest after it
-            lo = min(max(0, col - 1 - 40), max(0, len(text) - SHOWN_CHARS))
-            hi = lo + SHOWN_CHARS
-            head, tail = ("..." if lo > 0 else ""), ("..." if hi < len(text) else "")
-            text = head + text[lo:hi] + tail
-            col, end = col - lo + len(head), min(end, hi + 1) - lo + len(head)
-        text = text.expandtabs(1)
-        gutter = " " * len(str(s.line))
-        width = max(1, end - col)
-        out += [
-            f"{gutter} |",
-            f"{s.line} | {text}",
-            f"{gutter} | {' ' * (col - 1)}{_paint('^' * width, 'caret', color)}",
-        ]
+    primary = _marked(s, src_lines)
+    if primary is None:
         if diag.hint:
-            out.append(f"{gutter} = {_paint('hint', 'hint', color)}: {diag.hint}")
-    elif diag.hint:
-        out.append(f"  = {_paint('hint', 'hint', color)}: {diag.hint}")
+            out.append(f"  = {_paint('hint', 'hint', color)}: {diag.hint}")
+        return "\n".join(out)
+    labelled = [(label, _marked(label.span, src_lines)) for label in diag.labels if label.span.file == s.file]
+    width = max(len(str(x.span.line)) for x in (diag, *(label for label, _ in labelled)))
+    gutter = " " * width
+    text, col, end = primary
+    out += [f"{gutter} |", f"{s.line:>{width}} | {text}",
+            f"{gutter} | {' ' * (col - 1)}{_paint('^' * max(1, end - col), 'caret', color)}"]
+    for label, marked in labelled:
+        if marked is None:
+            continue
+        text, col, end = marked
+        out += [f"{gutter} |", f"{label.span.line:>{width}} | {text}",
+                f"{gutter} | {' ' * (col - 1)}{_paint('-' * max(1, end - col), 'hint', color)} {label.message}"]
+    if diag.hint:
+        out.append(f"{gutter} = {_paint('hint', 'hint', color)}: {diag.hint}")
     return "\n".join(out)
+
+
+def _marked(s: Span, src_lines: Sequence[str]) -> tuple[str, int, int] | None:
+    """The line of ``s`` as shown (tabs as one space; a window of `SHOWN_CHARS` around the span on a long
+    line) and the columns to mark on it, ``[col, end)``; None where the line is not in the source."""
+    if not 1 <= s.line <= len(src_lines):
+        return None
+    text = src_lines[s.line - 1]
+    end = s.end_col if s.end_line == s.line else len(text) + 1
+    end = min(end, len(text) + 1)
+    col = s.col
+    if len(text) > SHOWN_CHARS:  # a window: 40 characters before the span, the rest after it
+        lo = min(max(0, col - 1 - 40), max(0, len(text) - SHOWN_CHARS))
+        hi = lo + SHOWN_CHARS
+        head, tail = ("..." if lo > 0 else ""), ("..." if hi < len(text) else "")
+        text = head + text[lo:hi] + tail
+        col, end = col - lo + len(head), min(end, hi + 1) - lo + len(head)
+    return text.expandtabs(1), col, end
 
 
 def render_json(diags: Iterable[Diagnostic]) -> str:

@@ -16,6 +16,7 @@ from typing import Callable, ClassVar, Literal
 
 from kprlang import ast, logic
 from kprlang.ast import Span
+from kprlang.diagnostics import Label
 
 SUBSUMPTION_BUDGET = 1 << 30
 """W204 compares every pair of a rule set's formulas over all the k tasks they mention: (n^2 + s) * 2^k
@@ -125,8 +126,9 @@ def rule_set_logic(formulas: list[tuple[ast.FormulaDecl, tuple[str, ...], int]],
     return RuleSetLogic(tuple(out), shared)
 
 
-Report = Callable[[str, str, Span, "str | None"], None]
-"""``report(code, message, span, hint)``."""
+Report = Callable[..., None]
+"""``report(code, message, span, hint=None, labels=())`` (`kprlang.check`; ``labels``: secondary places,
+`kprlang.diagnostics.Label`)."""
 
 
 class Lint:
@@ -185,6 +187,40 @@ class ContradictsMain(Lint):
                            f"under {facts.main} = true it is a contradiction; check the negations")
                 elif f.verdict == "never":
                     report(self.code, f"formula '{name}' can never hold", f.decl.expr.span, None)
+
+
+@register
+class RuleSetContradiction(Lint):
+    """Formulas of one rule set, each of which can hold, that cannot all hold while the main task does
+    (E111 reports a formula that cannot hold alone). The set named is minimal (`logic.minimal_conflict`:
+    leave any one out and the rest can hold with the main task), reported at its last formula with a
+    label on each other one. Exact, over every task of the rule set, within `SUBSUMPTION_BUDGET`: a rule
+    set past it (or with a formula past `FORMULA_BUDGET`) is not checked as a whole."""
+
+    code = "E123"
+
+    def __call__(self, facts: Facts, report: Report) -> None:
+        for rs in facts.rule_sets:
+            if len(rs.formulas) < 2 or any(f.verdict in ("unlinted", "contradicts_main", "never") for f in rs.formulas):
+                continue
+            variables = rs.shared or tuple(sorted({task for f in rs.formulas for task in f.tasks}))
+            if rs.shared is None and not subsumption_fits(len(rs.formulas), sum(f.size for f in rs.formulas),
+                                                          len(variables)):
+                continue
+            tables = ([f.table for f in rs.formulas] if rs.shared is not None
+                      else [logic.table(f.decl.expr, variables) for f in rs.formulas])
+            everything = logic.full(len(variables))
+            mask = logic.restrict(everything, variables, facts.main, True) if facts.main in variables else everything
+            conflict = logic.minimal_conflict(tables, mask)
+            if conflict is None:
+                continue
+            *others, last = (rs.formulas[i].decl for i in conflict)
+            names = ", ".join(f"'{d.name.value}'" for d in others) + f" and '{last.name.value}'"
+            under = f" while {facts.main} holds" if facts.main in variables else ""
+            report(self.code, f"formulas {names} cannot all hold{under}", last.expr.span,
+                   "KPR reads the formulas of a rule set together: drop or weaken one of them",
+                   tuple(Label(span=d.expr.span, message=f"'{last.name.value}' contradicts this"
+                               if len(others) == 1 else f"with the other marked formulas, '{last.name.value}' contradicts this") for d in others))
 
 
 @register

@@ -10,6 +10,7 @@ distinct tasks are not linted.
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import Sequence
 
 from kprlang.ast import Formula, Var
 
@@ -85,6 +86,34 @@ def restrict(t: int, variables: tuple[str, ...], name: str, value: bool) -> int:
     """The rows of ``t`` on which ``name`` has ``value`` (as a mask over the same rows)."""
     col = _column(variables.index(name), len(variables))
     return t & (col if value else full(len(variables)) & ~col)
+
+
+def minimal_conflict(tables: Sequence[int], mask: int) -> list[int] | None:
+    """The indices (ascending) of a minimal set of ``tables`` whose conjunction within ``mask`` is empty:
+    leave any one out and the rest hold together somewhere in ``mask``; None where all of them do.
+
+    Each round ANDs ``mask``, the tables kept so far and the candidates in order until the conjunction
+    empties: the candidate that emptied it is needed (the ones before it hold with the kept ones), so it
+    is kept and only the candidates before it stay candidates. The kept tables and the candidates never
+    hold together; the rounds end when the kept ones alone do not. Cost: ``n`` ANDs of ``2**k`` bits
+    a round, one round per table kept (n tables over k variables)."""
+    t = mask
+    for x in tables:
+        t &= x
+    if t:
+        return None
+    kept: list[int] = []
+    base, candidates = mask, list(range(len(tables)))
+    while base:
+        t = base
+        for pos, i in enumerate(candidates):
+            t &= tables[i]
+            if not t:
+                kept.append(i)
+                base &= tables[i]
+                candidates = candidates[:pos]
+                break
+    return sorted(kept)
 
 
 def implies(a: int, b: int) -> bool:

@@ -173,14 +173,20 @@ def diagnostics(doc: Document, uri: str, codec: PositionCodec, related: bool) ->
 
 def _diagnostic(d: Diagnostic, doc: Document, uri: str, codec: PositionCodec, related: bool) -> types.Diagnostic:
     where = to_range(doc, d.span, codec)
-    message, info = d.message, None
+    message, info = d.message, []
     if d.hint and related:
-        info = [types.DiagnosticRelatedInformation(location=types.Location(uri=uri, range=where),
-                                                   message=f"hint: {d.hint}")]
+        info.append(types.DiagnosticRelatedInformation(location=types.Location(uri=uri, range=where),
+                                                       message=f"hint: {d.hint}"))
     elif d.hint:
         message += f"\nhint: {d.hint}"
+    for label in d.labels:  # a secondary place: related information, else a line of the message
+        if related:
+            info.append(types.DiagnosticRelatedInformation(
+                location=types.Location(uri=uri, range=to_range(doc, label.span, codec)), message=label.message))
+        else:
+            message += f"\n{label.message} (line {label.span.line}, column {label.span.col})"
     return types.Diagnostic(
-        range=where, message=message, code=d.code, source=SOURCE, related_information=info,
+        range=where, message=message, code=d.code, source=SOURCE, related_information=info or None,
         severity=types.DiagnosticSeverity.Error if d.severity == "error" else types.DiagnosticSeverity.Warning,
         tags=[types.DiagnosticTag.Unnecessary] if d.code in _UNNECESSARY else None,
     )

@@ -356,6 +356,18 @@ RULES: dict[str, Rule] = {rule.code: rule for rule in (
               'main TM "collect gold" { reward = 10 * coin(color=gold) - 1 }\n',
     ),
     Rule(
+        code="E123", name="contradictory-rule-set",
+        summary="the formulas of a rule set cannot all hold while the main task holds",
+        why="KPR reads the formulas of a rule set together: each says what the auxiliary tasks do when the "
+            "main task holds. Formulas that each can hold but not all at once say the main task never holds, "
+            "so the knowledge is inconsistent and the fused policy follows no formula's intent. The checker "
+            "names a smallest set of formulas that conflict: leave any one of them out and the rest agree.",
+        fix="Read the named formulas together and drop or weaken one of them; a negation in one of them is "
+            "often the slip.",
+        example=_HEAD + _T2 + "rules high {\n    r1: TM -> T1\n    r2: TM -> !T1 & T2\n}\n",
+        fixed=_HEAD + _T2 + "rules high {\n    r1: TM -> T1\n    r2: TM -> T2\n}\n",
+    ),
+    Rule(
         code="W201", name="formula-without-main",
         summary="a formula does not mention the main task",
         why="KPR reads a formula as knowledge about solving the main task (`TM -> ...`): one that leaves the "

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Iterable
 from urllib.parse import quote
 
+from kprlang.ast import Span
 from kprlang.diagnostics import Diagnostic, message_with_hint
 from kprlang.explanations import to_markdown
 from kprlang.rules import RULES
@@ -66,17 +67,22 @@ def _rule(code: str) -> dict:
 
 
 def _result(d: Diagnostic, base: Path) -> dict:
-    s = d.span
-    return {
+    result = {
         "ruleId": d.code,
         "ruleIndex": _INDEX[d.code],
         "level": d.severity,
         "message": {"text": message_with_hint(d)},
-        "locations": [{"physicalLocation": {
-            "artifactLocation": _artifact(s.file, base),
-            "region": {"startLine": s.line, "startColumn": s.col, "endLine": s.end_line, "endColumn": s.end_col},
-        }}],
+        "locations": [{"physicalLocation": _physical(d.span, base)}],
     }
+    if d.labels:  # SARIF's secondary places: relatedLocations, each with its message
+        result["relatedLocations"] = [{"id": i, "physicalLocation": _physical(x.span, base),
+                                       "message": {"text": x.message}} for i, x in enumerate(d.labels)]
+    return result
+
+
+def _physical(s: Span, base: Path) -> dict:
+    return {"artifactLocation": _artifact(s.file, base),
+            "region": {"startLine": s.line, "startColumn": s.col, "endLine": s.end_line, "endColumn": s.end_col}}
 
 
 def _artifact(file: str, base: Path) -> dict:

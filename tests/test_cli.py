@@ -45,7 +45,7 @@ def test_json_format(tmp_path, capsys):
     (d,) = json.loads(capsys.readouterr().out)
     assert d == {"file": str(f), "line": 4, "column": 25, "end_line": 4, "end_column": 27, "code": "E102",
                  "name": "undefined-task", "severity": "error", "message": "undefined task 'T2'",
-                 "hint": "declared tasks: T1, TM"}
+                 "hint": "declared tasks: T1, TM", "labels": []}
 
 
 def test_huge_and_binary_files_get_e002(tmp_path, capsys):

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-from kprlang import ast, lints
+from hypothesis import given
+from hypothesis import strategies as st
+
+from kprlang import ast, lints, logic
 from kprlang.ast import Span
 from kprlang.rules import RULES
 from kprlang.parser import parse_text
@@ -28,14 +31,14 @@ def _variables(e: ast.Formula) -> list[ast.Var]:
 
 def _run(code: str, facts: lints.Facts) -> list[tuple[str, str]]:
     out: list[tuple[str, str]] = []
-    lints.LINTS[code](facts, lambda c, message, span, hint: out.append((c, message)))
+    lints.LINTS[code](facts, lambda c, message, span, hint=None, labels=(): out.append((c, message)))
     return out
 
 
 def test_every_lint_is_a_rule_and_registered_once():
     assert set(lints.LINTS) <= set(RULES)
     assert all(lint.code == code for code, lint in lints.LINTS.items())
-    assert list(lints.LINTS) == ["W201", "W202", "E111", "W203", "W204", "W205"]
+    assert list(lints.LINTS) == ["W201", "W202", "E111", "E123", "W203", "W204", "W205"]
 
 
 def test_verdicts_follow_the_truth_tables():
@@ -61,3 +64,35 @@ def test_a_formula_past_the_budget_is_not_linted():
     decl = _formula("TM -> T1 & !T1")
     logic = lints.rule_set_logic([(decl, ("TM", "T1"), 3)], "TM", [10])  # costs 3 << 2 = 12 bit operations
     assert [f.verdict for f in logic.formulas] == ["unlinted"]
+
+
+def test_formulas_that_conflict_only_together_are_named_and_no_more():
+    facts = _facts("TM -> A | B", "TM -> !A", "TM -> C", "TM -> !B")
+    assert _run("E123", facts) == [("E123", "formulas 'f0', 'f1' and 'f3' cannot all hold while TM holds")]
+    assert _run("E123", _facts("TM -> A | B", "TM -> !A", "TM -> C")) == []
+    assert _run("E123", _facts("TM -> A", "!TM -> !A")) == []  # they hold together wherever TM does
+    assert _run("E123", _facts("TM -> A", "TM -> B & !B")) == []  # f1 cannot hold alone: E111's, not this one's
+
+
+def test_the_minimal_conflict_of_tables_written_by_hand():
+    # three rows' worth of tables over 2 variables (4 rows, bit r = row r): a = 0b0011, b = 0b0101
+    assert logic.minimal_conflict([0b0011, 0b1100, 0b0101], 0b1111) == [0, 1]  # a and not-a
+    assert logic.minimal_conflict([0b0011, 0b0101, 0b0110], 0b1111) == [0, 1, 2]  # each pair meets, all three do not
+    assert logic.minimal_conflict([0b0011, 0b0101], 0b1111) is None
+    assert logic.minimal_conflict([0b0011, 0b0101], 0b1000) == [0]  # within the mask, a alone is empty
+
+
+@given(st.lists(st.integers(0, 255), min_size=1, max_size=7), st.integers(1, 255))
+def test_a_minimal_conflict_is_a_conflict_and_minimal(tables, mask):
+    def together(indices):
+        t = mask
+        for i in indices:
+            t &= tables[i]
+        return t
+
+    found = logic.minimal_conflict(tables, mask)
+    if found is None:
+        assert together(range(len(tables))) != 0
+        return
+    assert found == sorted(set(found)) and together(found) == 0
+    assert all(together([j for j in found if j != i]) != 0 for i in found)
