@@ -189,7 +189,7 @@ def _value(v) -> str:
         return "null"
     if type(v) is int:
         return int.__repr__(v)
-    return json.dumps(v)
+    return json.dumps(v, indent=2).replace("\n", "\n    ")  # a list (the labels), at the item's depth
 
 
 def render_github(diags: Iterable[Diagnostic]) -> str:

@@ -12,6 +12,7 @@ a code means to a user (its summary, its explanation) is its `kprlang.rules.Rule
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Callable, ClassVar, Literal
 
 from kprlang import ast, logic
@@ -65,6 +66,37 @@ class RuleSetLogic:
     @property
     def contingent(self) -> list[FormulaLogic]:
         return [f for f in self.formulas if f.verdict == "contingent"]
+
+    @cached_property
+    def whole(self) -> Whole | None:
+        """The rule set read as a whole (E123, W210, W211): every formula's table over all its tasks, when
+        each formula was linted and they fit `SUBSUMPTION_BUDGET`; else None."""
+        if not self.formulas or any(f.verdict == "unlinted" for f in self.formulas):
+            return None
+        variables = self.shared or tuple(sorted({task for f in self.formulas for task in f.tasks}))
+        if self.shared is None and not subsumption_fits(len(self.formulas), sum(f.size for f in self.formulas),
+                                                        len(variables)):
+            return None
+        tables = tuple(f.table if self.shared is not None else logic.table(f.decl.expr, variables)
+                       for f in self.formulas)
+        return Whole(variables, tables)
+
+
+@dataclass(frozen=True)
+class Whole:
+    """A rule set's formulas over all its tasks (`RuleSetLogic.whole`)."""
+
+    variables: tuple[str, ...]
+    tables: tuple[int, ...]
+    """Each formula's truth table over `variables`, in the rule set's order."""
+
+    @property
+    def conjunction(self) -> int:
+        """Where every formula holds."""
+        t = logic.full(len(self.variables))
+        for x in self.tables:
+            t &= x
+        return t
 
 
 @dataclass(frozen=True)
@@ -201,17 +233,14 @@ class RuleSetContradiction(Lint):
 
     def __call__(self, facts: Facts, report: Report) -> None:
         for rs in facts.rule_sets:
-            if len(rs.formulas) < 2 or any(f.verdict in ("unlinted", "contradicts_main", "never") for f in rs.formulas):
+            whole = rs.whole
+            if (whole is None or len(rs.formulas) < 2
+                    or any(f.verdict in ("contradicts_main", "never") for f in rs.formulas)):
                 continue
-            variables = rs.shared or tuple(sorted({task for f in rs.formulas for task in f.tasks}))
-            if rs.shared is None and not subsumption_fits(len(rs.formulas), sum(f.size for f in rs.formulas),
-                                                          len(variables)):
-                continue
-            tables = ([f.table for f in rs.formulas] if rs.shared is not None
-                      else [logic.table(f.decl.expr, variables) for f in rs.formulas])
+            variables = whole.variables
             everything = logic.full(len(variables))
             mask = logic.restrict(everything, variables, facts.main, True) if facts.main in variables else everything
-            conflict = logic.minimal_conflict(tables, mask)
+            conflict = logic.minimal_conflict(whole.tables, mask)
             if conflict is None:
                 continue
             *others, last = (rs.formulas[i].decl for i in conflict)
@@ -221,6 +250,67 @@ class RuleSetContradiction(Lint):
                    "KPR reads the formulas of a rule set together: drop or weaken one of them",
                    tuple(Label(span=d.expr.span, message=f"'{last.name.value}' contradicts this"
                                if len(others) == 1 else f"with the other marked formulas, '{last.name.value}' contradicts this") for d in others))
+
+
+def _consistent_wholes(facts: Facts):
+    """Each rule set read as a whole (`RuleSetLogic.whole`) whose formulas hold together somewhere with
+    the main task and not everywhere (a contradiction is E111's or E123's, a rule set of tautologies
+    W202's), with the rows where they hold."""
+    for rs in facts.rule_sets:
+        whole = rs.whole
+        if whole is None:
+            continue
+        t = whole.conjunction
+        under_main = logic.restrict(t, whole.variables, facts.main, True) if facts.main in whole.variables else t
+        if under_main and t != logic.full(len(whole.variables)):
+            yield rs, whole, t
+
+
+def _mentioning(rs: RuleSetLogic, task: str) -> list[FormulaLogic]:
+    return [f for f in rs.formulas if task in f.tasks]
+
+
+@register
+class ForcedTask(Lint):
+    """An auxiliary task whose value the rule set's formulas fix wherever they hold, whatever the main
+    task does (``TM -> T1`` with ``!TM -> T1``): its policy's leaf is a constant in every graph. Exact,
+    as E123."""
+
+    code = "W210"
+
+    def __call__(self, facts: Facts, report: Report) -> None:
+        for rs, whole, t in _consistent_wholes(facts):
+            k = len(whole.variables)
+            for i, task in enumerate(whole.variables):
+                col = logic.column(i, k)
+                value = "true" if t & ~col == 0 else "false" if t & col == 0 else None
+                if value is None or task == facts.main:  # a rule set `{ r: TM }` says only that TM holds
+                    continue
+                first, *others = _mentioning(rs, task)
+                report(self.code, f"the formulas of this rule set make '{task}' {value} wherever they hold",
+                       first.decl.expr.span, f"a task with one value carries no knowledge: read the formulas that "
+                       f"mention {task} together", tuple(Label(span=f.decl.expr.span, message=f"also mentions {task}")
+                                                        for f in others))
+
+
+@register
+class IrrelevantTask(Lint):
+    """A task the rule set's formulas, read together, do not depend on (``TM -> T1 | T3`` with
+    ``TM -> T1 | !T3``: T3 cancels out), though some formula mentions it. Exact, as E123."""
+
+    code = "W211"
+
+    def __call__(self, facts: Facts, report: Report) -> None:
+        for rs, whole, t in _consistent_wholes(facts):
+            k = len(whole.variables)
+            for i, task in enumerate(whole.variables):
+                col = logic.column(i, k)
+                if t & col and t & ~col and (t & col) >> (1 << i) == t & ~col:
+                    first, *others = _mentioning(rs, task)
+                    report(self.code, f"'{task}' makes no difference to this rule set: its formulas hold, or "
+                           f"not, alike whatever {task} does", first.decl.expr.span,
+                           f"the formulas that mention {task} cancel out; drop it from them or say what was meant",
+                           tuple(Label(span=f.decl.expr.span, message=f"also mentions {task}") for f in others))
 
 
 @register

@@ -82,6 +82,11 @@ def _fold(op: str, i: int, acc: int | None, v: int, everything: int) -> int:
     return everything & ~(acc ^ v)  # iff
 
 
+def column(i: int, k: int) -> int:
+    """The rows on which variable ``i`` of ``k`` is true (``_column``, masked to the ``2**k`` rows)."""
+    return _column(i, k)
+
+
 def restrict(t: int, variables: tuple[str, ...], name: str, value: bool) -> int:
     """The rows of ``t`` on which ``name`` has ``value`` (as a mask over the same rows)."""
     col = _column(variables.index(name), len(variables))

@@ -453,6 +453,29 @@ RULES: dict[str, Rule] = {rule.code: rule for rule in (
     # cases pair a file with a run directory's results.json (tests/golden/W30x.kpr, W30x.run/).
     # Reported from a finished run (`kprlang.formulas`, ``kprc check --run DIR``), not from the text alone
     Rule(
+        code="W210", name="forced-task",
+        summary="the formulas of a rule set fix a task's value wherever they hold",
+        why="A formula's leaf carries the auxiliary task's policy into the fused decision. Where the rule set's "
+            "formulas, read together, leave a task only one value (say `TM -> T1` with `!TM -> T1`), the "
+            "knowledge does not relate that task to the main task at all: it says the task always holds, or "
+            "never, which is seldom what was meant.",
+        fix="Read the formulas that mention the task together (the labels point at them); usually one of "
+            "them has a negation too many or names the wrong task.",
+        example=_HEAD + "rules high {\n    r1: TM -> T1\n    r2: !TM -> T1\n}\n",
+        fixed=_HEAD + _R1,
+    ),
+    Rule(
+        code="W211", name="irrelevant-task",
+        summary="a task some formula mentions makes no difference to its rule set",
+        why="Read together, the formulas of a rule set may cancel a task out: `TM -> T1 | T2` with "
+            "`TM -> T1 | !T2` say `TM -> T1`, whatever T2 does. The task's policy then sits in the graphs "
+            "without the knowledge saying anything about it, and each formula alone looks fine.",
+        fix="Drop the task from the formulas that mention it (the labels point at them), or write what "
+            "was meant about it.",
+        example=_HEAD + _T2 + "rules high {\n    r1: TM -> T1 | T2\n    r2: TM -> T1 | !T2\n}\n",
+        fixed=_HEAD + _T2 + "rules high {\n    r1: TM -> T1 | T2\n    r2: TM -> !T2\n}\n",
+    ),
+    Rule(
         code="W301", name="formula-disagrees-with-main",
         summary="in a run, the formula's policy mostly disagrees with the main policy on held-out states",
         why="KPR fits each formula's graph policy to take the main policy's action (eq. 7). A formula whose "

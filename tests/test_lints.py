@@ -38,7 +38,7 @@ def _run(code: str, facts: lints.Facts) -> list[tuple[str, str]]:
 def test_every_lint_is_a_rule_and_registered_once():
     assert set(lints.LINTS) <= set(RULES)
     assert all(lint.code == code for code, lint in lints.LINTS.items())
-    assert list(lints.LINTS) == ["W201", "W202", "E111", "E123", "W203", "W204", "W205"]
+    assert list(lints.LINTS) == ["W201", "W202", "E111", "E123", "W210", "W211", "W203", "W204", "W205"]
 
 
 def test_verdicts_follow_the_truth_tables():
@@ -96,3 +96,13 @@ def test_a_minimal_conflict_is_a_conflict_and_minimal(tables, mask):
         return
     assert found == sorted(set(found)) and together(found) == 0
     assert all(together([j for j in found if j != i]) != 0 for i in found)
+
+
+def test_a_task_the_formulas_fix_or_cancel_out_together():
+    assert _run("W210", _facts("TM -> A", "!TM -> A")) == [
+        ("W210", "the formulas of this rule set make 'A' true wherever they hold")]
+    assert _run("W210", _facts("TM -> A", "TM -> B")) == []  # A and B hold under TM only: TM may be false
+    assert _run("W211", _facts("TM -> A | B", "TM -> A | !B")) == [
+        ("W211", "'B' makes no difference to this rule set: its formulas hold, or not, alike whatever B does")]
+    assert _run("W211", _facts("TM -> A | B", "TM -> !B")) == []
+    assert _run("W211", _facts("TM -> A", "TM -> !A")) == []  # a contradiction is E123's
