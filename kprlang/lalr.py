@@ -22,6 +22,7 @@ returns None, and lark's own parser runs, wherever those internals differ.
 from __future__ import annotations
 
 import re
+import sys
 
 from lark import Lark, Token, Transformer
 from lark.exceptions import UnexpectedCharacters, UnexpectedToken
@@ -204,11 +205,12 @@ def _may_hold_newline(regexp: str) -> bool:
     return "\n" in regexp or "\\n" in regexp or "\\s" in regexp or "[^" in regexp or ("(?s" in regexp and "." in regexp)
 
 
-def drive(t: Tables, text: str):
+def drive(t: Tables, text: str, stop_at: int = sys.maxsize):
     """Parse ``text`` as lark's LALR parser with its contextual lexer does, and raise the errors it
     raises. The loop is lark's `ParserState.feed_token` inlined, fed by the lexer of each state. A
     token that every rule drops (``=``, ``:``, ``,``, ``*``) is pushed as None, and made a Token only
-    for an error message."""
+    for an error message. ``stop_at``: the state stack as it is before the first token that starts at
+    or after this offset (or before the end), for `accepts`."""
     actions, lexers, shortcuts = t.actions, t.lexers, t.shortcuts
     ignore, newline, lexer_callbacks, dropped = t.ignore, t.newline, t.lexer_callbacks, t.dropped
     new_token = Token._future_new if hasattr(Token, "_future_new") else Token
@@ -226,11 +228,15 @@ def drive(t: Tables, text: str):
                 line += text.count("\n", pos, w.end())
                 line_start = max(line_start, text.rfind("\n", pos, w.end()) + 1)
                 pos = w.end()
+            if pos >= stop_at:
+                return state_stack
             if pos >= n:
                 break
             _lex_error(t, lexer, text, pos, line, line_start, _token(last))
         kind = m.lastgroup
         start = m.start(kind)
+        if start >= stop_at and kind not in ignore:
+            return state_stack
         if start != pos:  # skipped whitespace
             if (breaks := text.count("\n", pos, start)):
                 line += breaks
@@ -289,6 +295,8 @@ def drive(t: Tables, text: str):
             value_stack.append(reduce(children))
             top = actions[state_stack[-1]][origin][1]
             state_stack.append(top)
+    if stop_at <= n:
+        return state_stack
     end_tok = Token.new_borrow_pos("$END", "", _token(last)) if last is not None else Token("$END", "", 0, 1, 1)
     while True:
         acts = actions[state_stack[-1]]
@@ -309,6 +317,26 @@ def drive(t: Tables, text: str):
         state_stack.append(actions[state_stack[-1]][origin][1])
         if state_stack[-1] == t.end:
             return value_stack[-1]
+
+
+def accepts(t: Tables, stack: list[int]) -> set[str]:
+    """The terminals the parser with state ``stack`` (`drive`'s, with ``stop_at``) would shift next,
+    after the reductions each calls for: what may really come there. The table's own actions for the
+    state an error is found in are fewer (the reductions made for the wrong token have already moved
+    the parser, as after an unclosed ``(``: only ``)`` or ``<->`` would be listed) or more (a
+    terminal that reduces, then fails)."""
+    out = set()
+    for terminal in {k for acts in t.actions.values() for k in acts if k.isupper()}:
+        states = list(stack)
+        while (action := t.actions[states[-1]].get(terminal)) is not None:
+            if action[0]:
+                out.add(terminal)
+                break
+            _, _, size, origin = action
+            if size:
+                del states[-size:]
+            states.append(t.actions[states[-1]][origin][1])
+    return out
 
 
 def _pass_through(actions: dict, key: tuple) -> int:

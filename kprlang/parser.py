@@ -35,7 +35,7 @@ from lark.lexer import PatternStr, TerminalDef
 
 from kprlang import ast, lalr
 from kprlang.ast import Span
-from kprlang.diagnostics import Diagnostic
+from kprlang.diagnostics import Diagnostic, Label
 
 MAX_BYTES = 16 * 1024 * 1024
 """Files larger than this are refused (E002) rather than parsed."""
@@ -305,9 +305,45 @@ def _hint_for(found: str, expected: set[str]) -> str | None:
     return None
 
 
-def _syntax_diagnostic(err: UnexpectedInput, path: str, text: str) -> Diagnostic:
-    """E001 for lark's error. Lines and columns are lark's (only ``\n`` ends a line, as in
-    `render_text`; ``str.splitlines`` also splits at form feeds, U+2028, ``\x85``...)."""
+def _may_come(tables: lalr.Tables | None, text: str, err: UnexpectedInput) -> set[str] | None:
+    """The terminals that may really come where ``err`` was found (`lalr.accepts`, on the parser as it
+    was before the offending token); None where lark's internals are not found (`lalr.tables`). The
+    text up to there is parsed again: an error costs one more parse of what came before."""
+    if tables is None:
+        return None
+    tok = getattr(err, "token", None)
+    at = len(text) if tok is None or tok.type == "$END" else tok.start_pos
+    if isinstance(err, UnexpectedCharacters):
+        at = err.pos_in_stream
+    token = _PASS.set(_Pass("<again>"))  # its counts start afresh
+    try:
+        return lalr.accepts(tables, lalr.drive(tables, text, stop_at=at))
+    except UnexpectedInput:  # cannot happen: the text before the error parsed once already
+        return None
+    finally:
+        _PASS.reset(token)
+
+
+_PAREN_OR_SKIPPED = re.compile(r'"(?:[^"\\\n]|\\.)*"|#[^\n]*|[()]')
+"""A string or a comment (skipped whole), or a parenthesis: what `_unclosed_paren` reads."""
+
+
+def _unclosed_paren(text: str, pos: int) -> int | None:
+    """The offset of the innermost ``(`` before ``pos`` that no ``)`` closes there, or None."""
+    opened: list[int] = []
+    for m in _PAREN_OR_SKIPPED.finditer(text, 0, pos):
+        if m.group() == "(":
+            opened.append(m.start())
+        elif m.group() == ")" and opened:
+            opened.pop()
+    return opened[-1] if opened else None
+
+
+def _syntax_diagnostic(err: UnexpectedInput, path: str, text: str, may_come: set[str] | None = None) -> Diagnostic:
+    """E001 for lark's error, listing ``may_come`` where given (`_may_come`) rather than the terminals
+    of the state lark stopped in, and pointing at the ``(`` left open where a ``)`` may come. Lines
+    and columns are lark's (only ``\n`` ends a line, as in `render_text`; ``str.splitlines`` also
+    splits at form feeds, U+2028, ``\x85``...)."""
     if isinstance(err, UnexpectedCharacters):
         line, col, pos = err.line, err.column, err.pos_in_stream
         found = text[pos] if pos < len(text) else ""
@@ -340,16 +376,24 @@ def _syntax_diagnostic(err: UnexpectedInput, path: str, text: str) -> Diagnostic
         message = "unexpected end of file"
         expected = set(getattr(err, "expected", ()) or ())
         width = 0
+    if may_come:
+        expected = may_come
     words = _expected_words(expected)
     if words:
         message += f"; expected {words}"
     span = Span(file=path, line=line, col=col, end_line=line, end_col=col + width)
+    labels: tuple[Label, ...] = ()
+    if "RPAR" in expected and (opened := _unclosed_paren(text, pos)) is not None:
+        o_line = text.count("\n", 0, opened) + 1
+        o_col = opened - (text.rfind("\n", 0, opened) + 1) + 1
+        labels = (Label(span=Span(file=path, line=o_line, col=o_col, end_line=o_line, end_col=o_col + 1),
+                        message="this `(` is not closed"),)
     hint = _hint_for(found, expected)
     before = _word_before(text, pos)
     if before.lower() in _OPERATOR_WORDS:
         # `TM -> T1 and T2` parses `and` as the next formula's name and fails one token later.
         hint = _hint_for(before, expected)
-    return Diagnostic(code="E001", message=message, span=span, hint=hint)
+    return Diagnostic(code="E001", message=message, span=span, hint=hint, labels=labels)
 
 
 _OPERATOR_WORDS = ("and", "or", "not", "implies", "iff")
@@ -739,7 +783,8 @@ def _parse(text: str, path: str, fast: bool) -> ast.File:
     try:
         file = lalr.drive(tables, text) if tables is not None else parser.parse(text)
     except UnexpectedInput as err:
-        raise SourceError(_syntax_diagnostic(err, path, text)) from None
+        may_come = _may_come(tables or lalr.tables(parser, _ToAst), text, err)  # the same for either loop
+        raise SourceError(_syntax_diagnostic(err, path, text, may_come)) from None
     finally:
         _PASS.reset(token)
     return replace(file, comments=tuple(_comment(t, text, path) for t in state.comments))

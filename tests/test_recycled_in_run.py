@@ -44,7 +44,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-HERE = ROOT / "tests"
+HERE = Path(__file__).parent
 
 
 class Judged(gymnasium.Env):
