@@ -65,7 +65,8 @@ def synthetic(n_formulas: int, n_tasks: int = 100, seed: int = 0) -> str:
 def realistic(lines: int = 1000, seed: int = 0) -> str:
     """A goalgrid file of about ``lines`` lines written like the knowledge files: comments, tasks on one
     line or on four (reward, policy), and groups of 12 tasks, each with a rule set of 12 formulas over
-    them and a level sampled from it; checks without error (its warnings: W203, W204, W205)."""
+    them and a level sampled from it, the formulas of a rule set true together under TM when a drawn half of
+its tasks holds; checks without error (its warnings: W203, W204, W205, W211)."""
     rng = random.Random(seed)
     colors, shapes = ["orange", "blue", "green", "purple"], ["star", "diamond", "circle", "square"]
     letters = ["T", "O", "X"]
@@ -90,9 +91,10 @@ def realistic(lines: int = 1000, seed: int = 0) -> str:
             else:
                 out.append(f'task {n:<6} "avoid the {c} object" {{ reward = -10 * reach(color={c}) - 1 }}')
         out += ["", f"rules high{g} {{"]
+        held = set(rng.sample(names, 6))  # the tasks that hold with TM: every formula agrees (no E123)
         for j in range(12):
-            a, b, c, d = rng.sample(names, 4)
-            body = rng.choice([f"{a} & {b}", f"{a} & !{b}", f"({a} | {b} | {c}) & ({d} | !{b})", f"!{a} & !{b}",
+            (a, c), (b, d) = rng.sample(sorted(held), 2), rng.sample(sorted(set(names) - held), 2)
+            body = rng.choice([f"{a} & {c}", f"{a} & !{b}", f"({a} | {b} | {c}) & ({d} | !{b})", f"!{b} & !{d}",
                                f"{a} | {b} | {c}"])
             out.append(f"    r{j + 1}: TM -> {body}" + ("   # from appendix A.1" if j % 4 == 0 else ""))
         out += ["}", f"rules low{g} = sample(high{g}, formulas = 2, draws = 3, seed = {g})"]

@@ -23,7 +23,8 @@ from kprlang.ast import File
 from kprlang.check import check
 from kprlang.diagnostics import Diagnostic, suppressed
 from kprlang.ir import Program
-from kprlang.parser import SourceError, parse_text, read_source
+from kprlang.parser import SourceError, read_source
+from kprlang.recovery import parse_recovering
 
 
 class Compiled(BaseModel):
@@ -36,7 +37,9 @@ class Compiled(BaseModel):
     """None when there is any error."""
     diagnostics: tuple[Diagnostic, ...]
     tree: File | None = None
-    """The syntax tree, with its spans (what an editor navigates); None when the text does not parse."""
+    """The syntax tree, with its spans (what an editor navigates): after a syntax error, of what parsed
+    (`kprlang.recovery`: the pieces skipped are missing, every other span is where it is); None when
+    nothing parses or the file cannot be read."""
 
     @property
     def errors(self) -> tuple[Diagnostic, ...]:
@@ -85,10 +88,19 @@ def compile_text(text: str, path: str = "<input>", ignore: Iterable[str] = ()) -
     text = text.replace("\r\n", "\n").replace("\r", "\n")  # lines as the parser counts them
     with full_collections_paused() if len(text) > PAUSE_COLLECTOR_ABOVE else nullcontext():
         try:
-            file = parse_text(text, path)
+            parsed = parse_recovering(text, path)
+            if parsed.file is None:
+                return Compiled(path=path, source=text, program=None, diagnostics=tuple(parsed.errors))
+            file = parsed.file
             program, diags = check(file)
         except SourceError as e:
             return Compiled(path=path, source=text, program=None, diagnostics=(e.diagnostic,))
+        if parsed.errors:  # the checks of what parsed, less what the cut pieces would make them say
+            starts = [0] + [i + 1 for i, c in enumerate(text) if c == "\n"]
+            diags = sorted([*parsed.errors, *(d for d in diags if not parsed.misleads(
+                d, starts[d.span.line - 1] + d.span.col - 1 if d.span.line <= len(starts) else len(text)))],
+                key=lambda d: (d.span.line, d.span.col, d.code))
+            program = None
         return Compiled(path=path, source=text, program=program,
                         diagnostics=tuple(suppressed(diags, file.comments, ignore)), tree=file)
 

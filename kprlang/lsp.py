@@ -544,7 +544,7 @@ def format_edits(doc: Document, codec: PositionCodec) -> list[types.TextEdit]:
     """`kprlang.fmt.format_text`'s layout of the document as at most one edit, which replaces the lines
     from the first that changes to the last; none when the text does not parse or is formatted already.
     Raises `FormatError` where the formatter refuses."""
-    if doc.tree is None:
+    if doc.tree is None or any(d.code == "E001" for d in doc.compiled.diagnostics):  # a tree of what parsed only
         return []
     old, new = doc.lines, format_text(doc.compiled.source or "", doc.compiled.path).split("\n")
     if old == new:

@@ -324,6 +324,10 @@ def _may_come(tables: lalr.Tables | None, text: str, err: UnexpectedInput) -> se
         _PASS.reset(token)
 
 
+_DANGLING = re.compile(r"(<->|->|[&|!])[ \t]*(?:#[^\n]*)?\n\s*[A-Za-z_][A-Za-z0-9_]*[ \t]*\Z")
+"""An operator that ends a line, then the name before the offending ``:``: a formula left unfinished
+(`_syntax_diagnostic`)."""
+
 _PAREN_OR_SKIPPED = re.compile(r'"(?:[^"\\\n]|\\.)*"|#[^\n]*|[()]')
 """A string or a comment (skipped whole), or a parenthesis: what `_unclosed_paren` reads."""
 
@@ -378,6 +382,16 @@ def _syntax_diagnostic(err: UnexpectedInput, path: str, text: str, may_come: set
         width = 0
     if may_come:
         expected = may_come
+    if found == ":" and (dangling := _DANGLING.search(text, 0, pos)):
+        # `r1: TM -> T1 &` then `r2: ...`: the next formula's name was read as the operand, and only its
+        # colon showed the formula had ended: the error is the operator left without its right side.
+        op = dangling.group(1)
+        pos = dangling.start(1)
+        line = text.count("\n", 0, pos) + 1
+        col = pos - (text.rfind("\n", 0, pos) + 1) + 1
+        return Diagnostic(code="E001", message=f"'{op}' at the end of the formula has no right-hand side",
+                          span=Span(file=path, line=line, col=col, end_line=line, end_col=col + len(op)),
+                          hint=f"a formula is one expression: give '{op}' its operand, or drop it")
     words = _expected_words(expected)
     if words:
         message += f"; expected {words}"
@@ -389,6 +403,8 @@ def _syntax_diagnostic(err: UnexpectedInput, path: str, text: str, may_come: set
         labels = (Label(span=Span(file=path, line=o_line, col=o_col, end_line=o_line, end_col=o_col + 1),
                         message="this `(` is not closed"),)
     hint = _hint_for(found, expected)
+    if found == "*" and text[pos - 1: pos] == "*":
+        hint = "a reward is a sum of `coefficient * event` terms: there is no `**`"
     before = _word_before(text, pos)
     if before.lower() in _OPERATOR_WORDS:
         # `TM -> T1 and T2` parses `and` as the next formula's name and fails one token later.

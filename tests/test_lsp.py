@@ -233,7 +233,7 @@ def test_diagnostics_follow_the_text_and_honour_suppressions(server):
     assert [d["code"] for d in server.change(uri, "# kprc: allow W205\n" + unused, 3)] == []
     broken = TEXT.replace("r1: TM -> T1", "r1: TM -> T1 &")
     (d,) = server.change(uri, broken, 4)
-    assert d["code"] == "E001" and d["range"] == _range(_at(broken, "r2:", 2), 1)  # at the colon
+    assert d["code"] == "E001" and d["range"] == _range(_at(broken, "T1 &", 3), 1)  # at the `&` left without its operand
     assert server.change(uri, TEXT, 5) == []  # the error fixed
     server.notify("textDocument/didSave", {"textDocument": {"uri": uri}})
     assert server.diagnostics(uri) == []
