@@ -50,3 +50,28 @@ def test_the_compiler_installs_and_checks_without_the_runtime(tmp_path):
     assert check.returncode == 0, check.stdout + check.stderr
     run = subprocess.run([str(venv / "bin" / "kprc"), "run", files[0]], capture_output=True, text=True, cwd=tmp_path)
     assert run.returncode == 2 and "pip install 'kprlang[run]'" in run.stderr
+
+
+def test_the_constraints_pin_every_requirement_within_its_range():
+    """constraints.txt (a CI run's `pip freeze`) pins each distribution pyproject.toml names, in the range
+    it allows: a dependency added or re-ranged without regenerating the file fails here."""
+    import tomllib
+
+    from packaging.requirements import Requirement
+    from packaging.utils import canonicalize_name
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    wanted = [Requirement(r) for r in (*project["dependencies"], *(r for extra in project["optional-dependencies"].values()
+                                                                  for r in extra))]
+    pinned = {}
+    for line in (ROOT / "constraints.txt").read_text().splitlines():
+        if line and not line.startswith("#"):
+            name, _, version = line.partition("==")
+            assert version, f"constraints.txt: {line!r} is not NAME==VERSION"
+            pinned[canonicalize_name(name)] = version
+    for r in wanted:
+        if canonicalize_name(r.name) == "kprlang":  # the test extra's own `kprlang[run, ...]`
+            continue
+        version = pinned.get(canonicalize_name(r.name))
+        assert version is not None, f"constraints.txt pins no {r.name}: regenerate it (its header says how)"
+        assert r.specifier.contains(version, prereleases=True), f"constraints.txt: {r.name}=={version} is not {r}"
