@@ -17,7 +17,7 @@ main TM "m" { reward = 10 * reach(color=orange) - 1 }
 task T1 "a" { reward = reach(shape=star) }
 task T2 "b" { reward = reach(shape=diamond) }
 task T3 "c" { reward = reach(letter=T) }
-rules high { r1: TM -> T1  r2: TM -> T2 & !T3  r3: TM -> T3  r4: TM -> T1 | T2 }
+rules high { r1: TM -> T1  r2: TM -> T2 | !T3  r3: TM -> T3  r4: TM -> T1 | T2 }
 '''
 
 formula_tasks = st.lists(st.frozensets(st.sampled_from("ABCDEFG"), min_size=1, max_size=3), min_size=1, max_size=9)
