@@ -4,7 +4,8 @@ The parser stops at the first token the grammar cannot take. `parse_recovering` 
 smallest piece of text around it that lets the parse go past it, and parses again, as rustc and miniwdl
 skip to the next statement or item:
 
-1. the offending line, within the declaration's braces (a formula, a `reward =` line, a setting);
+1. the offending line, within the declaration's braces (a formula, a `reward =` line, a setting), or
+   the line before the declaration's closing brace where the error is that brace (an unclosed `(`);
 2. else what is between the declaration's outermost braces (the header, and so its name, stays);
 3. else the whole declaration (the item), from its keyword to the next one. An error found at the
    keyword of a declaration that starts a line belongs to the one before it (an unclosed brace or
@@ -57,6 +58,9 @@ class Recovered:
     """The names declared in the blanked pieces: tasks, rule sets, formulas."""
     lost_keywords: set[str] = field(default_factory=set)
     """The keywords of the declarations blanked whole (``env``, ``main``, ...)."""
+    damaged: set[str] = field(default_factory=set)
+    """The names of the declarations that held a syntax error: which formulas a rule set has is not
+    known, so "has no formula" about one is not said."""
 
     def misleads(self, d: Diagnostic, offset: int) -> bool:
         """Whether the checker's ``d`` (its span starting at ``offset`` in the text) is one to drop."""
@@ -65,7 +69,9 @@ class Recovered:
         if any(a <= offset < b for a, b in (*self.pieces, *self.headers)) or d.code == "W205":
             return True
         if d.code in ("E102", "E103", "E117"):
-            return d.code == "E117" and bool(self.lost) or any(f"'{name}'" in d.message for name in self.lost)
+            return (d.code == "E117" and bool(self.lost) or any(f"'{name}'" in d.message for name in self.lost)
+                    or d.code == "E103" and any(d.message.startswith(f"rule set '{name}' has no formula")
+                                                for name in self.damaged))
         return (d.code == "E003" and "env" in self.lost_keywords) or (d.code == "E004" and "main" in self.lost_keywords)
 
 
@@ -103,8 +109,10 @@ def parse_recovering(text: str, path: str) -> Recovered:
         header_end = text.find("\n", start)
         out.headers.append((start, len(text) if header_end < 0 else header_end))
         out.lost |= {m.group(1) or m.group(2) for m in _DECLARED.finditer(text, a, b)}
-        if (a, b) == (start, end) and (m := _ITEM.match(text, start)):
-            out.lost_keywords.add(m.group(1))
+        if m := _ITEM.match(text, start):
+            out.damaged |= {m.group(2)} if m.group(2) else set()
+            if (a, b) == (start, end):
+                out.lost_keywords.add(m.group(1))
 
 
 def _skip(text: str, at: int, path: str) -> tuple[str, tuple[int, int], tuple[int, int]] | None:
@@ -123,6 +131,11 @@ def _skip(text: str, at: int, path: str) -> tuple[str, tuple[int, int], tuple[in
     line_end = len(text) if line_end < 0 else line_end
     pieces = []
     braces = _outer_braces(text, start, end)
+    if braces is not None and at == braces[1] and line_start > braces[0] + 1:
+        # at the block's `}`: the line before it was left unfinished (an unclosed `(`, a dangling operator)
+        before = text.rfind("\n", 0, line_start - 1) + 1
+        if before > braces[0]:
+            pieces.append((before + len(text[before:line_start]) - len(text[before:line_start].lstrip()), line_start - 1))
     if braces is not None and braces[0] < line_start and at < braces[1]:
         first = max(line_start, braces[0] + 1)
         pieces.append((first + len(text[first:line_end]) - len(text[first:line_end].lstrip()), min(line_end, braces[1])))
