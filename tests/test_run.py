@@ -274,7 +274,7 @@ def test_artifact_keys_cover_their_inputs(tmp_path):
                 and p.parent.name in ("policies", "fusion", "eval")}
 
     first = run(base)
-    changed = run(base.replace("r2: TM -> T3 & T6", "r2: TM -> T3 & !T2"))
+    changed = run(base.replace("r2: TM -> T3 & T6", "r2: TM -> T3 & T2"))
     new = {p for p in changed if first.get(p) != changed[p]}
     assert {p.parent.name for p in new} == {"fusion", "eval"}
     fitted = [p.name.rsplit("-", 1)[0] for p in new if p.parent.name == "fusion"]
@@ -283,7 +283,7 @@ def test_artifact_keys_cover_their_inputs(tmp_path):
     assert all(changed[p] == first[p] for p in first if p.parent.name == "policies")
 
     steps = dataclasses.replace(BUDGETS["smoke"], attacks=AttackSettings(pgd_steps=3))
-    again = run(base.replace("r2: TM -> T3 & T6", "r2: TM -> T3 & !T2"), steps)
+    again = run(base.replace("r2: TM -> T3 & T6", "r2: TM -> T3 & T2"), steps)
     new = {p for p in again if changed.get(p) != again[p]}
     rows = json.loads((out / "results.json").read_text())["rows"]
     cells = [p for p in new if p.parent.name == "eval"]

@@ -191,3 +191,22 @@ def test_progress_shows_on_the_console_only_inside_a_run_that_asks(capsys):
         with Progress(1, "inside a run", enabled=None) as progress:
             progress.update("TM")
     assert capsys.readouterr().err.splitlines() == ["inside a run 1/1: TM"]
+
+
+def test_an_atomic_write_that_fails_midway_leaves_the_old_file_and_no_temporary(tmp_path):
+    """`kprlang.files.write_atomic` (a resume file's writer, streaming torch.save): the old bytes stay
+    until the new ones are whole; a writer that fails after writing part leaves no temporary file."""
+    from kprlang.files import write_atomic
+
+    path = tmp_path / "state.pt"
+    write_atomic(path, lambda f: f.write(b"old"))
+
+    def half(f):
+        f.write(b"new, half of it")
+        raise RuntimeError("killed")
+
+    with pytest.raises(RuntimeError):
+        write_atomic(path, half)
+    assert path.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["state.pt"]
+    write_atomic(path, lambda f: f.write(b"new"))
+    assert path.read_bytes() == b"new"

@@ -11,7 +11,6 @@ numpy arrays.
 from __future__ import annotations
 
 import dataclasses
-import io
 import os
 from pathlib import Path
 from typing import Any, Callable, Protocol, Union
@@ -21,7 +20,7 @@ import torch
 from gymnasium.vector import VectorEnv
 from torch import Tensor, nn
 
-from kprlang.files import write_bytes_atomic
+from kprlang.files import write_atomic
 
 MakeEnv = Callable[[int, np.random.Generator], VectorEnv]
 """``make_env(num_envs, rng)``: the training envs of one task (same-step autoreset)."""
@@ -125,10 +124,7 @@ class ResumeFile:
         """Write every part's state and ``loop`` atomically (a kill mid-write leaves the previous file)."""
         payload = {"format": RESUME_FORMAT, "learner": self.learner, "config": dataclasses.asdict(self.config),
                    "parts": {name: encode(_part_state(part)) for name, part in parts.items()}, "loop": encode(loop)}
-        buf = io.BytesIO()
-        torch.save(payload, buf)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        write_bytes_atomic(self.path, buf.getvalue())
+        write_atomic(self.path, lambda f: torch.save(payload, f))  # streamed: a replay buffer is not copied
 
     def restore(self, parts: dict[str, Part]) -> dict[str, Any] | None:
         """Put the saved state back into ``parts`` and return the saved ``loop``; None when there is no
