@@ -252,22 +252,27 @@ class RuleSetContradiction(Lint):
                                if len(others) == 1 else f"with the other marked formulas, '{last.name.value}' contradicts this") for d in others))
 
 
-def _consistent_wholes(facts: Facts):
+def _task_columns(facts: Facts):
     """Each rule set read as a whole (`RuleSetLogic.whole`) whose formulas hold together somewhere with
     the main task and not everywhere (a contradiction is E111's or E123's, a rule set of tautologies
-    W202's), with the rows where they hold."""
+    W202's): each of its tasks with the rows where its formulas hold (``t``), the rows where the task is
+    true (``col``), the task's index and the rule set."""
     for rs in facts.rule_sets:
         whole = rs.whole
         if whole is None:
             continue
-        t = whole.conjunction
+        t, k = whole.conjunction, len(whole.variables)
         under_main = logic.restrict(t, whole.variables, facts.main, True) if facts.main in whole.variables else t
-        if under_main and t != logic.full(len(whole.variables)):
-            yield rs, whole, t
+        if under_main and t != logic.full(k):
+            for i, task in enumerate(whole.variables):
+                yield rs, task, i, t, logic.column(i, k)
 
 
-def _mentioning(rs: RuleSetLogic, task: str) -> list[FormulaLogic]:
-    return [f for f in rs.formulas if task in f.tasks]
+def _report_task(report: Report, code: str, rs: RuleSetLogic, task: str, message: str, hint: str) -> None:
+    """``message`` at the first formula of ``rs`` that mentions ``task``, a label on each other one."""
+    first, *others = (f for f in rs.formulas if task in f.tasks)
+    report(code, message, first.decl.expr.span, hint,
+           tuple(Label(span=f.decl.expr.span, message=f"also mentions {task}") for f in others))
 
 
 @register
@@ -279,38 +284,29 @@ class ForcedTask(Lint):
     code = "W210"
 
     def __call__(self, facts: Facts, report: Report) -> None:
-        for rs, whole, t in _consistent_wholes(facts):
-            k = len(whole.variables)
-            for i, task in enumerate(whole.variables):
-                col = logic.column(i, k)
-                value = "true" if t & ~col == 0 else "false" if t & col == 0 else None
-                if value is None or task == facts.main:  # a rule set `{ r: TM }` says only that TM holds
-                    continue
-                first, *others = _mentioning(rs, task)
-                report(self.code, f"the formulas of this rule set make '{task}' {value} wherever they hold",
-                       first.decl.expr.span, f"a task with one value carries no knowledge: read the formulas that "
-                       f"mention {task} together", tuple(Label(span=f.decl.expr.span, message=f"also mentions {task}")
-                                                        for f in others))
+        for rs, task, _, t, col in _task_columns(facts):
+            value = "true" if t & ~col == 0 else "false" if t & col == 0 else None
+            if value is not None and task != facts.main:  # a rule set `{ r: TM }` says only that TM holds
+                _report_task(report, self.code, rs, task,
+                             f"the formulas of this rule set make '{task}' {value} wherever they hold",
+                             f"a task with one value carries no knowledge: read the formulas that mention {task} together")
 
 
 @register
 class IrrelevantTask(Lint):
     """A task the rule set's formulas, read together, do not depend on (``TM -> T1 | T3`` with
-    ``TM -> T1 | !T3``: T3 cancels out), though some formula mentions it. Exact, as E123."""
+    ``TM -> T1 | !T3``: T3 cancels out), though some formula mentions it: the rows where it is true,
+    shifted onto those where it is false, are the same. Exact, as E123."""
 
     code = "W211"
 
     def __call__(self, facts: Facts, report: Report) -> None:
-        for rs, whole, t in _consistent_wholes(facts):
-            k = len(whole.variables)
-            for i, task in enumerate(whole.variables):
-                col = logic.column(i, k)
-                if t & col and t & ~col and (t & col) >> (1 << i) == t & ~col:
-                    first, *others = _mentioning(rs, task)
-                    report(self.code, f"'{task}' makes no difference to this rule set: its formulas hold, or "
-                           f"not, alike whatever {task} does", first.decl.expr.span,
-                           f"the formulas that mention {task} cancel out; drop it from them or say what was meant",
-                           tuple(Label(span=f.decl.expr.span, message=f"also mentions {task}") for f in others))
+        for rs, task, i, t, col in _task_columns(facts):
+            if t & col and (t & col) >> (1 << i) == t & ~col:
+                _report_task(report, self.code, rs, task,
+                             f"'{task}' makes no difference to this rule set: its formulas hold, or not, alike "
+                             f"whatever {task} does",
+                             f"the formulas that mention {task} cancel out; drop it from them or say what was meant")
 
 
 @register
