@@ -882,7 +882,7 @@ class _Checker:
             eps=values["eps"], eps_sweep=tuple(values["eps_sweep"]), attacks=tuple(values["attacks"]),
             methods=tuple(values["methods"]), targets=tuple(values["targets"]), episodes=values.get("episodes"),
             budget=values["budget"], seed=values["seed"], seeds=tuple(values["seeds"]),
-            fusion_data=values["fusion_data"], levels=levels,
+            fusion_data=values["fusion_data"], levels=levels, protocol=values["protocol"],
         )
 
 

@@ -231,6 +231,8 @@ class Experiment(_Frozen):
     """A `kprlang.registry.FUSION_DATA` key."""
     levels: tuple[str, ...]
     """The rule sets evaluated as knowledge levels, loosest first."""
+    protocol: str = "paper"
+    """A `kprlang.registry.ATTACK_PROTOCOLS` key: the evaluation attacks' settings."""
 
 
 class Program(_Frozen):

@@ -211,6 +211,16 @@ TARGETS: dict[str, str] = {
     "self": "adaptive: computed on each method's own differentiable path",
 }
 
+ATTACK_PROTOCOLS: dict[str, str] = {
+    "paper": "appendix D: PGD and Jitter 10 steps of eps/4 from one random start, Square 100 queries",
+    "pgd50": "PGD 50 steps of eps/20 from one random start (the 50-step PGD of SA-DQN's evaluation); Jitter "
+             "and Square as in the paper",
+    "pgd50_restarts": "pgd50 from 5 random starts, each decision taking the first start that changes the "
+                      "victim's action, else the one of highest loss",
+}
+"""How hard the evaluation's attacks try (`experiment { protocol = NAME }`): the settings of each,
+`runtime.attacks.PROTOCOLS`. PGD's step size is 2.5 eps / steps (Madry et al.), the paper's eps/4 at 10."""
+
 FUSION_DATA: dict[str, str] = {
     "greedy": "the states of the main policy's greedy episodes (eq. 7 read literally)",
     "epsilon": "the states of epsilon-greedy main-policy episodes (a random action with probability 0.1)",
@@ -306,4 +316,6 @@ def experiment_params(env: EnvVocab) -> tuple[Param, ...]:
         Param(name="fusion_data", type="choice", values=tuple(FUSION_DATA), default="greedy",
               doc="how the fusion models' training states are collected"),
         Param(name="levels", type="str", default=(), is_list=True, doc="rule sets, loosest knowledge first"),
+        Param(name="protocol", type="choice", values=tuple(ATTACK_PROTOCOLS), default="paper",
+              doc="how hard the evaluation's attacks try (steps, random starts, queries)"),
     )

@@ -174,6 +174,10 @@ class Results(BaseModel):
     formulas: tuple[LevelFigures, ...] = ()
     """What each formula of each fitted KPR network did on held-out states (`kprlang.formulas`; none in a
     results.json written before they were measured)."""
+    attack_protocol: dict = {}
+    """How the evaluation attacked (`runtime.attacks.AttackSettings.record`): the protocol's name and
+    version, and per attack its settings, random start and the loss it maximises; empty in a file written
+    before it was recorded."""
     packages: dict[str, str] = {}
     """The installed version of kprlang and of each distribution it requires (`runtime.study.plan.installed_versions`);
     empty in a file written before they were recorded."""

@@ -5,7 +5,7 @@ import pytest
 import torch
 from torch import nn
 
-from runtime.attacks import FGSM, PGD, Jitter, Square
+from runtime.attacks import FGSM, PGD, AttackSettings, Jitter, Square
 
 EPS = 0.05
 
@@ -168,3 +168,37 @@ def test_attack_cost_per_decision_orders_the_evaluation() -> None:
 
     s = AttackSettings(pgd_steps=7, jitter_steps=3, square_queries=50)
     assert [s.forwards(a) for a in ("none", "fgsm", "pgd", "jitter", "square")] == [0, 1, 7, 3, 50]
+
+
+def test_restarts_keep_every_sample_one_start_fools_and_fool_more():
+    """PGD from 8 random starts against a small random network, 2 steps each: the first start is the
+    one-start attack's, so each sample it fools is the same tensor after 8; more samples are fooled; every
+    result stays in the ball."""
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(16, 32), nn.Tanh(), nn.Linear(32, 4))
+    obs = torch.rand(512, 16)
+    clean = net(obs).argmax(dim=1)
+
+    def attacked(restarts: int) -> torch.Tensor:
+        pgd = PGD(0.05, alpha=0.01, steps=2, restarts=restarts, generator=torch.Generator().manual_seed(1))
+        return pgd(net, obs)
+
+    one, eight = attacked(1), attacked(8)
+    with torch.no_grad():
+        fooled_one, fooled_eight = net(one).argmax(dim=1) != clean, net(eight).argmax(dim=1) != clean
+    assert torch.equal(one[fooled_one], eight[fooled_one]) and bool((fooled_eight | ~fooled_one).all())
+    assert int(fooled_eight.sum()) > int(fooled_one.sum()) + 10, (int(fooled_one.sum()), int(fooled_eight.sum()))
+    assert float((eight - obs).abs().max()) <= 0.05 + 1e-6 and 0 <= float(eight.min()) and float(eight.max()) <= 1
+
+
+def test_every_protocol_the_language_names_is_defined_and_recorded():
+    from kprlang.registry import ATTACK_PROTOCOLS
+    from runtime.attacks import LOSSES, PROTOCOLS
+
+    assert set(PROTOCOLS) == set(ATTACK_PROTOCOLS) and PROTOCOLS["paper"] == AttackSettings()
+    record = PROTOCOLS["pgd50_restarts"].record("pgd50_restarts", ["fgsm", "pgd", "square"])
+    assert record["name"] == "pgd50_restarts" and record["version"] >= 1 and list(record["attacks"]) == ["fgsm", "pgd", "square"]
+    assert record["attacks"]["pgd"] == {"steps": 50, "restarts": 5, "step": 0.05, "step_size_of_eps": 0.05,
+                                        "random_start": True, "loss": LOSSES["pgd"]}
+    assert AttackSettings().of("pgd") == {"steps": 10}  # the paper's cells keep their keys
+    assert PROTOCOLS["pgd50_restarts"].forwards("pgd") == 250

@@ -19,6 +19,7 @@ from conftest import ROOT, TINY, program_of
 from kprlang import compile_text
 from runtime.study import RunError, run_study
 from runtime.policy.checkpoint import build_network, save_checkpoint
+from runtime.study.budgets import BUDGETS
 from runtime.study.plan import SIMD_FLAG, describe_machine, installed_versions
 
 
@@ -54,6 +55,9 @@ def test_goalgrid_smoke_study_writes_every_artifact(smoke_run):
     assert "| KPR (high) |" in report and "FGSM eps=0.02" in report and "nan" not in report
     assert f"cpu_capability {results['machine']['cpu_capability']}" in report
     assert f"torch {torch.__version__}" in report.split("Software: ", 1)[1].split("\n", 1)[0]
+    protocol = results["attack_protocol"]  # the smoke budget's cut of the paper's protocol, as it ran
+    assert protocol["name"] == "paper" and protocol["attacks"]["pgd"]["steps"] == BUDGETS["smoke"].attacks.pgd_steps
+    assert "Attack protocol `paper` (version 1)" in report and "- PGD: steps 2, step 0.25 eps, from a random start" in report
     for fig in ("fig4_bc", "fig4_de", "return_vs_eps_fgsm_main", "flip_rate_main"):
         assert (out / "figures" / f"{fig}.png").read_bytes()[:4] == b"\x89PNG"
     header = (out / "results.csv").read_text().splitlines()[0]
@@ -469,3 +473,15 @@ def test_the_machine_record_names_the_vector_flags_and_the_versions():
         assert "sse2" in flags  # every x86-64 CPU has it
     assert versions["torch"] == torch.__version__ and versions["pydantic"] and versions["kprlang"]
     assert list(versions) == sorted(versions)
+
+
+def test_the_protocol_a_file_names_is_what_the_evaluation_attacks_with(tmp_path):
+    from runtime.attacks import PROTOCOLS
+    from runtime.study.plan import make_plan
+
+    text = TINY.read_text().replace("episodes = 24", "episodes = 24\n    protocol = pgd50_restarts")
+    program = program_of(text, tmp_path / "tiny.kpr")
+    assert make_plan(program, out=tmp_path / "a", budget="cpu").eval_attacks == PROTOCOLS["pgd50_restarts"]
+    smoke = make_plan(program, out=tmp_path / "b", budget="smoke").eval_attacks  # the smoke cut, with the starts
+    assert (smoke.pgd_steps, smoke.pgd_restarts) == (BUDGETS["smoke"].attacks.pgd_steps, 5)
+    assert make_plan(program_of(TINY), out=tmp_path / "c", budget="cpu").eval_attacks == PROTOCOLS["paper"]

@@ -21,34 +21,76 @@ from runtime.attacks.square import Square
 Attack = Callable[[Callable[[Tensor], Tensor], Tensor], Tensor]
 
 
+PROTOCOL_VERSION = 1
+"""`AttackSettings.record`'s layout (results.json ``attack_protocol``): raised when a field changes meaning."""
+
+LOSSES = {
+    "fgsm": "cross-entropy of the victim's logits against its clean greedy action, one signed-gradient step "
+            "of eps (eq. 9)",
+    "pgd": "the same cross-entropy, ascended by signed-gradient steps projected onto the eps ball (eq. 10)",
+    "jitter": "Jitter's loss: the squared distance of a scaled, noised softmax from the clean action's one-hot, "
+              "divided by the perturbation's norm once the action changed (eq. 11)",
+    "square": "the margin of the clean action's logit over the best other (eq. 12), lowered by random "
+              "squares of +-eps, no gradient",
+}
+"""What each attack maximises (or, for Square, minimises), against the victim's clean action."""
+
+
 @dataclass(frozen=True)
 class AttackSettings:
     """The attacks' own settings, the paper's defaults (appendix D): PGD and Jitter 10 steps of eps/4
-    from a random start, Square 100 queries per decision. Part of every evaluation cell's key."""
+    from a random start, Square 100 queries per decision. Part of every evaluation cell's key (the
+    defaults of `pgd_restarts` and `pgd_step` are left out of it, so the paper's keys stay as they were)."""
 
     pgd_steps: int = 10
     jitter_steps: int = 10
     square_queries: int = 100
+    pgd_restarts: int = 1
+    """PGD's random starts a decision: the first start's result that changes the victim's action, else
+    the one of highest loss; the first start is the one-start attack's."""
+    pgd_step: float = 0.25
+    """PGD's step size as a fraction of eps (2.5 / steps, Madry et al.'s rule: the paper's 1/4 at 10)."""
 
     def forwards(self, attack: str) -> int:
         """Model passes (forward or forward-and-backward) an attack spends per decision: 0 for ``"none"``
         (no attack), 1 for FGSM, the steps of PGD and Jitter, the queries of Square. The evaluation runs
         cheap cells first by it, so an interrupted study has its cheap columns whole."""
-        return 0 if attack == "none" else max([1, *self.of(attack).values()])
+        return {"none": 0, "fgsm": 1, "pgd": self.pgd_steps * self.pgd_restarts, "jitter": self.jitter_steps,
+                "square": self.square_queries}[attack]
 
-    def of(self, attack: str) -> dict[str, int]:
-        """The settings of one attack, as its constructor's keyword arguments (and its cells' key)."""
-        return {"fgsm": {}, "pgd": {"steps": self.pgd_steps}, "jitter": {"steps": self.jitter_steps},
+    def of(self, attack: str) -> dict[str, float]:
+        """The settings of one attack (and its cells' key): its constructor's keyword arguments, PGD's
+        step as a fraction of eps."""
+        pgd: dict[str, float] = {"steps": self.pgd_steps}
+        pgd |= {"restarts": self.pgd_restarts} if self.pgd_restarts != 1 else {}
+        pgd |= {"step": self.pgd_step} if self.pgd_step != 0.25 else {}
+        return {"fgsm": {}, "pgd": pgd, "jitter": {"steps": self.jitter_steps},
                 "square": {"n_queries": self.square_queries}}[attack]
+
+    def record(self, protocol: str, attacks: Sequence[str]) -> dict:
+        """The protocol as results.json keeps it and the report prints it: its name and version, and per
+        attack run its settings, whether it starts at random, and the loss it maximises."""
+        return {"name": protocol, "version": PROTOCOL_VERSION, "attacks": {
+            a: {**self.of(a), "step_size_of_eps": self.pgd_step if a == "pgd" else 0.25 if a == "jitter" else None,
+                "random_start": a in ("pgd", "jitter"), "loss": LOSSES[a]} for a in attacks}}
 
 
 ATTACKS: dict[str, Callable[[float, torch.Generator, AttackSettings], Attack]] = {
     "fgsm": lambda eps, generator, s: FGSM(eps),
-    "pgd": lambda eps, generator, s: PGD(eps, generator=generator, **s.of("pgd")),
+    "pgd": lambda eps, generator, s: PGD(eps, alpha=eps * s.pgd_step, steps=s.pgd_steps, restarts=s.pgd_restarts,
+                                         generator=generator),
     "jitter": lambda eps, generator, s: Jitter(eps, generator=generator, **s.of("jitter")),
     "square": lambda eps, generator, s: Square(eps, generator=generator, **s.of("square")),
 }
 """The attacks by their `kprlang.registry.ATTACKS` names. FGSM draws no random numbers."""
+
+
+PROTOCOLS: dict[str, AttackSettings] = {
+    "paper": AttackSettings(),
+    "pgd50": AttackSettings(pgd_steps=50, pgd_step=0.05),
+    "pgd50_restarts": AttackSettings(pgd_steps=50, pgd_step=0.05, pgd_restarts=5),
+}
+"""The evaluation's attack settings by `kprlang.registry.ATTACK_PROTOCOLS` name (`experiment { protocol }`)."""
 
 
 def make_attack(name: str, eps: float, generator: torch.Generator, settings: AttackSettings = AttackSettings()) -> Attack:
@@ -81,4 +123,4 @@ def joined(attacks: Sequence[Attack], rows: Sequence[int]) -> Attack:
     return call
 
 
-__all__ = ["JOINABLE", "joined", "ATTACKS", "Attack", "AttackSettings", "FGSM", "PGD", "Jitter", "Square", "check_eps", "make_attack"]
+__all__ = ["JOINABLE", "joined", "ATTACKS", "LOSSES", "PROTOCOLS", "PROTOCOL_VERSION", "Attack", "AttackSettings", "FGSM", "PGD", "Jitter", "Square", "check_eps", "make_attack"]

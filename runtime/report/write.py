@@ -206,6 +206,21 @@ def _mean_and_error(rows: list[Row]) -> tuple[float, float]:
     return float(np.mean(means)), float(np.std(means, ddof=1) / math.sqrt(len(means)))
 
 
+def _protocol(results: Results) -> list[str]:
+    """The report's lines on how the evaluation attacked (`Results.attack_protocol`)."""
+    record = results.attack_protocol
+    if not record:
+        return []
+    lines = [f"Attack protocol `{record['name']}` (version {record['version']}), every attack against the victim's "
+             "clean greedy action:"]
+    for attack, a in record["attacks"].items():
+        settings = ", ".join(f"{k} {v}" for k, v in a.items() if k not in ("loss", "random_start", "step_size_of_eps"))
+        step = f", step {a['step_size_of_eps']:g} eps" if a.get("step_size_of_eps") else ""
+        start = ", from a random start" if a.get("random_start") else ""
+        lines.append(f"- {attack_name(attack)}{': ' + settings if settings else ''}{step}{start}; objective: {a['loss']}.")
+    return ["", *lines, ""]
+
+
 def _software(results: Results) -> list[str]:
     """The report's line on the code a study ran: kprlang's commit and the versions it ran with."""
     commit = results.source.commit if results.source else None
@@ -233,6 +248,7 @@ def _markdown(results: Results, program: ir.Program) -> str:
             + ".")] if results.recycled else []),
         "Machine: " + ", ".join(f"{k} {v}" for k, v in results.machine.items()) + ".",
         *_software(results),
+        *_protocol(results),
         *(["KPR without the state node is the ablation of KPR's state node that DESIGN.md asks for: it runs wherever `kpr` "
            "is listed."] if any(r.method == "kpr_no_state" for r in results.rows) else []),
         "",

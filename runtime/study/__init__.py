@@ -133,6 +133,7 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
                               summary=summary, aggregates=aggregates, timings=stages.timings, training=training,
                               main_policy=tuple(mains), source=source, formulas=tuple(formulas),
                               machine=describe_machine(), packages=installed_versions(), recycled=recycled,
+                              attack_protocol=plan.eval_attacks.record(exp.protocol, exp.attacks),
                               built=plan.store.made_since(start))
             with stages.stage("report"):
                 figures = draw_figures(results, program, curves)

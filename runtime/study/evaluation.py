@@ -139,7 +139,7 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
         for attack, eps, target in (figure4 if m.info.per_level and m.level != last else conditions):
             # The main policy's own path is the main policy: its target = self cell is its target = main one.
             computed = "main" if m.method == "main" and target == "self" else target
-            settings = plan.budget.attacks.of(attack) if attack != "none" else {}
+            settings = plan.eval_attacks.of(attack) if attack != "none" else {}
             artifact = plan.store.artifact("eval", "cell", [
                 m.key, main_key, attack, settings, eps, computed, plan.n_eval, eval_seed, plan.adapter.cache_key(),
                 str(program.main.reward), plan.device], suffix="json")
@@ -164,10 +164,10 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
 
         context = EvalContext(methods=methods, main=methods[0].decider.net, adapter=plan.adapter,
                               reward=program.main.reward, n_eval=plan.n_eval, eval_seed=eval_seed, seed=plan.seed,
-                              device=plan.device, attacks=plan.budget.attacks)
+                              device=plan.device, attacks=plan.eval_attacks)
         # Cheapest first (an attacked target = self cell of a fused method queries every member's network).
         jobs = join_cells(list(todo.values()), methods, plan.n_eval)
-        order = sorted(jobs, key=lambda j: (plan.budget.attacks.forwards(j[0].attack), j[0].target == "self"))
+        order = sorted(jobs, key=lambda j: (plan.eval_attacks.forwards(j[0].attack), j[0].target == "self"))
         plan.executor.run(_evaluate, order, plan.budget.train_workers if plan.device == "cpu" else 1,
                           evaluated, context, plan.import_paths)
 

@@ -124,7 +124,7 @@ def diagnose_formulas(plan: StudyPlan, policies: Policies, data: FusionData, met
             attacked = {}
             for a in attacks:
                 g = torch.Generator(device=plan.device).manual_seed(plan.seed_of("formula-figures", a))
-                x_adv = make_attack(a, plan.exp.eps, g, plan.budget.attacks)(main, x)
+                x_adv = make_attack(a, plan.exp.eps, g, plan.eval_attacks)(main, x)
                 with torch.no_grad():
                     attacked[a] = (x_adv, float((main(x_adv).argmax(dim=1) != main(x).argmax(dim=1)).float().mean()))
             prepared.append((x, attacked))
@@ -135,7 +135,7 @@ def diagnose_formulas(plan: StudyPlan, policies: Policies, data: FusionData, met
         rs = levels[f"{m.level}-{m.draw}" if m.draw is not None else m.level]
         fitted = training[m.key.rsplit("-", 1)[0]]  # the key is the artifact's stem, `<name>-<hash>`
         fit = {"agreement": fitted["train_agreement"], "formulas": fitted["formula_agreement"]["train"]}
-        key = [m.key, chosen.tolist(), attacks, [plan.budget.attacks.of(a) for a in attacks], plan.exp.eps,
+        key = [m.key, chosen.tolist(), attacks, [plan.eval_attacks.of(a) for a in attacks], plan.exp.eps,
                plan.seed_of("formula-figures")]
         artifact = plan.store.artifact("fusion", "formulas", key, suffix="json")
 

@@ -24,6 +24,7 @@ from runtime.errors import RunError
 from runtime.envs.user import UserEnvAdapter, budget_family
 from runtime.exec.local import LOCAL
 from runtime.exec.executor import Executor
+from runtime.attacks import PROTOCOLS, AttackSettings
 from runtime.results import RunSource
 from runtime.exec.store import ArtifactStore, derive_seed, stable_hash
 from runtime.exec.usercode import DEFAULT_CALL_TIMEOUT, MAX_CALL_TIMEOUT
@@ -71,6 +72,16 @@ class StudyPlan:
     @property
     def exp(self) -> ir.Experiment:
         return self.program.experiment
+
+    @property
+    def eval_attacks(self) -> AttackSettings:
+        """The evaluation's attack settings: the file's `protocol` (`runtime.attacks.PROTOCOLS`), or, under
+        a budget that cuts the attacks for time (``smoke``: fewer steps and queries), the budget's with the
+        protocol's random starts. Adversarial training and the fusion data keep the budget's own."""
+        protocol = PROTOCOLS[self.exp.protocol]
+        if self.budget.attacks == AttackSettings():
+            return protocol
+        return dataclasses.replace(self.budget.attacks, pgd_restarts=protocol.pgd_restarts)
 
     @property
     def import_paths(self) -> list[str]:
