@@ -20,6 +20,11 @@ keeps it). ``runtime/results.schema.json`` is the JSON Schema of this version (`
 SCHEMA_PATH = Path(__file__).with_name("results.schema.json")
 
 
+WORST = "worst"
+"""The attack of a worst-case row (`runtime.study.evaluation.worst_case_rows`): per episode, the lowest
+return over the attacks the study ran."""
+
+
 class Cell(NamedTuple):
     """What a row or summary is the result of: one method (at one knowledge level) under one condition."""
 
@@ -40,7 +45,8 @@ class Row(BaseModel):
     draw: int | None = None
     """Which draw of a sampled level (`rules NAME = sample(...)`); None for a rule set written out."""
     attack: str
-    """``none`` (benign) or the attack's name."""
+    """``none`` (benign), the attack's name, or `WORST`: per episode the lowest return over the attacks
+    run (success only where every attack was survived; the highest flip and failure rates)."""
     eps: float
     target: str | None
     """``main`` (perturbation computed on the main policy, the paper) or ``self`` (adaptive); None benign."""

@@ -19,8 +19,8 @@ def test_atari_smoke_study(game, smoke_run):
                                            "kpr_no_state"}
     attacked = {(r["attack"], r["target"]) for r in rows if r["attack"] != "none"}
     every = game == "roadrunner"  # the others' smoke runs are cut to FGSM on the main policy (conftest.SMOKE_CUTS)
-    assert attacked == ({(a, t) for a in ("fgsm", "pgd", "jitter", "square") for t in ("main", "self")} if every
-                        else {("fgsm", "main")})
+    assert attacked == ({(a, t) for a in ("fgsm", "pgd", "jitter", "square", "worst") for t in ("main", "self")}
+                        if every else {("fgsm", "main")})  # the worst case over the attacks where there are two or more
     assert all(r["success_rate"] is None for r in rows)  # Atari episodes have no success, only returns
     assert all(r["budget"] == "smoke" and r["episodes"] == 2 for r in rows)
     training = results["training"]

@@ -108,3 +108,29 @@ def test_join_cells_groups_what_the_main_policy_is_attacked_on():
     assert sorted(len(j) for j in joined_jobs) == [2, 2, 2, 2]
     assert all(c.attack == "pgd" and (c.target == "main" or c.method == 0) for j in joined_jobs for c in j)
     assert sum(len(j) for j in jobs) == len(cells)
+
+
+def test_the_worst_case_row_takes_each_episodes_lowest_return_by_hand():
+    """Two attacks on the same three seeded episodes: returns [1, 5, 3] and [2, 4, 0], successes
+    [1, 0, 1] and [1, 1, 0] -> per episode [1, 4, 0], success only where both were survived: [1, 0, 0]."""
+    from types import SimpleNamespace
+
+    from runtime.study.evaluation import EvalCell, worst_case_rows
+
+    plan = SimpleNamespace(exp=SimpleNamespace(attacks=("fgsm", "square")), adapter=SimpleNamespace(has_success=True),
+                           seed=0, budget=SimpleNamespace(name="smoke"))
+    methods = [SimpleNamespace(method="kpr", level="high", draw=None)]
+    art = lambda name: SimpleNamespace(path=name)  # noqa: E731
+    cells = [EvalCell(0, "none", 0.0, None, art("b")), EvalCell(0, "fgsm", 0.1, "main", art("f")),
+             EvalCell(0, "square", 0.1, "main", art("s"))]
+    stats = {"b": {"returns": [9, 9, 9], "successes": [1, 1, 1], "flip_rate": 0.0},
+             "f": {"returns": [1, 5, 3], "successes": [1, 0, 1], "flip_rate": 0.2, "failures": {"spill": 0.5}},
+             "s": {"returns": [2, 4, 0], "successes": [1, 1, 0], "flip_rate": 0.3, "failures": {"spill": 0.25}}}
+    (row,) = worst_case_rows(plan, methods, cells, stats, random_mean=-1.0, span=6.0)
+    assert (row.attack, row.eps, row.target, row.episodes) == ("worst", 0.1, "main", 3)
+    assert row.mean_return == pytest.approx(5 / 3) and row.success_rate == pytest.approx(1 / 3)
+    assert row.stderr == pytest.approx(np.std([1, 4, 0], ddof=1) / np.sqrt(3))
+    assert row.normalized_return == pytest.approx((5 / 3 + 1) / 6) and row.flip_rate == 0.3
+    assert row.failure_rates == {"spill": 0.5}
+    plan.exp.attacks = ("fgsm",)
+    assert worst_case_rows(plan, methods, cells, stats, -1.0, 6.0) == []  # one attack: nothing to take the worst of

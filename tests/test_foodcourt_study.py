@@ -17,7 +17,7 @@ def test_foodcourt_smoke_study(smoke_run):
     assert {r["method"] for r in rows} == {"main", "ensemble", "distillation", "adversarial", "mlp_fusion", "kpr",
                                            "kpr_no_state"}
     attacked = {(r["attack"], r["target"]) for r in rows if r["attack"] != "none"}
-    assert attacked == {(a, t) for a in ("fgsm", "pgd", "square") for t in ("main", "self")}
+    assert attacked == {(a, t) for a in ("fgsm", "pgd", "square", "worst") for t in ("main", "self")}
     assert all(r["success_rate"] is not None and r["episodes"] == 2 for r in rows)
     assert all(set(r["failure_rates"]) == {"wrong_table"} for r in rows)
     assert all(0.0 <= r["failure_rates"]["wrong_table"] <= 1.0 for r in rows)

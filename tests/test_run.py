@@ -39,7 +39,7 @@ def test_goalgrid_smoke_study_writes_every_artifact(smoke_run):
                        ("mlp_fusion", "high"), ("kpr", "low"),
                        ("kpr", "moderate"), ("kpr", "high"), ("kpr_no_state", "high")}
     conditions = {(r["attack"], r["eps"]) for r in rows}  # the smoke budget evaluates the study's eps, no sweep
-    assert conditions == {("none", 0.0)} | {(a, 0.02) for a in ("fgsm", "pgd", "jitter", "square")}
+    assert conditions == {("none", 0.0)} | {(a, 0.02) for a in ("fgsm", "pgd", "jitter", "square", "worst")}
     results = json.loads((out / "results.json").read_text())
     random_return = results["random_return"]
     assert results["machine"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
@@ -203,7 +203,14 @@ def test_every_attack_and_target_runs_end_to_end(tmp_path):
     program = program_of(text, str(tmp_path / "all.kpr"))
     results = run_study(program, out=tmp_path / "run", budget="smoke", progress=False)
     cells = {(r.attack, r.target) for r in results.rows}
-    assert cells == {("none", None)} | {(a, t) for a in ("fgsm", "pgd", "jitter", "square") for t in ("main", "self")}
+    assert cells == {("none", None)} | {(a, t) for a in ("fgsm", "pgd", "jitter", "square", "worst") for t in ("main", "self")}
+    run = json.loads((tmp_path / "run" / "results.json").read_text())
+    for r in (r for r in results.rows if r.attack == "worst"):  # per episode the lowest return over the attacks
+        same = [x for x in results.rows if (x.method, x.level, x.draw, x.eps, x.target) == (r.method, r.level, r.draw, r.eps, r.target)
+                and x.attack not in ("none", "worst")]
+        assert len(same) == 4 and r.mean_return <= min(x.mean_return for x in same) + 1e-9
+        assert r.flip_rate == max(x.flip_rate for x in same) and r.success_rate <= min(x.success_rate for x in same)
+    assert any(c["attack"] == "worst" for c in run["summary"]) and "Worst case" in (tmp_path / "run" / "report.md").read_text()
     assert all(0.0 <= r.flip_rate <= 1.0 for r in results.rows)
     assert (tmp_path / "run" / "figures" / "return_vs_eps_square_self.png").exists()
     report = (tmp_path / "run" / "report.md").read_text()

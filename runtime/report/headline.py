@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from kprlang import ir, registry
-from runtime.results import Aggregate, Results
+from runtime.results import WORST, Aggregate, Results, Summary
 
 MIN_EPISODES = 20
 """Fewer evaluation episodes a cell than this: the cells' standard errors are themselves unreliable."""
@@ -34,6 +34,12 @@ class Line:
 
 def _label(a: Aggregate, results: Results) -> str:
     return registry.METHODS[a.method].label_for(a.level, results.ensemble_size)
+
+
+def _worst(results: Results, a: Aggregate, eps: float, target: str) -> Summary | None:
+    """The worst-case row's summary (`runtime.results.WORST`) of ``a``'s method at ``eps`` and ``target``."""
+    return next((s for s in results.summary if (s.method, s.level, s.attack, s.eps, s.target)
+                 == (a.method, a.level, WORST, eps, target)), None)
 
 
 def _value(a: Aggregate, seeds: int) -> str:
@@ -94,6 +100,12 @@ def headline(results: Results, targets: tuple[str, ...], attacks: tuple[str, ...
                          f"({_label(first, results)} {verdict(first, ln.baseline, seeds)})")
         if ln.best_knowledge is not None and ln.best_knowledge is not first:
             parts.append(f"best with formulas {_label(ln.best_knowledge, results)} {_value(ln.best_knowledge, seeds)}")
+        worst = [(a, w) for a in (first, ln.baseline) if a is not None
+                 and (w := _worst(results, a, eps, ln.target)) is not None]
+        if worst:  # what a defender must assume: per episode the lowest return over the attacks
+            parts.append("worst case over the attacks " + ", ".join(
+                f"{_label(a, results)} {w.mean:.2f}" + (f" [{w.ci_low:.2f}, {w.ci_high:.2f}]" if seeds > 1 else "")
+                for a, w in worst))
         out.append(f"  target = {ln.target}: " + "; ".join(parts))
     return out
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from kprlang import ir, registry
 from runtime.report import stats
-from runtime.results import Aggregate, Cell, Results, Row, Summary
+from runtime.results import WORST, Aggregate, Cell, Results, Row, Summary
 
 
 def label(row: Row | Summary | Aggregate, results: Results) -> str:
@@ -14,7 +14,12 @@ def label(row: Row | Summary | Aggregate, results: Results) -> str:
 
 
 def attack_name(attack: str) -> str:
-    return registry.ATTACKS[attack].label
+    return "Worst case" if attack == WORST else registry.ATTACKS[attack].label
+
+
+def columns(results: Results, attacks: tuple[str, ...]) -> tuple[str, ...]:
+    """A table's attack columns: ``attacks``, then the worst case over them where the study has it."""
+    return (*attacks, WORST) if any(r.attack == WORST for r in results.rows) else attacks
 
 
 def method_labels(results: Results) -> list[str]:

@@ -22,7 +22,7 @@ from kprlang.formulas import formula_diagnostics, formulas_table
 from runtime.report.figures import figure_names
 from runtime.report.headline import caveats, headline
 from runtime.report.html import render_html
-from runtime.report.labels import (attack_name, benign, figure_target, label, method_labels, normalised,
+from runtime.report.labels import (attack_name, benign, columns, figure_target, label, method_labels, normalised,
                                    rows_by_cell)
 from runtime.results import Results, Row, Summary, describe_origin
 
@@ -266,7 +266,7 @@ def _markdown(results: Results, program: ir.Program) -> str:
         what = registry.TARGETS[target]
         parts += ["", f"## Table: every attack at eps = {exp.eps:g}, target = {target}", "",
                   f"Over {results.episodes} episodes per cell; {what}.", "",
-                  _paper_table(results, target, exp.attacks, exp.eps)]
+                  _paper_table(results, target, columns(results, exp.attacks), exp.eps)]
     if _episodes_without_success(results):  # the paper's table 1 layout: Atari's scores, not a rate of success
         for target in exp.targets:
             parts += ["", f"## Raw returns with retention, target = {target}", "", RETENTION_NOTE, "",
@@ -281,13 +281,13 @@ def _markdown(results: Results, program: ir.Program) -> str:
         for target in exp.targets:
             parts += ["", f"## Failure: {mode}, target = {target}", "",
                       f"Episodes in which it happened: {program.env.vocabulary.failure_mode(mode)}.", "",
-                      failure_table(results, mode, target, exp.attacks, exp.eps)]
+                      failure_table(results, mode, target, columns(results, exp.attacks), exp.eps)]
     parts += ["", "## Knowledge levels (figure 4 D/E)", "",
               f"KPR per level, benign and under each attack at eps = {exp.eps:g} with target = "
               f"{figure_target(exp)}.", "",
               _levels_table(results, program)]
     for target in exp.targets:
-        for attack in exp.attacks:
+        for attack in columns(results, exp.attacks):
             parts += ["", f"## {attack_name(attack)}, target = {target}", "", f"Target {target}: {registry.TARGETS[target]}.", "",
                       _table(results, target, attack)]
     if results.formulas:

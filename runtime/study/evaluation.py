@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from kprlang import ir
@@ -29,7 +30,7 @@ from runtime.envs import EnvAdapter
 from runtime.study.episodes import RandomDecider, run_episodes, run_joined
 from runtime.exec.logs import Progress
 from runtime.exec.executor import worker_context
-from runtime.results import Row
+from runtime.results import WORST, Row
 from runtime.exec.store import Artifact, derive_seed
 from runtime.study.models import MethodSpec
 from runtime.study.plan import StudyPlan
@@ -84,6 +85,7 @@ def _evaluate(job: tuple[EvalCell, ...]) -> list[dict]:
     out = []
     for s in run_joined(deciders, envs, ctx.adapter.success, perturb, ctx.device, ctx.adapter.failures):
         out.append({"mean": s.mean, "stderr": s.stderr, "success": float(s.success.mean()), "flip_rate": s.flip_rate,
+                    "returns": s.returns.tolist(), "successes": s.success.astype(float).tolist(),
                     "failures": {name: float(s.failures[name].mean()) if name in s.failures else 0.0
                                  for name in ctx.adapter.failure_modes}})
     return out
@@ -108,7 +110,8 @@ def join_cells(cells: list[EvalCell], methods: list[MethodSpec], n_eval: int) ->
 
 def _read(path) -> dict:
     stats = json.loads(path.read_text())
-    if not {"mean", "stderr", "success", "flip_rate"} <= stats.keys():
+    if not {"mean", "stderr", "success", "flip_rate", "returns", "successes"} <= stats.keys():  # a cell of
+        # before the per-episode figures were kept is evaluated again
         raise ValueError(f"missing fields in {stats}")
     return stats
 
@@ -182,4 +185,38 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
                         normalized_return=(r["mean"] - random_stats.mean) / span if span > 0 else float("nan"),
                         flip_rate=r["flip_rate"], failure_rates=r.get("failures", {}), seed=plan.seed,
                         budget=plan.budget.name))
+    rows += worst_case_rows(plan, methods, cells, stats, random_stats.mean, span)
     return rows, random_stats.mean
+
+
+def worst_case_rows(plan: StudyPlan, methods: list[MethodSpec], cells: list[EvalCell], stats: dict,
+                    random_mean: float, span: float) -> list[Row]:
+    """What a defender must assume: per method, eps and target evaluated under every attack of the
+    study (two at least), a row of attack ``worst`` whose episode ``j`` returns the lowest return of
+    episode ``j`` over the attacks (every cell plays the same seeded episodes) and succeeds only where
+    it succeeds under every attack; its flip rate and failure rates are the attacks' highest."""
+    attacks = plan.exp.attacks
+    if len(attacks) < 2:
+        return []
+    found: dict[tuple[int, float, str | None], dict[str, dict]] = {}
+    for cell in cells:
+        if cell.attack != "none":
+            found.setdefault((cell.method, cell.eps, cell.target), {})[cell.attack] = stats[cell.artifact.path]
+    rows = []
+    for (i, eps, target), by_attack in found.items():
+        if set(by_attack) != set(attacks):
+            continue
+        returns = np.min([by_attack[a]["returns"] for a in attacks], axis=0)
+        success = np.min([by_attack[a]["successes"] for a in attacks], axis=0)
+        n, m = len(returns), methods[i]
+        modes = {mode for a in attacks for mode in by_attack[a].get("failures", {})}
+        rows.append(Row(method=m.method, level=m.level, draw=m.draw, attack=WORST, eps=eps, target=target, episodes=n,
+                        mean_return=float(returns.mean()),
+                        stderr=float(returns.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0,
+                        success_rate=float(success.mean()) if plan.adapter.has_success else None,
+                        normalized_return=(float(returns.mean()) - random_mean) / span if span > 0 else float("nan"),
+                        flip_rate=max(by_attack[a]["flip_rate"] for a in attacks),
+                        failure_rates={mode: max(by_attack[a].get("failures", {}).get(mode, 0.0) for a in attacks)
+                                       for mode in sorted(modes)},
+                        seed=plan.seed, budget=plan.budget.name))
+    return rows
