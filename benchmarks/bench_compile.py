@@ -4,7 +4,8 @@
   and the imports alone (target: under 0.3 s), with the parser kept in the user's cache directory (every
   run but a first) and without it (a fresh cache directory each run);
 * an editor's re-check: `compile_text` of a 1,000-line file like the knowledge files (`realistic`) in a
-  warm process, what an editor server does on each keystroke (target: under 50 ms);
+  warm process, what an editor server does on each keystroke (target: under 50 ms), and of the same
+  file with 1, 5 and 19 syntax errors (`kprlang.recovery`; target: at most 3 times the file without);
 * 10k and 20k synthetic formulas over 100 tasks (target: 10k under 1 s, 20k/10k at most 2.1);
 * issue 8's sizes: 100,000-term chains of each operator, 100,000 nested parentheses and a 20,000-task
   file (target: each under 2 s), in process (the caller pausing the cyclic collector, and not: the
@@ -106,6 +107,15 @@ its tasks holds; checks without error (its warnings: W203, W204, W205, W211)."""
     return "\n".join(out) + "\n"
 
 
+def with_syntax_errors(text: str, k: int) -> str:
+    """``text`` with ``k`` of its formulas, spread over the file, broken (``TM -> -> ...``)."""
+    lines = text.split("\n")
+    formulas = [i for i, line in enumerate(lines) if "TM ->" in line]
+    for i in formulas[:: max(1, len(formulas) // k)][:k]:
+        lines[i] = lines[i].replace("TM ->", "TM -> ->")
+    return "\n".join(lines)
+
+
 HEAD = ('env goalgrid\nmain TM "m" { reward = 10 * reach(color=orange) - 1 }\n'
         'task T1 "a" { reward = 10 * reach(shape=star) - 1 }\n')
 
@@ -204,6 +214,13 @@ def main() -> None:
     t_edit = timed(lambda: compile_text(text, "realistic.kpr"), max(args.repeats, 21))
     print(f"editor re-check, compile_text of a {text.count(chr(10)):,}-line file (warm): {t_edit * 1000:.1f} ms "
           f"(target < 50 ms: {'met' if t_edit < 0.05 else 'NOT met'})")
+
+    for k in (1, 5, 19):  # syntax errors, each checked past (`kprlang.recovery`): the checks of what parsed too
+        broken = with_syntax_errors(text, k)
+        assert sum(d.code == "E001" for d in compile_text(broken, "broken.kpr").diagnostics) == k
+        t_broken = timed(lambda: compile_text(broken, "broken.kpr"), max(args.repeats, 21))
+        print(f"editor re-check of the same file with {k:>2} syntax error(s): {t_broken * 1000:.1f} ms "
+              f"({t_broken / t_edit:.1f} x without; target <= 3 x: {'met' if t_broken <= 3 * t_edit else 'NOT met'})")
 
     texts = {n: synthetic(n) for n in (10_000, 20_000)}
 

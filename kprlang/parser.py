@@ -789,12 +789,26 @@ def parse_text(text: str, path: str = "<input>") -> ast.File:
     return _parse(text, path, fast=True)
 
 
-def _parse(text: str, path: str, fast: bool) -> ast.File:
+Counted = tuple[int, int]
+"""What the limits count, formula nodes and declarations (`MAX_FORMULA_NODES`, `MAX_DECLARATIONS`)."""
+
+
+def parse_part(text: str, path: str, counted: Counted = (0, 0)) -> tuple[ast.File, Counted]:
+    """`parse_text` of one part of a file, made of whole declarations where it is in the file (what is
+    before it only as its newlines: `kprlang.recovery`), the limits counting the ``counted`` of the
+    file's parts parsed before; the tree and what is counted with this part."""
+    state = _Pass(path)
+    state.formula_nodes, state.declarations = counted
+    return _parse(text, path, fast=True, state=state), (state.formula_nodes, state.declarations)
+
+
+def _parse(text: str, path: str, fast: bool, state: _Pass | None = None) -> ast.File:
     """``fast``: `kprlang.lalr.drive` (lark's tables, callbacks and lexing rules, driven in one loop);
-    otherwise lark's own parser, the reference it is tested against."""
+    otherwise lark's own parser, the reference it is tested against. ``state``: the pass's counts to
+    start from (`parse_part`)."""
     parser = _lark()
     tables = lalr.tables(parser, _ToAst) if fast else None
-    state = _Pass(path)
+    state = state or _Pass(path)
     token = _PASS.set(state)
     try:
         file = lalr.drive(tables, text) if tables is not None else parser.parse(text)

@@ -4,12 +4,14 @@ the output."""
 
 from __future__ import annotations
 
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from conftest import ROOT
 from kprlang import compile_text
 from kprlang.parser import SourceError, parse_text
+from kprlang import recovery
 from kprlang.recovery import MAX_SYNTAX_ERRORS, parse_recovering
 from tests.test_fuzz import KNOWLEDGE, _mutate
 
@@ -73,3 +75,28 @@ def test_recovery_starts_with_the_parsers_error_and_goes_forward(source, data):
     positions = [(d.span.line, d.span.col) for d in recovered.errors]
     assert positions == sorted(set(positions))
     compile_text(text, "t.kpr")  # the checker runs on what parsed without raising
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.sampled_from(KNOWLEDGE), st.data())
+def test_parsing_from_the_declaration_finds_what_parsing_the_whole_file_finds(source, data):
+    """`recovery._window` (each parse starts at a declaration the parser got into, each trial stops two
+    lines past its piece) changes nothing: with every parse one of the whole text, the same errors,
+    pieces and tree come out."""
+    text = _mutate(source, data, cut=6, edits=6)
+    fast = parse_recovering(text, "t.kpr")
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(recovery, "_entered", lambda text, begin, at: [])  # no parse starts after the file's start
+        m.setattr(recovery, "_window", lambda text, start, end: text)
+        whole = parse_recovering(text, "t.kpr")
+    assert (fast.errors, fast.pieces, fast.file) == (whole.errors, whole.pieces, whole.file)
+
+
+def test_a_parse_from_a_declaration_does_not_start_at_a_keyword_read_as_a_name():
+    """`main` on a line of its own inside a list, or after `=`, is a name: no trial starts there."""
+    text = ('env goalgrid\nmain TM "m" { reward = reach(color=orange) - 1 }\ntask T1 "a" { reward = reach(shape=star) }\n'
+            "rules h { r: TM -> T1 }\nexperiment {\n  targets = [\nmain\n  ]\n}\nrules s = h[r]\n"
+            "rules bad { r: TM => T1 }\n")
+    offsets = [0, *recovery._entered(text, 0, len(text))]
+    assert [text[o:].split()[0] for o in offsets] == ["env", "main", "task", "rules", "experiment", "rules", "rules"]
+    assert [d.span.line for d in parse_recovering(text, "t.kpr").errors] == [11]
