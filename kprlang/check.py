@@ -276,7 +276,7 @@ class _Checker:
         v = vocab.EnvVocab(
             name=name, gym_id=gym_id, action_meanings=actions, events=events, params=params,
             default_learner=meta["learner"], eps=eps, eps_sweep=tuple(sweep),
-            attacks=tuple(meta.get("attacks") or registry.ATTACKS), paper_episodes=int(meta["episodes"]),
+            attacks=tuple(meta.get("attacks") or registry.PAPER_ATTACKS), paper_episodes=int(meta["episodes"]),
             doc=f"declared in {self.file.path}", observation=meta["observation"], entry=entry,
         )
         self.vocab = v
@@ -918,7 +918,7 @@ def _partial_vocab(name: str, events: tuple[vocab.EventSig, ...], broken: set[st
     """What a declaration with errors still says (its well-formed events), so that the rewards using them
     are checked, and those using its broken ones (``broken``) are not reported again."""
     return vocab.EnvVocab(name=name, gym_id="", action_meanings=(), events=events, params=(), default_learner="dqn",
-                          eps=0.01, eps_sweep=(), attacks=tuple(registry.ATTACKS), paper_episodes=1,
+                          eps=0.01, eps_sweep=(), attacks=registry.PAPER_ATTACKS, paper_episodes=1,
                           doc=f"partially declared; broken events: {', '.join(sorted(broken)) or 'none'}")
 
 

@@ -133,8 +133,15 @@ ATTACKS: dict[str, Attack] = {
         Attack(name="pgd", label="PGD", gradient=True),
         Attack(name="jitter", label="Jitter", gradient=True),
         Attack(name="square", label="Square", gradient=False),
+        Attack(name="learned", label="Learned", gradient=True),
     )
 }
+"""The evaluation's attacks. ``learned`` is a learned adversary (PA-AD's director and actor, Sun et al.
+2022): trained by RL against each victim, with the victim frozen, to minimise its return
+(`runtime.attacks.learned`); the others are the paper's per-step attacks (appendix D)."""
+
+PAPER_ATTACKS: tuple[str, ...] = ("fgsm", "pgd", "jitter", "square")
+"""The paper's attacks (appendix D): those a user's env evaluates under where its declaration names none."""
 
 Input = Literal["main", "ensemble", "adversarial", "aux", "state"]
 """What a method's decisions read: the main policy, the ensemble's other seeds, the adversarially trained

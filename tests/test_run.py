@@ -199,16 +199,17 @@ def test_rule_policies_are_used_as_constants(tmp_path):
 
 @pytest.mark.e2e
 def test_every_attack_and_target_runs_end_to_end(tmp_path):
-    text = TINY.read_text().replace("attacks = [fgsm]", "attacks = [fgsm, pgd, jitter, square]\n    targets = [main, self]")
+    text = TINY.read_text().replace("attacks = [fgsm]", "attacks = [fgsm, pgd, jitter, square, learned]\n    targets = [main, self]")
     program = program_of(text, str(tmp_path / "all.kpr"))
     results = run_study(program, out=tmp_path / "run", budget="smoke", progress=False)
     cells = {(r.attack, r.target) for r in results.rows}
-    assert cells == {("none", None)} | {(a, t) for a in ("fgsm", "pgd", "jitter", "square", "worst") for t in ("main", "self")}
+    attacks = ("fgsm", "pgd", "jitter", "square", "learned")
+    assert cells == {("none", None)} | {(a, t) for a in (*attacks, "worst") for t in ("main", "self")}
     run = json.loads((tmp_path / "run" / "results.json").read_text())
     for r in (r for r in results.rows if r.attack == "worst"):  # per episode the lowest return over the attacks
         same = [x for x in results.rows if (x.method, x.level, x.draw, x.eps, x.target) == (r.method, r.level, r.draw, r.eps, r.target)
                 and x.attack not in ("none", "worst")]
-        assert len(same) == 4 and r.mean_return <= min(x.mean_return for x in same) + 1e-9
+        assert len(same) == 5 and r.mean_return <= min(x.mean_return for x in same) + 1e-9
         assert r.flip_rate == max(x.flip_rate for x in same) and r.success_rate <= min(x.success_rate for x in same)
     assert any(c["attack"] == "worst" for c in run["summary"]) and "Worst case" in (tmp_path / "run" / "report.md").read_text()
     assert all(0.0 <= r.flip_rate <= 1.0 for r in results.rows)
@@ -216,7 +217,7 @@ def test_every_attack_and_target_runs_end_to_end(tmp_path):
     report = (tmp_path / "run" / "report.md").read_text()
     for target in ("main", "self"):  # the paper's table 1/2 layout, one per target
         table = report.split(f"## Table: every attack at eps = 0.02, target = {target}")[1].split("## ")[0]
-        assert "| method | benign | FGSM | PGD | Jitter | Square |" in table
+        assert "| method | benign | FGSM | PGD | Jitter | Square | Learned | Worst case |" in table
         rows = [line for line in table.splitlines() if line.startswith("| ") and not line.startswith("| method")]
         # a level below the last is evaluated for figure 4 (target = main) alone: no row under target = self
         assert len(rows) == len({(r.method, r.level) for r in results.rows if r.target == target})
@@ -227,6 +228,18 @@ def test_every_attack_and_target_runs_end_to_end(tmp_path):
             means = [float(c.strip("*").split(" ")[0]) for c in column if c]
             assert {float(c.strip("*").split(" ")[0]) for c in column if c.startswith("**")} == {max(means)}
         assert "| adversarial training |" in table
+    # a learned adversary per victim: its director stored (no resume file left), its training in the report
+    victims = {(r.method, r.level, r.draw, r.target if r.method != "main" else "main") for r in results.rows
+               if r.attack == "learned"}
+    directors = sorted((tmp_path / "run" / "attacks").glob("director-*.pt"))
+    assert len(directors) == len(victims) and all(d.with_name(d.name + ".sha256").exists() for d in directors)
+    assert not list((tmp_path / "run" / "attacks").glob("*.resume"))
+    trained = [name for name in results.training if name.startswith("learned adversary: ")]
+    assert len(trained) == len(victims) and all(results.training[n]["steps"] == 256 for n in trained)
+    assert "learned adversary: kpr-two, target self, eps 0.02 |" in report
+    learned = run["attack_protocol"]["attacks"]["learned"]
+    assert learned["steps"] == BUDGETS["smoke"].attacks.pgd_steps and learned["director"]["attacker_steps"] == 256
+    assert "its director per victim: PPO, 256 attacker steps in 4 envs" in report
 
 
 @pytest.mark.e2e
@@ -251,7 +264,8 @@ def test_the_runtime_implements_every_name_the_registry_declares():
     from runtime.study.budgets import FAMILIES
     from runtime.envs import ADAPTERS
 
-    assert set(ATTACKS) == set(registry.ATTACKS)
+    from runtime.attacks import LEARNED
+    assert set(ATTACKS) | {LEARNED} == set(registry.ATTACKS)
     for family, budgets in FAMILIES.items():
         expected = {n for n in registry.BUDGETS if family in registry.BUDGET_FAMILIES.get(n, (family,))}
         assert set(budgets) == expected and all(b.name == k for k, b in budgets.items())

@@ -62,7 +62,7 @@ def test_a_declared_env_becomes_a_vocabulary_in_the_ir():
     assert [p.type for p in v.params] == ["int", "float", "bool", "str"]
     # the experiment's defaults are the declaration's
     exp = result.program.experiment
-    assert (exp.eps, exp.eps_sweep, exp.attacks) == (0.05, (0.025, 0.05, 0.1, 0.25), tuple(registry.ATTACKS))
+    assert (exp.eps, exp.eps_sweep, exp.attacks) == (0.05, (0.025, 0.05, 0.1, 0.25), registry.PAPER_ATTACKS)
     assert str(result.program.main.reward) == "+10*coin(color=gold) +1*score(n=7) +1*alive()"
 
 

@@ -3,7 +3,9 @@
 that generator's device (a CUDA generator draws on the GPU; the observations may live anywhere).
 
 Every attack is called as ``attack(model, obs) -> obs_adv`` with ``model`` mapping ``(B, ...)``
-observations to ``(B, |A|)`` logits. `make_attack` builds one by the name a .kpr file uses.
+observations to ``(B, |A|)`` logits. `make_attack` builds one by the name a .kpr file uses: the per-step
+attacks of `ATTACKS`, and `LEARNED`, whose director is trained per victim first
+(`runtime.learn.attacker`).
 """
 
 import copy
@@ -15,6 +17,7 @@ from torch import Tensor
 
 from runtime.attacks.fgsm import FGSM, check_eps
 from runtime.attacks.jitter import Jitter
+from runtime.attacks.learned import DirectedPGD, LearnedAttack
 from runtime.attacks.pgd import PGD
 from runtime.attacks.square import Square
 
@@ -32,6 +35,10 @@ LOSSES = {
               "divided by the perturbation's norm once the action changed (eq. 11)",
     "square": "the margin of the clean action's logit over the best other (eq. 12), lowered by random "
               "squares of +-eps, no gradient",
+    "learned": "the victim's return, lowered by a director trained with PPO on the negated main-task reward "
+               "(the victim frozen) that picks per state a target action or the push off the victim's own; a "
+               "PGD descends the cross-entropy to the target, or ascends it against the victim's action, within "
+               "the eps ball",
 }
 """What each attack maximises (or, for Square, minimises), against the victim's clean action."""
 
@@ -56,24 +63,33 @@ class AttackSettings:
         (no attack), 1 for FGSM, the steps of PGD and Jitter, the queries of Square. The evaluation runs
         cheap cells first by it, so an interrupted study has its cheap columns whole."""
         return {"none": 0, "fgsm": 1, "pgd": self.pgd_steps * self.pgd_restarts, "jitter": self.jitter_steps,
-                "square": self.square_queries}[attack]
+                "square": self.square_queries, LEARNED: self.pgd_steps + 1}[attack]
 
     def of(self, attack: str) -> dict[str, float]:
         """The settings of one attack (and its cells' key): its constructor's keyword arguments, PGD's
-        step as a fraction of eps."""
+        step as a fraction of eps; the learned attack's are its directed PGD's."""
         pgd: dict[str, float] = {"steps": self.pgd_steps}
         pgd |= {"restarts": self.pgd_restarts} if self.pgd_restarts != 1 else {}
         pgd |= {"step": self.pgd_step} if self.pgd_step != 0.25 else {}
         return {"fgsm": {}, "pgd": pgd, "jitter": {"steps": self.jitter_steps},
-                "square": {"n_queries": self.square_queries}}[attack]
+                "square": {"n_queries": self.square_queries},
+                LEARNED: {"steps": self.pgd_steps} | ({"step": self.pgd_step} if self.pgd_step != 0.25 else {})}[attack]
 
-    def record(self, protocol: str, attacks: Sequence[str]) -> dict:
+    def record(self, protocol: str, attacks: Sequence[str], director: dict | None = None) -> dict:
         """The protocol as results.json keeps it and the report prints it: its name and version, and per
-        attack run its settings, whether it starts at random, and the loss it maximises."""
-        return {"name": protocol, "version": PROTOCOL_VERSION, "attacks": {
-            a: {**self.of(a), "step_size_of_eps": self.pgd_step if a == "pgd" else 0.25 if a == "jitter" else None,
-                "random_start": a in ("pgd", "jitter"), "loss": LOSSES[a]} for a in attacks}}
+        attack run its settings, whether it starts at random, and the loss it maximises; the learned
+        attack's also how its ``director`` is trained (`runtime.learn.attacker.director_record`)."""
+        out = {"name": protocol, "version": PROTOCOL_VERSION, "attacks": {
+            a: {**self.of(a), "step_size_of_eps": self.pgd_step if a in ("pgd", LEARNED) else 0.25 if a == "jitter" else None,
+                "random_start": a in ("pgd", "jitter", LEARNED), "loss": LOSSES[a]} for a in attacks}}
+        if LEARNED in out["attacks"] and director is not None:
+            out["attacks"][LEARNED]["director"] = director
+        return out
 
+
+LEARNED = "learned"
+"""The learned adversary's name (`runtime.attacks.learned`): not in `ATTACKS`, as it needs a director
+trained against its victim (`make_attack`'s ``director``)."""
 
 ATTACKS: dict[str, Callable[[float, torch.Generator, AttackSettings], Attack]] = {
     "fgsm": lambda eps, generator, s: FGSM(eps),
@@ -82,7 +98,7 @@ ATTACKS: dict[str, Callable[[float, torch.Generator, AttackSettings], Attack]] =
     "jitter": lambda eps, generator, s: Jitter(eps, generator=generator, **s.of("jitter")),
     "square": lambda eps, generator, s: Square(eps, generator=generator, **s.of("square")),
 }
-"""The attacks by their `kprlang.registry.ATTACKS` names. FGSM draws no random numbers."""
+"""The per-step attacks by their `kprlang.registry.ATTACKS` names. FGSM draws no random numbers."""
 
 
 PROTOCOLS: dict[str, AttackSettings] = {
@@ -93,10 +109,19 @@ PROTOCOLS: dict[str, AttackSettings] = {
 """The evaluation's attack settings by `kprlang.registry.ATTACK_PROTOCOLS` name (`experiment { protocol }`)."""
 
 
-def make_attack(name: str, eps: float, generator: torch.Generator, settings: AttackSettings = AttackSettings()) -> Attack:
-    """The attack ``name`` at radius ``eps``; a ValueError names an unknown attack or a bad eps."""
+def make_attack(name: str, eps: float, generator: torch.Generator, settings: AttackSettings = AttackSettings(),
+                director: torch.nn.Module | None = None) -> Attack:
+    """The attack ``name`` at radius ``eps``: for `LEARNED`, ``director`` (its trained director) with a
+    directed PGD of the settings' PGD steps and step size. A ValueError names an unknown attack, a bad
+    eps, or a learned attack without its director."""
+    if name == LEARNED:
+        if director is None:
+            raise ValueError("the learned attack needs its director, trained against the victim "
+                             "(runtime.learn.attacker.train_attacker)")
+        return LearnedAttack(director, DirectedPGD(eps, alpha=eps * settings.pgd_step, steps=settings.pgd_steps,
+                                                   generator=generator))
     if name not in ATTACKS:
-        raise ValueError(f"unknown attack {name!r}; known: {', '.join(ATTACKS)}")
+        raise ValueError(f"unknown attack {name!r}; known: {', '.join([*ATTACKS, LEARNED])}")
     return ATTACKS[name](eps, generator, settings)
 
 
@@ -123,4 +148,4 @@ def joined(attacks: Sequence[Attack], rows: Sequence[int]) -> Attack:
     return call
 
 
-__all__ = ["JOINABLE", "joined", "ATTACKS", "LOSSES", "PROTOCOLS", "PROTOCOL_VERSION", "Attack", "AttackSettings", "FGSM", "PGD", "Jitter", "Square", "check_eps", "make_attack"]
+__all__ = ["JOINABLE", "joined", "ATTACKS", "LEARNED", "LearnedAttack", "DirectedPGD", "LOSSES", "PROTOCOLS", "PROTOCOL_VERSION", "Attack", "AttackSettings", "FGSM", "PGD", "Jitter", "Square", "check_eps", "make_attack"]

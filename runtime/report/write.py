@@ -211,14 +211,22 @@ def _protocol(results: Results) -> list[str]:
     record = results.attack_protocol
     if not record:
         return []
-    lines = [f"Attack protocol `{record['name']}` (version {record['version']}), every attack against the victim's "
-             "clean greedy action:"]
+    lines = [f"Attack protocol `{record['name']}` (version {record['version']}), every per-step attack against the "
+             "victim's clean greedy action:"]
     for attack, a in record["attacks"].items():
-        settings = ", ".join(f"{k} {v}" for k, v in a.items() if k not in ("loss", "random_start", "step_size_of_eps"))
+        settings = ", ".join(f"{k} {v}" for k, v in a.items()
+                             if k not in ("loss", "random_start", "step_size_of_eps", "director"))
         step = f", step {a['step_size_of_eps']:g} eps" if a.get("step_size_of_eps") else ""
         start = ", from a random start" if a.get("random_start") else ""
-        lines.append(f"- {attack_name(attack)}{': ' + settings if settings else ''}{step}{start}; objective: {a['loss']}.")
+        lines.append(f"- {attack_name(attack)}{': ' + settings if settings else ''}{step}{start}; objective: {a['loss']}"
+                     + (f"; its director per victim: {_director(a['director'])}." if "director" in a else "."))
     return ["", *lines, ""]
+
+
+def _director(d: dict) -> str:
+    """A learned adversary's director training in words (`runtime.learn.attacker.director_record`)."""
+    return (f"{d['learner'].upper()}, {d['attacker_steps']:,} attacker steps in {d['envs']} envs (rollouts of "
+            f"{d['rollout_steps']}), {d['arch']} {tuple(d['hidden'])}, lr {d['lr']:g}")
 
 
 def _software(results: Results) -> list[str]:

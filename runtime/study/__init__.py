@@ -49,6 +49,7 @@ from runtime.errors import RunError
 from runtime.study.plan import StudyPlan, describe_machine, installed_versions, make_plan, run_source
 from runtime.study.policies import TrainJob, train_policies
 from runtime.exec.usercode import DEFAULT_CALL_TIMEOUT
+from runtime.learn.attacker import director_record
 
 
 def _training_figures(meta: dict) -> dict:
@@ -116,11 +117,11 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
                 with stages.stage("formulas" + tag):
                     formulas += diagnose_formulas(replicate, policies, data, methods, fitted)
                 with stages.stage("evaluation" + tag):
-                    seed_rows, random_return = evaluate(replicate, methods)
+                    seed_rows, random_return, attackers = evaluate(replicate, methods)
                 rows += seed_rows
                 random_returns.append(random_return)
                 trained = {name: _training_figures(p.meta) for name, p in policies.trained.items()}
-                training.update({name + tag: info for name, info in {**trained, **fitted}.items()})
+                training.update({name + tag: info for name, info in {**trained, **fitted, **attackers}.items()})
                 suffix = "" if len(plan.seeds) == 1 else f"-seed{s}"
                 curves.update({name + suffix: p.curve for name, p in policies.trained.items() if p.curve is not None})
             exp = plan.exp
@@ -133,7 +134,8 @@ def run_study(program: ir.Program, out: str | Path | None = None, budget: str | 
                               summary=summary, aggregates=aggregates, timings=stages.timings, training=training,
                               main_policy=tuple(mains), source=source, formulas=tuple(formulas),
                               machine=describe_machine(), packages=installed_versions(), recycled=recycled,
-                              attack_protocol=plan.eval_attacks.record(exp.protocol, exp.attacks),
+                              attack_protocol=plan.eval_attacks.record(exp.protocol, exp.attacks,
+                                                                          director_record(plan.budget.attacker)),
                               built=plan.store.made_since(start))
             with stages.stage("report"):
                 figures = draw_figures(results, program, curves)

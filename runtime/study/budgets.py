@@ -24,6 +24,24 @@ from runtime.learn.dqn import DQNConfig
 from runtime.learn.ppo import PPOConfig
 
 
+def _attacker_ppo(**overrides) -> PPOConfig:
+    """The learned adversary's director (`runtime.learn.attacker`): PPO with an MLP on the observation
+    (flattened), rewards unclipped (the negated main-task reward is the victim's own scale), no life
+    losses, a larger learning rate than the policies' (its task, a target action per state, is small),
+    rollouts of 32 steps in 16 envs (about one gridworld episode)."""
+    base = PPOConfig(total_steps=32_768, num_envs=16, num_steps=32, lr=1e-3, clip_coef=0.2, episodic_life=False,
+                     clip_rewards=False, arch="mlp", hidden=(64, 64))
+    return dataclasses.replace(base, **overrides)
+
+
+SMOKE_ATTACKER = _attacker_ppo(total_steps=256, num_envs=4, num_steps=32, checkpoint_every=1)
+"""Two PPO updates of 128 attacker steps: every code path of the learned adversary, nothing learned."""
+
+_IMAGE_ATTACKER = _attacker_ppo(arch="nature_cnn", total_steps=8_192, num_envs=8, num_steps=128, lr=2.5e-4)
+"""The director on frames (Atari, the food court): the Nature CNN, 8,192 attacker steps. Not measured: each
+step runs the targeted PGD through the victim, so on a CPU this is the dearest cell of a study."""
+
+
 @dataclass(frozen=True)
 class Budget:
     name: str
@@ -52,6 +70,8 @@ class Budget:
     """Eps evaluated beside the study's own under every attack and target (Atari ``long``: 0.01, where
     the vulnerability curve found the attacks bite)."""
     attacks: AttackSettings = AttackSettings()
+    attacker: PPOConfig = _attacker_ppo()
+    """The learned adversary's director, trained per victim (`kprlang.registry.ATTACKS` ``learned``)."""
     kpr_hidden: tuple[int, int, int] = (64, 32, 64)
     """KPRNet's three GCN widths (appendix E)."""
     kpr_seeds: int = 3
@@ -102,6 +122,7 @@ BUDGETS: dict[str, Budget] = {  # keyed as kprlang.registry.BUDGETS (a test hold
         vae=VAEConfig(max_epochs=3, batch_size=256),
         fusion=FusionConfig(epochs=3, batch_size=256),
         attacks=SMOKE_ATTACKS,
+        attacker=SMOKE_ATTACKER,
     ),
     "cpu": _CPU,
     "full": dataclasses.replace(_CPU, name="full", seeds=3, eps_sweep=True),
@@ -128,6 +149,7 @@ _ATARI_CPU = Budget(
     latent_dim=32,
     env_caps={"max_episode_frames": 6_000},
     select_main=True,
+    attacker=_IMAGE_ATTACKER,
 )
 """Road Runner end to end in about 90 minutes on 2 cores: 61,440 agent steps (245,760 frames, 60 PPO
 updates) per policy, episodes capped at 6,000 frames (1,500 agent steps), 8 fusion-data episodes, the
@@ -160,6 +182,7 @@ ATARI_BUDGETS: dict[str, Budget] = {
         latent_dim=32,
         ensemble_size=2,
         attacks=SMOKE_ATTACKS,
+        attacker=SMOKE_ATTACKER,
         env_caps={"max_episode_frames": 4 * 32},
         select_main=True,
     ),
@@ -177,6 +200,7 @@ ATARI_BUDGETS: dict[str, Budget] = {
         latent_dim=32,
         seeds=3,
         eps_sweep=True,
+        attacker=_IMAGE_ATTACKER,
     ),
 }
 """Atari (PPO policies): ``smoke`` is one PPO update (1,024 agent steps) per policy, a 2-member ensemble
@@ -205,6 +229,7 @@ _FOODCOURT_CPU = Budget(
     fusion=FusionConfig(epochs=40, batch_size=256),
     latent_dim=32,
     env_caps={"max_steps": 200, "image_size": 64},
+    attacker=_IMAGE_ATTACKER,
 )
 """Table 2 on 2 cores: every policy cloned from 96 expert episodes (2,500 steps) and two DAgger rounds
 of 64 episodes (1,000 steps each; with rounds of 16 the main task's clone completed 84.5% of 200 seeded
@@ -233,6 +258,7 @@ FOODCOURT_BUDGETS: dict[str, Budget] = {
         latent_dim=32,
         ensemble_size=2,
         attacks=SMOKE_ATTACKS,
+        attacker=SMOKE_ATTACKER,
         env_caps={"max_steps": 64, "image_size": 64},
     ),
     "cpu": _FOODCOURT_CPU,
@@ -294,6 +320,7 @@ VECTOR_BUDGETS: dict[str, Budget] = {
         fusion=FusionConfig(epochs=2, batch_size=64),
         ensemble_size=2,
         attacks=SMOKE_ATTACKS,
+        attacker=SMOKE_ATTACKER,
         env_caps={"max_episode_steps": 64},
     ),
     "cpu": _VECTOR_CPU,

@@ -14,24 +14,36 @@ victim under ``target = main``), the attack with its own settings (`AttackSettin
 target actually computed, the episodes and their seed, the env and the main reward. The attack's
 generator is seeded by (attack, eps) alone, so every method meets the same random draws where its
 inputs agree.
+
+A learned adversary's cell (`runtime.attacks.LEARNED`) first needs its director, trained against that
+cell's victim (the method, deployed; the perturbation computed on the main policy or on the method's
+own path, as the target says) by `runtime.learn.attacker.train_attacker` with the budget's ``attacker``
+preset, in the cell's job: stored as an artifact of its own (``attacks/director-<key>.pt``, its resume
+file beside it while it trains), keyed by the cell's victim, eps, target, the targeted PGD's settings and
+the preset, and part of the cell's key.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+from torch import nn
 
 from kprlang import ir
-from runtime.attacks import JOINABLE, AttackSettings, joined, make_attack
+from runtime.attacks import JOINABLE, LEARNED, AttackSettings, joined, make_attack
 from runtime.envs import EnvAdapter
 from runtime.study.episodes import RandomDecider, run_episodes, run_joined
 from runtime.exec.logs import Progress
 from runtime.exec.executor import worker_context
 from runtime.results import WORST, Row
-from runtime.exec.store import Artifact, derive_seed
+from runtime.exec.store import Artifact, ArtifactStore, derive_seed
+from runtime.learn.attacker import train_attacker
+from runtime.learn.ppo import PPOConfig
+from runtime.policy.checkpoint import checkpoint_bytes, freeze, network_from_payload, read_checkpoint
 from runtime.study.models import MethodSpec
 from runtime.study.plan import StudyPlan
 
@@ -45,6 +57,8 @@ class EvalCell:
     eps: float
     target: str | None
     artifact: Artifact
+    director: Artifact | None = None
+    """A learned adversary's cell: its director (`runtime.learn.attacker`)."""
 
 
 @dataclass(frozen=True)
@@ -60,6 +74,9 @@ class EvalContext:
     seed: int
     device: str
     attacks: AttackSettings
+    attacker: PPOConfig
+    """The learned adversary's director preset (the budget's)."""
+    store: ArtifactStore
 
 
 JOINED_EPISODES = 80
@@ -73,9 +90,13 @@ def _evaluate(job: tuple[EvalCell, ...]) -> list[dict]:
     deciders = [ctx.methods[cell.method].decider for cell in job]
     first = job[0]
     perturb = None
+    trained: dict = {}
     if first.attack != "none":
+        director = None
+        if first.attack == LEARNED:  # a job of one cell
+            director, trained = _director(ctx, first)
         attackers = [make_attack(cell.attack, cell.eps, torch.Generator(device=ctx.device).manual_seed(
-            derive_seed(ctx.seed, cell.attack, cell.eps)), ctx.attacks) for cell in job]
+            derive_seed(ctx.seed, cell.attack, cell.eps)), ctx.attacks, director) for cell in job]
         if len(job) == 1:
             victim = ctx.main if first.target == "main" else deciders[0].logits
             perturb = lambda x, rows: attackers[0](victim, x)  # noqa: E731
@@ -87,8 +108,32 @@ def _evaluate(job: tuple[EvalCell, ...]) -> list[dict]:
         out.append({"mean": s.mean, "stderr": s.stderr, "success": float(s.success.mean()), "flip_rate": s.flip_rate,
                     "returns": s.returns.tolist(), "successes": s.success.astype(float).tolist(),
                     "failures": {name: float(s.failures[name].mean()) if name in s.failures else 0.0
-                                 for name in ctx.adapter.failure_modes}})
+                                 for name in ctx.adapter.failure_modes}} | ({"attacker": trained} if trained else {}))
     return out
+
+
+def _director(ctx: EvalContext, cell: EvalCell) -> tuple[nn.Module, dict]:
+    """The learned adversary's director of ``cell`` and what its training reached: stored, or trained now
+    (resuming a killed training from its resume file) and stored."""
+    assert cell.director is not None
+    payload = ctx.store.load(cell.director, read_checkpoint)
+    if payload is None:
+        method = ctx.methods[cell.method]
+        victim = ctx.main if cell.target == "main" else method.decider.logits
+        resume = cell.director.path.with_suffix(".resume")
+        resume.parent.mkdir(parents=True, exist_ok=True)
+        config = dataclasses.replace(ctx.attacker, seed=derive_seed(ctx.seed, LEARNED, cell.director.key))
+        net, info = train_attacker(
+            lambda n, rng: ctx.adapter.make(ctx.reward, n, rng), method.decider, victim, cell.eps, ctx.attacks.pgd_steps,
+            ctx.attacks.pgd_step, config, device=ctx.device, checkpoint=resume)
+        # the director's return is the victim's negated: the victim's mean return over the last 100 episodes
+        meta = {"victim_return": -info["train_return"], "seconds": round(info["seconds"], 1),
+                "steps": info["global_step"], "episodes": info["episodes"]}
+        cell.director.publish(checkpoint_bytes(net, info["spec"], meta))
+        resume.unlink(missing_ok=True)
+        payload = {"spec": info["spec"], "state_dict": net.state_dict(), "meta": meta}
+    net, _, meta = network_from_payload(cell.director.path, payload)
+    return freeze(net.to(ctx.device)), dict(meta or {})
 
 
 def join_cells(cells: list[EvalCell], methods: list[MethodSpec], n_eval: int) -> list[tuple[EvalCell, ...]]:
@@ -123,8 +168,10 @@ def evaluated_eps(plan: StudyPlan) -> list[float]:
     return sorted({exp.eps} | set(exp.eps_sweep if plan.budget.eps_sweep else ()) | set(plan.budget.eps_also))
 
 
-def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], float]:
-    """The rows of every (method, condition) and the random policy's mean return."""
+def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], float, dict[str, dict]]:
+    """The rows of every (method, condition), the random policy's mean return, and per learned adversary
+    what its director's training reached (the victim's return in its last training episodes, seconds,
+    attacker steps), named for its victim."""
     exp, program = plan.exp, plan.program
     main_key = methods[0].key
     eval_seed = plan.seed_of("eval")
@@ -143,10 +190,16 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
             # The main policy's own path is the main policy: its target = self cell is its target = main one.
             computed = "main" if m.method == "main" and target == "self" else target
             settings = plan.eval_attacks.of(attack) if attack != "none" else {}
+            director = None
+            if attack == LEARNED:
+                director = plan.store.artifact("attacks", "director", [
+                    m.key, main_key, eps, computed, settings, dataclasses.asdict(plan.budget.attacker), plan.seed,
+                    plan.adapter.cache_key(), str(program.main.reward), plan.device])
+                settings = {**settings, "director": director.key}
             artifact = plan.store.artifact("eval", "cell", [
                 m.key, main_key, attack, settings, eps, computed, plan.n_eval, eval_seed, plan.adapter.cache_key(),
                 str(program.main.reward), plan.device], suffix="json")
-            cells.append(EvalCell(method=i, attack=attack, eps=eps, target=target, artifact=artifact))
+            cells.append(EvalCell(method=i, attack=attack, eps=eps, target=target, artifact=artifact, director=director))
     stats: dict = {}
     for cell in cells:
         if cell.artifact.path not in stats:
@@ -167,10 +220,13 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
 
         context = EvalContext(methods=methods, main=methods[0].decider.net, adapter=plan.adapter,
                               reward=program.main.reward, n_eval=plan.n_eval, eval_seed=eval_seed, seed=plan.seed,
-                              device=plan.device, attacks=plan.eval_attacks)
-        # Cheapest first (an attacked target = self cell of a fused method queries every member's network).
+                              device=plan.device, attacks=plan.eval_attacks, attacker=plan.budget.attacker,
+                              store=plan.store)
+        # Cheapest first (an attacked target = self cell of a fused method queries every member's network;
+        # a learned adversary's cell trains its director first).
         jobs = join_cells(list(todo.values()), methods, plan.n_eval)
-        order = sorted(jobs, key=lambda j: (plan.eval_attacks.forwards(j[0].attack), j[0].target == "self"))
+        order = sorted(jobs, key=lambda j: (j[0].attack == LEARNED, plan.eval_attacks.forwards(j[0].attack),
+                                            j[0].target == "self"))
         plan.executor.run(_evaluate, order, plan.budget.train_workers if plan.device == "cpu" else 1,
                           evaluated, context, plan.import_paths)
 
@@ -186,7 +242,13 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
                         flip_rate=r["flip_rate"], failure_rates=r.get("failures", {}), seed=plan.seed,
                         budget=plan.budget.name))
     rows += worst_case_rows(plan, methods, cells, stats, random_stats.mean, span)
-    return rows, random_stats.mean
+    attackers, named = {}, set()
+    for c in cells:  # each director once, under its first cell's name
+        if "attacker" in stats[c.artifact.path] and c.artifact.path not in named:
+            named.add(c.artifact.path)
+            attackers[f"learned adversary: {methods[c.method].decider.name}, target {c.target}, eps {c.eps:g}"] = \
+                stats[c.artifact.path]["attacker"]
+    return rows, random_stats.mean, attackers
 
 
 def worst_case_rows(plan: StudyPlan, methods: list[MethodSpec], cells: list[EvalCell], stats: dict,

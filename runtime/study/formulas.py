@@ -23,7 +23,7 @@ from torch import Tensor
 
 from kprlang import ir, registry
 from kprlang.formulas import FormulaFigures, LevelFigures
-from runtime.attacks import make_attack
+from runtime.attacks import ATTACKS, make_attack
 from runtime.policy.bind import RulePolicy
 from runtime.fusion.vote import entropy, vote
 from runtime.fusion.methods import KPRMethod
@@ -111,7 +111,8 @@ def diagnose_formulas(plan: StudyPlan, policies: Policies, data: FusionData, met
     generator = torch.Generator().manual_seed(plan.seed_of("formula-figures"))
     chosen = held[torch.randperm(len(held), generator=generator)[:STATES].to(held.device)].sort().values
     main = policies.main.net.to(plan.device)
-    attacks = [a for a in plan.exp.attacks if not (registry.ATTACKS[a].gradient and isinstance(main, RulePolicy))]
+    attacks = [a for a in plan.exp.attacks if a in ATTACKS  # the per-step attacks (no director is trained here)
+               and not (registry.ATTACKS[a].gradient and isinstance(main, RulePolicy))]
     levels = {rs.ident: rs for rs in plan.levels}
     targets = data.targets[chosen]
     prepared: list[tuple[Tensor, dict[str, tuple[Tensor, float]]]] = []
