@@ -39,7 +39,7 @@ SMOKE_ATTACKER = _attacker_ppo(total_steps=256, num_envs=4, num_steps=32, checkp
 
 _IMAGE_ATTACKER = _attacker_ppo(arch="nature_cnn", total_steps=8_192, num_envs=8, num_steps=128, lr=2.5e-4)
 """The director on frames (Atari, the food court): the Nature CNN, 8,192 attacker steps. Not measured: each
-step runs the targeted PGD through the victim, so on a CPU this is the dearest cell of a study."""
+step runs the directed PGD through the victim, so on a CPU this is the dearest cell of a study."""
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ A learned adversary's cell (`runtime.attacks.LEARNED`) first needs its director,
 cell's victim (the method, deployed; the perturbation computed on the main policy or on the method's
 own path, as the target says) by `runtime.learn.attacker.train_attacker` with the budget's ``attacker``
 preset, in the cell's job: stored as an artifact of its own (``attacks/director-<key>.pt``, its resume
-file beside it while it trains), keyed by the cell's victim, eps, target, the targeted PGD's settings and
+file beside it while it trains), keyed by the cell's victim, eps, target, the directed PGD's settings and
 the preset, and part of the cell's key.
 """
 
