@@ -70,3 +70,18 @@ def test_foodcourt_matches_appendix_c():
     assert _counts(f["r5"]) == (4, 5, 1)  # implies, and, not, not; TM, T1, T4, T10, T12
     assert _counts(f["r16"]) == (2, 2, 1)
     assert p.env.n_actions == 7 and p.experiment.attacks == ("fgsm", "pgd", "square")
+
+
+def test_the_harsh_protocol_example_is_the_goalgrid_study_under_other_attacks():
+    """examples/harsh-protocol/goalgrid.kpr reuses a goalgrid run's policies and fusion models: its env,
+    tasks and knowledge are knowledge/goalgrid.kpr's; only the experiment differs."""
+    harsh = compile_file(ROOT / "examples" / "harsh-protocol" / "goalgrid.kpr")
+    assert harsh.diagnostics == (), [d.message for d in harsh.diagnostics]
+    p, q = _program("goalgrid"), harsh.program
+    assert (q.env.params, str(q.main.reward), q.main.policy) == (p.env.params, str(p.main.reward), p.main.policy)
+    assert {n: (str(t.reward), t.policy) for n, t in q.tasks.items()} == {n: (str(t.reward), t.policy) for n, t in p.tasks.items()}
+    assert {n: [f.text for f in rs.formulas] for n, rs in q.rule_sets.items()} == \
+        {n: [f.text for f in rs.formulas] for n, rs in p.rule_sets.items()}
+    exp = q.experiment
+    assert (exp.levels, exp.methods, exp.eps) == (p.experiment.levels, p.experiment.methods, p.experiment.eps)
+    assert (exp.protocol, exp.attacks[-1]) == ("pgd50_restarts", "learned")

@@ -215,7 +215,7 @@ def _protocol(results: Results) -> list[str]:
              "victim's clean greedy action:"]
     for attack, a in record["attacks"].items():
         settings = ", ".join(f"{k} {v}" for k, v in a.items()
-                             if k not in ("loss", "random_start", "step_size_of_eps", "director"))
+                             if k not in ("loss", "random_start", "step", "step_size_of_eps", "director"))
         step = f", step {a['step_size_of_eps']:g} eps" if a.get("step_size_of_eps") else ""
         start = ", from a random start" if a.get("random_start") else ""
         lines.append(f"- {attack_name(attack)}{': ' + settings if settings else ''}{step}{start}; objective: {a['loss']}"
