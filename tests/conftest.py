@@ -30,9 +30,14 @@ ROOT = Path(__file__).parent.parent
 TINY = ROOT / "tests" / "data" / "tiny.kpr"
 """The smallest complete gridworld study (5x5, six tasks, every method, attack and target)."""
 
-SHIPPED = tuple(sorted(str(p.relative_to(ROOT)) for folder in ("knowledge", "examples")
-                       for p in (ROOT / folder).rglob("*.kpr")))
-"""Every ``.kpr`` file the repository ships, relative to its root."""
+SAME_STUDY = {"examples/harsh-protocol/goalgrid.kpr": "knowledge/goalgrid.kpr"}
+"""Shipped files whose env, tasks, knowledge and methods are another's, only the experiment differing
+(tests/test_knowledge.py holds them equal): their smoke run would train and load the same policies
+again, and their experiment's attacks run on tests/data/tiny.kpr in test_run.py."""
+
+SHIPPED = tuple(sorted(rel for folder in ("knowledge", "examples") for p in (ROOT / folder).rglob("*.kpr")
+                       if (rel := str(p.relative_to(ROOT))) not in SAME_STUDY))
+"""Every ``.kpr`` study the repository ships, relative to its root (but the `SAME_STUDY` copies)."""
 
 _ONE_ATTACK = (("attacks = [fgsm, pgd, jitter, square]", "attacks = [fgsm]"), ("targets = [main, self]", "targets = [main]"))
 SMOKE_CUTS = {"knowledge/goalgrid.kpr": (("targets = [main, self]", "targets = [main]"),

@@ -3,7 +3,7 @@
 
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, SAME_STUDY
 from kprlang import compile_file
 
 KNOWLEDGE = ROOT / "knowledge"
@@ -72,16 +72,22 @@ def test_foodcourt_matches_appendix_c():
     assert p.env.n_actions == 7 and p.experiment.attacks == ("fgsm", "pgd", "square")
 
 
-def test_the_harsh_protocol_example_is_the_goalgrid_study_under_other_attacks():
-    """examples/harsh-protocol/goalgrid.kpr reuses a goalgrid run's policies and fusion models: its env,
-    tasks and knowledge are knowledge/goalgrid.kpr's; only the experiment differs."""
-    harsh = compile_file(ROOT / "examples" / "harsh-protocol" / "goalgrid.kpr")
+@pytest.mark.parametrize("copy, original", SAME_STUDY.items())
+def test_a_study_under_other_attacks_is_its_originals_study(copy, original):
+    """A `SAME_STUDY` file reuses its original's runs' policies and fusion models: its env, tasks and
+    knowledge are the original's; only the experiment differs."""
+    harsh = compile_file(ROOT / copy)
     assert harsh.diagnostics == (), [d.message for d in harsh.diagnostics]
-    p, q = _program("goalgrid"), harsh.program
+    p, q = _program(original.removeprefix("knowledge/").removesuffix(".kpr")), harsh.program
     assert (q.env.params, str(q.main.reward), q.main.policy) == (p.env.params, str(p.main.reward), p.main.policy)
     assert {n: (str(t.reward), t.policy) for n, t in q.tasks.items()} == {n: (str(t.reward), t.policy) for n, t in p.tasks.items()}
     assert {n: [f.text for f in rs.formulas] for n, rs in q.rule_sets.items()} == \
         {n: [f.text for f in rs.formulas] for n, rs in p.rule_sets.items()}
     exp = q.experiment
     assert (exp.levels, exp.methods, exp.eps) == (p.experiment.levels, p.experiment.methods, p.experiment.eps)
-    assert (exp.protocol, exp.attacks[-1]) == ("pgd50_restarts", "learned")
+    assert exp != p.experiment
+
+
+def test_the_harsh_example_attacks_as_the_field_does():
+    exp = compile_file(ROOT / "examples" / "harsh-protocol" / "goalgrid.kpr").program.experiment
+    assert (exp.protocol, exp.attacks) == ("pgd50_restarts", ("fgsm", "pgd", "jitter", "square", "learned"))

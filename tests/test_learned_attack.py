@@ -98,6 +98,7 @@ def test_the_attackers_env_rewards_the_victims_loss():
     assert np.array_equal(reward, np.full(4, -1.0))
 
 
+@pytest.mark.slow  # a learning run: 2,048 attacker steps, about 10 s
 def test_a_director_trained_at_a_smoke_budget_lowers_the_victims_return():
     victim = Victim()
     director, info = train_attacker(lambda n, rng: Sides(n, rng), Greedy(victim), victim, EPS, pgd_steps=10,
