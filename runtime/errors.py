@@ -11,7 +11,8 @@ same classes. Each failure has its class, so a caller can tell them apart:
 * `ModuleError`, `BindError`, `RuleError`: a ``module(...)`` factory that fails, a policy source that
   cannot be resolved, a rule or module policy that fails (or runs past its time limit) mid-run;
 * `RunDirError` (`MissingArtifactError`, `UnknownPolicyError`): a run directory that cannot give the
-  policy `runtime.api.load_policy` asks for.
+  policy `runtime.api.load_policy` asks for;
+* `ResumeFileError`: a learner's resume file left by another version, config or run (also `ValueError`).
 
 The time limit's own signal, `runtime.exec.usercode.CallTimeout`, is a BaseException on purpose (user code
 must not swallow it) and not one of these.
@@ -68,6 +69,11 @@ class MissingArtifactError(RunDirError):
         """The file that is missing or unreadable."""
 
 
+class ResumeFileError(RunError, ValueError):
+    """A learner's resume file (``policies/*.resume``) that this run cannot go on from: written by another
+    file format, learner, config or run; the message names the file and says what to do."""
+
+
 class UnknownPolicyError(RunDirError, LookupError):
     """No such method, level, draw or seed in the run; the message (and ``valid``) lists what there is."""
 
@@ -77,4 +83,4 @@ class UnknownPolicyError(RunDirError, LookupError):
 
 
 __all__ = ["BindError", "CheckpointError", "DamagedArtifactError", "EnvReportError", "MissingArtifactError",
-           "ModuleError", "RuleError", "RunDirError", "RunError", "UnknownPolicyError"]
+           "ModuleError", "ResumeFileError", "RuleError", "RunDirError", "RunError", "UnknownPolicyError"]

@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from runtime.envs.goalgrid import MAIN_REWARD, GoalGridAdapter, GoalGridBatch
+from runtime.errors import ResumeFileError
 from runtime.study.episodes import RandomDecider, run_episodes
 from runtime.learn.dqn import DQNConfig, train_dqn
 from runtime.fusion.methods import PolicyMethod
@@ -126,5 +127,5 @@ def test_resume_is_exact_with_an_adversary_and_a_demonstration_loss(tmp_path):
     assert (resumed_info["episodes"], resumed_info["updates"]) == (info["episodes"], info["updates"])
     with pytest.raises(ValueError, match="another DQN config"):
         train_dqn(MAKE, DQNConfig.smoke(**{**config.__dict__, "lr": config.lr / 2}), checkpoint=path)
-    with pytest.raises(ValueError, match="whose adversary differs"):
+    with pytest.raises(ResumeFileError, match="whose adversary differs"):
         train_dqn(MAKE, config, extra_loss=DemonstrationLoss(demos, BCConfig(batch_size=16), seed=1), checkpoint=path)

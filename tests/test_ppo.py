@@ -10,6 +10,7 @@ import torch
 
 from runtime.attacks import AttackSettings
 from runtime.envs import storage_high, to_unit_float
+from runtime.errors import ResumeFileError
 from runtime.envs.goalgrid import MAIN_REWARD, GoalGridAdapter, GoalGridBatch
 from runtime.study.episodes import RandomDecider, run_episodes
 from runtime.learn.adversarial import AdversarialConfig, UnionAdversary
@@ -166,7 +167,7 @@ def test_resume_is_exact(tmp_path):
     assert np.array_equal(as_array(without_speed(resumed_rows)), as_array(without_speed(full)), equal_nan=True)
     assert all(torch.equal(x, y) for x, y in zip(_params(straight), _params(resumed)))
     assert resumed_info["episodes"] == info["episodes"] and resumed_info["train_return"] == info["train_return"]
-    with pytest.raises(ValueError, match="another PPO config"):
+    with pytest.raises(ResumeFileError, match="another PPO config"):
         train_ppo(MAKE, PPOConfig.smoke(**{**config.__dict__, "lr": 1e-3}), checkpoint=path)
 
 

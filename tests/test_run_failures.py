@@ -199,3 +199,27 @@ def test_ctrl_c_while_workers_start_ends_the_run_in_one_line_and_a_resume_says_w
     rc, err, log = _interrupt(cmd, out / "run.log", lambda pid, log: f"reused fusion/{vae[0]}" in log)
     assert rc == 130 and "Traceback" not in err
     assert "interrupted" in log.splitlines()[-1]
+
+
+def test_a_resume_file_left_by_another_version_stops_the_run_in_one_line_and_is_kept(tmp_path, capsys):
+    """A policy's resume file of an older format (what an upgrade leaves in a long study's run directory):
+    the worker's refusal reached the console as two tracebacks, the worker's and the CLI's."""
+    import torch
+
+    from conftest import program_of
+    from runtime.study.plan import make_plan
+    from runtime.study.policies import train_job
+
+    _study(tmp_path)
+    study = tmp_path / "trained.kpr"
+    study.write_text(STUDY.replace('policy = rule("failrules:right")\n}', "policy = train(dqn)\n}", 1))
+    out = tmp_path / "run"
+    program = program_of(study, study)
+    resume = train_job(make_plan(program, out=out, budget="smoke"), program.main).resume_path
+    resume.parent.mkdir(parents=True)
+    torch.save({"format": 2, "learner": "dqn"}, resume)
+    rc = kprc(["run", str(study), "--budget", "smoke", "--out", str(out), "--no-progress"])
+    assert rc == 1
+    assert _one_line(capsys.readouterr().err) == (f"kprc run: resume file {resume} is a dqn file of format 2; this version reads dqn "
+                              "files of format 3: delete it to train from the start")
+    assert torch.load(resume, weights_only=True) == {"format": 2, "learner": "dqn"}

@@ -21,6 +21,7 @@ from gymnasium.vector import VectorEnv
 from torch import Tensor, nn
 
 from kprlang.files import write_atomic
+from runtime.errors import ResumeFileError
 
 MakeEnv = Callable[[int, np.random.Generator], VectorEnv]
 """``make_env(num_envs, rng)``: the training envs of one task (same-step autoreset)."""
@@ -128,22 +129,22 @@ class ResumeFile:
 
     def restore(self, parts: dict[str, Part]) -> dict[str, Any] | None:
         """Put the saved state back into ``parts`` and return the saved ``loop``; None when there is no
-        file. A ValueError naming the file when it was written by another format, learner or config."""
+        file. A `ResumeFileError` naming the file when it was written by another format, learner or config."""
         if not self.path.exists():
             return None
         state = torch.load(self.path, weights_only=True, map_location="cpu")
         if state.get("format") != RESUME_FORMAT or state.get("learner") != self.learner:
-            raise ValueError(f"resume file {self.path} is a {state.get('learner', 'ppo')} file of format "
+            raise ResumeFileError(f"resume file {self.path} is a {state.get('learner', 'ppo')} file of format "
                              f"{state.get('format')}; this version reads {self.learner} files of format "
                              f"{RESUME_FORMAT}: delete it to train from the start")
         if state["config"] != dataclasses.asdict(self.config):
-            raise ValueError(f"resume file {self.path} was written for another {self.learner.upper()} config: "
+            raise ResumeFileError(f"resume file {self.path} was written for another {self.learner.upper()} config: "
                              f"{state['config']!r}")
         saved = state["parts"]
         for name, part in parts.items():
             if (saved.get(name) is None) != (not has_state(part)):
                 have = "has" if has_state(part) else "has no"
-                raise ValueError(f"resume file {self.path} was written by a run whose {name} differs: this run "
+                raise ResumeFileError(f"resume file {self.path} was written by a run whose {name} differs: this run "
                                  f"{have} {name} state to restore; delete the file to train from the start")
             _set_part_state(part, decode(saved[name]))
         return decode(state["loop"])

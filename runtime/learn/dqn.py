@@ -38,6 +38,7 @@ from gymnasium import spaces
 from torch import nn
 
 from runtime.envs import to_unit_float
+from runtime.errors import ResumeFileError
 from runtime.learn.common import Adversary, Log, MakeEnv, ResumeFile, has_state, replay
 from runtime.policy.checkpoint import build_network
 
@@ -219,7 +220,7 @@ def train_dqn(
     file (`runtime.learn.common.ResumeFile`) is written atomically: both networks, the optimizer, the
     generators, the replay buffer, the env's ``get_state()`` where it has one, the adversary's and
     ``extra_loss``'s state where they have one, and the loop's variables. If the file exists the run
-    goes on from it (a ValueError if it was written for another config) and ends exactly as an
+    goes on from it (a `ResumeFileError` if it was written for another config) and ends exactly as an
     uninterrupted run would; the resumed run first hands ``log`` the rows logged before. The interval
     is an argument, not part of the config, so it changes no result and no cache key.
 
@@ -260,7 +261,7 @@ def train_dqn(
     loop = resume.restore(parts) if resume is not None else None
     if loop is not None:
         if not has_state(env):
-            raise ValueError(f"resume file {resume.path}: this env cannot restore its episodes "
+            raise ResumeFileError(f"resume file {resume.path}: this env cannot restore its episodes "
                              "(no get_state/set_state), so the replay buffer's last row would not match it")
         obs, episode_return, finished_returns, history = loop["obs"], loop["episode_return"], loop["finished_returns"], loop["log"]
         updates, loss, q_mean, logged_episodes = loop["updates"], torch.tensor(loop["loss"]), loop["q_mean"], loop["logged_episodes"]

@@ -251,7 +251,7 @@ def train_ppo(
     generators' states, the adversary's generator and attack counts, the env's ``get_state()`` where
     the env has one, and the loop's state between rollouts (update index, current observations,
     episode accumulators, finished episodes, the rows logged so far, the wall time so far). If the
-    file exists, the run resumes from it (a ValueError if it was written for another config) and ends
+    file exists, the run resumes from it (a `ResumeFileError` if it was written for another config) and ends
     exactly as an uninterrupted run would; an env without ``get_state``/``set_state`` restarts its
     episodes from a reset instead, and the resumed run is then not identical.
 
