@@ -41,9 +41,9 @@ from kprlang import ir
 from kprlang.compiler import compile_file
 from runtime.study.budgets import Budget
 from runtime.envs import EnvAdapter, storage_high, to_unit_float, unit_float
-from runtime.study.episodes import Decider
 from runtime.errors import CheckpointError, DamagedArtifactError, MissingArtifactError, RunDirError, RunError, UnknownPolicyError
 from runtime.policy.checkpoint import freeze, load_into, read_checkpoint
+from runtime.policy.decider import Decider
 from runtime.results import Results, RunSource
 from runtime.exec.store import Artifact, stable_hash
 from runtime.study import stored_methods

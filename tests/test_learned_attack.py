@@ -101,8 +101,8 @@ def test_the_attackers_env_rewards_the_victims_loss():
 @pytest.mark.slow  # a learning run: 2,048 attacker steps, about 10 s
 def test_a_director_trained_at_a_smoke_budget_lowers_the_victims_return():
     victim = Victim()
-    director, info = train_attacker(lambda n, rng: Sides(n, rng), Greedy(victim), victim, EPS, pgd_steps=10,
-                                    pgd_step=0.25, config=DIRECTOR)
+    director, info = train_attacker(lambda n, rng: Sides(n, rng), Greedy(victim), victim, EPS, PROTOCOLS["paper"],
+                                    DIRECTOR)
     assert info["global_step"] == DIRECTOR.total_steps and info["spec"]["n_actions"] == 3
     with torch.no_grad():
         chosen = director(torch.eye(2)).argmax(dim=1)

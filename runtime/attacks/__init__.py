@@ -109,6 +109,13 @@ PROTOCOLS: dict[str, AttackSettings] = {
 """The evaluation's attack settings by `kprlang.registry.ATTACK_PROTOCOLS` name (`experiment { protocol }`)."""
 
 
+def directed_pgd(eps: float, generator: torch.Generator, settings: AttackSettings = AttackSettings()) -> DirectedPGD:
+    """The learned attack's actor at radius ``eps``: the settings' PGD steps of ``pgd_step * eps``, one
+    random start (``pgd_restarts`` does not apply: the direction, not the luck of a start, is what the
+    director chooses), drawn from ``generator``."""
+    return DirectedPGD(eps, alpha=eps * settings.pgd_step, steps=settings.pgd_steps, generator=generator)
+
+
 def make_attack(name: str, eps: float, generator: torch.Generator, settings: AttackSettings = AttackSettings(),
                 director: torch.nn.Module | None = None) -> Attack:
     """The attack ``name`` at radius ``eps``: for `LEARNED`, ``director`` (its trained director) with a
@@ -118,8 +125,7 @@ def make_attack(name: str, eps: float, generator: torch.Generator, settings: Att
         if director is None:
             raise ValueError("the learned attack needs its director, trained against the victim "
                              "(runtime.learn.attacker.train_attacker)")
-        return LearnedAttack(director, DirectedPGD(eps, alpha=eps * settings.pgd_step, steps=settings.pgd_steps,
-                                                   generator=generator))
+        return LearnedAttack(director, directed_pgd(eps, generator, settings))
     if name not in ATTACKS:
         raise ValueError(f"unknown attack {name!r}; known: {', '.join([*ATTACKS, LEARNED])}")
     return ATTACKS[name](eps, generator, settings)
@@ -148,4 +154,4 @@ def joined(attacks: Sequence[Attack], rows: Sequence[int]) -> Attack:
     return call
 
 
-__all__ = ["JOINABLE", "joined", "ATTACKS", "LEARNED", "LearnedAttack", "DirectedPGD", "LOSSES", "PROTOCOLS", "PROTOCOL_VERSION", "Attack", "AttackSettings", "FGSM", "PGD", "Jitter", "Square", "check_eps", "make_attack"]
+__all__ = ["JOINABLE", "joined", "ATTACKS", "LEARNED", "LearnedAttack", "DirectedPGD", "directed_pgd", "LOSSES", "PROTOCOLS", "PROTOCOL_VERSION", "Attack", "AttackSettings", "FGSM", "PGD", "Jitter", "Square", "check_eps", "make_attack"]

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import torch
@@ -26,14 +26,12 @@ from gymnasium import spaces
 from gymnasium.vector import VectorEnv
 from torch import Tensor, nn
 
+from runtime.attacks import AttackSettings, directed_pgd
 from runtime.attacks.learned import DirectedPGD
 from runtime.envs import to_unit_float
 from runtime.learn.common import Log, MakeEnv
 from runtime.learn.ppo import PPOConfig, train_ppo
-
-
-class Acting(Protocol):
-    def act(self, obs: Tensor) -> Tensor: ...
+from runtime.policy.decider import Decider
 
 
 class AttackerEnv(VectorEnv):
@@ -49,7 +47,7 @@ class AttackerEnv(VectorEnv):
         device: where the networks run.
     """
 
-    def __init__(self, env: VectorEnv, deployed: Acting, victim: Callable[[Tensor], Tensor], actor: DirectedPGD,
+    def __init__(self, env: VectorEnv, deployed: Decider, victim: Callable[[Tensor], Tensor], actor: DirectedPGD,
                  device: str = "cpu") -> None:
         self.env, self.deployed, self.victim, self.actor, self.device = env, deployed, victim, actor, device
         self.num_envs = env.num_envs
@@ -77,16 +75,16 @@ class AttackerEnv(VectorEnv):
         self.env.close()
 
 
-def train_attacker(make_env: MakeEnv, deployed: Acting, victim: Callable[[Tensor], Tensor], eps: float,
-                   pgd_steps: int, pgd_step: float, config: PPOConfig, device: str = "cpu", log: Log | None = None,
+def train_attacker(make_env: MakeEnv, deployed: Decider, victim: Callable[[Tensor], Tensor], eps: float,
+                   settings: AttackSettings, config: PPOConfig, device: str = "cpu", log: Log | None = None,
                    checkpoint: str | os.PathLike | None = None) -> tuple[nn.Module, dict[str, Any]]:
     """The director of a learned adversary of ``deployed`` (perturbations computed on ``victim``) at
-    radius ``eps``, trained by `train_ppo` with ``config`` on `AttackerEnv`; the directed PGD takes
-    ``pgd_steps`` steps of ``pgd_step * eps`` (the evaluation protocol's PGD), its random starts drawn
-    from a generator seeded by ``config.seed``. Returns `train_ppo`'s actor (the director: logits over
+    radius ``eps``, trained by `train_ppo` with ``config`` on `AttackerEnv`; its actor is the one the
+    evaluation's learned attack uses (`runtime.attacks.directed_pgd` of the protocol's ``settings``), its
+    random starts drawn from a generator seeded by ``config.seed``. Returns `train_ppo`'s actor (the director: logits over
     directions) and info; ``info["train_return"]`` is the director's return, the victim's negated."""
     generator = torch.Generator(device=device).manual_seed(config.seed)
-    actor = DirectedPGD(eps, alpha=eps * pgd_step, steps=pgd_steps, generator=generator)
+    actor = directed_pgd(eps, generator, settings)
 
     def attacked(num_envs: int, rng: np.random.Generator) -> AttackerEnv:
         return AttackerEnv(make_env(num_envs, rng), deployed, victim, actor, device)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from collections.abc import Sequence
-from typing import Callable, Protocol
+from typing import Callable
 
 import numpy as np
 import torch
@@ -18,10 +18,7 @@ from torch import Tensor
 from gymnasium.vector import VectorEnv
 
 from runtime.envs import to_unit_float
-
-
-class Decider(Protocol):
-    def act(self, obs: Tensor) -> Tensor: ...
+from runtime.policy.decider import Decider
 
 
 @dataclass(frozen=True)

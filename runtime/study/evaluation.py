@@ -124,8 +124,8 @@ def _director(ctx: EvalContext, cell: EvalCell) -> tuple[nn.Module, dict]:
         resume.parent.mkdir(parents=True, exist_ok=True)
         config = dataclasses.replace(ctx.attacker, seed=derive_seed(ctx.seed, LEARNED, cell.director.key))
         net, info = train_attacker(
-            lambda n, rng: ctx.adapter.make(ctx.reward, n, rng), method.decider, victim, cell.eps, ctx.attacks.pgd_steps,
-            ctx.attacks.pgd_step, config, device=ctx.device, checkpoint=resume)
+            lambda n, rng: ctx.adapter.make(ctx.reward, n, rng), method.decider, victim, cell.eps, ctx.attacks, config,
+            device=ctx.device, checkpoint=resume)
         # the director's return is the victim's negated: the victim's mean return over the last 100 episodes
         meta = {"victim_return": -info["train_return"], "seconds": round(info["seconds"], 1),
                 "steps": info["global_step"], "episodes": info["episodes"]}

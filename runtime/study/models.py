@@ -26,10 +26,10 @@ from runtime.fusion.train import FusionConfig, fit_fusion
 from runtime.fusion.vote import vote
 from runtime.learn.distill import TEMPERATURE, DistillConfig, distill
 from runtime.exec.logs import Progress
-from runtime.study.episodes import Decider
 from runtime.fusion.methods import EnsembleMethod, KPRMethod, MeanPolicy, MLPFusionMethod, PolicyMethod, aux_distributions
 from runtime.exec.executor import worker_context
 from runtime.policy.checkpoint import build_network, checkpoint_bytes, freeze, load_into
+from runtime.policy.decider import Decider
 from runtime.exec.store import Artifact, stable_hash
 from runtime.study.data import SPLIT, FusionData, StateEncoder, attack_spec, attacked_states
 from runtime.study.plan import StudyPlan
