@@ -3,6 +3,7 @@ exact resume, and the event layer wired to the tasks of `knowledge/*.kpr`."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -204,3 +205,26 @@ def test_ppo_frames_option_counts_emulator_frames_and_budgets_cap_episodes(tmp_p
     paper = ATARI_BUDGETS["paper"]
     assert paper.ppo.total_steps * int(program.env.params["frame_skip"]) == 10_000_000
     assert "max_episode_frames" not in paper.env_caps
+
+
+def test_the_long_budget_trains_the_vulnerability_curves_stage(tmp_path):
+    """`long`'s policies are the curve's: 122,880 agent steps of a PPO run annealed over 983,040, with
+    the curve's seed for each ensemble member (annealed to zero at 122,880, the greedy policy was one
+    action in every state). A task naming its own length trains all of it; `cpu`'s keys hold no stop."""
+    from runtime.study.plan import make_plan
+    from runtime.study.policies import train_job
+
+    path = ROOT / "knowledge" / "roadrunner.kpr"
+    program = program_of(path, path)
+    long_plan, cpu_plan = make_plan(program, out=tmp_path / "a", budget="long"), make_plan(program, out=tmp_path / "b", budget="cpu")
+    job = train_job(long_plan, program.main, member=1)
+    assert (job.until, job.config.total_steps) == (122_880, 983_040)
+    # the curve's config (benchmarks.vulnerability_curve: the cpu preset at --steps, the member's seed)
+    assert job.config == dataclasses.replace(cpu_plan.budget.ppo, total_steps=983_040,
+                                             seed=cpu_plan.seed_of("policy", "TM", 1))
+    assert train_job(long_plan, program.main, adversarial=0.002).until == 122_880
+    plain = train_job(cpu_plan, program.main)
+    assert plain.until is None and plain.artifact.key != train_job(long_plan, program.main).artifact.key
+    text = path.read_text().replace("policy = train(ppo)", "policy = train(ppo, frames = 40000)")
+    own = program_of(text, str(tmp_path / "roadrunner.kpr"))
+    assert train_job(make_plan(own, out=tmp_path / "c", budget="long"), own.main).until is None

@@ -55,6 +55,11 @@ class Budget:
     fusion: FusionConfig
     ppo: PPOConfig = PPOConfig()
     """Preset for every PPO policy; a task's `train(ppo, frames=...)` options override it."""
+    ppo_until: int | None = None
+    """Where set, every PPO policy stops after this many agent steps of ``ppo``'s run, its learning rate
+    still annealed over all of ``ppo.total_steps`` (`runtime.learn.ppo.train_ppo`'s ``until``): the policy
+    of a stage of `benchmarks.vulnerability_curve`, which trains so. A task whose `train(ppo, frames=...)`
+    names its own length trains all of it."""
     bc: BCConfig = BCConfig()
     """Demonstrations and pre-training of `train(dqn, init = bc)` (`demos = N` overrides the episodes)."""
     latent_dim: int = 16
@@ -159,16 +164,21 @@ the fusion stage 4.5 min; with 8 evaluation episodes the 59 cells would have tak
 ensemble's attacked cells 1-4 min each), so the preset evaluates 4."""
 
 _ATARI_LONG = dataclasses.replace(
-    _ATARI_CPU, name="long", ppo=PPOConfig.cpu(total_steps=122_880), eval_episodes=20, fusion_episodes=16,
-    eps_also=(0.01,))
-"""Where a CPU-trained Road Runner policy is vulnerable: 122,880 agent steps (491,520 frames, 120 PPO
-updates) per policy, the smallest stage of ``benchmarks/vulnerability_curve.py`` whose main policy keeps
-at most half its return under PGD at some eps <= 0.01 (docs/environments/atari.md, "Where the attacks bite": 0.13 at eps
-0.01; at 61,440 it kept all of it), 20 evaluation episodes a cell (an interval over episodes), 16
-fusion-data games, every attack at the file's eps and at 0.01. Cost on 2 cores, estimated (not yet
-measured end to end): the 8 policies twice the `cpu` budget's 30 minutes, the evaluation several hours
-(twice the cells of `cpu` at five times its episodes; Square's 100 queries and the ensemble's 5 networks
-the dearest): a study of several sittings, resumed by rerunning the same command."""
+    _ATARI_CPU, name="long", ppo=PPOConfig.cpu(total_steps=983_040), ppo_until=122_880, eval_episodes=20,
+    fusion_episodes=16, eps_also=(0.01,))
+"""Where a CPU-trained Road Runner policy is vulnerable: the smallest stage of
+``benchmarks/vulnerability_curve.py`` whose main policy keeps at most half its return under PGD at some
+eps <= 0.01 (docs/environments/atari.md, "Where the attacks bite": 0.13 at eps 0.01; at 61,440 steps it kept all
+of it), trained as the curve trains it: 122,880 agent steps (491,520 frames, 120 PPO updates) of a run
+whose learning rate anneals over 983,040 (``ppo_until``), so at the stop it is still 7/8 of its start.
+The same 122,880 steps annealed to zero end in a policy whose greedy action is one action in every
+state (measured, seed 1: UPLEFTFIRE on every step of every episode, 900-1,000 points; its probability
+0.19 of 18 actions at the start), which no attack moves (0 decisions changed at eps 0.002; the table of
+every method identical): nothing to defend. 20 evaluation episodes a cell (an interval over episodes),
+16 fusion-data games, every attack at the file's eps and at 0.01. Cost on 2 cores (the annealed-to-zero
+version, measured 2026-12-25, target = main, FGSM and PGD): 8 policies about 50 min two at a time (a
+plain one 9-14 min, the adversarial copy 32 min), fusion 15 min, 35 cells 24 min; both targets and the
+four attacks several sittings, resumed by rerunning the same command."""
 
 ATARI_BUDGETS: dict[str, Budget] = {
     "smoke": Budget(

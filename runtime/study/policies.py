@@ -46,6 +46,8 @@ class TrainJob:
     """Where the learner runs (the study's ``--device``; the checkpoint is written from the CPU)."""
     bc: BCConfig | None = None
     """``train(dqn, init = bc)``: clone the env's expert first (`runtime.learn.bc`), then refine."""
+    until: int | None = None
+    """PPO: stop after this many agent steps of the config's run (the budget's ``ppo_until``)."""
 
     @property
     def curve_path(self):
@@ -111,13 +113,16 @@ def train_job(plan: StudyPlan, task: ir.Task, member: int = 0, adversarial: floa
     config = learner_config(plan, task.policy.learner, task.policy.options, plan.seed_of("policy", task.name, member),
                             with_seed_option=not copy)
     bc = bc_config(plan, task.policy.options)
+    until = plan.budget.ppo_until if task.policy.learner == "ppo" and "frames" not in task.policy.options else None
     key = {"env": plan.adapter.cache_key(), "reward": str(task.reward), "learner": task.policy.learner,
            "config": config, "adversarial": adv}
     if bc is not None:
         key["bc"] = bc
+    if until is not None:  # absent otherwise: the keys of whole runs are as they were
+        key["until"] = until
     artifact = plan.store.artifact("policies", name, key)
     return TrainJob(task=name, reward=task.reward, config=config, adapter=plan.adapter, artifact=artifact,
-                    adversarial=adv, device=plan.device, bc=bc)
+                    adversarial=adv, device=plan.device, bc=bc, until=until)
 
 
 def _train(job: TrainJob) -> None:
@@ -130,7 +135,7 @@ def _train(job: TrainJob) -> None:
     job.resume_path.parent.mkdir(parents=True, exist_ok=True)
     if isinstance(job.config, PPOConfig):
         net, info = train_ppo(make_env, job.config, job.device, log=curve, adversary=adversary,
-                              checkpoint=job.resume_path)
+                              checkpoint=job.resume_path, until=job.until)
     else:
         init, cloned, demo_loss = None, None, None
         if job.bc is not None:  # cloned from the expert (DAgger rounds included), refined with J_BC kept
