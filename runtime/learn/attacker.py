@@ -81,8 +81,9 @@ def train_attacker(make_env: MakeEnv, deployed: Decider, victim: Callable[[Tenso
     """The director of a learned adversary of ``deployed`` (perturbations computed on ``victim``) at
     radius ``eps``, trained by `train_ppo` with ``config`` on `AttackerEnv`; its actor is the one the
     evaluation's learned attack uses (`runtime.attacks.directed_pgd` of the protocol's ``settings``), its
-    random starts drawn from a generator seeded by ``config.seed``. Returns `train_ppo`'s actor (the director: logits over
-    directions) and info; ``info["train_return"]`` is the director's return, the victim's negated."""
+    random starts drawn from a generator seeded by ``config.seed``. Returns `train_ppo`'s actor (the
+    director: logits over directions) and info; ``info["train_return"]`` is the director's return, the
+    victim's negated."""
     generator = torch.Generator(device=device).manual_seed(config.seed)
     actor = directed_pgd(eps, generator, settings)
 

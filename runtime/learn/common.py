@@ -135,17 +135,17 @@ class ResumeFile:
         state = torch.load(self.path, weights_only=True, map_location="cpu")
         if state.get("format") != RESUME_FORMAT or state.get("learner") != self.learner:
             raise ResumeFileError(f"resume file {self.path} is a {state.get('learner', 'ppo')} file of format "
-                             f"{state.get('format')}; this version reads {self.learner} files of format "
-                             f"{RESUME_FORMAT}: delete it to train from the start")
+                                  f"{state.get('format')}; this version reads {self.learner} files of format "
+                                  f"{RESUME_FORMAT}: delete it to train from the start")
         if state["config"] != dataclasses.asdict(self.config):
             raise ResumeFileError(f"resume file {self.path} was written for another {self.learner.upper()} config: "
-                             f"{state['config']!r}")
+                                  f"{state['config']!r}")
         saved = state["parts"]
         for name, part in parts.items():
             if (saved.get(name) is None) != (not has_state(part)):
                 have = "has" if has_state(part) else "has no"
                 raise ResumeFileError(f"resume file {self.path} was written by a run whose {name} differs: this run "
-                                 f"{have} {name} state to restore; delete the file to train from the start")
+                                      f"{have} {name} state to restore; delete the file to train from the start")
             _set_part_state(part, decode(saved[name]))
         return decode(state["loop"])
 

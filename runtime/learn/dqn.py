@@ -262,7 +262,7 @@ def train_dqn(
     if loop is not None:
         if not has_state(env):
             raise ResumeFileError(f"resume file {resume.path}: this env cannot restore its episodes "
-                             "(no get_state/set_state), so the replay buffer's last row would not match it")
+                                  "(no get_state/set_state), so the replay buffer's last row would not match it")
         obs, episode_return, finished_returns, history = loop["obs"], loop["episode_return"], loop["finished_returns"], loop["log"]
         updates, loss, q_mean, logged_episodes = loop["updates"], torch.tensor(loop["loss"]), loop["q_mean"], loop["logged_episodes"]
         replay(log, history)

@@ -175,10 +175,11 @@ The same 122,880 steps annealed to zero end in a policy whose greedy action is o
 state (measured, seed 1: UPLEFTFIRE on every step of every episode, 900-1,000 points; its probability
 0.19 of 18 actions at the start), which no attack moves (0 decisions changed at eps 0.002; the table of
 every method identical): nothing to defend. 20 evaluation episodes a cell (an interval over episodes),
-16 fusion-data games, every attack at the file's eps and at 0.01. Cost on 2 cores (the annealed-to-zero
-version, measured 2026-12-25, target = main, FGSM and PGD): 8 policies about 50 min two at a time (a
-plain one 9-14 min, the adversarial copy 32 min), fusion 15 min, 35 cells 24 min; both targets and the
-four attacks several sittings, resumed by rerunning the same command."""
+16 fusion-data games, every attack at the file's eps and at 0.01. Cost on 2 cores, measured on the
+annealed-to-zero version (2026-12-25): a plain policy 9-14 min beside another worker, the adversarial
+copy 32 min, the fusion stage 15 min, the 35 cells of target = main under FGSM and PGD 24 min (its
+greedy policies' games were short); both targets and the four attacks take several sittings, resumed by
+rerunning the same command."""
 
 ATARI_BUDGETS: dict[str, Budget] = {
     "smoke": Budget(
