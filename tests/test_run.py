@@ -482,7 +482,7 @@ def test_the_long_budget_is_atari_only_and_evaluates_where_the_attacks_bite(tmp_
     msg = str(e.value)
     assert "tiny.kpr:2:1: budget 'long' is not a preset of env goalgrid" in msg and "'long' is for atari envs" in msg
     plan = make_plan(program_of(ROOT / "knowledge" / "roadrunner.kpr"), out=tmp_path / "rr", budget="long")
-    assert plan.budget.ppo.total_steps == 122_880 and plan.n_eval == 20
+    assert (plan.budget.ppo_until, plan.budget.ppo.total_steps, plan.n_eval) == (122_880, 983_040, 20)
     assert evaluated_eps(plan) == [0.002, 0.01]
 
 
