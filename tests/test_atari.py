@@ -207,10 +207,11 @@ def test_ppo_frames_option_counts_emulator_frames_and_budgets_cap_episodes(tmp_p
     assert "max_episode_frames" not in paper.env_caps
 
 
-def test_the_long_budget_trains_the_vulnerability_curves_stage(tmp_path):
+def test_the_long_budget_trains_the_vulnerability_curves_stage(tmp_path, monkeypatch):
     """`long`'s policies are the curve's: 122,880 agent steps of a PPO run annealed over 983,040, with
     the curve's seed for each ensemble member (annealed to zero at 122,880, the greedy policy was one
     action in every state). A task naming its own length trains all of it; `cpu`'s keys hold no stop."""
+    from runtime.study import policies
     from runtime.study.plan import make_plan
     from runtime.study.policies import train_job
 
@@ -228,3 +229,14 @@ def test_the_long_budget_trains_the_vulnerability_curves_stage(tmp_path):
     text = path.read_text().replace("policy = train(ppo)", "policy = train(ppo, frames = 40000)")
     own = program_of(text, str(tmp_path / "roadrunner.kpr"))
     assert train_job(make_plan(own, out=tmp_path / "c", budget="long"), own.main).until is None
+
+    class Stop(Exception):
+        pass
+
+    def learner(*args, **kwargs):
+        raise Stop(kwargs["until"], kwargs["checkpoint"])
+
+    monkeypatch.setattr(policies, "train_ppo", learner)
+    with pytest.raises(Stop) as called:  # the worker hands the stop to the learner, with the resume file it needs
+        policies._train(job)
+    assert called.value.args == (122_880, job.resume_path)
