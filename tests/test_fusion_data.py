@@ -75,6 +75,10 @@ def test_every_mode_labels_its_clean_states_with_the_main_policys_argmax(tmp_pat
     # the stored states are the env's clean observations, stored as the env stores them: uint8 one-hot planes
     assert data.obs.dtype == torch.uint8 and set(data.obs.unique().tolist()) <= {0, 1}
     assert data.info["mode"] == mode and data.info["states"] == len(data.obs)
+    # the main policy's most frequent label, by the vocabulary's name, and its share (the report's caveat)
+    counts = torch.bincount(data.targets, minlength=4)
+    assert data.info["main_top_action"] == ("UP", "DOWN", "LEFT", "RIGHT")[int(counts.argmax())]
+    assert data.info["main_top_action_share"] == round(float(counts.max()) / len(data.targets), 4)
 
 
 def test_epsilon_and_noise_visit_states_the_greedy_episodes_do_not(tmp_path):

@@ -12,10 +12,10 @@ def _agg(method: str, iqm: float, lo: float, hi: float, target: str = "main", le
 
 
 def _results(aggregates: list[Aggregate], seeds: tuple[int, ...] = (0, 1, 2), rows: tuple[Row, ...] = (),
-             budget: str = "cpu", episodes: int = 500) -> Results:
+             budget: str = "cpu", episodes: int = 500, training: dict | None = None) -> Results:
     return Results(program="g.kpr", env="goalgrid", budget=budget, seed=seeds[0], seeds=seeds, device="cpu",
                    episodes=episodes, ensemble_size=5, random_return=0.0, rows=rows, summary=(),
-                   aggregates=tuple(aggregates), timings={}, training={}, machine={})
+                   aggregates=tuple(aggregates), timings={}, training=training or {}, machine={})
 
 
 def _row(method: str, attack: str, flip: float, level: str | None = None) -> Row:
@@ -58,6 +58,17 @@ def test_caveats_each_from_the_results():
         "budget `smoke`", "normalised return undefined", "4 evaluation episodes a cell", "one seed",
         "no attack changed a single decision of KPR"]
     assert "KPR (high)" in said[-1] and "main policy" not in said[-1]
+
+
+def test_a_main_policy_of_one_action_is_a_caveat():
+    """The first Atari `long` run: its greedy main policy took UPLEFTFIRE on every step."""
+    data = lambda share: {"states": 13406, "main_top_action": "UPLEFTFIRE", "main_top_action_share": share}  # noqa: E731
+    training = {"fusion_data (seed 0)": data(1.0), "fusion_data (seed 1)": data(0.58), "TM": {"train_return": 1.0}}
+    said = caveats(_results([_agg("main", 1, 1, 1)], training=training), ("fgsm",))
+    assert said == ["the main policy's greedy action is UPLEFTFIRE on 100% of the states of its own games "
+                    "(fusion data (seed 0)): it hardly reads its input, so an attack has little to move, and every "
+                    "method fitted to it learns a near-constant policy"]
+    assert caveats(_results([_agg("main", 1, 1, 1)], training={"fusion_data": data(0.89)}), ("fgsm",)) == []
 
 
 def test_built_text():

@@ -21,6 +21,10 @@ from runtime.results import WORST, Aggregate, Results, Summary
 MIN_EPISODES = 20
 """Fewer evaluation episodes a cell than this: the cells' standard errors are themselves unreliable."""
 
+ONE_ACTION = 0.9
+"""A main policy whose greedy action is one action on at least this share of its own games' states (the
+fusion data) hardly reads its input: an Atari PPO policy of a small budget can be one action everywhere."""
+
 
 @dataclass(frozen=True)
 class Line:
@@ -111,8 +115,9 @@ def headline(results: Results, targets: tuple[str, ...], attacks: tuple[str, ...
 
 
 def caveats(results: Results, attacks: tuple[str, ...]) -> list[str]:
-    """What limits the headline, each from the results: the budget, the score, the episodes, and methods
-    that no attack moved (a constant action, or an attack that cannot reach the method)."""
+    """What limits the headline, each from the results: the budget, the score, the episodes, a main policy
+    of (nearly) one action, and methods that no attack moved (a constant action, or an attack that cannot
+    reach the method)."""
     out = []
     if results.budget == "smoke":
         out.append("budget `smoke`: barely trained policies and attacks of a few steps, a check that every stage "
@@ -125,6 +130,12 @@ def caveats(results: Results, attacks: tuple[str, ...]) -> list[str]:
                    "episodes are rough")
     if len(results.seeds) == 1:
         out.append("one seed: no interval over seeds; a difference may be the seed's")
+    for name, info in results.training.items():
+        share = info.get("main_top_action_share", 0.0) if name.startswith("fusion_data") else 0.0
+        if share >= ONE_ACTION:
+            out.append(f"the main policy's greedy action is {info['main_top_action']} on {share:.0%} of the states "
+                       f"of its own games ({name.replace('_', ' ')}): it hardly reads its input, so an attack has "
+                       "little to move, and every method fitted to it learns a near-constant policy")
     attacked = [r for r in results.rows if r.attack in attacks]
     unmoved = []
     for method, level in dict.fromkeys((r.method, r.level) for r in attacked):

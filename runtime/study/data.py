@@ -166,13 +166,18 @@ def collect(plan: StudyPlan, policies: Policies) -> FusionData:
         targets = torch.cat([main(c).argmax(dim=1) for c in _chunks(stored, high)])  # eq. 7's label: clean greedy
         aux_probs = torch.cat([aux_distributions(aux, c) for c in _chunks(stored, high)])
     held_out = held_out_episodes(plan.budget.fusion_episodes)
+    counts = torch.bincount(targets.cpu(), minlength=plan.adapter.n_actions)
+    top, meanings = int(counts.argmax()), plan.program.env.action_meanings
     info = {"mode": mode, "episodes": plan.budget.fusion_episodes, "states": len(stored),
             "distinct_states": len(torch.unique(stored.flatten(1), dim=0)), "held_out_episodes": len(held_out),
-            "held_out_states": int(torch.isin(episode, torch.tensor(held_out, dtype=torch.long)).sum())}
+            "held_out_states": int(torch.isin(episode, torch.tensor(held_out, dtype=torch.long)).sum()),
+            "main_top_action": meanings[top] if top < len(meanings) else str(top),
+            "main_top_action_share": round(float(counts[top]) / max(len(targets), 1), 4)}
     how = _HOW[mode] + (f" of radius {eps:g}" if mode == "noise" else "")
     log.info("fusion data (%s): %d states (%d distinct) of %d main-policy episodes; %d episodes (%d states) "
-             "held out", how, len(stored), info["distinct_states"], plan.budget.fusion_episodes,
-             info["held_out_episodes"], info["held_out_states"])
+             "held out; the main policy's greedy action on them is most often %s (%.1f%%)", how, len(stored),
+             info["distinct_states"], plan.budget.fusion_episodes, info["held_out_episodes"], info["held_out_states"],
+             info["main_top_action"], 100 * info["main_top_action_share"])
     return FusionData(obs=stored, high=high, targets=targets, aux_probs=aux_probs, episode=episode,
                       key=fusion_data_key(plan, policies), info=info)
 
