@@ -172,8 +172,8 @@ eps <= 0.01 (docs/environments/atari.md, "Where the attacks bite": 0.13 at eps 0
 of it), trained as the curve trains it: 122,880 agent steps (491,520 frames, 120 PPO updates) of a run
 whose learning rate anneals over 983,040 (``ppo_until``), so at the stop it is still 7/8 of its start.
 The same 122,880 steps annealed to zero end in a policy whose greedy action is one action in every
-state (measured, seed 1: UPLEFTFIRE on every step of every episode, 900-1,000 points; its probability
-0.19 of 18 actions at the start), which no attack moves (0 decisions changed at eps 0.002; the table of
+state (measured, seed 1: UPLEFTFIRE on every step of the 4 games checked, 900-1,000 points in all 20;
+its probability 0.19 of 18 actions at the start), which no attack moves (0 decisions changed at eps 0.002; the table of
 every method identical): nothing to defend. 20 evaluation episodes a cell (an interval over episodes),
 16 fusion-data games, every attack at the file's eps and at 0.01. Cost on 2 cores, measured on the
 annealed-to-zero version (2026-12-25): a plain policy 9-14 min beside another worker, the adversarial
