@@ -207,6 +207,7 @@ def test_a_resume_file_left_by_another_version_stops_the_run_in_one_line_and_is_
     import torch
 
     from conftest import program_of
+    from runtime.learn.common import RESUME_FORMAT
     from runtime.study.plan import make_plan
     from runtime.study.policies import train_job
 
@@ -221,5 +222,5 @@ def test_a_resume_file_left_by_another_version_stops_the_run_in_one_line_and_is_
     rc = kprc(["run", str(study), "--budget", "smoke", "--out", str(out), "--no-progress"])
     assert rc == 1
     assert _one_line(capsys.readouterr().err) == (f"kprc run: resume file {resume} is a dqn file of format 2; this version reads dqn "
-                              "files of format 3: delete it to train from the start")
+                              f"files of format {RESUME_FORMAT}: delete it to train from the start")
     assert torch.load(resume, weights_only=True) == {"format": 2, "learner": "dqn"}
