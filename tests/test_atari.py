@@ -240,3 +240,30 @@ def test_the_long_budget_trains_the_vulnerability_curves_stage(tmp_path, monkeyp
     with pytest.raises(Stop) as called:  # the worker hands the stop to the learner, with the resume file it needs
         policies._train(job)
     assert called.value.args == (122_880, job.resume_path)
+
+
+@pytest.mark.parametrize("budget", ["cpu", "long"])
+def test_the_atari_fusion_heads_learn_a_weak_signal_past_the_prior(budget):
+    """Atari PPO policies' distributions are near-uniform (Road Runner's auxiliary policies: top probability
+    0.2-0.3 of 18 actions), and at 20 epochs MLP fusion and KPR never left the prior there (the main policy's
+    most frequent action in every state, 2026-12-25). Here 66% of the labels are one action and the first
+    leaf's logits carry every label at +1.5 over noise of 0.3: the preset's fit must learn it (measured:
+    0.97 held out; 0.70, the prior, at 20 epochs)."""
+    from runtime.fusion.mlp import MLPFusion
+    from runtime.fusion.train import fit_fusion
+    from runtime.study.budgets import ATARI_BUDGETS
+
+    g = torch.Generator().manual_seed(0)
+    n, actions = 4000, 18
+    labels = torch.where(torch.rand(n, generator=g) < 0.66, torch.full((n,), 6), torch.randint(actions, (n,), generator=g))
+    logits = 0.3 * torch.randn(n, 2, actions, generator=g)
+    logits[torch.arange(n), 0, labels] += 1.5
+    probs = logits.softmax(-1)
+    model = MLPFusion(n_aux=2, n_actions=actions, hidden=[64, 64], seed=0)
+    fit_fusion(model, probs[:3000], None, labels[:3000], ATARI_BUDGETS[budget].fusion,
+               torch.nn.functional.cross_entropy)
+    with torch.no_grad():
+        agreement = float((model(probs[3000:], None).argmax(1) == labels[3000:]).float().mean())
+    prior = float((labels[3000:] == 6).float().mean())
+    assert agreement > prior + 0.2, (agreement, prior)
+    assert ATARI_BUDGETS[budget].distillation_epochs == 20  # the CNN student keeps its 20 epochs (and its keys)

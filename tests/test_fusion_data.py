@@ -10,7 +10,7 @@ from conftest import program_of
 from kprlang import registry
 from runtime.policy.checkpoint import build_network, save_checkpoint
 from runtime.study import run_study
-from runtime.study.data import collect
+from runtime.study.data import collect, held_out_episodes, majority_agreement
 from runtime.study.plan import make_plan
 from runtime.study.policies import train_policies
 
@@ -79,6 +79,21 @@ def test_every_mode_labels_its_clean_states_with_the_main_policys_argmax(tmp_pat
     counts = torch.bincount(data.targets, minlength=4)
     assert data.info["main_top_action"] == ("UP", "DOWN", "LEFT", "RIGHT")[int(counts.argmax())]
     assert data.info["main_top_action_share"] == round(float(counts.max()) / len(data.targets), 4)
+    # the prior a fitted model must beat: the training states' most frequent label, on the held-out states
+    held = torch.isin(data.episode, torch.tensor(held_out_episodes(data.info["episodes"])))
+    prior = int(torch.bincount(data.targets[~held], minlength=4).argmax())
+    assert data.info["prior_action"] == ("UP", "DOWN", "LEFT", "RIGHT")[prior]
+    assert data.info["prior_agreement"] == round(float((data.targets[held] == prior).float().mean()), 4)
+
+
+def test_majority_agreement_by_hand():
+    targets = torch.tensor([2, 2, 1, 2, 0, 1, 1, 3])
+    held = torch.tensor([False, False, False, False, True, True, True, True])
+    # training labels 2, 2, 1, 2: the prior takes 2, the label of none of the held-out states 0, 1, 1, 3
+    assert majority_agreement(targets, held, 4) == (2, 0.0)
+    assert majority_agreement(targets, ~held, 4) == (1, 0.25)  # training 0, 1, 1, 3; held out 2, 2, 1, 2
+    assert majority_agreement(targets, torch.zeros(8, dtype=torch.bool), 4) is None
+    assert majority_agreement(targets, torch.ones(8, dtype=torch.bool), 4) is None
 
 
 def test_epsilon_and_noise_visit_states_the_greedy_episodes_do_not(tmp_path):

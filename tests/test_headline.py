@@ -71,6 +71,31 @@ def test_a_main_policy_of_one_action_is_a_caveat():
     assert caveats(_results([_agg("main", 1, 1, 1)], training={"fusion_data": data(0.89)}), ("fgsm",)) == []
 
 
+def test_fitted_models_no_better_than_the_prior_are_a_caveat():
+    """The corrected Atari `long` run at 20 fusion epochs: MLP fusion and both KPR networks took DOWNLEFT in
+    every state, 63.7% held-out agreement, exactly the prior's."""
+    data = {"states": 4625, "main_top_action": "DOWNLEFT", "main_top_action_share": 0.665, "prior_action": "DOWNLEFT",
+            "prior_agreement": 0.637}
+    training = {"fusion_data": data, "distillation": {"held_out_agreement": 0.985},
+                "mlp_fusion": {"held_out_agreement": 0.637}, "kpr-paper": {"held_out_agreement": 0.646},
+                "kpr-paper-no-state": {"held_out_agreement": 0.648}, "TM": {"train_return": 1991.0}}
+    said = caveats(_results([_agg("main", 1, 1, 1)], training=training), ("fgsm",))
+    assert said == ["mlp_fusion, kpr-paper agree with the main policy on no more held-out states than always taking "
+                    "DOWNLEFT does (63.7%): they learned its most frequent action, not its decisions (underfitted, "
+                    "or the auxiliary policies carry nothing of them)"]
+    # several seeds: each seed's models against its own fusion data
+    training = {"fusion_data (seed 0)": data, "mlp_fusion (seed 0)": {"held_out_agreement": 0.80},
+                "fusion_data (seed 1)": {**data, "prior_agreement": 0.79}, "mlp_fusion (seed 1)": {"held_out_agreement": 0.80}}
+    said = caveats(_results([_agg("main", 1, 1, 1)], training=training), ("fgsm",))
+    assert said == ["mlp_fusion agree with the main policy on no more held-out states than always taking DOWNLEFT "
+                    "does (79.0% (seed 1)): they learned its most frequent action, not its decisions (underfitted, or "
+                    "the auxiliary policies carry nothing of them)"]
+    # fusion data of a run before the prior was recorded: no caveat
+    old = {k: v for k, v in data.items() if not k.startswith("prior")}
+    assert caveats(_results([_agg("main", 1, 1, 1)], training={"fusion_data": old, "mlp_fusion": {"held_out_agreement": 0.5}}),
+                   ("fgsm",)) == []
+
+
 def test_built_text():
     assert built_text({}).startswith("everything reused")
     assert built_text({"eval": 3, "policies": 2}) == "made 2 policies trained, 3 evaluation cells run; the rest reused"

@@ -25,6 +25,11 @@ ONE_ACTION = 0.9
 """A main policy whose greedy action is one action on at least this share of its own games' states (the
 fusion data) hardly reads its input: an Atari PPO policy of a small budget can be one action everywhere."""
 
+PRIOR_MARGIN = 0.01
+"""A fitted model whose held-out agreement with the main policy is at most the prior's (always the training
+states' most frequent action, `runtime.study.data.majority_agreement`) plus this learned nothing of its
+decisions."""
+
 
 @dataclass(frozen=True)
 class Line:
@@ -116,8 +121,8 @@ def headline(results: Results, targets: tuple[str, ...], attacks: tuple[str, ...
 
 def caveats(results: Results, attacks: tuple[str, ...]) -> list[str]:
     """What limits the headline, each from the results: the budget, the score, the episodes, a main policy
-    of (nearly) one action, and methods that no attack moved (a constant action, or an attack that cannot
-    reach the method)."""
+    of (nearly) one action, fitted models no better than the main policy's most frequent action, and
+    methods that no attack moved (a constant action, or an attack that cannot reach the method)."""
     out = []
     if results.budget == "smoke":
         out.append("budget `smoke`: barely trained policies and attacks of a few steps, a check that every stage "
@@ -136,6 +141,7 @@ def caveats(results: Results, attacks: tuple[str, ...]) -> list[str]:
             out.append(f"the main policy's greedy action is {info['main_top_action']} on {share:.0%} of the states "
                        f"of its own games ({name.replace('_', ' ')}): it hardly reads its input, so an attack has "
                        "little to move, and every method fitted to it learns a near-constant policy")
+    out += _prior_caveats(results.training)
     attacked = [r for r in results.rows if r.attack in attacks]
     unmoved = []
     for method, level in dict.fromkeys((r.method, r.level) for r in attacked):
@@ -145,6 +151,23 @@ def caveats(results: Results, attacks: tuple[str, ...]) -> list[str]:
         out.append("no attack changed a single decision of " + ", ".join(unmoved)
                    + ": a policy that takes one action whatever it sees, or one the attacks cannot reach; its "
                    "robustness says nothing about knowledge")
+    return out
+
+
+def _prior_caveats(training: dict[str, dict]) -> list[str]:
+    """One caveat per seed whose fitted models (the training entries with a held-out agreement) agree with
+    the main policy on the held-out states no more often than its fusion data's prior does."""
+    out = []
+    for name, data in training.items():
+        if not name.startswith("fusion_data") or "prior_agreement" not in data:
+            continue
+        suffix, prior = name[len("fusion_data"):], data["prior_agreement"]
+        stuck = [model[:len(model) - len(suffix)] for model, info in training.items()
+                 if model.endswith(suffix) and info.get("held_out_agreement", 1.0) <= prior + PRIOR_MARGIN]
+        if stuck:
+            out.append(f"{', '.join(stuck)} agree with the main policy on no more held-out states than always taking "
+                       f"{data['prior_action']} does ({prior:.1%}{suffix}): they learned its most frequent action, "
+                       "not its decisions (underfitted, or the auxiliary policies carry nothing of them)")
     return out
 
 

@@ -53,6 +53,7 @@ class Budget:
     """Main-policy episodes whose states train the VAE and the fusion models (eq. 7)."""
     vae: VAEConfig
     fusion: FusionConfig
+    """The fusion heads' fit (MLP fusion and the KPR networks, `runtime.fusion.train.fit_fusion`)."""
     ppo: PPOConfig = PPOConfig()
     """Preset for every PPO policy; a task's `train(ppo, frames=...)` options override it."""
     ppo_until: int | None = None
@@ -60,6 +61,10 @@ class Budget:
     still annealed over all of ``ppo.total_steps`` (`runtime.learn.ppo.train_ppo`'s ``until``): the policy
     of a stage of `benchmarks.vulnerability_curve`, which trains so. A task whose `train(ppo, frames=...)`
     names its own length trains all of it."""
+    distillation_epochs: int | None = None
+    """Epochs of policy distillation (None: ``fusion.epochs``; its batch size and learning rate are
+    ``fusion``'s). Set where the fusion heads need many more epochs than the student, a copy of the main
+    policy's network that on Atari frames costs about 100 times a KPR network's epoch."""
     bc: BCConfig = BCConfig()
     """Demonstrations and pre-training of `train(dqn, init = bc)` (`demos = N` overrides the episodes)."""
     latent_dim: int = 16
@@ -150,7 +155,8 @@ _ATARI_CPU = Budget(
     eval_episodes=4,
     fusion_episodes=8,
     vae=VAEConfig(max_epochs=20, min_epochs=8, patience=4, batch_size=128, max_states=3_000),
-    fusion=FusionConfig(epochs=20, batch_size=256),
+    fusion=FusionConfig(epochs=150, batch_size=256),
+    distillation_epochs=20,
     latent_dim=32,
     env_caps={"max_episode_frames": 6_000},
     select_main=True,
@@ -161,7 +167,16 @@ updates) per policy, episodes capped at 6,000 frames (1,500 agent steps), 8 fusi
 image VAE fitted on 3,000 of their states, 4 evaluation episodes per cell. Measured on the 2-core Xeon:
 the 8 policies in 30 min (a plain PPO policy 4-6 min beside another worker, the adversarial one 25 min),
 the fusion stage 4.5 min; with 8 evaluation episodes the 59 cells would have taken over an hour (the
-ensemble's attacked cells 1-4 min each), so the preset evaluates 4."""
+ensemble's attacked cells 1-4 min each), so the preset evaluates 4.
+
+The fusion heads fit for 150 epochs (about 2,200 Adam steps on a `long` study's 3,700 training
+states); the student of distillation for 20. At 20 epochs MLP fusion and both KPR networks never left
+the prior: on the `long` Road Runner study's fusion data (2026-12-25) each took DOWNLEFT, the main
+policy's most frequent action (66.5%), in every state, agreeing with it on 63.7% of the held-out
+states, while a logistic regression on the same two auxiliary distributions (log, standardised)
+reached 91%. Refitted on those data, held-out agreement at 50 / 100 / 150 / 300 epochs: MLP fusion
+0.75 / 0.77 / 0.78 / 0.79, KPR without the state node 0.64 / 0.84 / 0.83 / 0.83 (one torch thread: 38 s
+for the KPR network at 150)."""
 
 _ATARI_LONG = dataclasses.replace(
     _ATARI_CPU, name="long", ppo=PPOConfig.cpu(total_steps=983_040), ppo_until=122_880, eval_episodes=20,

@@ -168,11 +168,17 @@ def collect(plan: StudyPlan, policies: Policies) -> FusionData:
     held_out = held_out_episodes(plan.budget.fusion_episodes)
     counts = torch.bincount(targets.cpu(), minlength=plan.adapter.n_actions)
     top, meanings = int(counts.argmax()), plan.program.env.action_meanings
+    held = torch.isin(episode, torch.tensor(held_out, dtype=torch.long, device=episode.device))
+    prior = majority_agreement(targets, held, plan.adapter.n_actions)
     info = {"mode": mode, "episodes": plan.budget.fusion_episodes, "states": len(stored),
             "distinct_states": len(torch.unique(stored.flatten(1), dim=0)), "held_out_episodes": len(held_out),
-            "held_out_states": int(torch.isin(episode, torch.tensor(held_out, dtype=torch.long)).sum()),
+            "held_out_states": int(held.sum()),
             "main_top_action": meanings[top] if top < len(meanings) else str(top),
             "main_top_action_share": round(float(counts[top]) / max(len(targets), 1), 4)}
+    if prior is not None:
+        action, agreement = prior
+        info |= {"prior_action": meanings[action] if action < len(meanings) else str(action),
+                 "prior_agreement": round(agreement, 4)}
     how = _HOW[mode] + (f" of radius {eps:g}" if mode == "noise" else "")
     log.info("fusion data (%s): %d states (%d distinct) of %d main-policy episodes; %d episodes (%d states) "
              "held out; the main policy's greedy action on them is most often %s (%.1f%%)", how, len(stored),
@@ -180,6 +186,17 @@ def collect(plan: StudyPlan, policies: Policies) -> FusionData:
              info["main_top_action"], 100 * info["main_top_action_share"])
     return FusionData(obs=stored, high=high, targets=targets, aux_probs=aux_probs, episode=episode,
                       key=fusion_data_key(plan, policies), info=info)
+
+
+def majority_agreement(targets: Tensor, held: Tensor, n_actions: int) -> tuple[int, float] | None:
+    """The prior a fitted fusion model must beat: the training states' most frequent label among
+    ``targets`` ``(N,)`` (``held`` ``(N,)`` bool marks the held-out states) and the fraction of the
+    held-out states it is the label of, the held-out agreement of a model that always takes it. None
+    where either part is empty."""
+    if not held.any() or held.all():
+        return None
+    action = int(torch.bincount(targets[~held].cpu(), minlength=n_actions).argmax())
+    return action, float((targets[held] == action).float().mean())
 
 
 def fusion_data_key(plan: StudyPlan, policies: Policies) -> list:

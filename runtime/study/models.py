@@ -213,7 +213,8 @@ def assemble_methods(plan: StudyPlan, policies: Policies, data_key: list, obs_sh
         learner = main_policy.learner if isinstance(main_policy, ir.TrainSource) else plan.adapter.default_learner
         # A rule-based teacher is distilled into the network a trained main policy would have.
         spec = policies.main.spec or b.preset(learner).network_spec(tuple(obs_shape), n_actions)
-        config = DistillConfig(temperature=TEMPERATURE[learner], epochs=b.fusion.epochs, batch_size=b.fusion.batch_size,
+        epochs = b.fusion.epochs if b.distillation_epochs is None else b.distillation_epochs
+        config = DistillConfig(temperature=TEMPERATURE[learner], epochs=epochs, batch_size=b.fusion.batch_size,
                                lr=b.fusion.lr, seed=plan.seed_of("distillation"))
         artifact = plan.store.artifact("fusion", "distillation", [data_key, spec, config, SPLIT])
         distillation = DistillJob(student=build_network(spec).to(device), spec=spec, config=config, artifact=artifact)
