@@ -190,11 +190,11 @@ The same 122,880 steps annealed to zero end in a policy whose greedy action is o
 state (measured, seed 1: UPLEFTFIRE on every step of the 4 games checked, 900-1,000 points in all 20;
 its probability 0.19 of 18 actions at the start), which no attack moves (0 decisions changed at eps 0.002; the table of
 every method identical): nothing to defend. 20 evaluation episodes a cell (an interval over episodes),
-16 fusion-data games, every attack at the file's eps and at 0.01. Cost on 2 cores, measured on the
-annealed-to-zero version (2026-12-25): a plain policy 9-14 min beside another worker, the adversarial
-copy 32 min, the fusion stage 15 min, the 35 cells of target = main under FGSM and PGD 24 min (its
-greedy policies' games were short); both targets and the four attacks take several sittings, resumed by
-rerunning the same command."""
+16 fusion-data games, every attack at the file's eps and at 0.01. Cost on 2 cores (AMD EPYC,
+2026-12-25): a plain policy 455-535 s of one core, the adversarial copy about 40 min, the fusion stage 8
+min (the image VAE most of it), the 35 cells of target = main under FGSM and PGD 12.5 min; both targets
+and the four attacks take several sittings, resumed by rerunning the same command. Measured there
+(Road Runner, seed 2 selected): PGD at eps 0.01 leaves the main policy 0 of its 1,070 (20 games)."""
 
 ATARI_BUDGETS: dict[str, Budget] = {
     "smoke": Budget(
