@@ -77,6 +77,12 @@ def held_out_episodes(n_episodes: int) -> list[int]:
     return list(range(HELD_OUT_EVERY - 1, n_episodes, HELD_OUT_EVERY)) or [n_episodes - 1]
 
 
+def held_out_mask(episode: Tensor, n_episodes: int) -> Tensor:
+    """``(N,)`` bool: which of the states whose episodes ``episode`` ``(N,)`` gives are held out."""
+    held = torch.tensor(held_out_episodes(n_episodes), dtype=torch.long, device=episode.device)
+    return torch.isin(episode, held)
+
+
 SPLIT = {"held_out": f"every {HELD_OUT_EVERY}th episode"}
 """How the fusion data are split (part of the key of every model fitted on the training part)."""
 
@@ -107,8 +113,7 @@ class FusionData:
     @property
     def held_out(self) -> Tensor:
         """``(N,)`` bool: the states of the held-out episodes (`held_out_episodes`)."""
-        episodes = held_out_episodes(int(self.info["episodes"]))
-        return torch.isin(self.episode, torch.tensor(episodes, dtype=torch.long, device=self.episode.device))
+        return held_out_mask(self.episode, int(self.info["episodes"]))
 
     def chunks(self, mask: Tensor | None = None) -> Iterator[Tensor]:
         """`unit` of consecutive slices of `CHUNK` states (whole-set passes that fit in memory); of the
@@ -166,19 +171,16 @@ def collect(plan: StudyPlan, policies: Policies) -> FusionData:
         targets = torch.cat([main(c).argmax(dim=1) for c in _chunks(stored, high)])  # eq. 7's label: clean greedy
         aux_probs = torch.cat([aux_distributions(aux, c) for c in _chunks(stored, high)])
     held_out = held_out_episodes(plan.budget.fusion_episodes)
+    held = held_out_mask(episode, plan.budget.fusion_episodes)
     counts = torch.bincount(targets.cpu(), minlength=plan.adapter.n_actions)
     top, meanings = int(counts.argmax()), plan.program.env.action_meanings
-    held = torch.isin(episode, torch.tensor(held_out, dtype=torch.long, device=episode.device))
-    prior = majority_agreement(targets, held, plan.adapter.n_actions)
+    name = lambda action: meanings[action] if action < len(meanings) else str(action)  # noqa: E731
     info = {"mode": mode, "episodes": plan.budget.fusion_episodes, "states": len(stored),
             "distinct_states": len(torch.unique(stored.flatten(1), dim=0)), "held_out_episodes": len(held_out),
-            "held_out_states": int(held.sum()),
-            "main_top_action": meanings[top] if top < len(meanings) else str(top),
+            "held_out_states": int(held.sum()), "main_top_action": name(top),
             "main_top_action_share": round(float(counts[top]) / max(len(targets), 1), 4)}
-    if prior is not None:
-        action, agreement = prior
-        info |= {"prior_action": meanings[action] if action < len(meanings) else str(action),
-                 "prior_agreement": round(agreement, 4)}
+    if (prior := majority_agreement(targets, held, plan.adapter.n_actions)) is not None:
+        info |= {"prior_action": name(prior[0]), "prior_agreement": round(prior[1], 4)}
     how = _HOW[mode] + (f" of radius {eps:g}" if mode == "noise" else "")
     log.info("fusion data (%s): %d states (%d distinct) of %d main-policy episodes; %d episodes (%d states) "
              "held out; the main policy's greedy action on them is most often %s (%.1f%%)", how, len(stored),
