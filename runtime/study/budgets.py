@@ -154,7 +154,7 @@ _ATARI_CPU = Budget(
     ppo=PPOConfig.cpu(total_steps=61_440),
     eval_episodes=4,
     fusion_episodes=8,
-    vae=VAEConfig(max_epochs=20, min_epochs=8, patience=4, batch_size=128, max_states=3_000),
+    vae=VAEConfig(max_epochs=20, min_epochs=8, patience=4, batch_size=128, max_states=3_000, kl_warmup_epochs=4),
     fusion=FusionConfig(epochs=150, batch_size=256),
     distillation_epochs=20,
     latent_dim=32,
@@ -176,7 +176,14 @@ policy's most frequent action (66.5%), in every state, agreeing with it on 63.7%
 states, while a logistic regression on the same two auxiliary distributions (log, standardised)
 reached 91%. Refitted on those data, held-out agreement at 50 / 100 / 150 / 300 epochs: MLP fusion
 0.75 / 0.77 / 0.78 / 0.79, KPR without the state node 0.64 / 0.84 / 0.83 / 0.83 (one torch thread: 38 s
-for the KPR network at 150)."""
+for the KPR network at 150).
+
+The image VAE warms its KL weight up over 4 epochs (`VAEConfig.kl_warmup_epochs`). Without, on the same
+study's 3,000 subsampled frames it collapsed in its first epoch (0 of 32 units active, held-out 10,075
+nats against 10,069 for the mean image, the same to 0.01 nats for 8 epochs), and so did beta 0.1; with
+the warm-up it sat on that plateau for epochs 2-5, then left it: 32 of 32 units active, 9,816 nats at
+the 20-epoch cap (46 s an epoch, one torch thread beside two workers). The earlier Atari VAEs (6,683 and
+13,406 states) had not collapsed without it."""
 
 _ATARI_LONG = dataclasses.replace(
     _ATARI_CPU, name="long", ppo=PPOConfig.cpu(total_steps=983_040), ppo_until=122_880, eval_episodes=20,

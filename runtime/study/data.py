@@ -257,9 +257,10 @@ def fit_state_encoder(plan: StudyPlan, data: FusionData) -> StateEncoder:
              info["active_units"], b.latent_dim)
     if info["collapsed"]:
         log.warning("the state VAE has collapsed (held-out reconstruction %.2f nats, mean image %.2f, %d active "
-                    "units, %d epochs): the state node carries almost nothing; a smaller KL weight (the budget's "
-                    "VAEConfig beta, %g) lets the latent keep what the observations hold beyond their mean",
-                    info["recon"], info["mean_image"], info["active_units"], info["epochs"], config.beta)
+                    "units, %d epochs): the state node carries almost nothing; a KL warm-up (the budget's VAEConfig "
+                    "kl_warmup_epochs, %d) or a smaller KL weight (beta, %g) lets the latent keep what the "
+                    "observations hold beyond their mean", info["recon"], info["mean_image"], info["active_units"],
+                    info["epochs"], config.kl_warmup_epochs, config.beta)
     freeze(vae)
     with torch.no_grad():
         z = torch.cat([vae.embed(c) for c in data.chunks()])
