@@ -80,7 +80,7 @@ def test_fitted_models_no_better_than_the_prior_are_a_caveat():
                 "mlp_fusion": {"held_out_agreement": 0.637}, "kpr-paper": {"held_out_agreement": 0.646},
                 "kpr-paper-no-state": {"held_out_agreement": 0.648}, "TM": {"train_return": 1991.0}}
     said = caveats(_results([_agg("main", 1, 1, 1)], training=training), ("fgsm",))
-    assert said == ["mlp_fusion, kpr-paper agree with the main policy on no more held-out states than always taking "
+    assert said == ["kpr-paper, mlp_fusion agree with the main policy on no more held-out states than always taking "
                     "DOWNLEFT does (63.7%): they learned its most frequent action, not its decisions (underfitted, "
                     "or the auxiliary policies carry nothing of them)"]
     # several seeds: each seed's models against its own fusion data
