@@ -62,6 +62,12 @@ class Row(BaseModel):
     failure_rates: dict[str, float] = {}
     """Per failure mode of the env (`runtime.envs.EnvAdapter.failure_modes`): the fraction of episodes
     in which it happened (the food court's wrong-table deliveries); empty where the env names none."""
+    top_action: str | None = None
+    """The action the method took most often in the cell's decisions (`kprlang.ir.Env.action_meanings`);
+    None in a worst-case row and in a cell evaluated before it was recorded."""
+    top_action_share: float | None = None
+    """The share of the cell's decisions that took `top_action`: near 1 benign, the method hardly reads its
+    input (`runtime.report.headline.ONE_ACTION`)."""
     seed: int
     """The study seed (replicate) the row belongs to."""
     budget: str

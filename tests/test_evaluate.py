@@ -35,6 +35,36 @@ def test_failure_modes_are_flagged_per_episode():
                         lambda info, t: t).failures == {}
 
 
+class Recording:
+    """A decider that plays ``inner``'s actions and keeps each call's."""
+
+    def __init__(self, inner) -> None:
+        self.inner, self.calls = inner, []
+
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        self.calls.append(self.inner.act(obs))
+        return self.calls[-1]
+
+
+def test_the_actions_taken_are_counted_over_the_live_decisions():
+    """`EpisodeStats.action_counts` tallies every action played on a live episode (benign: one call a
+    step), so its sum is the decisions and its argmax `top_action`; a constant policy's share is 1."""
+    decider = Recording(RandomDecider(4, 0))
+    stats = run_episodes(decider, GoalGridBatch(16, MAIN_REWARD, seed=3, autoreset=False), lambda info, t: t)
+    played = torch.cat(decider.calls).numpy()
+    assert stats.action_counts.sum() == stats.decisions == len(played)
+    assert np.array_equal(stats.action_counts, np.bincount(played, minlength=len(stats.action_counts)))
+    top, share = stats.top_action
+    assert top == int(np.bincount(played).argmax()) and share == pytest.approx(np.bincount(played).max() / len(played))
+
+    class Left:
+        def act(self, obs):
+            return torch.full((obs.shape[0],), 2, dtype=torch.int64)
+
+    constant = run_episodes(Left(), GoalGridBatch(4, MAIN_REWARD, seed=3, autoreset=False), lambda info, t: t)
+    assert constant.top_action == (2, 1.0) and constant.action_counts.tolist()[:2] == [0, 0]
+
+
 class RowByRow(torch.nn.Module):
     """A victim whose outputs cannot depend on the batch: each row through ``net`` alone (batch 1). The
     joined evaluation's premise, made exact here whatever the CPU's kernels do with a batch."""
@@ -88,6 +118,7 @@ def test_cells_run_joined_get_the_statistics_they_get_alone():
         alone = run_episodes(d, env(), success, lambda x, a=attack: a(main, x))
         assert np.array_equal(s.returns, alone.returns) and np.array_equal(s.success, alone.success)
         assert (s.flips, s.decisions) == (alone.flips, alone.decisions)
+        assert np.array_equal(s.action_counts, alone.action_counts)
     assert joined_stats[0].flips > 0  # the attack moved the victim's own decisions
 
 

@@ -71,6 +71,26 @@ def test_a_main_policy_of_one_action_is_a_caveat():
     assert caveats(_results([_agg("main", 1, 1, 1)], training={"fusion_data": data(0.89)}), ("fgsm",)) == []
 
 
+def test_a_method_that_plays_one_action_benign_is_a_caveat():
+    """The corrected Atari `long` run: the adversarially trained copy took DOWNLEFT greedily (200 points in
+    every cell, retention 1.00): named, with its share; the main policy is left to its own caveat, a cell
+    stored before the share was recorded (None) and an attacked cell are not read."""
+    def row(method, share, attack="none", seed=0, level=None):
+        return _row(method, attack, 0.05, level).model_copy(update={"top_action": "DOWNLEFT", "top_action_share": share,
+                                                                    "seed": seed})
+    rows = (row("adversarial", 0.97), row("main", 1.0), row("kpr", 0.5, level="paper"), row("distillation", None),
+            row("ensemble", 0.95, attack="pgd"))
+    said = caveats(_results([_agg("main", 1, 1, 1)], seeds=(0,), rows=rows), ("pgd",))
+    assert said == ["one seed: no interval over seeds; a difference may be the seed's", "played greedily, adversarial training takes DOWNLEFT on 97% of its benign decisions: a "
+                        "policy that hardly reads its input keeps its return under any attack, so its retention "
+                        "says nothing of robustness"]
+    several = caveats(_results([_agg("main", 1, 1, 1)], seeds=(0, 1), rows=(row("adversarial", 0.9, seed=1),)), ())
+    assert several == ["played greedily, adversarial training takes DOWNLEFT on 90% of its benign decisions (seed 1): "
+                       "a policy that hardly reads its input keeps its return under any attack, so its retention "
+                       "says nothing of robustness"]
+    assert caveats(_results([_agg("main", 1, 1, 1)], rows=(row("adversarial", 0.89),)), ()) == []
+
+
 def test_fitted_models_no_better_than_the_prior_are_a_caveat():
     """The corrected Atari `long` run at 20 fusion epochs: MLP fusion and both KPR networks took DOWNLEFT in
     every state, 63.7% held-out agreement, exactly the prior's."""

@@ -22,8 +22,9 @@ MIN_EPISODES = 20
 """Fewer evaluation episodes a cell than this: the cells' standard errors are themselves unreliable."""
 
 ONE_ACTION = 0.9
-"""A main policy whose greedy action is one action on at least this share of its own games' states (the
-fusion data) hardly reads its input: an Atari PPO policy of a small budget can be one action everywhere."""
+"""A policy whose greedy action is one action on at least this share of its states hardly reads its input:
+an Atari PPO policy of a small budget can be one action everywhere (the main policy on its own games'
+states, the fusion data; every other method on its benign evaluation decisions)."""
 
 PRIOR_MARGIN = 0.01
 """A fitted model whose held-out agreement with the main policy is at most the prior's (always the training
@@ -121,7 +122,7 @@ def headline(results: Results, targets: tuple[str, ...], attacks: tuple[str, ...
 
 def caveats(results: Results, attacks: tuple[str, ...]) -> list[str]:
     """What limits the headline, each from the results: the budget, the score, the episodes, a main policy
-    of (nearly) one action, fitted models no better than the main policy's most frequent action, and
+    of (nearly) one action, other methods that play (nearly) one action benign, fitted models no better than the main policy's most frequent action, and
     methods that no attack moved (a constant action, or an attack that cannot reach the method)."""
     out = []
     if results.budget == "smoke":
@@ -141,6 +142,7 @@ def caveats(results: Results, attacks: tuple[str, ...]) -> list[str]:
             out.append(f"the main policy's greedy action is {info['main_top_action']} on {share:.0%} of the states "
                        f"of its own games ({name.replace('_', ' ')}): it hardly reads its input, so an attack has "
                        "little to move, and every method fitted to it learns a near-constant policy")
+    out += _one_action_caveats(results)
     out += _prior_caveats(results.training)
     attacked = [r for r in results.rows if r.attack in attacks]
     unmoved = []
@@ -152,6 +154,24 @@ def caveats(results: Results, attacks: tuple[str, ...]) -> list[str]:
                    + ": a policy that takes one action whatever it sees, or one the attacks cannot reach; its "
                    "robustness says nothing about knowledge")
     return out
+
+
+def _one_action_caveats(results: Results) -> list[str]:
+    """One caveat naming each method (the main policy aside: the fusion data's caveat reads its states) and
+    seed whose benign cell took one action on at least `ONE_ACTION` of its decisions: its return hardly
+    depends on what it sees, so an attack has nothing to move (the Atari `long` run's adversarial copy)."""
+    named = dict.fromkeys(
+        (registry.METHODS[r.method].label_for(r.level, results.ensemble_size), r.seed, r.top_action, r.top_action_share)
+        for r in results.rows if r.attack == "none" and r.method != "main"
+        and r.top_action_share is not None and r.top_action_share >= ONE_ACTION)
+    if not named:
+        return []
+    seeds = len(results.seeds) > 1
+    return ["played greedily, " + ", ".join(f"{label} takes {action} on {share:.0%} of its benign decisions"
+                                            + (f" (seed {seed})" if seeds else "")
+                                            for label, seed, action, share in named)
+            + ": a policy that hardly reads its input keeps its return under any attack, so its retention says "
+            "nothing of robustness"]
 
 
 def _prior_caveats(training: dict[str, dict]) -> list[str]:

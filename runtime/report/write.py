@@ -27,7 +27,7 @@ from runtime.report.labels import (attack_name, benign, columns, figure_target, 
 from runtime.results import Results, Row, Summary, describe_origin
 
 COLUMNS = ("method", "level", "draw", "attack", "eps", "target", "episodes", "mean_return", "stderr", "success_rate",
-           "normalized_return", "flip_rate", "seed", "budget")
+           "normalized_return", "flip_rate", "top_action", "top_action_share", "seed", "budget")
 
 
 def _csv(results: Results) -> str:

@@ -32,6 +32,9 @@ class EpisodeStats:
     decisions: int
     failures: dict[str, np.ndarray] = field(default_factory=dict)
     """Per failure mode (`runtime.envs.EnvAdapter.failure_modes`), (episodes,) bool: it happened."""
+    action_counts: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    """(n,) int: how many of the decisions took action ``i`` (the action taken, on what the method saw);
+    ``n`` is one past the largest action taken."""
 
     @property
     def mean(self) -> float:
@@ -45,6 +48,14 @@ class EpisodeStats:
     @property
     def flip_rate(self) -> float:
         return self.flips / self.decisions if self.decisions else 0.0
+
+    @property
+    def top_action(self) -> tuple[int, float]:
+        """The action taken most often and the share of the decisions that took it ((0, 0.0) without any)."""
+        if not self.decisions:
+            return 0, 0.0
+        top = int(self.action_counts.argmax())
+        return top, float(self.action_counts[top]) / self.decisions
 
 
 def run_episodes(
@@ -88,6 +99,7 @@ def run_joined(
     actions = [np.zeros(m, np.int64) for m in n]
     failures: list[dict[str, np.ndarray]] = [{} for _ in envs]
     flips, decisions = [0] * len(envs), [0] * len(envs)
+    counts = [np.zeros(0, np.int64) for _ in envs]
     while not all(env.done.all() for env in envs):
         lives = [np.flatnonzero(~env.done) for env in envs]  # finished episodes ignore their action
         running = [k for k, live in enumerate(lives) if len(live)]
@@ -101,14 +113,18 @@ def run_joined(
             if perturb is not None:
                 flips[k] += int((chosen != deciders[k].act(xs[k])).sum())
             decisions[k] += len(lives[k])
-            actions[k][lives[k]] = chosen.cpu().numpy()
+            taken = chosen.cpu().numpy()
+            actions[k][lives[k]] = taken
+            tally = np.bincount(taken, minlength=len(counts[k]))
+            tally[:len(counts[k])] += counts[k]
+            counts[k] = tally
             obs[k], rewards, terminated, _, info = envs[k].step(actions[k])
             returns[k] += rewards
             success[k] |= success_of(info, terminated)
             for name, flags in (failures_of(info) if failures_of is not None else {}).items():
                 failures[k][name] = failures[k].get(name, np.zeros(n[k], bool)) | flags
     return [EpisodeStats(returns=returns[k], success=success[k], flips=flips[k], decisions=decisions[k],
-                         failures=failures[k]) for k in range(len(envs))]
+                         failures=failures[k], action_counts=counts[k]) for k in range(len(envs))]
 
 
 class RandomDecider:

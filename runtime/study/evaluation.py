@@ -105,8 +105,9 @@ def _evaluate(job: tuple[EvalCell, ...]) -> list[dict]:
     envs = [ctx.adapter.make(ctx.reward, ctx.n_eval, ctx.eval_seed, autoreset=False) for _ in job]
     out = []
     for s in run_joined(deciders, envs, ctx.adapter.success, perturb, ctx.device, ctx.adapter.failures):
+        top, share = s.top_action
         out.append({"mean": s.mean, "stderr": s.stderr, "success": float(s.success.mean()), "flip_rate": s.flip_rate,
-                    "returns": s.returns.tolist(), "successes": s.success.astype(float).tolist(),
+                    "top_action": top, "top_action_share": round(share, 4), "returns": s.returns.tolist(), "successes": s.success.astype(float).tolist(),
                     "failures": {name: float(s.failures[name].mean()) if name in s.failures else 0.0
                                  for name in ctx.adapter.failure_modes}} | ({"attacker": trained} if trained else {}))
     return out
@@ -232,6 +233,7 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
 
     main_benign = stats[cells[0].artifact.path]["mean"]
     span = main_benign - random_stats.mean
+    meanings = program.env.action_meanings
     rows = []
     for cell in cells:
         r, m = stats[cell.artifact.path], methods[cell.method]
@@ -239,8 +241,9 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
                         episodes=plan.n_eval, mean_return=r["mean"], stderr=r["stderr"],
                         success_rate=r["success"] if plan.adapter.has_success else None,
                         normalized_return=(r["mean"] - random_stats.mean) / span if span > 0 else float("nan"),
-                        flip_rate=r["flip_rate"], failure_rates=r.get("failures", {}), seed=plan.seed,
-                        budget=plan.budget.name))
+                        flip_rate=r["flip_rate"], failure_rates=r.get("failures", {}),
+                        top_action=meanings[r["top_action"]] if "top_action" in r else None,
+                        top_action_share=r.get("top_action_share"), seed=plan.seed, budget=plan.budget.name))
     rows += worst_case_rows(plan, methods, cells, stats, random_stats.mean, span)
     attackers, named = {}, set()
     for c in cells:  # each director once, under its first cell's name
