@@ -62,6 +62,10 @@ class Row(BaseModel):
     failure_rates: dict[str, float] = {}
     """Per failure mode of the env (`runtime.envs.EnvAdapter.failure_modes`): the fraction of episodes
     in which it happened (the food court's wrong-table deliveries); empty where the env names none."""
+    returns: tuple[float, ...] = ()
+    """The main task's return of each episode, in the episodes' seed order (every cell of a seed plays the
+    same seeded episodes; a worst-case row's are the per-episode minima); empty in a results.json written
+    before they were kept."""
     top_action: str | None = None
     """The action the method took most often in the cell's decisions (`kprlang.ir.Env.action_meanings`);
     None in a worst-case row and in a cell evaluated before it was recorded."""

@@ -41,6 +41,25 @@ def test_table1_gives_raw_returns_with_retention_per_game():
     assert "| main policy | spaceinvaders | **0.0 (1.5)** | **0.0 (1.5) · n/a** |" in lines  # no retention of 0
 
 
+def test_table1_gives_one_seeds_retention_an_interval_over_its_episodes():
+    """With each episode's return kept, a one-seed cell's retention gets its bootstrap interval
+    (`runtime.report.stats.retention_interval`): constant returns give a point; spread returns an interval
+    around the ratio of the means; no benign return to keep, none."""
+    def kept(row: Row, returns: tuple[float, ...]) -> Row:
+        return row.model_copy(update={"returns": returns, "mean_return": sum(returns) / len(returns)})
+    rows = [kept(_row("main", "none", 0), (800.0, 800.0)), kept(_row("main", "fgsm", 0, "main"), (200.0, 200.0)),
+            kept(_row("kpr", "none", 0, level="paper"), (500.0, 1000.0, 1500.0)),
+            kept(_row("kpr", "fgsm", 0, "main", "paper"), (0.0, 500.0, 1000.0))]
+    lines = table1([_results("riverraid", rows)], "main").splitlines()
+    assert "| main policy | riverraid | 800.0 (1.5) | 200.0 (1.5) · 25% [25, 25] |" in lines
+    kpr = next(line for line in lines if line.startswith("| KPR (paper)"))
+    low, high = (int(v) for v in kpr.split("· 50% [")[1].split("]")[0].split(", "))
+    assert 0 <= low < 50 < high <= 200
+    assert "· n/a** |" in table1([_results("spaceinvaders", [kept(_row("main", "none", 0), (0.0, 0.0)),
+                                                            kept(_row("main", "fgsm", 0, "main"), (0.0, 0.0))])],
+                               "main")
+
+
 def test_table1_target_self_reads_the_main_policys_own_attack():
     lines = table1([RIVER], "self").splitlines()
     assert "| main policy | riverraid | 800.0 (1.5) | **200.0 (1.5) · 25%** |" in lines

@@ -3,11 +3,13 @@ summary of a study's rows over seeds and draws, against hand-computed values."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 from runtime.results import Row
-from runtime.report.stats import bootstrap_mean_ci, iqm, stratified_bootstrap_iqm, summarise
+from runtime.report.stats import bootstrap_mean_ci, iqm, retention_interval, stratified_bootstrap_iqm, summarise
 
 
 def test_iqm_drops_a_quarter_at_each_end():
@@ -15,6 +17,17 @@ def test_iqm_drops_a_quarter_at_each_end():
     assert iqm(np.arange(1.0, 9.0)) == pytest.approx(4.5)  # 3, 4, 5, 6
     assert iqm(np.array([5.0, -1.0, 2.0])) == pytest.approx(2.0)  # n = 3: nothing dropped, the mean
     assert iqm(np.array([[1.0, 9.0], [4.0, 2.0]])) == pytest.approx(3.0)  # all entries: 2 and 4
+
+
+def test_retention_by_hand():
+    """Constant returns: the ratio of the means, and the interval is that point; a benign mean of 0 keeps
+    nothing (NaN, not a division by zero); spread returns give an interval around the point, which the
+    resampled means bound (all benign episodes at 2 and all attacked at 4: 2.0 at most)."""
+    assert retention_interval([4.0, 4.0], [1.0, 1.0]) == (0.25, 0.25, 0.25)
+    assert all(math.isnan(x) for x in retention_interval(np.zeros(3), np.ones(3)))
+    assert all(math.isnan(x) for x in retention_interval([], [1.0]))
+    point, lo, hi = retention_interval([2.0, 4.0, 6.0], [0.0, 2.0, 4.0])
+    assert point == pytest.approx(0.5) and 0.0 <= lo < 0.5 < hi <= 2.0
 
 
 def test_bootstrap_interval_of_one_or_equal_scores_is_a_point():

@@ -48,6 +48,23 @@ def bootstrap_mean_ci(scores: Sequence[float], reps: int = BOOTSTRAP_REPS,
     return _interval(s[idx].mean(axis=1))
 
 
+def retention_interval(benign: Sequence[float], attacked: Sequence[float], reps: int = BOOTSTRAP_REPS,
+                       seed: int = BOOTSTRAP_SEED) -> tuple[float, float, float]:
+    """Retention ``mean(attacked) / mean(benign)`` of one cell over its episodes and its 95% percentile
+    bootstrap interval, the two sets of episodes resampled independently (an attacked episode is not
+    paired with a benign one: the attack changes where it goes). NaN where the benign mean is not positive
+    (no return to keep)."""
+    b, a = np.asarray(benign, dtype=np.float64), np.asarray(attacked, dtype=np.float64)
+    if b.size == 0 or a.size == 0 or b.mean() <= 0:
+        return float("nan"), float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    b_means = b[rng.integers(0, b.size, size=(reps, b.size))].mean(axis=1)
+    a_means = a[rng.integers(0, a.size, size=(reps, a.size))].mean(axis=1)
+    ratio = np.divide(a_means, b_means, out=np.full_like(a_means, np.nan), where=b_means > 0)
+    lo, hi = np.nanpercentile(ratio, [100 * (1 - CONFIDENCE) / 2, 100 * (1 + CONFIDENCE) / 2])
+    return float(a.mean() / b.mean()), float(lo), float(hi)
+
+
 def stratified_bootstrap_iqm(scores: np.ndarray, reps: int = BOOTSTRAP_REPS,
                              seed: int = BOOTSTRAP_SEED) -> tuple[float, float, float]:
     """IQM of ``scores`` ``(n_seeds, n_strata)`` and its stratified bootstrap 95% interval: each sample

@@ -24,6 +24,7 @@ from runtime.report.headline import caveats, headline
 from runtime.report.html import render_html
 from runtime.report.labels import (attack_name, benign, columns, figure_target, label, method_labels, normalised,
                                    rows_by_cell)
+from runtime.report.stats import retention_interval
 from runtime.results import Results, Row, Summary, describe_origin
 
 COLUMNS = ("method", "level", "draw", "attack", "eps", "target", "episodes", "mean_return", "stderr", "success_rate",
@@ -143,8 +144,9 @@ def _levels_table(results: Results, program: ir.Program) -> str:
 
 RETENTION_NOTE = ("Each cell: the mean return over seeds and episodes (its standard error over episodes with one "
                   "seed, over seeds with several) · retention, the attacked mean over the same method's benign "
-                  "mean (meaningful while returns stay positive, as Atari scores do). Every attack at the study's "
-                  "eps; best mean per game and column in bold.")
+                  "mean (meaningful while returns stay positive, as Atari scores do), with one seed its 95% "
+                  "bootstrap interval over episodes [low, high] (the benign and the attacked episodes resampled "
+                  "independently). Every attack at the study's eps; best mean per game and column in bold.")
 
 
 def table1(runs: list[Results], target: str = "main") -> str:
@@ -155,7 +157,7 @@ def table1(runs: list[Results], target: str = "main") -> str:
              "|" + "---|" * (3 + len(attacks))]
     for results in runs:
         study_eps = _study_eps(results)
-        cells: dict[str, dict[str, tuple[float, float]]] = {}
+        cells: dict[str, dict[str, list[Row]]] = {}
         for key in ["none", *attacks]:
             for m in method_labels(results):
                 rows = [r for r in results.rows if label(r, results) == m and r.attack == key
@@ -164,19 +166,22 @@ def table1(runs: list[Results], target: str = "main") -> str:
                     rows = [r for r in results.rows if label(r, results) == m and r.method == "main"
                             and r.attack == key and r.eps == study_eps and r.target == "main"]
                 if rows:
-                    cells.setdefault(m, {})[key] = _mean_and_error(rows)
-        best = {k: max((v[k][0] for v in cells.values() if k in v), default=None) for k in ["none", *attacks]}
+                    cells.setdefault(m, {})[key] = rows
+        best = {k: max((_mean_and_error(v[k])[0] for v in cells.values() if k in v), default=None)
+                for k in ["none", *attacks]}
         for i, (m, by_attack) in enumerate(cells.items()):
-            benign_return = by_attack.get("none", (float("nan"), 0.0))[0]
+            benign = by_attack.get("none", [])
+            benign_return = _mean_and_error(benign)[0] if benign else float("nan")
             out = [m, results.env if i == 0 else ""]
             for k in ["none", *attacks]:
                 if k not in by_attack:
                     out.append("")
                     continue
-                mean, err = by_attack[k]
+                mean, err = _mean_and_error(by_attack[k])
                 text = f"{mean:.1f} ({err:.1f})"
                 if k != "none":
                     text += f" · {100 * mean / benign_return:.0f}%" if benign_return > 0 else " · n/a"
+                    text += _retention_interval(benign, by_attack[k]) if benign_return > 0 else ""
                 out.append(f"**{text}**" if mean == best[k] else text)
             lines.append("| " + " | ".join(out) + " |")
     return "\n".join(lines)
@@ -195,6 +200,16 @@ def _study_eps(results: Results) -> float:
         if r.attack != "none":
             counts[r.eps] = counts.get(r.eps, 0) + 1
     return max(counts, key=lambda e: (counts[e], -e))
+
+
+def _retention_interval(benign: list[Row], attacked: list[Row]) -> str:
+    """`` [low, high]`` in percent: the retention's bootstrap interval over the episodes of one seed's cell
+    (`runtime.report.stats.retention_interval`); empty over several rows (seeds, draws) or without the
+    episodes' returns (a results.json written before they were kept)."""
+    if len(benign) != 1 or len(attacked) != 1 or not benign[0].returns or not attacked[0].returns:
+        return ""
+    _, lo, hi = retention_interval(benign[0].returns, attacked[0].returns)
+    return f" [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
 def _mean_and_error(rows: list[Row]) -> tuple[float, float]:

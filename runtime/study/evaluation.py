@@ -241,7 +241,7 @@ def evaluate(plan: StudyPlan, methods: list[MethodSpec]) -> tuple[list[Row], flo
                         episodes=plan.n_eval, mean_return=r["mean"], stderr=r["stderr"],
                         success_rate=r["success"] if plan.adapter.has_success else None,
                         normalized_return=(r["mean"] - random_stats.mean) / span if span > 0 else float("nan"),
-                        flip_rate=r["flip_rate"], failure_rates=r.get("failures", {}),
+                        flip_rate=r["flip_rate"], failure_rates=r.get("failures", {}), returns=tuple(r["returns"]),
                         top_action=meanings[r["top_action"]] if "top_action" in r else None,
                         top_action_share=r.get("top_action_share"), seed=plan.seed, budget=plan.budget.name))
     rows += worst_case_rows(plan, methods, cells, stats, random_stats.mean, span)
@@ -280,7 +280,7 @@ def worst_case_rows(plan: StudyPlan, methods: list[MethodSpec], cells: list[Eval
                         stderr=float(returns.std(ddof=1) / np.sqrt(n)) if n > 1 else 0.0,
                         success_rate=float(success.mean()) if plan.adapter.has_success else None,
                         normalized_return=(float(returns.mean()) - random_mean) / span if span > 0 else float("nan"),
-                        flip_rate=max(by_attack[a]["flip_rate"] for a in attacks),
+                        flip_rate=max(by_attack[a]["flip_rate"] for a in attacks), returns=tuple(returns.tolist()),
                         failure_rates={mode: max(by_attack[a].get("failures", {}).get(mode, 0.0) for a in attacks)
                                        for mode in sorted(modes)},
                         seed=plan.seed, budget=plan.budget.name))
