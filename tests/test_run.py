@@ -108,7 +108,7 @@ def test_rerun_reuses_artifacts_and_a_killed_run_resumes_to_the_same_results(tmp
 
     mtimes = {p: p.stat().st_mtime for p in (fresh / "policies").glob("*.pt")}
     results = run_study(program_of(TINY), out=fresh, budget="smoke", progress=False)
-    assert [r.model_dump() for r in results.rows] == _rows(fresh)
+    assert [r.model_dump(mode="json") for r in results.rows] == _rows(fresh)
     assert {p: p.stat().st_mtime for p in mtimes} == mtimes  # nothing retrained
     assert results.timings["policies"] < 5
     assert list(results.timings) == ["policies", "fusion", "formulas", "evaluation", "report"]
