@@ -122,8 +122,9 @@ def headline(results: Results, targets: tuple[str, ...], attacks: tuple[str, ...
 
 def caveats(results: Results, attacks: tuple[str, ...]) -> list[str]:
     """What limits the headline, each from the results: the budget, the score, the episodes, a main policy
-    of (nearly) one action, other methods that play (nearly) one action benign, fitted models no better than the main policy's most frequent action, and
-    methods that no attack moved (a constant action, or an attack that cannot reach the method)."""
+    of (nearly) one action, other methods that play (nearly) one action benign, fitted models no better
+    than the main policy's most frequent action, and methods that no attack moved (a constant action, or
+    an attack that cannot reach the method)."""
     out = []
     if results.budget == "smoke":
         out.append("budget `smoke`: barely trained policies and attacks of a few steps, a check that every stage "
