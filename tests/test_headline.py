@@ -81,12 +81,12 @@ def test_a_method_that_plays_one_action_benign_is_a_caveat():
     rows = (row("adversarial", 0.97), row("main", 1.0), row("kpr", 0.5, level="paper"), row("distillation", None),
             row("ensemble", 0.95, attack="pgd"))
     said = caveats(_results([_agg("main", 1, 1, 1)], seeds=(0,), rows=rows), ("pgd",))
-    assert said == ["one seed: no interval over seeds; a difference may be the seed's", "played greedily, adversarial training takes DOWNLEFT on 97% of its benign decisions: a "
-                        "policy that hardly reads its input keeps its return under any attack, so its retention "
+    assert said == ["one seed: no interval over seeds; a difference may be the seed's", "played greedily, one action on at least 90% of the benign decisions of adversarial "
+                        "training DOWNLEFT 97%: a policy that hardly reads its input keeps its return under any attack, so its retention "
                         "says nothing of robustness"]
     several = caveats(_results([_agg("main", 1, 1, 1)], seeds=(0, 1), rows=(row("adversarial", 0.9, seed=1),)), ())
-    assert several == ["played greedily, adversarial training takes DOWNLEFT on 90% of its benign decisions (seed 1): "
-                       "a policy that hardly reads its input keeps its return under any attack, so its retention "
+    assert several == ["played greedily, one action on at least 90% of the benign decisions of adversarial "
+                       "training DOWNLEFT 90% (seed 1): a policy that hardly reads its input keeps its return under any attack, so its retention "
                        "says nothing of robustness"]
     assert caveats(_results([_agg("main", 1, 1, 1)], rows=(row("adversarial", 0.89),)), ()) == []
 

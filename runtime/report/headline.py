@@ -168,9 +168,9 @@ def _one_action_caveats(results: Results) -> list[str]:
     if not named:
         return []
     seeds = len(results.seeds) > 1
-    return ["played greedily, " + ", ".join(f"{label} takes {action} on {share:.0%} of its benign decisions"
-                                            + (f" (seed {seed})" if seeds else "")
-                                            for label, seed, action, share in named)
+    return [f"played greedily, one action on at least {ONE_ACTION:.0%} of the benign decisions of "
+            + ", ".join(f"{label} {action} {share:.0%}" + (f" (seed {seed})" if seeds else "")
+                        for label, seed, action, share in named)
             + ": a policy that hardly reads its input keeps its return under any attack, so its retention says "
             "nothing of robustness"]
 
