@@ -110,6 +110,14 @@ def test_fitted_models_no_better_than_the_prior_are_a_caveat():
     assert said == ["mlp_fusion agree with the main policy on no more held-out states than always taking DOWNLEFT "
                     "does (79.0% (seed 1)): they learned its most frequent action, not its decisions (underfitted, or "
                     "the auxiliary policies carry nothing of them)"]
+    # a prior of 100% (a smoke main policy of one action): only the fitted models are named, not the
+    # policies, the VAE or the fusion data themselves, which have no held-out agreement
+    training = {"fusion_data": {**data, "prior_action": "LEFT", "prior_agreement": 1.0}, "vae": {"held_out_loss": 1.0},
+                "TM": {"train_return": 0.0}, "kpr-paper": {"held_out_agreement": 1.0}}
+    said = caveats(_results([_agg("main", 1, 1, 1)], training=training), ("fgsm",))
+    assert said == ["kpr-paper agree with the main policy on no more held-out states than always taking LEFT does "
+                    "(100.0%): they learned its most frequent action, not its decisions (underfitted, or the auxiliary "
+                    "policies carry nothing of them)"]
     # fusion data of a run before the prior was recorded: no caveat
     old = {k: v for k, v in data.items() if not k.startswith("prior")}
     assert caveats(_results([_agg("main", 1, 1, 1)], training={"fusion_data": old, "mlp_fusion": {"held_out_agreement": 0.5}}),

@@ -185,7 +185,8 @@ def _prior_caveats(training: dict[str, dict]) -> list[str]:
         suffix, prior = name[len("fusion_data"):], data["prior_agreement"]
         # sorted: the fits end in any order, and a rerun that reuses them must say the same
         stuck = sorted(model[:len(model) - len(suffix)] for model, info in training.items()
-                       if model.endswith(suffix) and info.get("held_out_agreement", 1.0) <= prior + PRIOR_MARGIN)
+                       if model.endswith(suffix) and "held_out_agreement" in info
+                       and info["held_out_agreement"] <= prior + PRIOR_MARGIN)
         if stuck:
             out.append(f"{', '.join(stuck)} agree with the main policy on no more held-out states than always taking "
                        f"{data['prior_action']} does ({prior:.1%}{suffix}): they learned its most frequent action, "
